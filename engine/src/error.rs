@@ -1,0 +1,75 @@
+//! Errors of the engine library. Every error names what was wrong and, where a file is
+//! involved, the file, the field and the value.
+
+use std::path::PathBuf;
+
+/// The engine's error type.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    /// A scenario file could not be read.
+    #[error("cannot read scenario {path}: {source}")]
+    ReadScenario {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A scenario file is not valid TOML or does not match the schema (unknown field,
+    /// wrong type).
+    #[error("{path}: {message}")]
+    ParseScenario {
+        /// The file (or `<embedded NAME>`).
+        path: String,
+        /// What the TOML parser said, with the field path and position.
+        message: String,
+    },
+    /// A scenario field has a value the engine cannot use.
+    #[error("{path}: field `{field}` = {value}: {reason}")]
+    InvalidField {
+        /// The file (or `<embedded NAME>`).
+        path: String,
+        /// The dotted field path, e.g. `planner.nodes`.
+        field: String,
+        /// The offending value as written.
+        value: String,
+        /// Why it is rejected and what is allowed.
+        reason: String,
+    },
+    /// A heightfield or array file could not be read or written.
+    #[error("{path}: {message}")]
+    Array {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// A shot is outside the range the laser or the model allows.
+    #[error("shot out of range: {0}")]
+    ShotOutOfRange(String),
+    /// A heightfield holds a NaN or infinite height.
+    #[error("{what}: non-finite height {value} at cell (ix={ix}, iy={iy})")]
+    NonFinite {
+        /// Which surface.
+        what: String,
+        /// The column index.
+        ix: usize,
+        /// The row index.
+        iy: usize,
+        /// The value found.
+        value: f32,
+    },
+    /// Grids of two fields that must match do not.
+    #[error("grid mismatch: {0}")]
+    GridMismatch(String),
+    /// Writing an output failed.
+    #[error("cannot write {path}: {source}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+}
+
+/// Result with [`EngineError`].
+pub type Result<T, E = EngineError> = std::result::Result<T, E>;

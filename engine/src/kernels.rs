@@ -1,0 +1,291 @@
+//! CPU twins of the per-candidate kernels.
+//!
+//! Each function here is written to read like the WGSL kernel of the same name that the
+//! GPU backend will run (`shaders/<name>.wgsl`): f32 arithmetic, the same loops over the
+//! same cell indices, structs laid out `#[repr(C)]` with only 4-byte fields. The CPU
+//! backend runs these functions; there is no third copy of the crater or cost math.
+//!
+//! Conventions (SPEC §1–2): z up, mm; a shot's beam axis passes through its aim point
+//! with unit direction `dir` (pointing into the tissue). A surface point at beam-radial
+//! distance `r` from that axis is removed to depth `d(r)` along the beam; its height
+//! drops by `d(r) * |dir.z|` (the lateral shift, at most `d * sin(tilt)`, is ignored).
+
+use crate::heightfield::Grid;
+use crate::lti::LtiParams;
+
+/// The grid as the kernels see it. WGSL twin: `struct GridInfo` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridInfo {
+    /// Cells along x.
+    pub nx: u32,
+    /// Cells along y.
+    pub ny: u32,
+    /// Cell pitch (mm).
+    pub spacing_mm: f32,
+    /// x of cell column 0 (mm).
+    pub origin_x_mm: f32,
+    /// y of cell row 0 (mm).
+    pub origin_y_mm: f32,
+    /// Padding to 16 bytes multiple of the WGSL layout.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(std::mem::size_of::<GridInfo>() == 32);
+
+impl From<&Grid> for GridInfo {
+    fn from(g: &Grid) -> Self {
+        GridInfo {
+            nx: g.nx as u32,
+            ny: g.ny as u32,
+            spacing_mm: g.spacing_mm as f32,
+            origin_x_mm: g.origin_mm[0] as f32,
+            origin_y_mm: g.origin_mm[1] as f32,
+            _pad: [0; 3],
+        }
+    }
+}
+
+/// Crater model constants. WGSL twin: `struct Model` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Model {
+    /// A (mm/J).
+    pub a_mm_per_j: f32,
+    /// `1 / (2 sigma^2)` (1/mm²).
+    pub inv_two_sigma2: f32,
+    /// P.
+    pub p: f32,
+    /// phi (J).
+    pub phi_j: f32,
+}
+const _: () = assert!(std::mem::size_of::<Model>() == 16);
+
+impl From<&LtiParams> for Model {
+    fn from(m: &LtiParams) -> Self {
+        Model {
+            a_mm_per_j: m.a_mm_per_j as f32,
+            inv_two_sigma2: (1.0 / (2.0 * m.sigma_mm * m.sigma_mm)) as f32,
+            p: m.p as f32,
+            phi_j: m.phi_j as f32,
+        }
+    }
+}
+
+/// One shot as the kernels see it. WGSL twin: `struct Shot` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KShot {
+    /// Aim point on the surface (mm).
+    pub aim: [f32; 3],
+    /// Energy (J).
+    pub energy_j: f32,
+    /// Unit beam direction into the tissue.
+    pub dir: [f32; 3],
+    /// Squared crater radius (mm²): cells at `r² >= r_max2` are untouched.
+    pub r_max2: f32,
+}
+const _: () = assert!(std::mem::size_of::<KShot>() == 32);
+
+impl KShot {
+    /// Builds a kernel shot from its aim, tilts and energy under `params`.
+    pub fn new(params: &LtiParams, aim: [f32; 3], tilt: [f32; 2], energy_j: f32) -> Self {
+        let r = params.radius_mm(energy_j as f64) as f32;
+        // A hair above the exact radius so that rounding never drops a cutting cell; the
+        // crater formula itself gives 0 there.
+        KShot { aim, energy_j, dir: crate::lti::beam_direction(tilt[0], tilt[1]), r_max2: r * r * 1.0001 }
+    }
+}
+
+/// What evaluating one candidate yields. WGSL twin: `struct Eval` in `shaders/common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ShotEval {
+    /// Change of the cost's sum of squares, `Σ_roi (term_child - term_parent)`.
+    pub delta_sum_sq: f64,
+    /// Lowest new height over the changed cells (+inf when nothing changed).
+    pub z_min_mm: f32,
+    /// 1 when no changed cell falls below the constraint, else 0.
+    pub feasible: u32,
+}
+
+/// Depth removed along the beam at squared beam-radial distance `r2` (mm²).
+#[inline(always)]
+pub fn crater_depth(m: &Model, r2: f32, energy_j: f32) -> f32 {
+    let q = r2 * m.inv_two_sigma2;
+    let shape = (-q.powf(m.p)).exp();
+    m.a_mm_per_j * (energy_j * shape - m.phi_j).max(0.0)
+}
+
+/// One cell's cost term `(u + lambda o)^2` for height `z` and target `t`.
+#[inline(always)]
+pub fn cost_term(z: f32, t: f32, lambda: f32) -> f32 {
+    let e = z - t;
+    let w = if e >= 0.0 { e } else { -lambda * e };
+    w * w
+}
+
+/// Inclusive cell box `[ix0, ix1] × [iy0, iy1]` that holds every cell the shot can touch
+/// on a surface whose heights lie in `[z_lo, z_hi]`; `None` when the box misses the grid or
+/// the shot cuts nothing.
+///
+/// A cell at lateral distance `h` from the aim point and height `z` is at least
+/// `|v_z| h - |v_xy| |z - aim_z|` from the beam axis, so only cells with
+/// `h < (r_max + |v_xy| Δ) / |v_z|`, `Δ = max(z_hi - aim_z, aim_z - z_lo)`, can be cut.
+#[inline]
+pub fn shot_box(g: &GridInfo, s: &KShot, z_lo: f32, z_hi: f32) -> Option<[u32; 4]> {
+    if s.r_max2 <= 0.0 {
+        return None;
+    }
+    let vxy = (s.dir[0] * s.dir[0] + s.dir[1] * s.dir[1]).sqrt();
+    let vz = s.dir[2].abs().max(1e-3);
+    let delta = (z_hi - s.aim[2]).max(s.aim[2] - z_lo).max(0.0);
+    let half = (s.r_max2.sqrt() + vxy * delta) / vz + g.spacing_mm;
+    let fx0 = ((s.aim[0] - half - g.origin_x_mm) / g.spacing_mm).ceil();
+    let fx1 = ((s.aim[0] + half - g.origin_x_mm) / g.spacing_mm).floor();
+    let fy0 = ((s.aim[1] - half - g.origin_y_mm) / g.spacing_mm).ceil();
+    let fy1 = ((s.aim[1] + half - g.origin_y_mm) / g.spacing_mm).floor();
+    let (nxf, nyf) = ((g.nx - 1) as f32, (g.ny - 1) as f32);
+    if fx1 < 0.0 || fy1 < 0.0 || fx0 > nxf || fy0 > nyf {
+        return None;
+    }
+    Some([fx0.max(0.0) as u32, fx1.min(nxf) as u32, fy0.max(0.0) as u32, fy1.min(nyf) as u32])
+}
+
+/// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
+/// lies outside the crater.
+#[inline(always)]
+pub fn cell_after_shot(m: &Model, s: &KShot, x: f32, y: f32, z: f32) -> f32 {
+    let wx = x - s.aim[0];
+    let wy = y - s.aim[1];
+    let wz = z - s.aim[2];
+    let along = wx * s.dir[0] + wy * s.dir[1] + wz * s.dir[2];
+    let r2 = (wx * wx + wy * wy + wz * wz - along * along).max(0.0);
+    if r2 >= s.r_max2 {
+        return z;
+    }
+    z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs()
+}
+
+/// Kernel `evaluate_shot`: the cost change, feasibility and lowest new height of one
+/// candidate shot on its parent's surface, computed over the shot's footprint only.
+///
+/// `target`, `constraint` and `roi` are full-grid fields (`constraint` is `-inf` where no
+/// structure lies; `roi` is 1 inside the region of interest, 0 outside).
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_shot(
+    g: &GridInfo,
+    m: &Model,
+    parent: &[f32],
+    target: &[f32],
+    constraint: &[f32],
+    roi: &[f32],
+    s: &KShot,
+    z_lo: f32,
+    z_hi: f32,
+    lambda: f32,
+) -> ShotEval {
+    let mut out = ShotEval { delta_sum_sq: 0.0, z_min_mm: f32::INFINITY, feasible: 1 };
+    let Some([ix0, ix1, iy0, iy1]) = shot_box(g, s, z_lo, z_hi) else {
+        return out;
+    };
+    let nx = g.nx as usize;
+    for iy in iy0..=iy1 {
+        let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+        let row = iy as usize * nx;
+        for ix in ix0..=ix1 {
+            let i = row + ix as usize;
+            let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
+            let z = parent[i];
+            let z_new = cell_after_shot(m, s, x, y, z);
+            if z_new < z {
+                if z_new < constraint[i] {
+                    out.feasible = 0;
+                }
+                out.z_min_mm = out.z_min_mm.min(z_new);
+                let t = target[i];
+                let d = cost_term(z_new, t, lambda) - cost_term(z, t, lambda);
+                out.delta_sum_sq += (d * roi[i]) as f64;
+            }
+        }
+    }
+    out
+}
+
+/// Kernel `apply_shot`: cuts shot `s` into `z` in place (the same cell math as
+/// [`evaluate_shot`], so a child surface rebuilt by applying its path equals, bit for bit,
+/// the surface its evaluation saw). Returns the lowest new height (+inf if none changed).
+pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KShot, z_lo: f32, z_hi: f32) -> f32 {
+    let mut z_min = f32::INFINITY;
+    let Some([ix0, ix1, iy0, iy1]) = shot_box(g, s, z_lo, z_hi) else {
+        return z_min;
+    };
+    let nx = g.nx as usize;
+    for iy in iy0..=iy1 {
+        let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+        let row = iy as usize * nx;
+        for ix in ix0..=ix1 {
+            let i = row + ix as usize;
+            let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
+            let z_new = cell_after_shot(m, s, x, y, z[i]);
+            if z_new < z[i] {
+                z[i] = z_new;
+                z_min = z_min.min(z_new);
+            }
+        }
+    }
+    z_min
+}
+
+/// Kernel `sum_cost`: the full-grid sum of squares `Σ_roi (u + lambda o)^2` in f64.
+pub fn sum_cost(z: &[f32], target: &[f32], roi: &[f32], lambda: f32) -> f64 {
+    z.iter()
+        .zip(target)
+        .zip(roi)
+        .map(|((&z, &t), &w)| (cost_term(z, t, lambda) * w) as f64)
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::heightfield::Grid;
+
+    fn setup() -> (GridInfo, Model, LtiParams) {
+        let g = Grid::centered(81, 81, 0.05, [0.0, 0.0]);
+        let p = LtiParams::default();
+        ((&g).into(), (&p).into(), p)
+    }
+
+    #[test]
+    fn vertical_shot_on_flat_surface_is_the_formula() {
+        let (g, m, p) = setup();
+        let mut z = vec![0.0f32; 81 * 81];
+        let s = KShot::new(&p, [0.0, 0.0, 0.0], [0.0, 0.0], 7.93);
+        apply_shot(&g, &m, &mut z, &s, 0.0, 0.0);
+        for (ix, iy) in [(40, 40), (45, 40), (40, 52), (50, 50), (54, 40)] {
+            let x = g.origin_x_mm as f64 + ix as f64 * 0.05;
+            let y = g.origin_y_mm as f64 + iy as f64 * 0.05;
+            let want = -p.depth_mm((x * x + y * y).sqrt(), 7.93);
+            let got = z[iy * 81 + ix] as f64;
+            assert!((got - want).abs() < 2e-5, "cell ({ix},{iy}): {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn tilted_shot_is_deeper_along_its_axis_than_a_vertical_one_is_wide() {
+        let (g, m, p) = setup();
+        let mut z = vec![0.0f32; 81 * 81];
+        let tilt = 0.17f32;
+        let s = KShot::new(&p, [0.0, 0.0, 0.0], [0.0, tilt], 7.93);
+        apply_shot(&g, &m, &mut z, &s, 0.0, 0.0);
+        // Height drop at the aim = d(0) * cos(tilt).
+        let c = z[40 * 81 + 40] as f64;
+        assert!((c + p.depth_mm(0.0, 7.93) * (tilt as f64).cos()).abs() < 1e-5);
+        // Footprint is stretched along x by 1/cos(tilt): a cell at x = 0.70 mm is cut,
+        // although it lies beyond the vertical crater radius (0.693 mm at this energy).
+        let r_vertical = p.radius_mm(7.93);
+        assert!(r_vertical < 0.70 && 0.70 < r_vertical / (tilt as f64).cos());
+        let ix = ((0.70 - g.origin_x_mm as f64) / 0.05).round() as usize;
+        assert!(z[40 * 81 + ix] < 0.0);
+    }
+}

@@ -1,0 +1,13 @@
+//! RATS engine: laser–tissue model, sampling-based MPC planner and closed-loop
+//! simulation of OCT-guided robotic laser resection. See `SPEC.md` (shared) for the
+//! conventions: tissue frame z up, millimetres, seconds, joules, radians.
+#![warn(missing_docs)]
+
+pub mod error;
+pub mod heightfield;
+pub mod kernels;
+pub mod lti;
+
+pub use error::{EngineError, Result};
+pub use heightfield::{Grid, Heightfield};
+pub use lti::LtiParams;

@@ -1,1 +1,278 @@
-fn main(){}
+//! `rats`: plan and simulate OCT-guided robotic laser resection.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
+use rats_engine::scenario::{Mode, Scenario};
+use rats_engine::sim::{self, RunOptions, RunResult};
+use rats_engine::{kernels, metrics};
+use serde_json::json;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "rats", version, about = "RATS engine: plan and simulate OCT-guided robotic laser resection")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModeArg {
+    Feedforward,
+    Feedback,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate a whole closed-loop resection and print a Table III row.
+    Run {
+        /// Scenario TOML file, or a built-in name (square_well, subsurface_sphere,
+        /// ex_vivo_4x4). Default: the embedded square_well.
+        scenario: Option<String>,
+        /// Feedforward (plan on the model only) or feedback (rescan and re-plan).
+        /// Default: the scenario's `run.mode`.
+        #[arg(long, value_enum)]
+        mode: Option<ModeArg>,
+        /// Turn every plant deviation off: the plant equals the planner's model.
+        #[arg(long)]
+        ideal: bool,
+        /// Seed of every random choice of the run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output folder for metrics.json, shots.csv and final_surface.npy.
+        /// Default: rats-out/<scenario>-<mode>-seed<N>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print the metrics object on stdout and nothing else there.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Plan one tree from the initial surface and print its shots and predicted metrics.
+    Plan {
+        /// Scenario TOML file or built-in name. Default: the embedded square_well.
+        scenario: Option<String>,
+        /// Seed of the tree.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure planner throughput: one tree on the embedded square_well, repeated.
+    Bench {
+        /// Nodes per tree.
+        #[arg(long, default_value_t = 10_000)]
+        nodes: usize,
+        /// Timed repetitions (the median is reported) after one warm-up tree.
+        #[arg(long, default_value_t = 7)]
+        repeat: usize,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn load(arg: Option<&str>) -> Result<Scenario> {
+    let arg = arg.unwrap_or("square_well");
+    let path = Path::new(arg);
+    if path.exists() {
+        return Ok(Scenario::from_path(path)?);
+    }
+    if let Some(s) = Scenario::builtin(arg) {
+        return Ok(s?);
+    }
+    bail!("scenario `{arg}`: no such file, and not a built-in scenario (square_well, subsurface_sphere, ex_vivo_4x4)")
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Run { scenario, mode, ideal, seed, out, json } => cmd_run(scenario.as_deref(), mode, ideal, seed, out, json),
+        Command::Plan { scenario, seed, json } => cmd_plan(scenario.as_deref(), seed, json),
+        Command::Bench { nodes, repeat, json } => cmd_bench(nodes, repeat, json),
+    }
+}
+
+fn cmd_run(scenario: Option<&str>, mode: Option<ModeArg>, ideal: bool, seed: u64, out: Option<PathBuf>, json: bool) -> Result<()> {
+    let sc = load(scenario)?;
+    let mode = match mode {
+        Some(ModeArg::Feedforward) => Mode::Feedforward,
+        Some(ModeArg::Feedback) => Mode::Feedback,
+        None => sc.file.run.mode,
+    };
+    let scene = sc.build_scene(seed)?;
+    let evaluator = CpuEvaluator;
+    let bar = ProgressBar::new(sc.file.run.max_shots as u64);
+    bar.set_style(ProgressStyle::with_template("{spinner} {prefix} [{bar:30}] {pos}/{len} shots {msg} ({elapsed})").unwrap().progress_chars("=> "));
+    bar.set_prefix(format!("{} {mode}", sc.file.name));
+    let opts = RunOptions { mode, ideal, seed };
+    let result = sim::run(&sc, &scene, opts, &evaluator, &mut |p| {
+        bar.set_position(p.shots as u64);
+        bar.set_message(format!("replans {} believed UC {:.1}%", p.replans, p.belief_uc_pct));
+    })?;
+    bar.finish_and_clear();
+    let out = out.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}", sc.file.name)));
+    let m = metrics_json(&sc, mode, seed, ideal, evaluator.name(), &result, &scene);
+    write_outputs(&out, &m, &result)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&m)?);
+        return Ok(());
+    }
+    let r = &result.metrics;
+    let cond = format!("{mode}, simulation{}", if ideal { " (ideal plant)" } else { "" });
+    println!("{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}", "condition", "Obj.Vol", "RMSE", "MAE", "%OC", "%UC", "IoU%");
+    println!("{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}", "", "(mm3)", "(mm)", "(mm)", "", "", "");
+    println!(
+        "{:<36} {:>10.1} {:>9.3} {:>8.3} {:>6.1} {:>6.1} {:>6.1}",
+        cond, r.objective_volume_mm3, r.rmse_mm, r.mae_mm, r.overcut_pct, r.undercut_pct, 100.0 * r.iou
+    );
+    println!(
+        "\n{} shots, {} replans, stop: {}; predicted IoU {:.1}%; constraint violations predicted {} / true {}",
+        result.shots.len(), result.replans, result.stop_reason, 100.0 * result.predicted.iou, result.predicted_violations, r.constraint_violations
+    );
+    println!(
+        "{} evaluations in {:.2} s of planning ({:.0}/s, backend {}); run {:.2} s; outputs in {}",
+        result.evaluations, result.plan_s, result.evaluations as f64 / result.plan_s.max(1e-9), evaluator.name(), result.wall_s, out.display()
+    );
+    Ok(())
+}
+
+fn metrics_json(sc: &Scenario, mode: Mode, seed: u64, ideal: bool, backend: &str, r: &RunResult, scene: &rats_engine::scene::Scene) -> serde_json::Value {
+    let m = &r.metrics;
+    json!({
+        "scenario": sc.file.name,
+        "mode": mode.to_string(),
+        "seed": seed,
+        "ideal": ideal,
+        "backend": backend,
+        "shots": r.shots.len(),
+        "replans": r.replans,
+        "rescans": r.rescans,
+        "stop_reason": r.stop_reason.to_string(),
+        "rmse_mm": m.rmse_mm,
+        "mae_mm": m.mae_mm,
+        "overcut_pct": m.overcut_pct,
+        "undercut_pct": m.undercut_pct,
+        "iou": m.iou,
+        "objective_volume_mm3": m.objective_volume_mm3,
+        "removed_volume_mm3": m.removed_volume_mm3,
+        "predicted_iou": r.predicted.iou,
+        "predicted_constraint_violations": r.predicted_violations,
+        "true_constraint_violations": m.constraint_violations,
+        "evaluations": r.evaluations,
+        "evaluations_per_s": r.evaluations as f64 / r.plan_s.max(1e-9),
+        "wall_s": r.wall_s,
+        "grid": scene.grid(),
+    })
+}
+
+fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
+    let path = dir.join("metrics.json");
+    std::fs::write(&path, serde_json::to_string_pretty(m)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+    let path = dir.join("shots.csv");
+    let mut csv = String::from("x_mm,y_mm,tilt_x_rad,tilt_y_rad,duty_pct,energy_j\n");
+    for s in &r.shots {
+        let p = &s.shot;
+        csv += &format!("{:.6},{:.6},{:.6},{:.6},{:.4},{:.6}\n", p.x_mm, p.y_mm, p.tilt_x_rad, p.tilt_y_rad, s.duty_pct, p.energy_j);
+    }
+    std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
+    r.final_surface.write_npy(&dir.join("final_surface.npy"))?;
+    Ok(())
+}
+
+fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool) -> Result<()> {
+    let sc = load(scenario)?;
+    let scene = sc.build_scene(seed)?;
+    let laser = sc.laser();
+    let evaluator = CpuEvaluator;
+    let planner = Planner::new(&scene, laser.lti_capped(), &sc.file.planner, &evaluator);
+    let plan = planner.plan_tree(&scene.z0, sc.file.planner.nodes, seed);
+    let mut z = scene.z0.clone();
+    let g = kernels::GridInfo::from(scene.grid());
+    let model = kernels::Model::from(&laser.lti);
+    for s in &plan.shots {
+        let (lo, hi) = z.min_max();
+        kernels::apply_shot(&g, &model, &mut z.z_mm, &s.kshot(&laser.lti), lo, hi);
+    }
+    let pm = metrics::compute(&scene, &z.z_mm);
+    if json {
+        let shots: Vec<_> = plan.shots.iter().map(|s| json!({"x_mm": s.x_mm, "y_mm": s.y_mm, "tilt_x_rad": s.tilt_x_rad, "tilt_y_rad": s.tilt_y_rad, "duty_pct": s.duty_pct(), "energy_j": s.energy_j})).collect();
+        let v = json!({"scenario": sc.file.name, "seed": seed, "backend": evaluator.name(), "nodes": plan.nodes, "evaluations": plan.evaluations, "tree_ms": plan.wall_s * 1e3, "root_cost_mm": plan.root_cost, "best_cost_mm": plan.best_cost, "shots": shots, "predicted": pm});
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("{} shots planned ({} nodes, {} evaluations, {:.1} ms); cost {:.3} -> {:.3} mm", plan.shots.len(), plan.nodes, plan.evaluations, plan.wall_s * 1e3, plan.root_cost, plan.best_cost);
+    println!("{:>3} {:>9} {:>9} {:>11} {:>11} {:>8} {:>9}", "#", "x_mm", "y_mm", "tilt_x_rad", "tilt_y_rad", "duty_%", "energy_J");
+    for (i, s) in plan.shots.iter().enumerate() {
+        println!("{:>3} {:>9.3} {:>9.3} {:>11.4} {:>11.4} {:>8.2} {:>9.3}", i + 1, s.x_mm, s.y_mm, s.tilt_x_rad, s.tilt_y_rad, s.duty_pct(), s.energy_j);
+    }
+    println!("predicted: RMSE {:.3} mm, MAE {:.3} mm, %OC {:.1}, %UC {:.1}, IoU {:.1}%, violations {}", pm.rmse_mm, pm.mae_mm, pm.overcut_pct, pm.undercut_pct, 100.0 * pm.iou, pm.constraint_violations);
+    Ok(())
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map(|kib| kib / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn cmd_bench(nodes: usize, repeat: usize, json: bool) -> Result<()> {
+    if nodes < 2 {
+        bail!("--nodes {nodes}: a tree needs at least 2 nodes");
+    }
+    let sc = load(None)?;
+    let scene = sc.build_scene(1)?;
+    let evaluator = CpuEvaluator;
+    let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &evaluator);
+    let _warm = planner.plan_tree(&scene.z0, nodes, 0);
+    let mut times = Vec::new();
+    let mut evals = Vec::new();
+    for k in 0..repeat.max(1) {
+        let p = planner.plan_tree(&scene.z0, nodes, 1 + k as u64);
+        times.push(p.wall_s);
+        evals.push(p.evaluations as f64 / p.wall_s);
+        if !json {
+            eprint!(".");
+            std::io::stderr().flush().ok();
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let tree_ms = median(&mut times) * 1e3;
+    let eps = median(&mut evals);
+    let evaluations = planner.plan_tree(&scene.z0, nodes, 1).evaluations;
+    let v = json!({
+        "nodes": nodes,
+        "evaluations": evaluations,
+        "evaluations_per_s": eps,
+        "tree_ms": tree_ms,
+        "peak_rss_mib": peak_rss_mib(),
+        "threads": rayon::current_num_threads(),
+        "backend": evaluator.name(),
+        "repeat": repeat.max(1),
+    });
+    if json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        eprintln!();
+        println!("square_well, {nodes}-node tree, backend {}, {} threads: median {:.1} ms per tree, {} evaluations, {:.0} evaluations/s, peak RSS {:.1} MiB", evaluator.name(), v["threads"], tree_ms, evaluations, eps, v["peak_rss_mib"].as_f64().unwrap_or(f64::NAN));
+    }
+    Ok(())
+}

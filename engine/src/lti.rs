@@ -79,11 +79,6 @@ impl LtiParams {
         self.sigma_mm * (2.0 * (e_j / self.phi_j).ln().powf(1.0 / self.p)).sqrt()
     }
 
-    /// The highest energy a shot may carry: `e_max_j`, but no more than Table I's 100 %.
-    pub fn energy_ceiling_j(&self) -> f64 {
-        self.e_max_j.min(TABLE_ENERGY_J[8])
-    }
-
     /// Checks the parameters are physical; `field` prefixes the names in the message.
     pub fn validate(&self) -> std::result::Result<(), (String, String, String)> {
         let checks: [(&str, f64, bool, &str); 5] = [

@@ -1,0 +1,133 @@
+//! Resection metrics over the ROI (SPEC §5).
+//!
+//! With initial surface `z0`, target `t`, surface `z`, error `e = z - t`, removed depth
+//! `d = max(0, z0 - z)` and objective depth `g = z0 - t`:
+//! RMSE = sqrt(mean e²); MAE = mean |e|; %OC = 100 Σ max(0, -e) / Σ g;
+//! %UC = 100 Σ max(0, e) / Σ g; IoU = Σ min(d, g) / Σ max(d, g).
+
+use crate::scene::Scene;
+use serde::Serialize;
+
+/// Metrics of one surface against a scene's objective.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Metrics {
+    /// Root-mean-square error (mm).
+    pub rmse_mm: f64,
+    /// Mean absolute error (mm).
+    pub mae_mm: f64,
+    /// Overcut relative to the objective volume (%).
+    pub overcut_pct: f64,
+    /// Undercut relative to the objective volume (%).
+    pub undercut_pct: f64,
+    /// Intersection over union of removed and objective volume (0–1).
+    pub iou: f64,
+    /// Objective volume Σ g · cell area (mm³).
+    pub objective_volume_mm3: f64,
+    /// Removed volume Σ d · cell area (mm³).
+    pub removed_volume_mm3: f64,
+    /// Cells anywhere on the grid where the surface lies below the constraint.
+    pub constraint_violations: usize,
+}
+
+/// Computes the metrics of surface `z` (row-major, the scene's grid).
+pub fn compute(scene: &Scene, z: &[f32]) -> Metrics {
+    let (mut se, mut ae, mut o, mut u, mut g_sum, mut inter, mut union, mut removed, mut n) =
+        (0.0f64, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
+    for i in 0..z.len() {
+        if scene.roi[i] <= 0.0 {
+            continue;
+        }
+        let (zi, ti, z0) = (z[i] as f64, scene.target[i] as f64, scene.z0.z_mm[i] as f64);
+        let e = zi - ti;
+        let d = (z0 - zi).max(0.0);
+        let g = (z0 - ti).max(0.0);
+        se += e * e;
+        ae += e.abs();
+        o += (-e).max(0.0);
+        u += e.max(0.0);
+        g_sum += g;
+        inter += d.min(g);
+        union += d.max(g);
+        removed += d;
+        n += 1;
+    }
+    let nn = n.max(1) as f64;
+    let area = scene.grid().cell_area_mm2();
+    let pct = |v: f64| if g_sum > 0.0 { 100.0 * v / g_sum } else { 0.0 };
+    Metrics {
+        rmse_mm: (se / nn).sqrt(),
+        mae_mm: ae / nn,
+        overcut_pct: pct(o),
+        undercut_pct: pct(u),
+        iou: if union > 0.0 { inter / union } else { 1.0 },
+        objective_volume_mm3: g_sum * area,
+        removed_volume_mm3: removed * area,
+        constraint_violations: violations(scene, z),
+    }
+}
+
+/// Cells where `z < c`.
+pub fn violations(scene: &Scene, z: &[f32]) -> usize {
+    z.iter().zip(&scene.constraint).filter(|(z, c)| z < c).count()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::heightfield::{Grid, Heightfield};
+
+    /// A 4-cell ROI, all at z0 = 0 with target -2 (objective volume 4 * 2 * 0.01 mm³ = 0.08).
+    fn scene() -> Scene {
+        let g = Grid::centered(3, 2, 0.1, [0.0, 0.0]);
+        let z0 = Heightfield::flat(g, 0.0);
+        let mut t = vec![-2.0f32; 6];
+        t[2] = 0.0; // outside objective
+        t[5] = 0.0;
+        let roi = vec![1.0, 1.0, 0.0, 1.0, 1.0, 0.0];
+        Scene::new(z0, t, vec![f32::NEG_INFINITY; 6], roi, vec![])
+    }
+
+    #[test]
+    fn perfect_cut_scores_perfectly() {
+        let s = scene();
+        let m = compute(&s, &s.target.clone());
+        assert_eq!((m.rmse_mm, m.mae_mm, m.overcut_pct, m.undercut_pct, m.iou), (0.0, 0.0, 0.0, 0.0, 1.0));
+        assert!((m.objective_volume_mm3 - 0.08).abs() < 1e-12);
+        assert!((m.removed_volume_mm3 - 0.08).abs() < 1e-12);
+    }
+
+    #[test]
+    fn hand_made_surface_gives_hand_worked_metrics() {
+        // Cells (ROI only): z = -2 (exact), -1 (1 under), -3 (1 over), 0 (2 under).
+        let s = scene();
+        let z = vec![-2.0, -1.0, 5.0, -3.0, 0.0, 5.0];
+        let m = compute(&s, &z);
+        // e = 0, 1, -1, 2 → RMSE = sqrt(6/4), MAE = 1.
+        assert!((m.rmse_mm - 1.5f64.sqrt()).abs() < 1e-12);
+        assert!((m.mae_mm - 1.0).abs() < 1e-12);
+        // Σg = 8; overcut 1 → 12.5 %; undercut 3 → 37.5 %.
+        assert!((m.overcut_pct - 12.5).abs() < 1e-12);
+        assert!((m.undercut_pct - 37.5).abs() < 1e-12);
+        // d = 2, 1, 3, 0; min(d,g) = 2+1+2+0 = 5; max = 2+2+3+2 = 9.
+        assert!((m.iou - 5.0 / 9.0).abs() < 1e-12);
+        assert!((m.removed_volume_mm3 - 0.06).abs() < 1e-12);
+    }
+
+    #[test]
+    fn untouched_surface_has_zero_iou_and_full_undercut() {
+        let s = scene();
+        let m = compute(&s, &s.z0.z_mm.clone());
+        assert_eq!(m.iou, 0.0);
+        assert!((m.undercut_pct - 100.0).abs() < 1e-12);
+        assert_eq!(m.overcut_pct, 0.0);
+    }
+
+    #[test]
+    fn violations_count_cells_below_the_constraint() {
+        let mut s = scene();
+        s.constraint[1] = -0.5;
+        s.constraint[2] = 1.0;
+        let z = vec![0.0, -1.0, 0.5, 0.0, 0.0, 0.0];
+        assert_eq!(compute(&s, &z).constraint_violations, 2);
+    }
+}

@@ -1,0 +1,226 @@
+//! The plant: what really happens to the tissue (SPEC §3), for closed-loop simulation.
+//!
+//! The planner predicts with the nominal model; the plant perturbs each shot the way the
+//! rig does. Every effect can be switched off; [`PlantParams::ideal`] switches all of them
+//! off, so the plant equals the planner's model.
+//!
+//! Modelling choices the SPEC leaves open, written down here:
+//! - Pointing error: the beam axis is shifted laterally by a vector of length
+//!   `N(mean, sd)` (clamped at 0) in a uniformly random direction.
+//! - Defocus: the focal plane stays at `focus_z_mm` (the initial mean surface) — the rig
+//!   keeps its working distance; at depth `dz` below it the beam radius grows to
+//!   `w = w0 sqrt(1 + (dz/z_R)^2)`: the shot energy is scaled by `(w0/w)^2` and sigma by
+//!   `w/w0`.
+//! - Debris: the k-th shot since the last window cleaning is delivered with transmission
+//!   `(1 - loss)^k`.
+//! - Shape spread: per-shot A, sigma, P drawn from normals around nominal with the Table II
+//!   sd, clamped to A ≥ 0.25 A0, sigma in [0.5, 2] sigma0, P in [1, 50].
+//! - Measurement: a rescan is the true surface resampled at a lateral offset of length
+//!   `N(0.071, 0.009)` mm in a random direction (OCT repositioning), plus independent
+//!   normal speckle per cell.
+
+use crate::heightfield::Heightfield;
+use crate::kernels::{self, GridInfo, KShot, Model};
+use crate::planner::PlannedShot;
+use crate::rng::Rng;
+use crate::scenario::Laser;
+use rand::Rng as _;
+use rand_distr::{Distribution, Normal, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+/// Plant settings (scenario table `[plant]`); defaults are SPEC §3's, fixed from the optics
+/// and the paper's measurements.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantParams {
+    /// Shot energy noise with the Table I sd of its duty cycle.
+    pub energy_noise: bool,
+    /// Per-shot crater shape spread.
+    pub shape_spread: bool,
+    /// Shape sd `[A (mm/J), sigma (mm), P]` (Table II).
+    pub shape_sd: [f64; 3],
+    /// Pointing error `[mean, sd]` of its magnitude (mm); `[0, 0]` = off.
+    pub pointing_mm: [f64; 2],
+    /// Rayleigh range z_R (mm); 0 turns defocus off.
+    pub rayleigh_range_mm: f64,
+    /// Height of the focal plane (mm).
+    pub focus_z_mm: f64,
+    /// Fraction of transmission lost per shot to debris on the window.
+    pub debris_loss_per_shot: f64,
+    /// The window is cleaned every this many shots (0 = never).
+    pub clean_every: usize,
+    /// OCT speckle sd per cell (mm).
+    pub speckle_sd_mm: f64,
+    /// OCT repositioning error `[mean, sd]` of its magnitude (mm).
+    pub reposition_mm: [f64; 2],
+}
+
+impl Default for PlantParams {
+    fn default() -> Self {
+        PlantParams {
+            energy_noise: true,
+            shape_spread: true,
+            shape_sd: [0.048, 0.054, 7.52],
+            pointing_mm: [0.161, 0.031],
+            rayleigh_range_mm: 13.5,
+            focus_z_mm: 0.0,
+            debris_loss_per_shot: 0.03,
+            clean_every: 5,
+            speckle_sd_mm: 0.02,
+            reposition_mm: [0.071, 0.009],
+        }
+    }
+}
+
+impl PlantParams {
+    /// Every deviation off: the plant equals the planner's model.
+    pub fn ideal() -> Self {
+        PlantParams {
+            energy_noise: false,
+            shape_spread: false,
+            shape_sd: [0.0; 3],
+            pointing_mm: [0.0, 0.0],
+            rayleigh_range_mm: 0.0,
+            focus_z_mm: 0.0,
+            debris_loss_per_shot: 0.0,
+            clean_every: 0,
+            speckle_sd_mm: 0.0,
+            reposition_mm: [0.0, 0.0],
+        }
+    }
+
+    /// Checks every field; the error is `(field, value, reason)`.
+    pub fn validate(&self) -> Result<(), (String, String, String)> {
+        let nonneg = |v: f64| v.is_finite() && v >= 0.0;
+        let err = |f: &str, v: String, r: &str| Err((f.to_string(), v, r.to_string()));
+        for (k, v) in self.shape_sd.iter().enumerate() {
+            if !nonneg(*v) {
+                return err(&format!("shape_sd[{k}]"), v.to_string(), "must be >= 0");
+            }
+        }
+        for (name, pair) in [("pointing_mm", self.pointing_mm), ("reposition_mm", self.reposition_mm)] {
+            for (k, v) in pair.iter().enumerate() {
+                if !nonneg(*v) || *v > 5.0 {
+                    return err(&format!("{name}[{k}]"), v.to_string(), "must be in [0, 5] mm");
+                }
+            }
+        }
+        if !nonneg(self.rayleigh_range_mm) {
+            return err("rayleigh_range_mm", self.rayleigh_range_mm.to_string(), "must be >= 0 (0 = no defocus)");
+        }
+        if !self.focus_z_mm.is_finite() {
+            return err("focus_z_mm", self.focus_z_mm.to_string(), "must be finite");
+        }
+        if !(nonneg(self.debris_loss_per_shot) && self.debris_loss_per_shot < 1.0) {
+            return err("debris_loss_per_shot", self.debris_loss_per_shot.to_string(), "must be in [0, 1)");
+        }
+        if !nonneg(self.speckle_sd_mm) || self.speckle_sd_mm > 1.0 {
+            return err("speckle_sd_mm", self.speckle_sd_mm.to_string(), "must be in [0, 1] mm");
+        }
+        Ok(())
+    }
+}
+
+/// What the plant did with one commanded shot.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct FiredShot {
+    /// Where the beam axis really passed (mm).
+    pub x_mm: f32,
+    /// Where the beam axis really passed (mm).
+    pub y_mm: f32,
+    /// Energy that reached the tissue after noise, debris and defocus (J).
+    pub delivered_j: f64,
+    /// Window transmission at this shot.
+    pub transmission: f64,
+}
+
+/// The simulated tissue and rig.
+pub struct Plant {
+    params: PlantParams,
+    laser: Laser,
+    /// The true surface.
+    pub surface: Heightfield,
+    rng: Rng,
+    since_clean: usize,
+}
+
+impl Plant {
+    /// A plant over the initial surface, with its own generator.
+    pub fn new(z0: Heightfield, params: PlantParams, laser: Laser, rng: Rng) -> Self {
+        Plant { params, laser, surface: z0, rng, since_clean: 0 }
+    }
+
+    fn normal(&mut self, mean: f64, sd: f64) -> f64 {
+        if sd > 0.0 {
+            mean + sd * self.rng.sample::<f64, _>(StandardNormal)
+        } else {
+            mean
+        }
+    }
+
+    fn lateral(&mut self, mean_sd: [f64; 2]) -> (f64, f64) {
+        if mean_sd[0] <= 0.0 && mean_sd[1] <= 0.0 {
+            return (0.0, 0.0);
+        }
+        let mag = self.normal(mean_sd[0], mean_sd[1]).max(0.0);
+        let a = self.rng.random::<f64>() * std::f64::consts::TAU;
+        (mag * a.cos(), mag * a.sin())
+    }
+
+    /// Fires one commanded shot into the true surface.
+    pub fn fire(&mut self, shot: &PlannedShot) -> FiredShot {
+        let p = self.params.clone();
+        let mut lti = self.laser.lti;
+        let nominal = shot.energy_j as f64;
+        let duty = self.laser.duty_from_energy(nominal).unwrap_or(100.0);
+        let mut e = if p.energy_noise { self.normal(nominal, self.laser.energy_sd_j(duty)).max(0.0) } else { nominal };
+        if p.shape_spread {
+            let a0 = lti.a_mm_per_j;
+            let s0 = lti.sigma_mm;
+            lti.a_mm_per_j = self.normal(a0, p.shape_sd[0]).max(0.25 * a0);
+            lti.sigma_mm = self.normal(s0, p.shape_sd[1]).clamp(0.5 * s0, 2.0 * s0);
+            lti.p = self.normal(lti.p, p.shape_sd[2]).clamp(1.0, 50.0);
+        }
+        let (dx, dy) = self.lateral(p.pointing_mm);
+        let (x, y) = (shot.x_mm as f64 + dx, shot.y_mm as f64 + dy);
+        if p.rayleigh_range_mm > 0.0 {
+            let dz = p.focus_z_mm - self.surface.sample(x, y) as f64;
+            let w_ratio = (1.0 + (dz / p.rayleigh_range_mm).powi(2)).sqrt();
+            e /= w_ratio * w_ratio;
+            lti.sigma_mm *= w_ratio;
+        }
+        let transmission = (1.0 - p.debris_loss_per_shot).powi(self.since_clean as i32);
+        e *= transmission;
+        self.since_clean += 1;
+        if p.clean_every > 0 && self.since_clean >= p.clean_every {
+            self.since_clean = 0;
+        }
+        let k = KShot::new(&lti, [x as f32, y as f32, shot.z_mm], [shot.tilt_x_rad, shot.tilt_y_rad], e as f32);
+        let (lo, hi) = self.surface.min_max();
+        let g = GridInfo::from(&self.surface.grid);
+        kernels::apply_shot(&g, &Model::from(&lti), &mut self.surface.z_mm, &k, lo, hi);
+        FiredShot { x_mm: x as f32, y_mm: y as f32, delivered_j: e, transmission }
+    }
+
+    /// An OCT rescan: the true surface with repositioning error and speckle.
+    pub fn scan(&mut self) -> Heightfield {
+        let (dx, dy) = self.lateral(self.params.reposition_mm);
+        let sd = self.params.speckle_sd_mm;
+        let speckle = Normal::new(0.0, sd.max(0.0)).expect("sd validated >= 0");
+        let g = self.surface.grid;
+        let mut out = self.surface.clone();
+        if dx != 0.0 || dy != 0.0 {
+            for iy in 0..g.ny {
+                for ix in 0..g.nx {
+                    out.z_mm[g.index(ix, iy)] = self.surface.sample(g.x_mm(ix) + dx, g.y_mm(iy) + dy);
+                }
+            }
+        }
+        if sd > 0.0 {
+            for z in &mut out.z_mm {
+                *z += speckle.sample(&mut self.rng) as f32;
+            }
+        }
+        out
+    }
+}

@@ -42,6 +42,10 @@ pub struct PlannerParams {
     pub lambda: f64,
     /// Exponent of the node weight `max((C_max - C)^power, 1e-6)`.
     pub node_weight_power: f64,
+    /// Divide `C_max - C` by the tree's cost range `C_max - C_min` before raising it to
+    /// `node_weight_power` (scale-free); `false` = the reference code's raw costs, under
+    /// which every node sits at the 1e-6 floor once costs differ by less than ~0.1 mm.
+    pub normalize_node_weight: bool,
     /// Largest tilt per axis (degrees).
     pub tilt_max_deg: f64,
     /// Tilt values per axis, evenly spaced on `[-tilt_max, tilt_max]`.
@@ -53,6 +57,12 @@ pub struct PlannerParams {
     pub energy_spread_j: f64,
     /// Fraction of energy draws taken uniformly from the energy values instead.
     pub energy_uniform_frac: f64,
+    /// Deepest cut a single shot may aim for on its axis (mm); 0 = no limit. Thin layers
+    /// let later shots fill the cusps between earlier craters instead of leaving them or
+    /// overcutting them; on wells of other sizes and depths than the shipped ones this
+    /// raised IoU and lowered overcut (see the engine-core closing note). The reference
+    /// code has no limit.
+    pub max_shot_depth_mm: f64,
     /// Shots of the best path executed before re-planning (receding horizon).
     pub horizon: usize,
     /// When a tree finds no shot that lowers the cost, it is grown again with
@@ -66,16 +76,18 @@ impl Default for PlannerParams {
     fn default() -> Self {
         PlannerParams {
             nodes: 10_000,
-            batch: 256,
-            parents_per_round: 16,
+            batch: 512,
+            parents_per_round: 32,
             lambda: 2.0,
             node_weight_power: 6.0,
+            normalize_node_weight: true,
             tilt_max_deg: 10.0,
             tilt_steps: 20,
             energy_steps: 100,
             energy_spread_j: 0.5,
             energy_uniform_frac: 0.1,
-            horizon: 10,
+            max_shot_depth_mm: 0.5,
+            horizon: 3,
             stall_growth: 4,
             max_evaluations_factor: 20,
         }
@@ -312,18 +324,22 @@ impl<'a> Planner<'a> {
         let (mut evaluations, mut rejected, mut rounds) = (0u64, 0u64, 0usize);
         let max_evals = (nodes * self.params.max_evaluations_factor) as u64;
         let per_draw = (self.params.batch / self.params.parents_per_round).max(1);
-        let mut cost_max = root_sum;
+        let (mut cost_max, mut cost_min) = (root_sum, root_sum);
         let mut weights: Vec<f64> = Vec::new();
         while tree.len() < nodes && evaluations < max_evals {
             let round_seed = derive_seed(seed, "round", rounds as u64);
             let mut rng = Rng::seed_from_u64(round_seed);
             // 1. Parent draws, weighted toward low cost.
             weights.clear();
-            let c_max = (cost_max / n_roi).sqrt();
+            let c_max = (cost_max.max(0.0) / n_roi).sqrt();
+            let c_min = (cost_min.max(0.0) / n_roi).sqrt();
+            // Costs are normalised to the tree's range so the weighting does not depend on
+            // the units or on how far the resection has come.
+            let range = if self.params.normalize_node_weight { (c_max - c_min).max(1e-12) } else { 1.0 };
             let mut acc = 0.0;
             for n in &tree {
                 let c = (n.sum_sq.max(0.0) / n_roi).sqrt();
-                acc += (c_max - c).max(0.0).powf(self.params.node_weight_power).max(1e-6);
+                acc += ((c_max - c).max(0.0) / range).powf(self.params.node_weight_power).max(1e-6);
                 weights.push(acc);
             }
             let draws: Vec<u32> = (0..self.params.parents_per_round)
@@ -386,6 +402,7 @@ impl<'a> Planner<'a> {
                 let p = tree[pid as usize];
                 let sum_sq = p.sum_sq + e.delta_sum_sq;
                 cost_max = cost_max.max(sum_sq);
+                cost_min = cost_min.min(sum_sq);
                 tree.push(Node {
                     parent: pid,
                     depth: p.depth + 1,
@@ -472,7 +489,11 @@ impl ShotSampler {
         } else {
             (0..p.tilt_steps).map(|k| (-tmax + 2.0 * tmax * k as f64 / (p.tilt_steps - 1) as f64) as f32).collect()
         };
-        let (lo, hi) = (lti.phi_j, lti.e_max_j);
+        let mut hi = lti.e_max_j;
+        if p.max_shot_depth_mm > 0.0 {
+            hi = hi.min(lti.energy_for_depth(p.max_shot_depth_mm));
+        }
+        let lo = lti.phi_j;
         let energies = (1..=p.energy_steps).map(|k| (lo + (hi - lo) * k as f64 / p.energy_steps as f64) as f32).collect();
         ShotSampler { tilts, energies, spread: p.energy_spread_j, uniform_frac: p.energy_uniform_frac, lti: *lti }
     }
@@ -506,7 +527,7 @@ impl ShotSampler {
         ax = ax.clamp(xmin as f32, xmax as f32);
         ay = ay.clamp(ymin as f32, ymax as f32);
         let az = bilinear(grid, &surf.z, ax, ay);
-        // Energy: around the one that cuts exactly the material along the beam.
+        // Energy: around the one that cuts exactly the remaining depth.
         let e_star = self.lti.energy_for_depth(path as f64);
         let ne = self.energies.len();
         let idx = if rng.random::<f64>() < self.uniform_frac {

@@ -57,8 +57,13 @@ pub struct Model {
     pub p: f32,
     /// phi (J).
     pub phi_j: f32,
+    /// Below this `q = r² / (2 sigma²)`, `q^P < 2^-26` and `exp(-q^P)` rounds to 1 in f32:
+    /// the kernel skips the transcendentals there.
+    pub q_flat: f32,
+    /// Padding to the WGSL layout.
+    pub _pad: [u32; 3],
 }
-const _: () = assert!(std::mem::size_of::<Model>() == 16);
+const _: () = assert!(std::mem::size_of::<Model>() == 32);
 
 impl From<&LtiParams> for Model {
     fn from(m: &LtiParams) -> Self {
@@ -67,6 +72,8 @@ impl From<&LtiParams> for Model {
             inv_two_sigma2: (1.0 / (2.0 * m.sigma_mm * m.sigma_mm)) as f32,
             p: m.p as f32,
             phi_j: m.phi_j as f32,
+            q_flat: (2f64.powi(-26).powf(1.0 / m.p)) as f32,
+            _pad: [0; 3],
         }
     }
 }
@@ -112,7 +119,7 @@ pub struct ShotEval {
 #[inline(always)]
 pub fn crater_depth(m: &Model, r2: f32, energy_j: f32) -> f32 {
     let q = r2 * m.inv_two_sigma2;
-    let shape = (-q.powf(m.p)).exp();
+    let shape = if q < m.q_flat { 1.0 } else { (-q.powf(m.p)).exp() };
     m.a_mm_per_j * (energy_j * shape - m.phi_j).max(0.0)
 }
 
@@ -124,31 +131,77 @@ pub fn cost_term(z: f32, t: f32, lambda: f32) -> f32 {
     w * w
 }
 
-/// Inclusive cell box `[ix0, ix1] × [iy0, iy1]` that holds every cell the shot can touch
-/// on a surface whose heights lie in `[z_lo, z_hi]`; `None` when the box misses the grid or
-/// the shot cuts nothing.
+/// The cells a shot can touch on a surface whose heights lie in `[z_lo, z_hi]`.
 ///
-/// A cell at lateral distance `h` from the aim point and height `z` is at least
-/// `|v_z| h - |v_xy| |z - aim_z|` from the beam axis, so only cells with
-/// `h < (r_max + |v_xy| Δ) / |v_z|`, `Δ = max(z_hi - aim_z, aim_z - z_lo)`, can be cut.
-#[inline]
-pub fn shot_box(g: &GridInfo, s: &KShot, z_lo: f32, z_hi: f32) -> Option<[u32; 4]> {
-    if s.r_max2 <= 0.0 {
-        return None;
+/// A surface point at height `z` is at least `|v_z| h` from the beam axis, where `h` is its
+/// lateral distance from the point where the axis crosses height `z`. Those crossing points
+/// for `z` in `[z_lo, z_hi]` form a segment, so every cell the shot cuts lies within
+/// `R = r_max / |v_z|` of that segment (a capsule). [`Footprint::row`] gives each row's
+/// column interval of the capsule's conservative hull; [`Footprint::rows`] its row range.
+#[derive(Clone, Copy, Debug)]
+pub struct Footprint {
+    /// Segment start and direction (mm): `s(l) = s0 + l d`, `l` in [0, 1].
+    s0: [f32; 2],
+    d: [f32; 2],
+    /// Capsule radius (mm), rounding margin included.
+    radius: f32,
+    /// Inclusive row range.
+    pub iy0: u32,
+    /// Inclusive row range.
+    pub iy1: u32,
+}
+
+impl Footprint {
+    /// The footprint of shot `s`, or `None` when it cuts nothing or misses the grid.
+    #[inline]
+    pub fn new(g: &GridInfo, s: &KShot, z_lo: f32, z_hi: f32) -> Option<Footprint> {
+        if s.r_max2 <= 0.0 {
+            return None;
+        }
+        let vz = s.dir[2].min(-1e-3); // points into the tissue: v_z < 0
+        let at = |z: f32| {
+            let t = (z - s.aim[2]) / vz;
+            [s.aim[0] + t * s.dir[0], s.aim[1] + t * s.dir[1]]
+        };
+        let (a, b) = (at(z_lo.min(s.aim[2])), at(z_hi.max(s.aim[2])));
+        let radius = s.r_max2.sqrt() / -vz + g.spacing_mm;
+        let y_lo = a[1].min(b[1]) - radius;
+        let y_hi = a[1].max(b[1]) + radius;
+        let fy0 = ((y_lo - g.origin_y_mm) / g.spacing_mm).ceil().max(0.0);
+        let fy1 = ((y_hi - g.origin_y_mm) / g.spacing_mm).floor().min((g.ny - 1) as f32);
+        if fy1 < fy0 {
+            return None;
+        }
+        Some(Footprint { s0: a, d: [b[0] - a[0], b[1] - a[1]], radius, iy0: fy0 as u32, iy1: fy1 as u32 })
     }
-    let vxy = (s.dir[0] * s.dir[0] + s.dir[1] * s.dir[1]).sqrt();
-    let vz = s.dir[2].abs().max(1e-3);
-    let delta = (z_hi - s.aim[2]).max(s.aim[2] - z_lo).max(0.0);
-    let half = (s.r_max2.sqrt() + vxy * delta) / vz + g.spacing_mm;
-    let fx0 = ((s.aim[0] - half - g.origin_x_mm) / g.spacing_mm).ceil();
-    let fx1 = ((s.aim[0] + half - g.origin_x_mm) / g.spacing_mm).floor();
-    let fy0 = ((s.aim[1] - half - g.origin_y_mm) / g.spacing_mm).ceil();
-    let fy1 = ((s.aim[1] + half - g.origin_y_mm) / g.spacing_mm).floor();
-    let (nxf, nyf) = ((g.nx - 1) as f32, (g.ny - 1) as f32);
-    if fx1 < 0.0 || fy1 < 0.0 || fx0 > nxf || fy0 > nyf {
-        return None;
+
+    /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
+    #[inline]
+    pub fn row(&self, g: &GridInfo, y: f32) -> Option<(u32, u32)> {
+        // Clip the segment to the part within `radius` of the row in y.
+        let (mut l0, mut l1) = (0.0f32, 1.0f32);
+        if self.d[1].abs() > 1e-9 {
+            let la = (y - self.radius - self.s0[1]) / self.d[1];
+            let lb = (y + self.radius - self.s0[1]) / self.d[1];
+            l0 = la.min(lb).max(0.0);
+            l1 = la.max(lb).min(1.0);
+            if l1 < l0 {
+                return None;
+            }
+        } else if (y - self.s0[1]).abs() > self.radius {
+            return None;
+        }
+        let (ya, yb) = (self.s0[1] + l0 * self.d[1], self.s0[1] + l1 * self.d[1]);
+        let dy = if (ya - y) * (yb - y) <= 0.0 { 0.0 } else { (ya - y).abs().min((yb - y).abs()) };
+        let w = (self.radius * self.radius - dy * dy).max(0.0).sqrt();
+        let (xa, xb) = (self.s0[0] + l0 * self.d[0], self.s0[0] + l1 * self.d[0]);
+        let fx0 = ((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).ceil().max(0.0);
+        let fx1 = ((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm).floor().min((g.nx - 1) as f32);
+        if fx1 < fx0 {
+            return None;
+        }
+        Some((fx0 as u32, fx1 as u32))
     }
-    Some([fx0.max(0.0) as u32, fx1.min(nxf) as u32, fy0.max(0.0) as u32, fy1.min(nyf) as u32])
 }
 
 /// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
@@ -185,12 +238,13 @@ pub fn evaluate_shot(
     lambda: f32,
 ) -> ShotEval {
     let mut out = ShotEval { delta_sum_sq: 0.0, z_min_mm: f32::INFINITY, feasible: 1 };
-    let Some([ix0, ix1, iy0, iy1]) = shot_box(g, s, z_lo, z_hi) else {
+    let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return out;
     };
     let nx = g.nx as usize;
-    for iy in iy0..=iy1 {
+    for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+        let Some((ix0, ix1)) = fp.row(g, y) else { continue };
         let row = iy as usize * nx;
         for ix in ix0..=ix1 {
             let i = row + ix as usize;
@@ -216,12 +270,13 @@ pub fn evaluate_shot(
 /// the surface its evaluation saw). Returns the lowest new height (+inf if none changed).
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KShot, z_lo: f32, z_hi: f32) -> f32 {
     let mut z_min = f32::INFINITY;
-    let Some([ix0, ix1, iy0, iy1]) = shot_box(g, s, z_lo, z_hi) else {
+    let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return z_min;
     };
     let nx = g.nx as usize;
-    for iy in iy0..=iy1 {
+    for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+        let Some((ix0, ix1)) = fp.row(g, y) else { continue };
         let row = iy as usize * nx;
         for ix in ix0..=ix1 {
             let i = row + ix as usize;

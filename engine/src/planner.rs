@@ -239,25 +239,24 @@ struct Node {
 /// A materialised surface and the remaining-material distribution of its aim points.
 struct Surface {
     z: Vec<f32>,
-    /// Cells with material above the objective, and the running sum of that material.
-    aim_cells: Vec<u32>,
+    /// Running sum of the material above the objective over the tree's material cells
+    /// (cells without material add a zero-width step and are never drawn).
     aim_cum: Vec<f64>,
 }
 
 impl Surface {
-    fn new(z: Vec<f32>, target: &[f32]) -> Self {
-        let mut aim_cells = Vec::new();
-        let mut aim_cum = Vec::new();
+    /// `cells`: the only cells that can hold material above the objective (those where
+    /// the root does; surfaces only ever move down).
+    fn new(z: Vec<f32>, target: &[f32], cells: &[u32]) -> Self {
         let mut acc = 0.0f64;
-        for (i, (&zi, &ti)) in z.iter().zip(target).enumerate() {
-            let w = zi - ti;
-            if w > 0.0 {
-                acc += w as f64;
-                aim_cells.push(i as u32);
-                aim_cum.push(acc);
-            }
-        }
-        Surface { z, aim_cells, aim_cum }
+        let aim_cum = cells
+            .iter()
+            .map(|&i| {
+                acc += (z[i as usize] - target[i as usize]).max(0.0) as f64;
+                acc
+            })
+            .collect();
+        Surface { z, aim_cum }
     }
 }
 
@@ -319,7 +318,8 @@ impl<'a> Planner<'a> {
         let root_shot = PlannedShot { x_mm: 0.0, y_mm: 0.0, z_mm: 0.0, tilt_x_rad: 0.0, tilt_y_rad: 0.0, energy_j: 0.0 };
         let mut tree = vec![Node { parent: u32::MAX, depth: 0, shot: root_shot, sum_sq: root_sum, z_lo: root_lo }];
         let mut cache: HashMap<u32, Arc<Surface>> = HashMap::new();
-        cache.insert(0, Arc::new(Surface::new(surface.z_mm.clone(), &scene.target)));
+        let material_cells: Vec<u32> = (0..grid.len() as u32).filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize]).collect();
+        cache.insert(0, Arc::new(Surface::new(surface.z_mm.clone(), &scene.target, &material_cells)));
         let sampler = ShotSampler::new(&self.lti, self.params);
         let (mut evaluations, mut rejected, mut rounds) = (0u64, 0u64, 0usize);
         let max_evals = (nodes * self.params.max_evaluations_factor) as u64;
@@ -336,10 +336,17 @@ impl<'a> Planner<'a> {
             // Costs are normalised to the tree's range so the weighting does not depend on
             // the units or on how far the resection has come.
             let range = if self.params.normalize_node_weight { (c_max - c_min).max(1e-12) } else { 1.0 };
+            let power = self.params.node_weight_power;
+            let int_power = (power.fract() == 0.0 && power <= 64.0).then_some(power as i32);
             let mut acc = 0.0;
             for n in &tree {
                 let c = (n.sum_sq.max(0.0) / n_roi).sqrt();
-                acc += ((c_max - c).max(0.0) / range).powf(self.params.node_weight_power).max(1e-6);
+                let x = (c_max - c).max(0.0) / range;
+                acc += match int_power {
+                    Some(k) => x.powi(k),
+                    None => x.powf(power),
+                }
+                .max(1e-6);
                 weights.push(acc);
             }
             let draws: Vec<u32> = (0..self.params.parents_per_round)
@@ -354,7 +361,7 @@ impl<'a> Planner<'a> {
             distinct.dedup();
             let built: Vec<(u32, Arc<Surface>)> = distinct
                 .par_iter()
-                .map(|&id| (id, self.materialize(&tree, &cache, id, &problem)))
+                .map(|&id| (id, self.materialize(&tree, &cache, id, &problem, &material_cells)))
                 .collect();
             let mut next_cache: HashMap<u32, Arc<Surface>> = HashMap::with_capacity(built.len() + 1);
             next_cache.insert(0, cache[&0].clone());
@@ -371,7 +378,7 @@ impl<'a> Planner<'a> {
                     let surf = &built[slot as usize].1;
                     let mut r = rng_for(round_seed, "draw", d as u64);
                     (0..per_draw)
-                        .filter_map(|_| sampler.sample(&grid, surf, &scene.target, &mut r))
+                        .filter_map(|_| sampler.sample(&grid, surf, &material_cells, &scene.target, &mut r))
                         .map(move |shot| (slot, shot))
                         .collect::<Vec<_>>()
                 })
@@ -446,7 +453,7 @@ impl<'a> Planner<'a> {
 
     /// Rebuilds node `id`'s surface: the nearest cached ancestor's surface with the
     /// remaining shots of the path applied by the `apply_shot` kernel.
-    fn materialize(&self, tree: &[Node], cache: &HashMap<u32, Arc<Surface>>, id: u32, p: &Problem) -> Arc<Surface> {
+    fn materialize(&self, tree: &[Node], cache: &HashMap<u32, Arc<Surface>>, id: u32, p: &Problem, cells: &[u32]) -> Arc<Surface> {
         if let Some(s) = cache.get(&id) {
             return s.clone();
         }
@@ -462,7 +469,7 @@ impl<'a> Planner<'a> {
             let parent_lo = tree[node.parent as usize].z_lo;
             kernels::apply_shot(&p.grid, &p.model, &mut z, &node.shot.kshot(&self.lti), parent_lo, p.z_hi);
         }
-        Arc::new(Surface::new(z, p.target))
+        Arc::new(Surface::new(z, p.target, cells))
     }
 
     /// Cost `C` of a surface under this planner's weighting.
@@ -499,12 +506,15 @@ impl ShotSampler {
     }
 
     /// One shot on `surf`, or `None` when no material is left above the objective.
-    fn sample(&self, grid: &Grid, surf: &Surface, target: &[f32], rng: &mut Rng) -> Option<PlannedShot> {
+    fn sample(&self, grid: &Grid, surf: &Surface, cells: &[u32], target: &[f32], rng: &mut Rng) -> Option<PlannedShot> {
         let total = *surf.aim_cum.last()?;
         // Aim cell weighted by the material left above the objective, jittered in the cell.
         let u = rng.random::<f64>() * total;
-        let k = surf.aim_cum.partition_point(|&c| c <= u).min(surf.aim_cells.len() - 1);
-        let cell = surf.aim_cells[k] as usize;
+        if total <= 0.0 {
+            return None;
+        }
+        let k = surf.aim_cum.partition_point(|&c| c <= u).min(cells.len() - 1);
+        let cell = cells[k] as usize;
         let (ix, iy) = (cell % grid.nx, cell / grid.nx);
         let s = grid.spacing_mm;
         let x = (grid.x_mm(ix) + s * (rng.random::<f64>() - 0.5)) as f32;

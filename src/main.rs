@@ -125,7 +125,7 @@ fn cmd_run(scenario: Option<&str>, mode: Option<ModeArg>, ideal: bool, seed: u64
     bar.finish_and_clear();
     let out = out.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}", sc.file.name)));
     let m = metrics_json(&sc, mode, seed, ideal, evaluator.name(), &result, &scene);
-    write_outputs(&out, &m, &result)?;
+    write_outputs(&out, &m, &result, &scene)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&m)?);
         return Ok(());
@@ -178,7 +178,7 @@ fn metrics_json(sc: &Scenario, mode: Mode, seed: u64, ideal: bool, backend: &str
     })
 }
 
-fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult) -> Result<()> {
+fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_engine::scene::Scene) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
     let path = dir.join("metrics.json");
     std::fs::write(&path, serde_json::to_string_pretty(m)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
@@ -190,6 +190,11 @@ fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult) -> Result<()>
     }
     std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
     r.final_surface.write_npy(&dir.join("final_surface.npy"))?;
+    let field = |z: &[f32]| rats_engine::Heightfield { grid: *scene.grid(), z_mm: z.to_vec() };
+    scene.z0.write_npy(&dir.join("initial_surface.npy"))?;
+    field(&scene.target).write_npy(&dir.join("objective.npy"))?;
+    field(&scene.constraint).write_npy(&dir.join("constraint.npy"))?;
+    r.belief.write_npy(&dir.join("predicted_surface.npy"))?;
     Ok(())
 }
 

@@ -257,8 +257,10 @@ pub fn evaluate_shot(
                 }
                 out.z_min_mm = out.z_min_mm.min(z_new);
                 let t = target[i];
-                let d = cost_term(z_new, t, lambda) - cost_term(z, t, lambda);
-                out.delta_sum_sq += (d * roi[i]) as f64;
+                // Terms in f32 as everywhere; their difference in f64 so that parent sum +
+                // delta equals the child's full-grid sum (the GPU twin differences in f32).
+                let d = cost_term(z_new, t, lambda) as f64 - cost_term(z, t, lambda) as f64;
+                out.delta_sum_sq += d * roi[i] as f64;
             }
         }
     }
@@ -342,5 +344,76 @@ mod tests {
         assert!(r_vertical < 0.70 && 0.70 < r_vertical / (tilt as f64).cos());
         let ix = ((0.70 - g.origin_x_mm as f64) / 0.05).round() as usize;
         assert!(z[40 * 81 + ix] < 0.0);
+    }
+}
+
+#[cfg(test)]
+mod exactness {
+    //! The footprint-local evaluation must equal a naive recomputation over the whole grid.
+    use super::*;
+    use crate::heightfield::Grid;
+    use crate::rng::rng_for;
+    use crate::scene;
+    use rand::Rng as _;
+
+    /// Naive reference: apply the crater to a full copy, checking every cell.
+    fn naive(g: &GridInfo, m: &Model, parent: &[f32], target: &[f32], constraint: &[f32], roi: &[f32], s: &KShot, lambda: f32) -> (f64, bool, Vec<f32>) {
+        let mut child = parent.to_vec();
+        for iy in 0..g.ny as usize {
+            for ix in 0..g.nx as usize {
+                let i = iy * g.nx as usize + ix;
+                let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
+                let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+                child[i] = cell_after_shot(m, s, x, y, parent[i]);
+            }
+        }
+        let feasible = child.iter().zip(parent).zip(constraint).all(|((&c, &p), &k)| c >= p || c >= k);
+        (sum_cost(&child, target, roi, lambda), feasible, child)
+    }
+
+    #[test]
+    fn footprint_local_cost_equals_full_grid_recomputation() {
+        let grid = Grid::centered(72, 64, 0.1, [0.3, -0.2]);
+        let g = GridInfo::from(&grid);
+        let lti = crate::lti::LtiParams::default();
+        let mut rng = rng_for(11, "exactness", 0);
+        // A rough parent: uneven relief plus overlapping craters of random tilt.
+        let mut parent = scene::uneven_surface(grid, 0.15, 0.8, &mut rng).z_mm;
+        let m = Model::from(&lti);
+        let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
+        for _ in 0..40 {
+            let s = KShot::new(&lti, [rng.random_range(x0..x1), rng.random_range(y0..y1), 0.0], [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)], rng.random_range(2.0..11.0));
+            let (lo, hi) = parent.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
+            apply_shot(&g, &m, &mut parent, &s, lo, hi);
+        }
+        let (lo, hi) = parent.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
+        let target: Vec<f32> = parent.iter().enumerate().map(|(i, &z)| if (i / 72) % 9 < 6 { z - 1.2 } else { z }).collect();
+        let constraint: Vec<f32> = parent.iter().enumerate().map(|(i, &z)| if i % 72 > 50 { z - 0.6 } else { f32::NEG_INFINITY }).collect();
+        let roi: Vec<f32> = (0..parent.len()).map(|i| if i % 72 > 3 { 1.0 } else { 0.0 }).collect();
+        let parent_sum = sum_cost(&parent, &target, &roi, 2.0);
+        let (mut infeasible, mut tilted, mut edge) = (0, 0, 0);
+        for k in 0..3000 {
+            // Aim anywhere, including past the grid edges; tilts up to the 10° limit.
+            let aim = [rng.random_range(x0 - 0.5..x1 + 0.5), rng.random_range(y0 - 0.5..y1 + 0.5)];
+            let z_aim = crate::heightfield::bilinear(&grid, &parent, aim[0], aim[1]);
+            let tilt = if k % 4 == 0 { [0.0, 0.0] } else { [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)] };
+            let s = KShot::new(&lti, [aim[0], aim[1], z_aim], tilt, rng.random_range(1.5..11.05));
+            let fast = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
+            let (child_sum, feasible, child) = naive(&g, &m, &parent, &target, &constraint, &roi, &s, 2.0);
+            let fast_sum = parent_sum + fast.delta_sum_sq;
+            assert!((fast_sum - child_sum).abs() <= 1e-9 * child_sum.max(1.0), "candidate {k}: {fast_sum} vs {child_sum}");
+            assert_eq!(fast.feasible == 1, feasible, "candidate {k}: feasibility");
+            let changed_min = child.iter().zip(&parent).filter(|(c, p)| c < p).map(|(c, _)| *c).fold(f32::INFINITY, f32::min);
+            assert_eq!(fast.z_min_mm, changed_min, "candidate {k}: lowest new height");
+            // apply_shot rebuilds exactly the child the evaluation saw.
+            let mut rebuilt = parent.clone();
+            apply_shot(&g, &m, &mut rebuilt, &s, lo, hi);
+            assert_eq!(rebuilt, child, "candidate {k}: apply_shot");
+            infeasible += (!feasible) as usize;
+            tilted += (tilt != [0.0, 0.0]) as usize;
+            edge += (aim[0] < x0 + 0.7 || aim[0] > x1 - 0.7 || aim[1] < y0 + 0.7 || aim[1] > y1 - 0.7) as usize;
+        }
+        // The sample really covered the cases it claims to.
+        assert!(infeasible > 100 && tilted > 2000 && edge > 300, "infeasible {infeasible}, tilted {tilted}, edge {edge}");
     }
 }

@@ -321,6 +321,7 @@ impl<'a> Planner<'a> {
         let material_cells: Vec<u32> = (0..grid.len() as u32).filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize]).collect();
         cache.insert(0, Arc::new(Surface::new(surface.z_mm.clone(), &scene.target, &material_cells)));
         let sampler = ShotSampler::new(&self.lti, self.params);
+        let constraint = scene.constraint.iter().any(|c| c.is_finite()).then_some(&scene.constraint[..]);
         let (mut evaluations, mut rejected, mut rounds) = (0u64, 0u64, 0usize);
         let max_evals = (nodes * self.params.max_evaluations_factor) as u64;
         let per_draw = (self.params.batch / self.params.parents_per_round).max(1);
@@ -378,7 +379,7 @@ impl<'a> Planner<'a> {
                     let surf = &built[slot as usize].1;
                     let mut r = rng_for(round_seed, "draw", d as u64);
                     (0..per_draw)
-                        .filter_map(|_| sampler.sample(&grid, surf, &material_cells, &scene.target, &mut r))
+                        .filter_map(|_| sampler.sample(&grid, surf, &material_cells, &scene.target, constraint, &mut r))
                         .map(move |shot| (slot, shot))
                         .collect::<Vec<_>>()
                 })
@@ -486,6 +487,9 @@ struct ShotSampler {
     spread: f64,
     uniform_frac: f64,
     lti: LtiParams,
+    /// Lateral offsets (mm) of the points where a shot's depth is checked against the
+    /// constraint before it is proposed: the aim and rings out to the largest crater radius.
+    probes: Vec<[f32; 2]>,
 }
 
 impl ShotSampler {
@@ -502,11 +506,20 @@ impl ShotSampler {
         }
         let lo = lti.phi_j;
         let energies = (1..=p.energy_steps).map(|k| (lo + (hi - lo) * k as f64 / p.energy_steps as f64) as f32).collect();
-        ShotSampler { tilts, energies, spread: p.energy_spread_j, uniform_frac: p.energy_uniform_frac, lti: *lti }
+        let r = lti.radius_mm(lti.e_max_j) as f32;
+        let mut probes = vec![[0.0f32, 0.0]];
+        for (ring, n) in [(0.5f32, 6usize), (0.8, 12), (1.0, 16)] {
+            for k in 0..n {
+                let a = std::f32::consts::TAU * (k as f32 + 0.5 * ring) / n as f32;
+                probes.push([ring * r * a.cos(), ring * r * a.sin()]);
+            }
+        }
+        ShotSampler { tilts, energies, spread: p.energy_spread_j, uniform_frac: p.energy_uniform_frac, lti: *lti, probes }
     }
 
     /// One shot on `surf`, or `None` when no material is left above the objective.
-    fn sample(&self, grid: &Grid, surf: &Surface, cells: &[u32], target: &[f32], rng: &mut Rng) -> Option<PlannedShot> {
+    #[allow(clippy::too_many_arguments)]
+    fn sample(&self, grid: &Grid, surf: &Surface, cells: &[u32], target: &[f32], constraint: Option<&[f32]>, rng: &mut Rng) -> Option<PlannedShot> {
         let total = *surf.aim_cum.last()?;
         // Aim cell weighted by the material left above the objective, jittered in the cell.
         let u = rng.random::<f64>() * total;
@@ -537,9 +550,22 @@ impl ShotSampler {
         ax = ax.clamp(xmin as f32, xmax as f32);
         ay = ay.clamp(ymin as f32, ymax as f32);
         let az = bilinear(grid, &surf.z, ax, ay);
+        // Energies that keep the crater above the constraint at every probe point.
+        let mut ne = self.energies.len();
+        if let Some(c) = constraint {
+            let cap = self
+                .probes
+                .iter()
+                .map(|o| {
+                    let (px, py) = (ax + o[0], ay + o[1]);
+                    (bilinear(grid, &surf.z, px, py) - bilinear(grid, c, px, py)) / vz
+                })
+                .fold(f32::INFINITY, f32::min);
+            let e_cap = self.lti.energy_for_depth(cap.max(0.0) as f64) as f32;
+            ne = self.energies.partition_point(|&e| e <= e_cap).max(1);
+        }
         // Energy: around the one that cuts exactly the remaining depth.
         let e_star = self.lti.energy_for_depth(path as f64);
-        let ne = self.energies.len();
         let idx = if rng.random::<f64>() < self.uniform_frac {
             rng.random_range(0..ne)
         } else {
@@ -551,9 +577,111 @@ impl ShotSampler {
                     break;
                 }
             }
-            let step = if ne > 1 { (hi - lo) / (ne - 1) as f64 } else { 1.0 };
-            (((e.clamp(lo, hi) - lo) / step).round() as usize).min(ne - 1)
+            let step = (self.energies[self.energies.len() - 1] as f64 - lo) / (self.energies.len().max(2) - 1) as f64;
+            (((e.clamp(lo, hi) - lo) / step.max(1e-12)).round() as usize).min(ne - 1)
         };
         Some(PlannedShot { x_mm: ax, y_mm: ay, z_mm: az, tilt_x_rad: tilt_x, tilt_y_rad: tilt_y, energy_j: self.energies[idx] })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Scenario;
+
+    fn small(structures: &str) -> (Scenario, Scene) {
+        let text = format!(
+            r#"
+name = "small"
+[grid]
+size_mm = [6.0, 6.0]
+[surface]
+kind = "uneven"
+amplitude_mm = 0.05
+correlation_mm = 1.0
+[objective]
+kind = "rect_well"
+size_mm = [3.0, 2.5]
+depth_mm = 1.5
+{structures}
+[planner]
+nodes = 1500
+"#
+        );
+        let sc = Scenario::from_toml(&text, "small.toml", ".".into()).unwrap();
+        let scene = sc.build_scene(5).unwrap();
+        (sc, scene)
+    }
+
+    fn replay(sc: &Scenario, scene: &Scene, plan: &Plan) -> Vec<f32> {
+        let g = GridInfo::from(scene.grid());
+        let m = Model::from(&sc.laser().lti);
+        let mut z = scene.z0.z_mm.clone();
+        for s in &plan.shots {
+            let (lo, hi) = z.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            kernels::apply_shot(&g, &m, &mut z, &s.kshot(&sc.laser().lti), lo, hi);
+        }
+        z
+    }
+
+    #[test]
+    fn reported_best_cost_is_the_cost_of_replaying_the_path() {
+        let (sc, scene) = small("");
+        let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
+        let plan = planner.plan_tree(&scene.z0, 1500, 3);
+        assert!(!plan.shots.is_empty() && plan.best_cost < plan.root_cost);
+        assert!(plan.nodes == 1500 && plan.evaluations >= 1500);
+        let z = replay(&sc, &scene, &plan);
+        let cost = planner.cost(&z);
+        assert!((cost - plan.best_cost).abs() < 1e-9, "{cost} vs {}", plan.best_cost);
+    }
+
+    #[test]
+    fn same_seed_same_plan_on_any_thread_count() {
+        let (sc, scene) = small("");
+        let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
+        let plan_on = |threads: usize, seed: u64| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| planner.plan_tree(&scene.z0, 1500, seed))
+        };
+        let a = plan_on(1, 9);
+        let b = plan_on(2, 9);
+        let c = plan_on(3, 9);
+        assert_eq!(a.shots, b.shots);
+        assert_eq!(a.shots, c.shots);
+        assert_eq!(a.best_cost.to_bits(), c.best_cost.to_bits());
+        assert_ne!(a.shots, plan_on(2, 10).shots, "another seed, another plan");
+    }
+
+    #[test]
+    fn constrained_plans_never_cross_the_constraint() {
+        let sphere = "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.3, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n";
+        let (sc, scene) = small(sphere);
+        assert!(scene.constraint.iter().any(|c| c.is_finite()));
+        let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
+        for seed in 0..3 {
+            let plan = planner.plan_tree(&scene.z0, 1500, seed);
+            assert!(!plan.shots.is_empty());
+            let z = replay(&sc, &scene, &plan);
+            assert_eq!(crate::metrics::violations(&scene, &z), 0, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn a_finished_surface_yields_an_empty_plan_not_a_hang() {
+        let (sc, scene) = small("");
+        let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
+        let done = Heightfield { grid: *scene.grid(), z_mm: scene.target.clone() };
+        let plan = planner.plan_tree(&done, 1500, 1);
+        assert!(plan.shots.is_empty());
+        assert_eq!(plan.best_cost, 0.0);
+    }
+
+    #[test]
+    fn invalid_settings_are_rejected_with_the_field() {
+        let p = PlannerParams { lambda: 0.5, ..Default::default() };
+        assert_eq!(p.validate().unwrap_err().0, "lambda");
+        let p = PlannerParams { parents_per_round: 0, ..Default::default() };
+        assert_eq!(p.validate().unwrap_err().0, "parents_per_round");
     }
 }

@@ -224,3 +224,69 @@ impl Plant {
         out
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::heightfield::Grid;
+    use crate::lti::LtiParams;
+    use crate::rng::rng_for;
+
+    fn laser() -> Laser {
+        Laser { lti: LtiParams::default(), exposure_s: 1.5 }
+    }
+
+    fn shot(x: f32) -> PlannedShot {
+        PlannedShot { x_mm: x, y_mm: 0.0, z_mm: 0.0, tilt_x_rad: 0.0, tilt_y_rad: 0.0, energy_j: 6.75 }
+    }
+
+    #[test]
+    fn debris_dims_each_shot_until_the_window_is_cleaned() {
+        let g = Grid::centered(60, 20, 0.1, [0.0, 0.0]);
+        let p = PlantParams { debris_loss_per_shot: 0.03, clean_every: 3, ..PlantParams::ideal() };
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), rng_for(1, "t", 0));
+        let t: Vec<f64> = (0..7).map(|k| plant.fire(&shot(-2.5 + 0.8 * k as f32)).transmission).collect();
+        let want = [1.0, 0.97, 0.9409, 1.0, 0.97, 0.9409, 1.0];
+        for (a, b) in t.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn ideal_plant_cuts_exactly_the_model_crater() {
+        let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::ideal(), laser(), rng_for(1, "t", 0));
+        let f = plant.fire(&shot(0.0));
+        assert_eq!((f.x_mm, f.delivered_j), (0.0, 6.75f32 as f64));
+        let centre = plant.surface.sample(0.05, 0.05) as f64;
+        let want = -LtiParams::default().depth_mm((0.05f64 * 0.05 * 2.0).sqrt(), 6.75);
+        assert!((centre - want).abs() < 1e-5, "{centre} vs {want}");
+        assert_eq!(plant.scan(), plant.surface, "an ideal scan is exact");
+    }
+
+    #[test]
+    fn defocus_and_energy_noise_weaken_deep_shots_on_average() {
+        let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
+        let p = PlantParams { rayleigh_range_mm: 2.0, energy_noise: true, ..PlantParams::ideal() };
+        let mut deep = Plant::new(Heightfield::flat(g, -2.0), p, laser(), rng_for(2, "t", 0));
+        let f = deep.fire(&PlannedShot { z_mm: -2.0, ..shot(0.0) });
+        // dz = 2 mm = z_R: fluence halves.
+        assert!((f.delivered_j / 6.75 - 0.5).abs() < 0.02, "{}", f.delivered_j);
+    }
+
+    #[test]
+    fn scan_adds_speckle_of_the_set_size_and_shifts_the_surface() {
+        let g = Grid::centered(80, 80, 0.1, [0.0, 0.0]);
+        let z0 = Heightfield::from_fn(g, |x, _| (0.1 * x) as f32);
+        let p = PlantParams { speckle_sd_mm: 0.02, reposition_mm: [0.2, 0.0], ..PlantParams::ideal() };
+        let mut plant = Plant::new(z0.clone(), p, laser(), rng_for(3, "t", 0));
+        let s = plant.scan();
+        let d: Vec<f64> = s.z_mm.iter().zip(&z0.z_mm).map(|(a, b)| (a - b) as f64).collect();
+        let mean = d.iter().sum::<f64>() / d.len() as f64;
+        let sd = (d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+        // A 0.2 mm lateral shift on a 0.1 slope moves heights by at most 0.02 mm.
+        assert!(mean.abs() <= 0.021 && mean.abs() > 1e-4, "mean {mean}");
+        assert!((sd - 0.02).abs() < 0.002, "sd {sd}");
+        assert_ne!(plant.scan(), s, "every scan has its own noise");
+    }
+}

@@ -13,7 +13,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "rats", version, about = "RATS engine: plan and simulate OCT-guided robotic laser resection")]
+#[command(
+    name = "rats",
+    version,
+    about = "RATS engine: plan and simulate OCT-guided robotic laser resection"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -99,13 +103,27 @@ fn load(arg: Option<&str>) -> Result<Scenario> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run { scenario, mode, ideal, seed, out, json } => cmd_run(scenario.as_deref(), mode, ideal, seed, out, json),
+        Command::Run {
+            scenario,
+            mode,
+            ideal,
+            seed,
+            out,
+            json,
+        } => cmd_run(scenario.as_deref(), mode, ideal, seed, out, json),
         Command::Plan { scenario, seed, json } => cmd_plan(scenario.as_deref(), seed, json),
         Command::Bench { nodes, repeat, json } => cmd_bench(nodes, repeat, json),
     }
 }
 
-fn cmd_run(scenario: Option<&str>, mode: Option<ModeArg>, ideal: bool, seed: u64, out: Option<PathBuf>, json: bool) -> Result<()> {
+fn cmd_run(
+    scenario: Option<&str>,
+    mode: Option<ModeArg>,
+    ideal: bool,
+    seed: u64,
+    out: Option<PathBuf>,
+    json: bool,
+) -> Result<()> {
     let sc = load(scenario)?;
     let mode = match mode {
         Some(ModeArg::Feedforward) => Mode::Feedforward,
@@ -115,7 +133,11 @@ fn cmd_run(scenario: Option<&str>, mode: Option<ModeArg>, ideal: bool, seed: u64
     let scene = sc.build_scene(seed)?;
     let evaluator = CpuEvaluator;
     let bar = ProgressBar::new(sc.file.run.max_shots as u64);
-    bar.set_style(ProgressStyle::with_template("{spinner} {prefix} [{bar:30}] {pos}/{len} shots {msg} ({elapsed})").unwrap().progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {prefix} [{bar:30}] {pos}/{len} shots {msg} ({elapsed})")
+            .unwrap()
+            .progress_chars("=> "),
+    );
     bar.set_prefix(format!("{} {mode}", sc.file.name));
     let opts = RunOptions { mode, ideal, seed };
     let result = sim::run(&sc, &scene, opts, &evaluator, &mut |p| {
@@ -132,24 +154,54 @@ fn cmd_run(scenario: Option<&str>, mode: Option<ModeArg>, ideal: bool, seed: u64
     }
     let r = &result.metrics;
     let cond = format!("{mode}, simulation{}", if ideal { " (ideal plant)" } else { "" });
-    println!("{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}", "condition", "Obj.Vol", "RMSE", "MAE", "%OC", "%UC", "IoU%");
-    println!("{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}", "", "(mm3)", "(mm)", "(mm)", "", "", "");
+    println!(
+        "{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}",
+        "condition", "Obj.Vol", "RMSE", "MAE", "%OC", "%UC", "IoU%"
+    );
+    println!(
+        "{:<36} {:>10} {:>9} {:>8} {:>6} {:>6} {:>6}",
+        "", "(mm3)", "(mm)", "(mm)", "", "", ""
+    );
     println!(
         "{:<36} {:>10.1} {:>9.3} {:>8.3} {:>6.1} {:>6.1} {:>6.1}",
-        cond, r.objective_volume_mm3, r.rmse_mm, r.mae_mm, r.overcut_pct, r.undercut_pct, 100.0 * r.iou
+        cond,
+        r.objective_volume_mm3,
+        r.rmse_mm,
+        r.mae_mm,
+        r.overcut_pct,
+        r.undercut_pct,
+        100.0 * r.iou
     );
     println!(
         "\n{} shots, {} replans, stop: {}; predicted IoU {:.1}%; constraint violations predicted {} / true {}",
-        result.shots.len(), result.replans, result.stop_reason, 100.0 * result.predicted.iou, result.predicted_violations, r.constraint_violations
+        result.shots.len(),
+        result.replans,
+        result.stop_reason,
+        100.0 * result.predicted.iou,
+        result.predicted_violations,
+        r.constraint_violations
     );
     println!(
         "{} evaluations in {:.2} s of planning ({:.0}/s, backend {}); run {:.2} s; outputs in {}",
-        result.evaluations, result.plan_s, result.evaluations as f64 / result.plan_s.max(1e-9), evaluator.name(), result.wall_s, out.display()
+        result.evaluations,
+        result.plan_s,
+        result.evaluations as f64 / result.plan_s.max(1e-9),
+        evaluator.name(),
+        result.wall_s,
+        out.display()
     );
     Ok(())
 }
 
-fn metrics_json(sc: &Scenario, mode: Mode, seed: u64, ideal: bool, backend: &str, r: &RunResult, scene: &rats_engine::scene::Scene) -> serde_json::Value {
+fn metrics_json(
+    sc: &Scenario,
+    mode: Mode,
+    seed: u64,
+    ideal: bool,
+    backend: &str,
+    r: &RunResult,
+    scene: &rats_engine::scene::Scene,
+) -> serde_json::Value {
     let m = &r.metrics;
     json!({
         "scenario": sc.file.name,
@@ -181,16 +233,23 @@ fn metrics_json(sc: &Scenario, mode: Mode, seed: u64, ideal: bool, backend: &str
 fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_engine::scene::Scene) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
     let path = dir.join("metrics.json");
-    std::fs::write(&path, serde_json::to_string_pretty(m)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(m)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
     let path = dir.join("shots.csv");
     let mut csv = String::from("x_mm,y_mm,tilt_x_rad,tilt_y_rad,duty_pct,energy_j\n");
     for s in &r.shots {
         let p = &s.shot;
-        csv += &format!("{:.6},{:.6},{:.6},{:.6},{:.4},{:.6}\n", p.x_mm, p.y_mm, p.tilt_x_rad, p.tilt_y_rad, s.duty_pct, p.energy_j);
+        csv += &format!(
+            "{:.6},{:.6},{:.6},{:.6},{:.4},{:.6}\n",
+            p.x_mm, p.y_mm, p.tilt_x_rad, p.tilt_y_rad, s.duty_pct, p.energy_j
+        );
     }
     std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
     r.final_surface.write_npy(&dir.join("final_surface.npy"))?;
-    let field = |z: &[f32]| rats_engine::Heightfield { grid: *scene.grid(), z_mm: z.to_vec() };
+    let field = |z: &[f32]| rats_engine::Heightfield {
+        grid: *scene.grid(),
+        z_mm: z.to_vec(),
+    };
     scene.z0.write_npy(&dir.join("initial_surface.npy"))?;
     field(&scene.target).write_npy(&dir.join("objective.npy"))?;
     field(&scene.constraint).write_npy(&dir.join("constraint.npy"))?;
@@ -219,19 +278,51 @@ fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!("{} shots planned ({} nodes, {} evaluations, {:.1} ms); cost {:.3} -> {:.3} mm", plan.shots.len(), plan.nodes, plan.evaluations, plan.wall_s * 1e3, plan.root_cost, plan.best_cost);
-    println!("{:>3} {:>9} {:>9} {:>11} {:>11} {:>8} {:>9}", "#", "x_mm", "y_mm", "tilt_x_rad", "tilt_y_rad", "duty_%", "energy_J");
+    println!(
+        "{} shots planned ({} nodes, {} evaluations, {:.1} ms); cost {:.3} -> {:.3} mm",
+        plan.shots.len(),
+        plan.nodes,
+        plan.evaluations,
+        plan.wall_s * 1e3,
+        plan.root_cost,
+        plan.best_cost
+    );
+    println!(
+        "{:>3} {:>9} {:>9} {:>11} {:>11} {:>8} {:>9}",
+        "#", "x_mm", "y_mm", "tilt_x_rad", "tilt_y_rad", "duty_%", "energy_J"
+    );
     for (i, s) in plan.shots.iter().enumerate() {
-        println!("{:>3} {:>9.3} {:>9.3} {:>11.4} {:>11.4} {:>8.2} {:>9.3}", i + 1, s.x_mm, s.y_mm, s.tilt_x_rad, s.tilt_y_rad, s.duty_pct(), s.energy_j);
+        println!(
+            "{:>3} {:>9.3} {:>9.3} {:>11.4} {:>11.4} {:>8.2} {:>9.3}",
+            i + 1,
+            s.x_mm,
+            s.y_mm,
+            s.tilt_x_rad,
+            s.tilt_y_rad,
+            s.duty_pct(),
+            s.energy_j
+        );
     }
-    println!("predicted: RMSE {:.3} mm, MAE {:.3} mm, %OC {:.1}, %UC {:.1}, IoU {:.1}%, violations {}", pm.rmse_mm, pm.mae_mm, pm.overcut_pct, pm.undercut_pct, 100.0 * pm.iou, pm.constraint_violations);
+    println!(
+        "predicted: RMSE {:.3} mm, MAE {:.3} mm, %OC {:.1}, %UC {:.1}, IoU {:.1}%, violations {}",
+        pm.rmse_mm,
+        pm.mae_mm,
+        pm.overcut_pct,
+        pm.undercut_pct,
+        100.0 * pm.iou,
+        pm.constraint_violations
+    );
     Ok(())
 }
 
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map(|kib| kib / 1024.0)
         .unwrap_or(f64::NAN)
 }

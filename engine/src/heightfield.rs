@@ -23,7 +23,12 @@ impl Grid {
     pub fn centered(nx: usize, ny: usize, spacing_mm: f64, center_mm: [f64; 2]) -> Self {
         let ox = center_mm[0] - 0.5 * (nx as f64 - 1.0) * spacing_mm;
         let oy = center_mm[1] - 0.5 * (ny as f64 - 1.0) * spacing_mm;
-        Grid { nx, ny, spacing_mm, origin_mm: [ox, oy] }
+        Grid {
+            nx,
+            ny,
+            spacing_mm,
+            origin_mm: [ox, oy],
+        }
     }
     /// Number of cells.
     pub fn len(&self) -> usize {
@@ -79,7 +84,10 @@ pub struct Heightfield {
 impl Heightfield {
     /// A flat heightfield at height `z_mm`.
     pub fn flat(grid: Grid, z_mm: f32) -> Self {
-        Heightfield { grid, z_mm: vec![z_mm; grid.len()] }
+        Heightfield {
+            grid,
+            z_mm: vec![z_mm; grid.len()],
+        }
     }
 
     /// Builds a heightfield from a function of the cell centre.
@@ -108,7 +116,9 @@ impl Heightfield {
     pub fn min_max(&self) -> (f32, f32) {
         self.z_mm
             .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &z| (lo.min(z), hi.max(z)))
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &z| {
+                (lo.min(z), hi.max(z))
+            })
     }
 
     /// Fails on the first NaN or infinite height, naming the cell.
@@ -126,16 +136,25 @@ impl Heightfield {
 
     /// Writes the heights as a 2-D `.npy` array of f32, shape `(ny, nx)` (row = y).
     pub fn write_npy(&self, path: &Path) -> Result<()> {
-        let arr = Array2::from_shape_vec((self.grid.ny, self.grid.nx), self.z_mm.clone())
-            .map_err(|e| EngineError::Array { path: path.into(), message: e.to_string() })?;
-        ndarray_npy::write_npy(path, &arr)
-            .map_err(|e| EngineError::Array { path: path.into(), message: e.to_string() })
+        let arr = Array2::from_shape_vec((self.grid.ny, self.grid.nx), self.z_mm.clone()).map_err(|e| {
+            EngineError::Array {
+                path: path.into(),
+                message: e.to_string(),
+            }
+        })?;
+        ndarray_npy::write_npy(path, &arr).map_err(|e| EngineError::Array {
+            path: path.into(),
+            message: e.to_string(),
+        })
     }
 
     /// Reads a 2-D `.npy` array (f32 or f64, shape `(ny, nx)`) onto a grid with the given
     /// spacing and origin. NaN or infinite heights are rejected.
     pub fn read_npy(path: &Path, spacing_mm: f64, origin_mm: [f64; 2]) -> Result<Self> {
-        let err = |m: String| EngineError::Array { path: path.into(), message: m };
+        let err = |m: String| EngineError::Array {
+            path: path.into(),
+            message: m,
+        };
         let arr: Array2<f32> = match ndarray_npy::read_npy::<_, Array2<f32>>(path) {
             Ok(a) => a,
             Err(e32) => match ndarray_npy::read_npy::<_, Array2<f64>>(path) {
@@ -150,8 +169,16 @@ impl Heightfield {
         if !(spacing_mm.is_finite() && spacing_mm > 0.0) {
             return Err(err(format!("spacing_mm must be positive, got {spacing_mm}")));
         }
-        let grid = Grid { nx, ny, spacing_mm, origin_mm };
-        let hf = Heightfield { grid, z_mm: arr.iter().copied().collect() };
+        let grid = Grid {
+            nx,
+            ny,
+            spacing_mm,
+            origin_mm,
+        };
+        let hf = Heightfield {
+            grid,
+            z_mm: arr.iter().copied().collect(),
+        };
         hf.check_finite(&path.display().to_string())?;
         Ok(hf)
     }

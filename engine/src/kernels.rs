@@ -99,7 +99,12 @@ impl KShot {
         let r = params.radius_mm(energy_j as f64) as f32;
         // A hair above the exact radius so that rounding never drops a cutting cell; the
         // crater formula itself gives 0 there.
-        KShot { aim, energy_j, dir: crate::lti::beam_direction(tilt[0], tilt[1]), r_max2: r * r * 1.0001 }
+        KShot {
+            aim,
+            energy_j,
+            dir: crate::lti::beam_direction(tilt[0], tilt[1]),
+            r_max2: r * r * 1.0001,
+        }
     }
 }
 
@@ -172,7 +177,13 @@ impl Footprint {
         if fy1 < fy0 {
             return None;
         }
-        Some(Footprint { s0: a, d: [b[0] - a[0], b[1] - a[1]], radius, iy0: fy0 as u32, iy1: fy1 as u32 })
+        Some(Footprint {
+            s0: a,
+            d: [b[0] - a[0], b[1] - a[1]],
+            radius,
+            iy0: fy0 as u32,
+            iy1: fy1 as u32,
+        })
     }
 
     /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
@@ -192,11 +203,17 @@ impl Footprint {
             return None;
         }
         let (ya, yb) = (self.s0[1] + l0 * self.d[1], self.s0[1] + l1 * self.d[1]);
-        let dy = if (ya - y) * (yb - y) <= 0.0 { 0.0 } else { (ya - y).abs().min((yb - y).abs()) };
+        let dy = if (ya - y) * (yb - y) <= 0.0 {
+            0.0
+        } else {
+            (ya - y).abs().min((yb - y).abs())
+        };
         let w = (self.radius * self.radius - dy * dy).max(0.0).sqrt();
         let (xa, xb) = (self.s0[0] + l0 * self.d[0], self.s0[0] + l1 * self.d[0]);
         let fx0 = ((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).ceil().max(0.0);
-        let fx1 = ((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm).floor().min((g.nx - 1) as f32);
+        let fx1 = ((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm)
+            .floor()
+            .min((g.nx - 1) as f32);
         if fx1 < fx0 {
             return None;
         }
@@ -237,7 +254,11 @@ pub fn evaluate_shot(
     z_hi: f32,
     lambda: f32,
 ) -> ShotEval {
-    let mut out = ShotEval { delta_sum_sq: 0.0, z_min_mm: f32::INFINITY, feasible: 1 };
+    let mut out = ShotEval {
+        delta_sum_sq: 0.0,
+        z_min_mm: f32::INFINITY,
+        feasible: 1,
+    };
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return out;
     };
@@ -357,7 +378,16 @@ mod exactness {
     use rand::Rng as _;
 
     /// Naive reference: apply the crater to a full copy, checking every cell.
-    fn naive(g: &GridInfo, m: &Model, parent: &[f32], target: &[f32], constraint: &[f32], roi: &[f32], s: &KShot, lambda: f32) -> (f64, bool, Vec<f32>) {
+    fn naive(
+        g: &GridInfo,
+        m: &Model,
+        parent: &[f32],
+        target: &[f32],
+        constraint: &[f32],
+        roi: &[f32],
+        s: &KShot,
+        lambda: f32,
+    ) -> (f64, bool, Vec<f32>) {
         let mut child = parent.to_vec();
         for iy in 0..g.ny as usize {
             for ix in 0..g.nx as usize {
@@ -367,7 +397,11 @@ mod exactness {
                 child[i] = cell_after_shot(m, s, x, y, parent[i]);
             }
         }
-        let feasible = child.iter().zip(parent).zip(constraint).all(|((&c, &p), &k)| c >= p || c >= k);
+        let feasible = child
+            .iter()
+            .zip(parent)
+            .zip(constraint)
+            .all(|((&c, &p), &k)| c >= p || c >= k);
         (sum_cost(&child, target, roi, lambda), feasible, child)
     }
 
@@ -382,28 +416,60 @@ mod exactness {
         let m = Model::from(&lti);
         let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
         for _ in 0..40 {
-            let s = KShot::new(&lti, [rng.random_range(x0..x1), rng.random_range(y0..y1), 0.0], [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)], rng.random_range(2.0..11.0));
-            let (lo, hi) = parent.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
+            let s = KShot::new(
+                &lti,
+                [rng.random_range(x0..x1), rng.random_range(y0..y1), 0.0],
+                [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)],
+                rng.random_range(2.0..11.0),
+            );
+            let (lo, hi) = parent
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
             apply_shot(&g, &m, &mut parent, &s, lo, hi);
         }
-        let (lo, hi) = parent.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
-        let target: Vec<f32> = parent.iter().enumerate().map(|(i, &z)| if (i / 72) % 9 < 6 { z - 1.2 } else { z }).collect();
-        let constraint: Vec<f32> = parent.iter().enumerate().map(|(i, &z)| if i % 72 > 50 { z - 0.6 } else { f32::NEG_INFINITY }).collect();
+        let (lo, hi) = parent
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
+        let target: Vec<f32> = parent
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| if (i / 72) % 9 < 6 { z - 1.2 } else { z })
+            .collect();
+        let constraint: Vec<f32> = parent
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| if i % 72 > 50 { z - 0.6 } else { f32::NEG_INFINITY })
+            .collect();
         let roi: Vec<f32> = (0..parent.len()).map(|i| if i % 72 > 3 { 1.0 } else { 0.0 }).collect();
         let parent_sum = sum_cost(&parent, &target, &roi, 2.0);
         let (mut infeasible, mut tilted, mut edge) = (0, 0, 0);
         for k in 0..3000 {
             // Aim anywhere, including past the grid edges; tilts up to the 10° limit.
-            let aim = [rng.random_range(x0 - 0.5..x1 + 0.5), rng.random_range(y0 - 0.5..y1 + 0.5)];
+            let aim = [
+                rng.random_range(x0 - 0.5..x1 + 0.5),
+                rng.random_range(y0 - 0.5..y1 + 0.5),
+            ];
             let z_aim = crate::heightfield::bilinear(&grid, &parent, aim[0], aim[1]);
-            let tilt = if k % 4 == 0 { [0.0, 0.0] } else { [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)] };
+            let tilt = if k % 4 == 0 {
+                [0.0, 0.0]
+            } else {
+                [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)]
+            };
             let s = KShot::new(&lti, [aim[0], aim[1], z_aim], tilt, rng.random_range(1.5..11.05));
             let fast = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
             let (child_sum, feasible, child) = naive(&g, &m, &parent, &target, &constraint, &roi, &s, 2.0);
             let fast_sum = parent_sum + fast.delta_sum_sq;
-            assert!((fast_sum - child_sum).abs() <= 1e-9 * child_sum.max(1.0), "candidate {k}: {fast_sum} vs {child_sum}");
+            assert!(
+                (fast_sum - child_sum).abs() <= 1e-9 * child_sum.max(1.0),
+                "candidate {k}: {fast_sum} vs {child_sum}"
+            );
             assert_eq!(fast.feasible == 1, feasible, "candidate {k}: feasibility");
-            let changed_min = child.iter().zip(&parent).filter(|(c, p)| c < p).map(|(c, _)| *c).fold(f32::INFINITY, f32::min);
+            let changed_min = child
+                .iter()
+                .zip(&parent)
+                .filter(|(c, p)| c < p)
+                .map(|(c, _)| *c)
+                .fold(f32::INFINITY, f32::min);
             assert_eq!(fast.z_min_mm, changed_min, "candidate {k}: lowest new height");
             // apply_shot rebuilds exactly the child the evaluation saw.
             let mut rebuilt = parent.clone();
@@ -414,6 +480,9 @@ mod exactness {
             edge += (aim[0] < x0 + 0.7 || aim[0] > x1 - 0.7 || aim[1] < y0 + 0.7 || aim[1] > y1 - 0.7) as usize;
         }
         // The sample really covered the cases it claims to.
-        assert!(infeasible > 100 && tilted > 2000 && edge > 300, "infeasible {infeasible}, tilted {tilted}, edge {edge}");
+        assert!(
+            infeasible > 100 && tilted > 2000 && edge > 300,
+            "infeasible {infeasible}, tilted {tilted}, edge {edge}"
+        );
     }
 }

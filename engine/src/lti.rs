@@ -17,8 +17,7 @@ pub const TABLE_DUTY_PCT: [f64; 9] = [20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 
 /// Mean shot energy per 1.5 s exposure at each Table I duty cycle (J).
 pub const TABLE_ENERGY_J: [f64; 9] = [1.91, 3.50, 5.11, 6.75, 7.68, 8.29, 9.31, 10.03, 11.05];
 /// Standard deviation of the shot energy at each Table I duty cycle (J).
-pub const TABLE_ENERGY_SD_J: [f64; 9] =
-    [0.016, 0.014, 0.033, 0.030, 0.064, 0.034, 0.120, 0.103, 0.237];
+pub const TABLE_ENERGY_SD_J: [f64; 9] = [0.016, 0.014, 0.033, 0.030, 0.064, 0.034, 0.120, 0.103, 0.237];
 
 /// Parameters of the super-Gaussian crater model (SPEC §2, reference-code fit).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -127,7 +126,7 @@ pub fn energy_from_duty(duty_pct: f64) -> Result<f64> {
 /// The duty cycle (%) whose Table I energy is `energy_j` (inverse of
 /// [`energy_from_duty`]; the table is strictly increasing).
 pub fn duty_from_energy(energy_j: f64) -> Result<f64> {
-    if !energy_j.is_finite() || energy_j < 0.0 || energy_j > TABLE_ENERGY_J[8] + 1e-9 {
+    if !(0.0..=TABLE_ENERGY_J[8] + 1e-9).contains(&energy_j) {
         return Err(EngineError::ShotOutOfRange(format!(
             "energy_j = {energy_j}: must be in [0, {}] (Table I at 100 % duty)",
             TABLE_ENERGY_J[8]

@@ -33,11 +33,11 @@ pub struct Metrics {
 pub fn compute(scene: &Scene, z: &[f32]) -> Metrics {
     let (mut se, mut ae, mut o, mut u, mut g_sum, mut inter, mut union, mut removed, mut n) =
         (0.0f64, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
-    for i in 0..z.len() {
-        if scene.roi[i] <= 0.0 {
+    for (((&zi, &ti), &z0), &w) in z.iter().zip(&scene.target).zip(&scene.z0.z_mm).zip(&scene.roi) {
+        if w <= 0.0 {
             continue;
         }
-        let (zi, ti, z0) = (z[i] as f64, scene.target[i] as f64, scene.z0.z_mm[i] as f64);
+        let (zi, ti, z0) = (zi as f64, ti as f64, z0 as f64);
         let e = zi - ti;
         let d = (z0 - zi).max(0.0);
         let g = (z0 - ti).max(0.0);
@@ -91,7 +91,10 @@ mod tests {
     fn perfect_cut_scores_perfectly() {
         let s = scene();
         let m = compute(&s, &s.target.clone());
-        assert_eq!((m.rmse_mm, m.mae_mm, m.overcut_pct, m.undercut_pct, m.iou), (0.0, 0.0, 0.0, 0.0, 1.0));
+        assert_eq!(
+            (m.rmse_mm, m.mae_mm, m.overcut_pct, m.undercut_pct, m.iou),
+            (0.0, 0.0, 0.0, 0.0, 1.0)
+        );
         assert!((m.objective_volume_mm3 - 0.08).abs() < 1e-12);
         assert!((m.removed_volume_mm3 - 0.08).abs() < 1e-12);
     }

@@ -102,7 +102,11 @@ impl PlannerParams {
             return bad("nodes", self.nodes.to_string(), "must be at least 2");
         }
         if self.batch == 0 || self.parents_per_round == 0 || self.parents_per_round > self.batch {
-            return bad("parents_per_round", self.parents_per_round.to_string(), "must be in [1, batch]");
+            return bad(
+                "parents_per_round",
+                self.parents_per_round.to_string(),
+                "must be in [1, batch]",
+            );
         }
         if !(self.lambda >= 1.0 && self.lambda.is_finite()) {
             return bad("lambda", self.lambda.to_string(), "must be >= 1");
@@ -111,7 +115,11 @@ impl PlannerParams {
             return bad("node_weight_power", self.node_weight_power.to_string(), "must be > 0");
         }
         if !(self.tilt_max_deg >= 0.0 && self.tilt_max_deg <= 10.0) {
-            return bad("tilt_max_deg", self.tilt_max_deg.to_string(), "must be in [0, 10] (the rig's tilt limit)");
+            return bad(
+                "tilt_max_deg",
+                self.tilt_max_deg.to_string(),
+                "must be in [0, 10] (the rig's tilt limit)",
+            );
         }
         if self.tilt_steps == 0 {
             return bad("tilt_steps", "0".into(), "must be at least 1");
@@ -123,7 +131,11 @@ impl PlannerParams {
             return bad("energy_spread_j", self.energy_spread_j.to_string(), "must be > 0");
         }
         if !(0.0..=1.0).contains(&self.energy_uniform_frac) {
-            return bad("energy_uniform_frac", self.energy_uniform_frac.to_string(), "must be in [0, 1]");
+            return bad(
+                "energy_uniform_frac",
+                self.energy_uniform_frac.to_string(),
+                "must be in [0, 1]",
+            );
         }
         if self.horizon == 0 {
             return bad("horizon", "0".into(), "must be at least 1");
@@ -155,7 +167,12 @@ pub struct PlannedShot {
 impl PlannedShot {
     /// The kernel form of this shot under model `params`.
     pub fn kshot(&self, params: &LtiParams) -> KShot {
-        KShot::new(params, [self.x_mm, self.y_mm, self.z_mm], [self.tilt_x_rad, self.tilt_y_rad], self.energy_j)
+        KShot::new(
+            params,
+            [self.x_mm, self.y_mm, self.z_mm],
+            [self.tilt_x_rad, self.tilt_y_rad],
+            self.energy_j,
+        )
     }
     /// Duty cycle (%) that delivers this energy (Table I).
     pub fn duty_pct(&self) -> f64 {
@@ -221,7 +238,18 @@ impl Evaluator for CpuEvaluator {
             .with_min_len(8)
             .map(|c| {
                 let parent = &parents[c.slot as usize];
-                kernels::evaluate_shot(&p.grid, &p.model, parent.z, p.target, p.constraint, p.roi, &c.shot, parent.z_lo, p.z_hi, p.lambda)
+                kernels::evaluate_shot(
+                    &p.grid,
+                    &p.model,
+                    parent.z,
+                    p.target,
+                    p.constraint,
+                    p.roi,
+                    &c.shot,
+                    parent.z_lo,
+                    p.z_hi,
+                    p.lambda,
+                )
             })
             .collect()
     }
@@ -294,7 +322,12 @@ pub struct Planner<'a> {
 impl<'a> Planner<'a> {
     /// A planner for a scene, crater model, settings and backend.
     pub fn new(scene: &'a Scene, lti: LtiParams, params: &'a PlannerParams, evaluator: &'a dyn Evaluator) -> Self {
-        Planner { scene, lti, params, evaluator }
+        Planner {
+            scene,
+            lti,
+            params,
+            evaluator,
+        }
     }
 
     /// Builds one tree with `nodes` nodes from `surface`, seeded by `seed`.
@@ -315,13 +348,35 @@ impl<'a> Planner<'a> {
             z_hi: root_hi,
         };
         let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, lambda);
-        let root_shot = PlannedShot { x_mm: 0.0, y_mm: 0.0, z_mm: 0.0, tilt_x_rad: 0.0, tilt_y_rad: 0.0, energy_j: 0.0 };
-        let mut tree = vec![Node { parent: u32::MAX, depth: 0, shot: root_shot, sum_sq: root_sum, z_lo: root_lo }];
+        let root_shot = PlannedShot {
+            x_mm: 0.0,
+            y_mm: 0.0,
+            z_mm: 0.0,
+            tilt_x_rad: 0.0,
+            tilt_y_rad: 0.0,
+            energy_j: 0.0,
+        };
+        let mut tree = vec![Node {
+            parent: u32::MAX,
+            depth: 0,
+            shot: root_shot,
+            sum_sq: root_sum,
+            z_lo: root_lo,
+        }];
         let mut cache: HashMap<u32, Arc<Surface>> = HashMap::new();
-        let material_cells: Vec<u32> = (0..grid.len() as u32).filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize]).collect();
-        cache.insert(0, Arc::new(Surface::new(surface.z_mm.clone(), &scene.target, &material_cells)));
+        let material_cells: Vec<u32> = (0..grid.len() as u32)
+            .filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize])
+            .collect();
+        cache.insert(
+            0,
+            Arc::new(Surface::new(surface.z_mm.clone(), &scene.target, &material_cells)),
+        );
         let sampler = ShotSampler::new(&self.lti, self.params);
-        let constraint = scene.constraint.iter().any(|c| c.is_finite()).then_some(&scene.constraint[..]);
+        let constraint = scene
+            .constraint
+            .iter()
+            .any(|c| c.is_finite())
+            .then_some(&scene.constraint[..]);
         let (mut evaluations, mut rejected, mut rounds) = (0u64, 0u64, 0usize);
         let max_evals = (nodes * self.params.max_evaluations_factor) as u64;
         let per_draw = (self.params.batch / self.params.parents_per_round).max(1);
@@ -336,7 +391,11 @@ impl<'a> Planner<'a> {
             let c_min = (cost_min.max(0.0) / n_roi).sqrt();
             // Costs are normalised to the tree's range so the weighting does not depend on
             // the units or on how far the resection has come.
-            let range = if self.params.normalize_node_weight { (c_max - c_min).max(1e-12) } else { 1.0 };
+            let range = if self.params.normalize_node_weight {
+                (c_max - c_min).max(1e-12)
+            } else {
+                1.0
+            };
             let power = self.params.node_weight_power;
             let int_power = (power.fract() == 0.0 && power <= 64.0).then_some(power as i32);
             let mut acc = 0.0;
@@ -384,14 +443,26 @@ impl<'a> Planner<'a> {
                         .collect::<Vec<_>>()
                 })
                 .collect();
-            let cands: Vec<Candidate> =
-                sampled.iter().map(|&(slot, shot)| Candidate { slot, shot: shot.kshot(&self.lti) }).collect();
+            let cands: Vec<Candidate> = sampled
+                .iter()
+                .map(|&(slot, shot)| Candidate {
+                    slot,
+                    shot: shot.kshot(&self.lti),
+                })
+                .collect();
             // 4. Evaluate the batch.
             let views: Vec<ParentView> = built
                 .iter()
-                .map(|(id, s)| ParentView { z: &s.z, z_lo: tree[*id as usize].z_lo })
+                .map(|(id, s)| ParentView {
+                    z: &s.z,
+                    z_lo: tree[*id as usize].z_lo,
+                })
                 .collect();
-            let evals = if cands.is_empty() { Vec::new() } else { self.evaluator.evaluate(&problem, &views, &cands) };
+            let evals = if cands.is_empty() {
+                Vec::new()
+            } else {
+                self.evaluator.evaluate(&problem, &views, &cands)
+            };
             evaluations += cands.len() as u64;
             rounds += 1;
             // 5. Feasible children join the tree in candidate order.
@@ -454,7 +525,14 @@ impl<'a> Planner<'a> {
 
     /// Rebuilds node `id`'s surface: the nearest cached ancestor's surface with the
     /// remaining shots of the path applied by the `apply_shot` kernel.
-    fn materialize(&self, tree: &[Node], cache: &HashMap<u32, Arc<Surface>>, id: u32, p: &Problem, cells: &[u32]) -> Arc<Surface> {
+    fn materialize(
+        &self,
+        tree: &[Node],
+        cache: &HashMap<u32, Arc<Surface>>,
+        id: u32,
+        p: &Problem,
+        cells: &[u32],
+    ) -> Arc<Surface> {
         if let Some(s) = cache.get(&id) {
             return s.clone();
         }
@@ -468,7 +546,14 @@ impl<'a> Planner<'a> {
         for &n in path.iter().rev() {
             let node = &tree[n as usize];
             let parent_lo = tree[node.parent as usize].z_lo;
-            kernels::apply_shot(&p.grid, &p.model, &mut z, &node.shot.kshot(&self.lti), parent_lo, p.z_hi);
+            kernels::apply_shot(
+                &p.grid,
+                &p.model,
+                &mut z,
+                &node.shot.kshot(&self.lti),
+                parent_lo,
+                p.z_hi,
+            );
         }
         Arc::new(Surface::new(z, p.target, cells))
     }
@@ -498,14 +583,18 @@ impl ShotSampler {
         let tilts = if p.tilt_steps == 1 {
             vec![0.0]
         } else {
-            (0..p.tilt_steps).map(|k| (-tmax + 2.0 * tmax * k as f64 / (p.tilt_steps - 1) as f64) as f32).collect()
+            (0..p.tilt_steps)
+                .map(|k| (-tmax + 2.0 * tmax * k as f64 / (p.tilt_steps - 1) as f64) as f32)
+                .collect()
         };
         let mut hi = lti.e_max_j;
         if p.max_shot_depth_mm > 0.0 {
             hi = hi.min(lti.energy_for_depth(p.max_shot_depth_mm));
         }
         let lo = lti.phi_j;
-        let energies = (1..=p.energy_steps).map(|k| (lo + (hi - lo) * k as f64 / p.energy_steps as f64) as f32).collect();
+        let energies = (1..=p.energy_steps)
+            .map(|k| (lo + (hi - lo) * k as f64 / p.energy_steps as f64) as f32)
+            .collect();
         let r = lti.radius_mm(lti.e_max_j) as f32;
         let mut probes = vec![[0.0f32, 0.0]];
         for (ring, n) in [(0.5f32, 6usize), (0.8, 12), (1.0, 16)] {
@@ -514,12 +603,27 @@ impl ShotSampler {
                 probes.push([ring * r * a.cos(), ring * r * a.sin()]);
             }
         }
-        ShotSampler { tilts, energies, spread: p.energy_spread_j, uniform_frac: p.energy_uniform_frac, lti: *lti, probes }
+        ShotSampler {
+            tilts,
+            energies,
+            spread: p.energy_spread_j,
+            uniform_frac: p.energy_uniform_frac,
+            lti: *lti,
+            probes,
+        }
     }
 
     /// One shot on `surf`, or `None` when no material is left above the objective.
     #[allow(clippy::too_many_arguments)]
-    fn sample(&self, grid: &Grid, surf: &Surface, cells: &[u32], target: &[f32], constraint: Option<&[f32]>, rng: &mut Rng) -> Option<PlannedShot> {
+    fn sample(
+        &self,
+        grid: &Grid,
+        surf: &Surface,
+        cells: &[u32],
+        target: &[f32],
+        constraint: Option<&[f32]>,
+        rng: &mut Rng,
+    ) -> Option<PlannedShot> {
         let total = *surf.aim_cum.last()?;
         // Aim cell weighted by the material left above the objective, jittered in the cell.
         let u = rng.random::<f64>() * total;
@@ -580,7 +684,14 @@ impl ShotSampler {
             let step = (self.energies[self.energies.len() - 1] as f64 - lo) / (self.energies.len().max(2) - 1) as f64;
             (((e.clamp(lo, hi) - lo) / step.max(1e-12)).round() as usize).min(ne - 1)
         };
-        Some(PlannedShot { x_mm: ax, y_mm: ay, z_mm: az, tilt_x_rad: tilt_x, tilt_y_rad: tilt_y, energy_j: self.energies[idx] })
+        Some(PlannedShot {
+            x_mm: ax,
+            y_mm: ay,
+            z_mm: az,
+            tilt_x_rad: tilt_x,
+            tilt_y_rad: tilt_y,
+            energy_j: self.energies[idx],
+        })
     }
 }
 
@@ -618,7 +729,9 @@ nodes = 1500
         let m = Model::from(&sc.laser().lti);
         let mut z = scene.z0.z_mm.clone();
         for s in &plan.shots {
-            let (lo, hi) = z.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            let (lo, hi) = z
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
             kernels::apply_shot(&g, &m, &mut z, &s.kshot(&sc.laser().lti), lo, hi);
         }
         z
@@ -655,7 +768,8 @@ nodes = 1500
 
     #[test]
     fn constrained_plans_never_cross_the_constraint() {
-        let sphere = "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.3, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n";
+        let sphere =
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.3, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n";
         let (sc, scene) = small(sphere);
         assert!(scene.constraint.iter().any(|c| c.is_finite()));
         let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
@@ -671,7 +785,10 @@ nodes = 1500
     fn a_finished_surface_yields_an_empty_plan_not_a_hang() {
         let (sc, scene) = small("");
         let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator);
-        let done = Heightfield { grid: *scene.grid(), z_mm: scene.target.clone() };
+        let done = Heightfield {
+            grid: *scene.grid(),
+            z_mm: scene.target.clone(),
+        };
         let plan = planner.plan_tree(&done, 1500, 1);
         assert!(plan.shots.is_empty());
         assert_eq!(plan.best_cost, 0.0);
@@ -679,9 +796,15 @@ nodes = 1500
 
     #[test]
     fn invalid_settings_are_rejected_with_the_field() {
-        let p = PlannerParams { lambda: 0.5, ..Default::default() };
+        let p = PlannerParams {
+            lambda: 0.5,
+            ..Default::default()
+        };
         assert_eq!(p.validate().unwrap_err().0, "lambda");
-        let p = PlannerParams { parents_per_round: 0, ..Default::default() };
+        let p = PlannerParams {
+            parents_per_round: 0,
+            ..Default::default()
+        };
         assert_eq!(p.validate().unwrap_err().0, "parents_per_round");
     }
 }

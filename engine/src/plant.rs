@@ -106,13 +106,21 @@ impl PlantParams {
             }
         }
         if !nonneg(self.rayleigh_range_mm) {
-            return err("rayleigh_range_mm", self.rayleigh_range_mm.to_string(), "must be >= 0 (0 = no defocus)");
+            return err(
+                "rayleigh_range_mm",
+                self.rayleigh_range_mm.to_string(),
+                "must be >= 0 (0 = no defocus)",
+            );
         }
         if !self.focus_z_mm.is_finite() {
             return err("focus_z_mm", self.focus_z_mm.to_string(), "must be finite");
         }
         if !(nonneg(self.debris_loss_per_shot) && self.debris_loss_per_shot < 1.0) {
-            return err("debris_loss_per_shot", self.debris_loss_per_shot.to_string(), "must be in [0, 1)");
+            return err(
+                "debris_loss_per_shot",
+                self.debris_loss_per_shot.to_string(),
+                "must be in [0, 1)",
+            );
         }
         if !nonneg(self.speckle_sd_mm) || self.speckle_sd_mm > 1.0 {
             return err("speckle_sd_mm", self.speckle_sd_mm.to_string(), "must be in [0, 1] mm");
@@ -147,7 +155,13 @@ pub struct Plant {
 impl Plant {
     /// A plant over the initial surface, with its own generator.
     pub fn new(z0: Heightfield, params: PlantParams, laser: Laser, rng: Rng) -> Self {
-        Plant { params, laser, surface: z0, rng, since_clean: 0 }
+        Plant {
+            params,
+            laser,
+            surface: z0,
+            rng,
+            since_clean: 0,
+        }
     }
 
     fn normal(&mut self, mean: f64, sd: f64) -> f64 {
@@ -173,7 +187,11 @@ impl Plant {
         let mut lti = self.laser.lti;
         let nominal = shot.energy_j as f64;
         let duty = self.laser.duty_from_energy(nominal).unwrap_or(100.0);
-        let mut e = if p.energy_noise { self.normal(nominal, self.laser.energy_sd_j(duty)).max(0.0) } else { nominal };
+        let mut e = if p.energy_noise {
+            self.normal(nominal, self.laser.energy_sd_j(duty)).max(0.0)
+        } else {
+            nominal
+        };
         if p.shape_spread {
             let a0 = lti.a_mm_per_j;
             let s0 = lti.sigma_mm;
@@ -195,11 +213,21 @@ impl Plant {
         if p.clean_every > 0 && self.since_clean >= p.clean_every {
             self.since_clean = 0;
         }
-        let k = KShot::new(&lti, [x as f32, y as f32, shot.z_mm], [shot.tilt_x_rad, shot.tilt_y_rad], e as f32);
+        let k = KShot::new(
+            &lti,
+            [x as f32, y as f32, shot.z_mm],
+            [shot.tilt_x_rad, shot.tilt_y_rad],
+            e as f32,
+        );
         let (lo, hi) = self.surface.min_max();
         let g = GridInfo::from(&self.surface.grid);
         kernels::apply_shot(&g, &Model::from(&lti), &mut self.surface.z_mm, &k, lo, hi);
-        FiredShot { x_mm: x as f32, y_mm: y as f32, delivered_j: e, transmission }
+        FiredShot {
+            x_mm: x as f32,
+            y_mm: y as f32,
+            delivered_j: e,
+            transmission,
+        }
     }
 
     /// An OCT rescan: the true surface with repositioning error and speckle.
@@ -233,19 +261,35 @@ mod tests {
     use crate::rng::rng_for;
 
     fn laser() -> Laser {
-        Laser { lti: LtiParams::default(), exposure_s: 1.5 }
+        Laser {
+            lti: LtiParams::default(),
+            exposure_s: 1.5,
+        }
     }
 
     fn shot(x: f32) -> PlannedShot {
-        PlannedShot { x_mm: x, y_mm: 0.0, z_mm: 0.0, tilt_x_rad: 0.0, tilt_y_rad: 0.0, energy_j: 6.75 }
+        PlannedShot {
+            x_mm: x,
+            y_mm: 0.0,
+            z_mm: 0.0,
+            tilt_x_rad: 0.0,
+            tilt_y_rad: 0.0,
+            energy_j: 6.75,
+        }
     }
 
     #[test]
     fn debris_dims_each_shot_until_the_window_is_cleaned() {
         let g = Grid::centered(60, 20, 0.1, [0.0, 0.0]);
-        let p = PlantParams { debris_loss_per_shot: 0.03, clean_every: 3, ..PlantParams::ideal() };
+        let p = PlantParams {
+            debris_loss_per_shot: 0.03,
+            clean_every: 3,
+            ..PlantParams::ideal()
+        };
         let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), rng_for(1, "t", 0));
-        let t: Vec<f64> = (0..7).map(|k| plant.fire(&shot(-2.5 + 0.8 * k as f32)).transmission).collect();
+        let t: Vec<f64> = (0..7)
+            .map(|k| plant.fire(&shot(-2.5 + 0.8 * k as f32)).transmission)
+            .collect();
         let want = [1.0, 0.97, 0.9409, 1.0, 0.97, 0.9409, 1.0];
         for (a, b) in t.iter().zip(want) {
             assert!((a - b).abs() < 1e-12, "{t:?}");
@@ -255,7 +299,12 @@ mod tests {
     #[test]
     fn ideal_plant_cuts_exactly_the_model_crater() {
         let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
-        let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::ideal(), laser(), rng_for(1, "t", 0));
+        let mut plant = Plant::new(
+            Heightfield::flat(g, 0.0),
+            PlantParams::ideal(),
+            laser(),
+            rng_for(1, "t", 0),
+        );
         let f = plant.fire(&shot(0.0));
         assert_eq!((f.x_mm, f.delivered_j), (0.0, 6.75f32 as f64));
         let centre = plant.surface.sample(0.05, 0.05) as f64;
@@ -267,9 +316,16 @@ mod tests {
     #[test]
     fn defocus_and_energy_noise_weaken_deep_shots_on_average() {
         let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
-        let p = PlantParams { rayleigh_range_mm: 2.0, energy_noise: true, ..PlantParams::ideal() };
+        let p = PlantParams {
+            rayleigh_range_mm: 2.0,
+            energy_noise: true,
+            ..PlantParams::ideal()
+        };
         let mut deep = Plant::new(Heightfield::flat(g, -2.0), p, laser(), rng_for(2, "t", 0));
-        let f = deep.fire(&PlannedShot { z_mm: -2.0, ..shot(0.0) });
+        let f = deep.fire(&PlannedShot {
+            z_mm: -2.0,
+            ..shot(0.0)
+        });
         // dz = 2 mm = z_R: fluence halves.
         assert!((f.delivered_j / 6.75 - 0.5).abs() < 0.02, "{}", f.delivered_j);
     }
@@ -278,7 +334,11 @@ mod tests {
     fn scan_adds_speckle_of_the_set_size_and_shifts_the_surface() {
         let g = Grid::centered(80, 80, 0.1, [0.0, 0.0]);
         let z0 = Heightfield::from_fn(g, |x, _| (0.1 * x) as f32);
-        let p = PlantParams { speckle_sd_mm: 0.02, reposition_mm: [0.2, 0.0], ..PlantParams::ideal() };
+        let p = PlantParams {
+            speckle_sd_mm: 0.02,
+            reposition_mm: [0.2, 0.0],
+            ..PlantParams::ideal()
+        };
         let mut plant = Plant::new(z0.clone(), p, laser(), rng_for(3, "t", 0));
         let s = plant.scan();
         let d: Vec<f64> = s.z_mm.iter().zip(&z0.z_mm).map(|(a, b)| (a - b) as f64).collect();

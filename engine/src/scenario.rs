@@ -16,7 +16,10 @@ use std::path::{Path, PathBuf};
 /// Built-in scenarios, embedded in the binary: `(name, TOML text)`.
 pub const BUILTIN: [(&str, &str); 3] = [
     ("square_well", include_str!("../../scenarios/square_well.toml")),
-    ("subsurface_sphere", include_str!("../../scenarios/subsurface_sphere.toml")),
+    (
+        "subsurface_sphere",
+        include_str!("../../scenarios/subsurface_sphere.toml"),
+    ),
     ("ex_vivo_4x4", include_str!("../../scenarios/ex_vivo_4x4.toml")),
 ];
 
@@ -144,7 +147,10 @@ pub struct RoiSpec {
 }
 impl Default for RoiSpec {
     fn default() -> Self {
-        RoiSpec { margin_mm: 1.0, rect_mm: None }
+        RoiSpec {
+            margin_mm: 1.0,
+            rect_mm: None,
+        }
     }
 }
 
@@ -168,7 +174,14 @@ pub struct LaserSpec {
 impl Default for LaserSpec {
     fn default() -> Self {
         let m = LtiParams::default();
-        LaserSpec { a_mm_per_j: m.a_mm_per_j, sigma_mm: m.sigma_mm, p: m.p, phi_j: m.phi_j, e_max_j: m.e_max_j, exposure_s: 1.5 }
+        LaserSpec {
+            a_mm_per_j: m.a_mm_per_j,
+            sigma_mm: m.sigma_mm,
+            p: m.p,
+            phi_j: m.phi_j,
+            e_max_j: m.e_max_j,
+            exposure_s: 1.5,
+        }
     }
 }
 
@@ -204,7 +217,10 @@ impl Laser {
     /// The crater model with `e_max_j` capped at [`Self::energy_ceiling_j`]: what the
     /// planner samples energies under.
     pub fn lti_capped(&self) -> LtiParams {
-        LtiParams { e_max_j: self.energy_ceiling_j(), ..self.lti }
+        LtiParams {
+            e_max_j: self.energy_ceiling_j(),
+            ..self.lti
+        }
     }
 }
 
@@ -242,7 +258,12 @@ pub struct RunSpec {
 }
 impl Default for RunSpec {
     fn default() -> Self {
-        RunSpec { mode: Mode::Feedback, rescan_every: 9, stop_uc_pct: 15.0, max_shots: 200 }
+        RunSpec {
+            mode: Mode::Feedback,
+            rescan_every: 9,
+            stop_uc_pct: 15.0,
+            max_shots: 200,
+        }
     }
 }
 
@@ -301,33 +322,57 @@ pub struct Scenario {
 impl Scenario {
     /// Reads and validates a scenario file.
     pub fn from_path(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| EngineError::ReadScenario { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| EngineError::ReadScenario {
+            path: path.into(),
+            source,
+        })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         Self::from_toml(&text, &path.display().to_string(), base)
     }
 
     /// One of the [`BUILTIN`] scenarios by name.
     pub fn builtin(name: &str) -> Option<Result<Self>> {
-        BUILTIN.iter().find(|(n, _)| *n == name).map(|(n, text)| Self::from_toml(text, &format!("<embedded {n}>"), PathBuf::from("scenarios")))
+        BUILTIN
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(n, text)| Self::from_toml(text, &format!("<embedded {n}>"), PathBuf::from("scenarios")))
     }
 
     /// Parses and validates TOML text; `source` names it in errors.
     pub fn from_toml(text: &str, source: &str, base_dir: PathBuf) -> Result<Self> {
-        let file: ScenarioFile = toml::from_str(text).map_err(|e| EngineError::ParseScenario { path: source.into(), message: e.to_string().trim_end().to_string() })?;
-        let s = Scenario { file, source: source.into(), base_dir };
+        let file: ScenarioFile = toml::from_str(text).map_err(|e| EngineError::ParseScenario {
+            path: source.into(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        let s = Scenario {
+            file,
+            source: source.into(),
+            base_dir,
+        };
         s.validate()?;
         Ok(s)
     }
 
     fn invalid(&self, field: &str, value: impl std::fmt::Display, reason: &str) -> EngineError {
-        EngineError::InvalidField { path: self.source.clone(), field: field.into(), value: value.to_string(), reason: reason.into() }
+        EngineError::InvalidField {
+            path: self.source.clone(),
+            field: field.into(),
+            value: value.to_string(),
+            reason: reason.into(),
+        }
     }
 
     /// The laser.
     pub fn laser(&self) -> Laser {
         let l = &self.file.laser;
         Laser {
-            lti: LtiParams { a_mm_per_j: l.a_mm_per_j, sigma_mm: l.sigma_mm, p: l.p, phi_j: l.phi_j, e_max_j: l.e_max_j },
+            lti: LtiParams {
+                a_mm_per_j: l.a_mm_per_j,
+                sigma_mm: l.sigma_mm,
+                p: l.p,
+                phi_j: l.phi_j,
+                e_max_j: l.e_max_j,
+            },
             exposure_s: l.exposure_s,
         }
     }
@@ -349,10 +394,18 @@ impl Scenario {
         }
         for (k, v) in g.size_mm.iter().enumerate() {
             if !pos(*v) || v / g.spacing_mm < 4.0 || v / g.spacing_mm > 4096.0 {
-                return Err(self.invalid(&format!("grid.size_mm[{k}]"), v, "must span 4 to 4096 cells of grid.spacing_mm"));
+                return Err(self.invalid(
+                    &format!("grid.size_mm[{k}]"),
+                    v,
+                    "must span 4 to 4096 cells of grid.spacing_mm",
+                ));
             }
         }
-        if let SurfaceSpec::Uneven { amplitude_mm, correlation_mm } = f.surface {
+        if let SurfaceSpec::Uneven {
+            amplitude_mm,
+            correlation_mm,
+        } = f.surface
+        {
             if !(amplitude_mm.is_finite() && (0.0..=5.0).contains(&amplitude_mm)) {
                 return Err(self.invalid("surface.amplitude_mm", amplitude_mm, "must be in [0, 5] mm"));
             }
@@ -371,7 +424,13 @@ impl Scenario {
                     return Err(self.invalid("objective.depth_mm", depth_mm, "must be > 0"));
                 }
             }
-            ObjectiveSpec::SplineTumour { mean_radius_mm, jitter, knots, depth_mm, .. } => {
+            ObjectiveSpec::SplineTumour {
+                mean_radius_mm,
+                jitter,
+                knots,
+                depth_mm,
+                ..
+            } => {
                 if !pos(*mean_radius_mm) {
                     return Err(self.invalid("objective.mean_radius_mm", mean_radius_mm, "must be > 0"));
                 }
@@ -387,15 +446,36 @@ impl Scenario {
             }
         }
         for (k, s) in f.structures.iter().enumerate() {
-            if let StructureSpec::Sphere { center_mm, radius_mm, top_below_surface_mm } = s {
+            if let StructureSpec::Sphere {
+                center_mm,
+                radius_mm,
+                top_below_surface_mm,
+            } = s
+            {
                 let field = format!("structures[{k}]");
                 match (center_mm.len(), top_below_surface_mm) {
                     (3, None) | (2, Some(_)) => {}
-                    (3, Some(v)) => return Err(self.invalid(&format!("{field}.top_below_surface_mm"), v, "give either a 3-D center_mm or a 2-D center_mm with top_below_surface_mm, not both")),
-                    _ => return Err(self.invalid(&format!("{field}.center_mm"), format!("{center_mm:?}"), "must be [x, y, z], or [x, y] together with top_below_surface_mm")),
+                    (3, Some(v)) => {
+                        return Err(self.invalid(
+                            &format!("{field}.top_below_surface_mm"),
+                            v,
+                            "give either a 3-D center_mm or a 2-D center_mm with top_below_surface_mm, not both",
+                        ))
+                    }
+                    _ => {
+                        return Err(self.invalid(
+                            &format!("{field}.center_mm"),
+                            format!("{center_mm:?}"),
+                            "must be [x, y, z], or [x, y] together with top_below_surface_mm",
+                        ))
+                    }
                 }
                 if center_mm.iter().any(|v| !v.is_finite()) {
-                    return Err(self.invalid(&format!("{field}.center_mm"), format!("{center_mm:?}"), "must be finite"));
+                    return Err(self.invalid(
+                        &format!("{field}.center_mm"),
+                        format!("{center_mm:?}"),
+                        "must be finite",
+                    ));
                 }
                 if !pos(*radius_mm) {
                     return Err(self.invalid(&format!("{field}.radius_mm"), radius_mm, "must be > 0"));
@@ -410,15 +490,26 @@ impl Scenario {
         }
         if let Some(r) = f.roi.rect_mm {
             if !(r[0] < r[2] && r[1] < r[3]) {
-                return Err(self.invalid("roi.rect_mm", format!("{r:?}"), "must be [xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax"));
+                return Err(self.invalid(
+                    "roi.rect_mm",
+                    format!("{r:?}"),
+                    "must be [xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax",
+                ));
             }
         }
-        self.laser().lti.validate().map_err(|(fld, v, why)| self.invalid(&format!("laser.{fld}"), v, &why))?;
+        self.laser()
+            .lti
+            .validate()
+            .map_err(|(fld, v, why)| self.invalid(&format!("laser.{fld}"), v, &why))?;
         if !(pos(f.laser.exposure_s) && f.laser.exposure_s <= 60.0) {
             return Err(self.invalid("laser.exposure_s", f.laser.exposure_s, "must be in (0, 60] s"));
         }
-        f.planner.validate().map_err(|(fld, v, why)| self.invalid(&format!("planner.{fld}"), v, &why))?;
-        f.plant.validate().map_err(|(fld, v, why)| self.invalid(&format!("plant.{fld}"), v, &why))?;
+        f.planner
+            .validate()
+            .map_err(|(fld, v, why)| self.invalid(&format!("planner.{fld}"), v, &why))?;
+        f.plant
+            .validate()
+            .map_err(|(fld, v, why)| self.invalid(&format!("plant.{fld}"), v, &why))?;
         let r = &f.run;
         if r.rescan_every == 0 {
             return Err(self.invalid("run.rescan_every", 0, "must be at least 1"));
@@ -440,20 +531,49 @@ impl Scenario {
         let grid = self.grid();
         let z0 = match f.surface {
             SurfaceSpec::Flat => Heightfield::flat(grid, 0.0),
-            SurfaceSpec::Uneven { amplitude_mm, correlation_mm } => scene::uneven_surface(grid, amplitude_mm, correlation_mm, &mut rng_for(gseed, "surface", 0)),
+            SurfaceSpec::Uneven {
+                amplitude_mm,
+                correlation_mm,
+            } => scene::uneven_surface(grid, amplitude_mm, correlation_mm, &mut rng_for(gseed, "surface", 0)),
         };
         let (target, outline) = match &f.objective {
-            ObjectiveSpec::RectWell { center_mm, size_mm, depth_mm } => {
+            ObjectiveSpec::RectWell {
+                center_mm,
+                size_mm,
+                depth_mm,
+            } => {
                 let (cx, cy, hx, hy) = (center_mm[0], center_mm[1], size_mm[0] / 2.0, size_mm[1] / 2.0);
-                let outline = vec![[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]];
+                let outline = vec![
+                    [cx - hx, cy - hy],
+                    [cx + hx, cy - hy],
+                    [cx + hx, cy + hy],
+                    [cx - hx, cy + hy],
+                ];
                 (scene::rect_well(&z0, *center_mm, *size_mm, *depth_mm), outline)
             }
-            ObjectiveSpec::SplineTumour { center_mm, mean_radius_mm, jitter, knots, depth_mm } => {
-                let poly = scene::spline_outline(*center_mm, *mean_radius_mm, *jitter, *knots, &mut rng_for(gseed, "tumour", 0));
+            ObjectiveSpec::SplineTumour {
+                center_mm,
+                mean_radius_mm,
+                jitter,
+                knots,
+                depth_mm,
+            } => {
+                let poly = scene::spline_outline(
+                    *center_mm,
+                    *mean_radius_mm,
+                    *jitter,
+                    *knots,
+                    &mut rng_for(gseed, "tumour", 0),
+                );
                 (scene::polygon_target(&z0, &poly, *depth_mm), poly)
             }
         };
-        let structures = f.structures.iter().enumerate().map(|(k, s)| self.structure(k, s, &z0)).collect::<Result<Vec<_>>>()?;
+        let structures = f
+            .structures
+            .iter()
+            .enumerate()
+            .map(|(k, s)| self.structure(k, s, &z0))
+            .collect::<Result<Vec<_>>>()?;
         let constraint = scene::constraint_from_structures(&grid, &structures, f.constraint.margin_mm);
         let roi = match f.roi.rect_mm {
             Some(r) => scene::roi_rect(&grid, r),
@@ -471,36 +591,64 @@ impl Scenario {
             return Err(self.invalid("structures", format!("{} structure(s)", structures.len()), &format!("the initial surface already lies below the constraint (structure top + constraint.margin_mm) at {bad} cells: a structure pokes through the surface")));
         }
         if sc.roi_cells() == 0 {
-            return Err(self.invalid("objective", "(empty)", "the objective removes nothing on this grid (is it inside grid.size_mm?)"));
+            return Err(self.invalid(
+                "objective",
+                "(empty)",
+                "the objective removes nothing on this grid (is it inside grid.size_mm?)",
+            ));
         }
         let removed: f64 = sc.z0.z_mm.iter().zip(&sc.target).map(|(z, t)| (z - t) as f64).sum();
         if removed <= 0.0 {
-            return Err(self.invalid("objective", "(empty)", "nothing is left to remove once the objective is raised to the constraint"));
+            return Err(self.invalid(
+                "objective",
+                "(empty)",
+                "nothing is left to remove once the objective is raised to the constraint",
+            ));
         }
         Ok(sc)
     }
 
     fn structure(&self, k: usize, s: &StructureSpec, z0: &Heightfield) -> Result<Structure> {
         match s {
-            StructureSpec::Sphere { center_mm, radius_mm, top_below_surface_mm } => {
+            StructureSpec::Sphere {
+                center_mm,
+                radius_mm,
+                top_below_surface_mm,
+            } => {
                 let c = if let Some(depth) = top_below_surface_mm {
                     let top = z0.sample(center_mm[0], center_mm[1]) as f64 - depth;
                     [center_mm[0], center_mm[1], top - radius_mm]
                 } else {
                     [center_mm[0], center_mm[1], center_mm[2]]
                 };
-                Ok(Structure::Sphere { center_mm: c, radius_mm: *radius_mm })
+                Ok(Structure::Sphere {
+                    center_mm: c,
+                    radius_mm: *radius_mm,
+                })
             }
-            StructureSpec::Mesh { path, scale, translate_mm } => {
+            StructureSpec::Mesh {
+                path,
+                scale,
+                translate_mm,
+            } => {
                 let full = self.base_dir.join(path);
                 let field = format!("structures[{k}].path");
-                let opts = tobj::LoadOptions { triangulate: true, single_index: true, ..Default::default() };
-                let (models, _) = tobj::load_obj(&full, &opts).map_err(|e| self.invalid(&field, full.display(), &format!("cannot load OBJ: {e}")))?;
+                let opts = tobj::LoadOptions {
+                    triangulate: true,
+                    single_index: true,
+                    ..Default::default()
+                };
+                let (models, _) = tobj::load_obj(&full, &opts)
+                    .map_err(|e| self.invalid(&field, full.display(), &format!("cannot load OBJ: {e}")))?;
                 let (mut verts, mut idx) = (Vec::new(), Vec::new());
                 for m in models {
                     let base = verts.len() as u32;
                     for p in m.mesh.positions.chunks(3) {
-                        let v = [p[0] as f64 * scale + translate_mm[0], p[1] as f64 * scale + translate_mm[1], p[2] as f64 * scale + translate_mm[2]];
+                        let v = [
+                            p[0] as f64 * scale + translate_mm[0],
+                            p[1] as f64 * scale + translate_mm[1],
+                            p[2] as f64 * scale + translate_mm[2],
+                        ];
                         verts.push(Vector::new(v[0] as f32, v[1] as f32, v[2] as f32));
                     }
                     for t in m.mesh.indices.chunks(3) {
@@ -510,8 +658,12 @@ impl Scenario {
                 if idx.is_empty() {
                     return Err(self.invalid(&field, full.display(), "the OBJ file holds no triangles"));
                 }
-                let mesh = TriMesh::new(verts, idx).map_err(|e| self.invalid(&field, full.display(), &format!("bad mesh: {e:?}")))?;
-                Ok(Structure::Mesh { name: full.display().to_string(), mesh })
+                let mesh = TriMesh::new(verts, idx)
+                    .map_err(|e| self.invalid(&field, full.display(), &format!("bad mesh: {e:?}")))?;
+                Ok(Structure::Mesh {
+                    name: full.display().to_string(),
+                    mesh: Box::new(mesh),
+                })
             }
         }
     }
@@ -534,7 +686,9 @@ depth_mm = 1.0
     #[test]
     fn builtins_parse_and_build() {
         for (name, _) in BUILTIN {
-            let s = Scenario::builtin(name).unwrap().unwrap_or_else(|e| panic!("{name}: {e}"));
+            let s = Scenario::builtin(name)
+                .unwrap()
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
             let sc = s.build_scene(1).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(sc.roi_cells() > 0);
         }
@@ -543,34 +697,79 @@ depth_mm = 1.0
     #[test]
     fn unknown_field_names_file_and_field() {
         let text = format!("{MIN}\n[planner]\nnodez = 5\n");
-        let e = Scenario::from_toml(&text, "bad.toml", ".".into()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("bad.toml") && e.contains("nodez"), "{e}");
     }
 
     #[test]
     fn unknown_field_inside_a_tagged_table_is_rejected() {
         let text = MIN.replace("depth_mm = 1.0", "depth_mm = 1.0\ndepht = 2");
-        let e = Scenario::from_toml(&text, "bad.toml", ".".into()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("depht"), "{e}");
     }
 
     #[test]
     fn bad_value_names_field_and_value() {
         let text = MIN.replace("depth_mm = 1.0", "depth_mm = -1.5");
-        let e = Scenario::from_toml(&text, "bad.toml", ".".into()).unwrap_err().to_string();
-        assert!(e.contains("bad.toml") && e.contains("objective.depth_mm") && e.contains("-1.5"), "{e}");
+        let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("bad.toml") && e.contains("objective.depth_mm") && e.contains("-1.5"),
+            "{e}"
+        );
         let text = format!("{MIN}\n[planner]\ntilt_max_deg = 25.0\n");
-        let e = Scenario::from_toml(&text, "bad.toml", ".".into()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("planner.tilt_max_deg") && e.contains("25"), "{e}");
     }
 
     #[test]
     fn wrong_type_and_malformed_toml_are_errors() {
         let text = MIN.replace("depth_mm = 1.0", "depth_mm = \"deep\"");
-        let e = Scenario::from_toml(&text, "bad.toml", ".".into()).unwrap_err().to_string();
+        let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("bad.toml") && e.contains("deep"), "{e}");
-        let e = Scenario::from_toml("name = \n[grid", "broken.toml", ".".into()).unwrap_err().to_string();
+        let e = Scenario::from_toml("name = \n[grid", "broken.toml", ".".into())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("broken.toml"), "{e}");
+    }
+
+    #[test]
+    fn mesh_structure_loads_from_obj_relative_to_the_scenario() {
+        let dir = std::env::temp_dir().join(format!("rats-mesh-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // A 1 mm cube centred 1.5 mm below the surface: top at z = -1.0.
+        let obj = "v -0.5 -0.5 -2\nv 0.5 -0.5 -2\nv 0.5 0.5 -2\nv -0.5 0.5 -2\nv -0.5 -0.5 -1\nv 0.5 -0.5 -1\nv 0.5 0.5 -1\nv -0.5 0.5 -1\n\
+                   f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 2 3 7\nf 2 7 6\nf 3 4 8\nf 3 8 7\nf 4 1 5\nf 4 5 8\n";
+        std::fs::write(dir.join("cube.obj"), obj).unwrap();
+        let text = format!("{MIN}\n[[structures]]\nkind = \"mesh\"\npath = \"cube.obj\"\n");
+        std::fs::write(dir.join("s.toml"), &text).unwrap();
+        let s = Scenario::from_path(&dir.join("s.toml")).unwrap();
+        let sc = s.build_scene(1).unwrap();
+        let g = sc.grid();
+        let c = sc.constraint[g.index(g.nx / 2, g.ny / 2)];
+        assert!((c - (-1.0 + 0.2)).abs() < 1e-5, "{c}");
+        assert!(
+            (sc.target[g.index(g.nx / 2, g.ny / 2)] - c).abs() < 1e-6,
+            "objective raised to the constraint"
+        );
+        let missing = text.replace("cube.obj", "nope.obj");
+        std::fs::write(dir.join("m.toml"), &missing).unwrap();
+        let e = Scenario::from_path(&dir.join("m.toml"))
+            .unwrap()
+            .build_scene(1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("structures[0].path") && e.contains("nope.obj"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

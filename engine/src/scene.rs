@@ -27,7 +27,7 @@ pub enum Structure {
         /// Where it came from, for messages.
         name: String,
         /// The mesh.
-        mesh: TriMesh,
+        mesh: Box<TriMesh>,
     },
 }
 
@@ -39,7 +39,10 @@ impl Structure {
         let ray = Ray::new(origin, Vector::new(0.0, 0.0, -1.0));
         let max_toi = 1.0e4;
         let toi = match self {
-            Structure::Sphere { center_mm: c, radius_mm } => {
+            Structure::Sphere {
+                center_mm: c,
+                radius_mm,
+            } => {
                 let pose = Pose::translation(c[0] as f32, c[1] as f32, c[2] as f32);
                 Ball::new(*radius_mm as f32).cast_ray(&pose, &ray, max_toi, true)
             }
@@ -52,9 +55,11 @@ impl Structure {
     pub fn z_max_mm(&self) -> f64 {
         match self {
             Structure::Sphere { center_mm, radius_mm } => center_mm[2] + radius_mm,
-            Structure::Mesh { mesh, .. } => {
-                mesh.vertices().iter().map(|v| v.z as f64).fold(f64::NEG_INFINITY, f64::max)
-            }
+            Structure::Mesh { mesh, .. } => mesh
+                .vertices()
+                .iter()
+                .map(|v| v.z as f64)
+                .fold(f64::NEG_INFINITY, f64::max),
         }
     }
 }
@@ -65,7 +70,11 @@ pub fn constraint_from_structures(grid: &Grid, structures: &[Structure], margin_
     if structures.is_empty() {
         return c;
     }
-    let z_from = structures.iter().map(Structure::z_max_mm).fold(f64::NEG_INFINITY, f64::max) + 1.0;
+    let z_from = structures
+        .iter()
+        .map(Structure::z_max_mm)
+        .fold(f64::NEG_INFINITY, f64::max)
+        + 1.0;
     for iy in 0..grid.ny {
         for ix in 0..grid.nx {
             let (x, y) = (grid.x_mm(ix), grid.y_mm(iy));
@@ -87,7 +96,9 @@ pub fn uneven_surface(grid: Grid, amplitude_mm: f64, correlation_mm: f64, rng: &
     let noise: Vec<f64> = (0..n).map(|_| rng.sample::<f64, _>(StandardNormal)).collect();
     let sigma = (correlation_mm / grid.spacing_mm).max(0.5);
     let radius = (3.0 * sigma).ceil() as isize;
-    let kernel: Vec<f64> = (-radius..=radius).map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp()).collect();
+    let kernel: Vec<f64> = (-radius..=radius)
+        .map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
     let (nx, ny) = (grid.nx as isize, grid.ny as isize);
     let blur = |src: &[f64], along_x: bool| -> Vec<f64> {
         let mut out = vec![0.0; n];
@@ -111,7 +122,10 @@ pub fn uneven_surface(grid: Grid, amplitude_mm: f64, correlation_mm: f64, rng: &
     let mean = smooth.iter().sum::<f64>() / n as f64;
     let rms = (smooth.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n as f64).sqrt();
     let scale = if rms > 0.0 { amplitude_mm / rms } else { 0.0 };
-    Heightfield { grid, z_mm: smooth.iter().map(|v| ((v - mean) * scale) as f32).collect() }
+    Heightfield {
+        grid,
+        z_mm: smooth.iter().map(|v| ((v - mean) * scale) as f32).collect(),
+    }
 }
 
 /// The target of an axis-aligned rectangular well: `z0 - depth` inside, `z0` outside.
@@ -133,7 +147,13 @@ pub fn rect_well(z0: &Heightfield, center_mm: [f64; 2], size_mm: [f64; 2], depth
 /// A closed irregular outline in XY: a periodic Catmull–Rom spline through `knots` points
 /// at equal angles around `center_mm`, radii `mean_radius_mm * (1 + jitter * U(-1, 1))`
 /// (seeded). Returns the outline as a dense polygon.
-pub fn spline_outline(center_mm: [f64; 2], mean_radius_mm: f64, jitter: f64, knots: usize, rng: &mut Rng) -> Vec<[f64; 2]> {
+pub fn spline_outline(
+    center_mm: [f64; 2],
+    mean_radius_mm: f64,
+    jitter: f64,
+    knots: usize,
+    rng: &mut Rng,
+) -> Vec<[f64; 2]> {
     let pts: Vec<[f64; 2]> = (0..knots)
         .map(|k| {
             let a = std::f64::consts::TAU * k as f64 / knots as f64;
@@ -152,7 +172,10 @@ pub fn spline_outline(center_mm: [f64; 2], mean_radius_mm: f64, jitter: f64, kno
             let t = j as f64 / per_seg as f64;
             let (t2, t3) = (t * t, t * t * t);
             let f = |a: f64, b: f64, c: f64, d: f64| {
-                0.5 * (2.0 * b + (-a + c) * t + (2.0 * a - 5.0 * b + 4.0 * c - d) * t2 + (-a + 3.0 * b - 3.0 * c + d) * t3)
+                0.5 * (2.0 * b
+                    + (-a + c) * t
+                    + (2.0 * a - 5.0 * b + 4.0 * c - d) * t2
+                    + (-a + 3.0 * b - 3.0 * c + d) * t3)
             };
             poly.push([f(p0[0], p1[0], p2[0], p3[0]), f(p0[1], p1[1], p2[1], p3[1])]);
         }
@@ -247,11 +270,23 @@ pub struct Scene {
 impl Scene {
     /// Assembles a scene: raises the objective to the constraint where the constraint is
     /// higher (SPEC §4) and never above the initial surface.
-    pub fn new(z0: Heightfield, mut target: Vec<f32>, constraint: Vec<f32>, roi: Vec<f32>, outline_mm: Vec<[f64; 2]>) -> Self {
+    pub fn new(
+        z0: Heightfield,
+        mut target: Vec<f32>,
+        constraint: Vec<f32>,
+        roi: Vec<f32>,
+        outline_mm: Vec<[f64; 2]>,
+    ) -> Self {
         for ((t, &c), &z) in target.iter_mut().zip(&constraint).zip(&z0.z_mm) {
             *t = t.max(c).min(z);
         }
-        Scene { z0, target, constraint, roi, outline_mm }
+        Scene {
+            z0,
+            target,
+            constraint,
+            roi,
+            outline_mm,
+        }
     }
     /// The grid.
     pub fn grid(&self) -> &Grid {
@@ -274,7 +309,10 @@ mod tests {
 
     #[test]
     fn sphere_top_is_found_by_ray_cast() {
-        let s = Structure::Sphere { center_mm: [0.5, -0.25, -2.0], radius_mm: 1.5 };
+        let s = Structure::Sphere {
+            center_mm: [0.5, -0.25, -2.0],
+            radius_mm: 1.5,
+        };
         let top = s.top_mm(0.5, -0.25, 5.0).unwrap();
         assert!((top - -0.5).abs() < 1e-4, "{top}");
         // 1 mm off-centre: z = c + sqrt(r^2 - 1).
@@ -288,14 +326,33 @@ mod tests {
         // A unit cube mesh: top at z = 0.5 over its footprint.
         let v = |x: f32, y: f32, z: f32| Vector::new(x, y, z);
         let verts = vec![
-            v(-0.5, -0.5, -0.5), v(0.5, -0.5, -0.5), v(0.5, 0.5, -0.5), v(-0.5, 0.5, -0.5),
-            v(-0.5, -0.5, 0.5), v(0.5, -0.5, 0.5), v(0.5, 0.5, 0.5), v(-0.5, 0.5, 0.5),
+            v(-0.5, -0.5, -0.5),
+            v(0.5, -0.5, -0.5),
+            v(0.5, 0.5, -0.5),
+            v(-0.5, 0.5, -0.5),
+            v(-0.5, -0.5, 0.5),
+            v(0.5, -0.5, 0.5),
+            v(0.5, 0.5, 0.5),
+            v(-0.5, 0.5, 0.5),
         ];
         let idx = vec![
-            [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-            [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [1, 2, 6],
+            [1, 6, 5],
+            [2, 3, 7],
+            [2, 7, 6],
+            [3, 0, 4],
+            [3, 4, 7],
         ];
-        let s = Structure::Mesh { name: "cube".into(), mesh: TriMesh::new(verts, idx).unwrap() };
+        let s = Structure::Mesh {
+            name: "cube".into(),
+            mesh: Box::new(TriMesh::new(verts, idx).unwrap()),
+        };
         assert!((s.top_mm(0.1, 0.2, 3.0).unwrap() - 0.5).abs() < 1e-5);
         assert!(s.top_mm(0.7, 0.0, 3.0).is_none());
         let g = Grid::centered(11, 11, 0.2, [0.0, 0.0]);
@@ -315,7 +372,11 @@ mod tests {
         let rms = (a.z_mm.iter().map(|&z| (z as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
         assert!(mean.abs() < 1e-6 && (rms - 0.1).abs() < 1e-5);
         // Smooth: neighbouring cells differ far less than the amplitude.
-        let max_step = a.z_mm.chunks(64).flat_map(|row| row.windows(2).map(|w| (w[1] - w[0]).abs())).fold(0.0f32, f32::max);
+        let max_step = a
+            .z_mm
+            .chunks(64)
+            .flat_map(|row| row.windows(2).map(|w| (w[1] - w[0]).abs()))
+            .fold(0.0f32, f32::max);
         assert!(max_step < 0.05, "{max_step}");
     }
 
@@ -337,7 +398,8 @@ mod tests {
         let t = rect_well(&z0, [0.0, 0.0], [2.0, 2.0], 1.0);
         let roi = roi_from_objective(&z0, &t, 1.0);
         // Well cells |x| < 1 → 19 columns (x = -0.9 .. 0.9); ROI reaches 1 mm further.
-        let inside = |x: f64, y: f64| roi[g.index(((x + 5.0) / 0.1).round() as usize, ((y + 5.0) / 0.1).round() as usize)] > 0.0;
+        let inside =
+            |x: f64, y: f64| roi[g.index(((x + 5.0) / 0.1).round() as usize, ((y + 5.0) / 0.1).round() as usize)] > 0.0;
         assert!(inside(1.9, 0.0) && !inside(2.0, 0.0));
         assert!(!inside(1.9, 1.9), "corners are rounded");
         let wells = t.iter().filter(|&&v| v < 0.0).count();

@@ -108,11 +108,21 @@ pub struct RunResult {
 }
 
 /// Runs the closed loop on `scene` (built from `scenario`) with backend `evaluator`.
-pub fn run(scenario: &Scenario, scene: &Scene, opts: RunOptions, evaluator: &dyn Evaluator, progress: &mut dyn FnMut(Progress)) -> Result<RunResult> {
+pub fn run(
+    scenario: &Scenario,
+    scene: &Scene,
+    opts: RunOptions,
+    evaluator: &dyn Evaluator,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunResult> {
     let t0 = Instant::now();
     let f = &scenario.file;
     let laser = scenario.laser();
-    let plant_params = if opts.ideal { PlantParams::ideal() } else { f.plant.clone() };
+    let plant_params = if opts.ideal {
+        PlantParams::ideal()
+    } else {
+        f.plant.clone()
+    };
     let mut plant = Plant::new(scene.z0.clone(), plant_params, laser, rng_for(opts.seed, "plant", 0));
     let planner = Planner::new(scene, laser.lti_capped(), &f.planner, evaluator);
     let g = GridInfo::from(scene.grid());
@@ -147,7 +157,11 @@ pub fn run(scenario: &Scenario, scene: &Scene, opts: RunOptions, evaluator: &dyn
         evaluations += plan.evaluations;
         plan_s += plan.wall_s;
         if plan.shots.is_empty() && f.planner.stall_growth > 1 {
-            plan = planner.plan_tree(&belief, f.planner.nodes * f.planner.stall_growth, derive_seed(opts.seed, "plan-retry", replans as u64));
+            plan = planner.plan_tree(
+                &belief,
+                f.planner.nodes * f.planner.stall_growth,
+                derive_seed(opts.seed, "plan-retry", replans as u64),
+            );
             evaluations += plan.evaluations;
             plan_s += plan.wall_s;
         }
@@ -170,9 +184,18 @@ pub fn run(scenario: &Scenario, scene: &Scene, opts: RunOptions, evaluator: &dyn
                     violated[i] = true;
                 }
             }
-            shots.push(ExecutedShot { shot: *shot, duty_pct: shot.duty_pct(), fired });
+            shots.push(ExecutedShot {
+                shot: *shot,
+                duty_pct: shot.duty_pct(),
+                fired,
+            });
             since_scan += 1;
-            progress(Progress { shots: shots.len(), max_shots: f.run.max_shots, replans, belief_uc_pct: uc });
+            progress(Progress {
+                shots: shots.len(),
+                max_shots: f.run.max_shots,
+                replans,
+                belief_uc_pct: uc,
+            });
         }
     };
     Ok(RunResult {
@@ -201,12 +224,26 @@ mod tests {
     fn ideal_feedforward_achieves_exactly_what_it_predicts() {
         let sc = test_scenario("[planner]\nnodes = 1500\n[run]\nstop_uc_pct = 20.0\n");
         let scene = sc.build_scene(2).unwrap();
-        let r = run(&sc, &scene, RunOptions { mode: Mode::Feedforward, ideal: true, seed: 2 }, &CpuEvaluator, &mut |_| {}).unwrap();
+        let r = run(
+            &sc,
+            &scene,
+            RunOptions {
+                mode: Mode::Feedforward,
+                ideal: true,
+                seed: 2,
+            },
+            &CpuEvaluator,
+            &mut |_| {},
+        )
+        .unwrap();
         assert_eq!(r.metrics, r.predicted);
         assert_eq!(r.final_surface, r.belief);
         assert_eq!(r.stop_reason, StopReason::TargetReached);
         assert!(r.metrics.undercut_pct <= 20.0 && r.metrics.iou > 0.6, "{:?}", r.metrics);
-        assert_eq!((r.rescans, r.predicted_violations, r.metrics.constraint_violations), (0, 0, 0));
+        assert_eq!(
+            (r.rescans, r.predicted_violations, r.metrics.constraint_violations),
+            (0, 0, 0)
+        );
     }
 
     #[test]
@@ -214,9 +251,25 @@ mod tests {
         let sc = test_scenario("[planner]\nnodes = 1000\n[run]\nrescan_every = 4\nstop_uc_pct = 25.0\n");
         let scene = sc.build_scene(4).unwrap();
         let mut seen = 0;
-        let r = run(&sc, &scene, RunOptions { mode: Mode::Feedback, ideal: false, seed: 4 }, &CpuEvaluator, &mut |p| seen = p.shots).unwrap();
+        let r = run(
+            &sc,
+            &scene,
+            RunOptions {
+                mode: Mode::Feedback,
+                ideal: false,
+                seed: 4,
+            },
+            &CpuEvaluator,
+            &mut |p| seen = p.shots,
+        )
+        .unwrap();
         assert_eq!(seen, r.shots.len());
-        assert!(r.rescans >= r.shots.len() / 4, "{} rescans for {} shots", r.rescans, r.shots.len());
+        assert!(
+            r.rescans >= r.shots.len() / 4,
+            "{} rescans for {} shots",
+            r.rescans,
+            r.shots.len()
+        );
         assert_eq!(r.stop_reason, StopReason::TargetReached);
         // The stop was decided on a scan of the true surface, so it is close to the truth.
         assert!(r.metrics.undercut_pct < 30.0, "{:?}", r.metrics);
@@ -226,7 +279,18 @@ mod tests {
     fn shot_budget_stops_the_run_and_says_so() {
         let sc = test_scenario("[planner]\nnodes = 500\n[run]\nmax_shots = 4\nstop_uc_pct = 0.0\n");
         let scene = sc.build_scene(1).unwrap();
-        let r = run(&sc, &scene, RunOptions { mode: Mode::Feedforward, ideal: false, seed: 1 }, &CpuEvaluator, &mut |_| {}).unwrap();
+        let r = run(
+            &sc,
+            &scene,
+            RunOptions {
+                mode: Mode::Feedforward,
+                ideal: false,
+                seed: 1,
+            },
+            &CpuEvaluator,
+            &mut |_| {},
+        )
+        .unwrap();
         assert_eq!((r.shots.len(), r.stop_reason), (4, StopReason::ShotBudget));
     }
 
@@ -236,18 +300,50 @@ mod tests {
         // overcutting: the planner must end, and say why, instead of looping.
         let sc = test_scenario("[planner]\nnodes = 600\nstall_growth = 2\n[run]\nstop_uc_pct = 0.0\nmax_shots = 400\n");
         let scene = sc.build_scene(1).unwrap();
-        let r = run(&sc, &scene, RunOptions { mode: Mode::Feedforward, ideal: true, seed: 1 }, &CpuEvaluator, &mut |_| {}).unwrap();
+        let r = run(
+            &sc,
+            &scene,
+            RunOptions {
+                mode: Mode::Feedforward,
+                ideal: true,
+                seed: 1,
+            },
+            &CpuEvaluator,
+            &mut |_| {},
+        )
+        .unwrap();
         assert_eq!(r.stop_reason, StopReason::NoImprovingShot);
-        assert!(r.shots.len() < 400 && r.metrics.undercut_pct < 21.0, "{} shots, {:?}", r.shots.len(), r.metrics);
+        assert!(
+            r.shots.len() < 400 && r.metrics.undercut_pct < 21.0,
+            "{} shots, {:?}",
+            r.shots.len(),
+            r.metrics
+        );
     }
 
     #[test]
     fn same_seed_same_run() {
         let sc = test_scenario("[planner]\nnodes = 800\n[run]\nstop_uc_pct = 40.0\n");
         let scene = sc.build_scene(3).unwrap();
-        let go = || run(&sc, &scene, RunOptions { mode: Mode::Feedback, ideal: false, seed: 3 }, &CpuEvaluator, &mut |_| {}).unwrap();
+        let go = || {
+            run(
+                &sc,
+                &scene,
+                RunOptions {
+                    mode: Mode::Feedback,
+                    ideal: false,
+                    seed: 3,
+                },
+                &CpuEvaluator,
+                &mut |_| {},
+            )
+            .unwrap()
+        };
         let (a, b) = (go(), go());
         assert_eq!(a.final_surface, b.final_surface);
-        assert_eq!(a.shots.iter().map(|s| s.shot).collect::<Vec<_>>(), b.shots.iter().map(|s| s.shot).collect::<Vec<_>>());
+        assert_eq!(
+            a.shots.iter().map(|s| s.shot).collect::<Vec<_>>(),
+            b.shots.iter().map(|s| s.shot).collect::<Vec<_>>()
+        );
     }
 }

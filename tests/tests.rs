@@ -1,0 +1,250 @@
+//! End-to-end tests: run the `rats` binary as a user would.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const SMALL: &str = r#"
+name = "small_well"
+[grid]
+size_mm = [6.0, 6.0]
+[objective]
+kind = "rect_well"
+size_mm = [3.0, 3.0]
+depth_mm = 1.5
+[planner]
+nodes = 1200
+[run]
+stop_uc_pct = 20.0
+max_shots = 60
+"#;
+
+fn rats(args: &[&str], envs: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rats"));
+    cmd.args(args);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("run rats")
+}
+
+fn scenario(dir: &Path, text: &str) -> PathBuf {
+    let p = dir.join("scenario.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn run_json_prints_the_metrics_contract_and_writes_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let out = dir.path().join("out");
+    let o = rats(
+        &[
+            "run",
+            sc.to_str().unwrap(),
+            "--mode",
+            "feedback",
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).expect("stdout is exactly one JSON object");
+    for key in [
+        "scenario",
+        "mode",
+        "seed",
+        "backend",
+        "shots",
+        "replans",
+        "stop_reason",
+        "rmse_mm",
+        "mae_mm",
+        "overcut_pct",
+        "undercut_pct",
+        "iou",
+        "objective_volume_mm3",
+        "removed_volume_mm3",
+        "predicted_iou",
+        "predicted_constraint_violations",
+        "true_constraint_violations",
+        "evaluations",
+        "evaluations_per_s",
+        "wall_s",
+    ] {
+        assert!(m.get(key).is_some(), "metrics.json lacks {key}: {m}");
+    }
+    assert_eq!(
+        (m["scenario"].as_str(), m["mode"].as_str(), m["seed"].as_u64()),
+        (Some("small_well"), Some("feedback"), Some(3))
+    );
+    let iou = m["iou"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&iou) && iou > 0.5, "{m}");
+    assert!((m["objective_volume_mm3"].as_f64().unwrap() - 13.5).abs() < 1e-6);
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(file, m);
+    let csv = std::fs::read_to_string(out.join("shots.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("x_mm,y_mm,tilt_x_rad,tilt_y_rad,duty_pct,energy_j"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len() as u64, m["shots"].as_u64().unwrap());
+    for r in &rows {
+        assert_eq!(r.len(), 6);
+        assert!(r[2].abs() <= 0.1746 && r[3].abs() <= 0.1746, "tilt over 10°: {r:?}");
+        assert!(
+            (0.0..=100.0).contains(&r[4]) && r[5] > 0.0 && r[5] <= 11.05 + 1e-9,
+            "{r:?}"
+        );
+    }
+    let npy = std::fs::read(out.join("final_surface.npy")).unwrap();
+    assert_eq!(&npy[..6], b"\x93NUMPY");
+}
+
+#[test]
+fn same_seed_and_any_thread_count_give_byte_identical_shots() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let run = |name: &str, threads: &str| {
+        let out = dir.path().join(name);
+        let o = rats(
+            &[
+                "run",
+                sc.to_str().unwrap(),
+                "--seed",
+                "7",
+                "--out",
+                out.to_str().unwrap(),
+                "--json",
+            ],
+            &[("RAYON_NUM_THREADS", threads)],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read(out.join("shots.csv")).unwrap()
+    };
+    let a = run("a", "2");
+    assert_eq!(a, run("b", "2"), "same seed twice");
+    assert_eq!(a, run("c", "1"), "one thread vs two");
+    let o = rats(
+        &[
+            "run",
+            sc.to_str().unwrap(),
+            "--seed",
+            "8",
+            "--out",
+            dir.path().join("d").to_str().unwrap(),
+            "--json",
+        ],
+        &[],
+    );
+    assert!(o.status.success());
+    assert_ne!(
+        a,
+        std::fs::read(dir.path().join("d/shots.csv")).unwrap(),
+        "another seed"
+    );
+}
+
+#[test]
+fn table_row_and_summary_on_stdout() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let o = rats(
+        &[
+            "run",
+            sc.to_str().unwrap(),
+            "--mode",
+            "feedforward",
+            "--ideal",
+            "--out",
+            dir.path().join("o").to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        s.contains("IoU%") && s.contains("feedforward, simulation (ideal plant)") && s.contains("stop: "),
+        "{s}"
+    );
+}
+
+#[test]
+fn unknown_field_is_an_error_naming_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), &SMALL.replace("nodes = 1200", "nodes = 1200\nnodez = 3"));
+    let o = rats(&["run", sc.to_str().unwrap()], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.contains("scenario.toml") && e.contains("nodez") && !e.contains("panicked"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_value_is_an_error_naming_field_and_value() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), &SMALL.replace("depth_mm = 1.5", "depth_mm = nan"));
+    let o = rats(&["run", sc.to_str().unwrap()], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(e.contains("objective.depth_mm") && e.contains("NaN"), "{e}");
+    let o = rats(&["run", "no/such/scenario.toml"], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("no/such/scenario.toml"));
+}
+
+#[test]
+fn plan_prints_shots_and_predicted_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let o = rats(&["plan", sc.to_str().unwrap(), "--seed", "2", "--json"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let shots = v["shots"].as_array().unwrap();
+    assert!(!shots.is_empty());
+    assert!(v["best_cost_mm"].as_f64().unwrap() < v["root_cost_mm"].as_f64().unwrap());
+    assert!(v["predicted"]["iou"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["predicted"]["constraint_violations"].as_u64(), Some(0));
+}
+
+#[test]
+fn bench_reports_its_keys() {
+    let o = rats(&["bench", "--nodes", "400", "--repeat", "1", "--json"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for key in [
+        "nodes",
+        "evaluations",
+        "evaluations_per_s",
+        "tree_ms",
+        "peak_rss_mib",
+        "threads",
+    ] {
+        assert!(v.get(key).is_some(), "{key}: {v}");
+    }
+    assert_eq!(v["nodes"].as_u64(), Some(400));
+    assert!(v["evaluations"].as_u64().unwrap() >= 399 && v["peak_rss_mib"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn builtin_scenarios_plan_by_name() {
+    for name in ["square_well", "subsurface_sphere", "ex_vivo_4x4"] {
+        let o = rats(&["plan", name, "--json"], &[]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["scenario"].as_str(), Some(name));
+        assert_eq!(v["predicted"]["constraint_violations"].as_u64(), Some(0), "{name}");
+    }
+}

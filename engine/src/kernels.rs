@@ -169,7 +169,8 @@ impl Footprint {
             [s.aim[0] + t * s.dir[0], s.aim[1] + t * s.dir[1]]
         };
         let (a, b) = (at(z_lo.min(s.aim[2])), at(z_hi.max(s.aim[2])));
-        let radius = s.r_max2.sqrt() / -vz + g.spacing_mm;
+        // A small margin for rounding; the exactness test checks it against a full-grid pass.
+        let radius = s.r_max2.sqrt() / -vz + 1e-3 * g.spacing_mm;
         let y_lo = a[1].min(b[1]) - radius;
         let y_hi = a[1].max(b[1]) + radius;
         let fy0 = ((y_lo - g.origin_y_mm) / g.spacing_mm).ceil().max(0.0);

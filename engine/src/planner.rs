@@ -7,8 +7,8 @@
 //! parent, their cost's sum of squares and a lower bound of their surface: a child differs
 //! from its parent only inside the crater footprint, so its cost is its parent's plus the
 //! footprint-local change the kernel computed. Parent surfaces are rebuilt on demand from
-//! the nearest cached ancestor and discarded after the next round, so memory stays
-//! bounded by `2 * parents_per_round` surfaces, not by the node count.
+//! the nearest cached ancestor and discarded a few rounds after their last use, so memory
+//! stays bounded by a few times `parents_per_round` surfaces, not by the node count.
 //!
 //! Determinism: all sampling happens from generators derived from `(seed, round, draw)`
 //! before evaluation, evaluation is a pure function of its inputs, and children enter the
@@ -77,7 +77,7 @@ impl Default for PlannerParams {
         PlannerParams {
             nodes: 10_000,
             batch: 512,
-            parents_per_round: 32,
+            parents_per_round: 16,
             lambda: 2.0,
             node_weight_power: 6.0,
             normalize_node_weight: true,
@@ -311,6 +311,9 @@ pub struct Plan {
     pub wall_s: f64,
 }
 
+/// Rounds a materialised parent surface stays cached after its last use.
+const CACHE_ROUNDS: usize = 4;
+
 /// Plans one tree from `surface` under `scene`.
 pub struct Planner<'a> {
     scene: &'a Scene,
@@ -364,6 +367,7 @@ impl<'a> Planner<'a> {
             z_lo: root_lo,
         }];
         let mut cache: HashMap<u32, Arc<Surface>> = HashMap::new();
+        let mut last_used: HashMap<u32, usize> = HashMap::from([(0, 0)]);
         let material_cells: Vec<u32> = (0..grid.len() as u32)
             .filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize])
             .collect();
@@ -423,11 +427,14 @@ impl<'a> Planner<'a> {
                 .par_iter()
                 .map(|&id| (id, self.materialize(&tree, &cache, id, &problem, &material_cells)))
                 .collect();
-            let mut next_cache: HashMap<u32, Arc<Surface>> = HashMap::with_capacity(built.len() + 1);
-            next_cache.insert(0, cache[&0].clone());
+            // Keep what this round used; forget surfaces unused for CACHE_ROUNDS rounds. The
+            // cache only saves work: a surface rebuilt from any ancestor is bit-identical.
             for (id, s) in &built {
-                next_cache.insert(*id, s.clone());
+                cache.insert(*id, s.clone());
+                last_used.insert(*id, rounds);
             }
+            last_used.retain(|id, r| *id == 0 || *r + CACHE_ROUNDS > rounds);
+            cache.retain(|id, _| last_used.contains_key(id));
             let slot_of: HashMap<u32, u32> = built.iter().enumerate().map(|(k, (id, _))| (*id, k as u32)).collect();
             // 3. Sample shots per draw from per-draw generators (order-independent).
             let sampled: Vec<(u32, PlannedShot)> = draws
@@ -491,7 +498,6 @@ impl<'a> Planner<'a> {
                 });
             }
             drop(views);
-            cache = next_cache;
             if cands.is_empty() {
                 break; // nothing left to aim at
             }

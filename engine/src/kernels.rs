@@ -15,7 +15,7 @@ use crate::lti::LtiParams;
 
 /// The grid as the kernels see it. WGSL twin: `struct GridInfo` in `shaders/common.wgsl`.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct GridInfo {
     /// Cells along x.
     pub nx: u32,
@@ -47,7 +47,7 @@ impl From<&Grid> for GridInfo {
 
 /// Crater model constants. WGSL twin: `struct Model` in `shaders/common.wgsl`.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Model {
     /// A (mm/J).
     pub a_mm_per_j: f32,
@@ -80,7 +80,7 @@ impl From<&LtiParams> for Model {
 
 /// One shot as the kernels see it. WGSL twin: `struct Shot` in `shaders/common.wgsl`.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct KShot {
     /// Aim point on the surface (mm).
     pub aim: [f32; 3],

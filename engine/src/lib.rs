@@ -11,6 +11,7 @@ pub mod lti;
 pub use error::{EngineError, Result};
 pub use heightfield::{Grid, Heightfield};
 pub use lti::LtiParams;
+pub mod gpu;
 pub mod metrics;
 pub mod planner;
 pub mod plant;

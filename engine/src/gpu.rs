@@ -1,0 +1,707 @@
+//! The GPU backend: the kernels of `shaders/` run through wgpu.
+//!
+//! One [`GpuContext`] (device, queue, pipeline, buffers) is built once and reused across
+//! rounds, trees and replans; buffers grow when a batch needs more room. The static fields
+//! of a tree (objective, constraint, ROI) are uploaded when they change; each round uploads
+//! its parent surfaces and candidates and reads back 16 bytes per candidate.
+//!
+//! Precision: the shader accumulates the cost change in f32 (WGSL has no f64) and uses the
+//! device's `exp`/`pow`; the CPU twins accumulate in f64 and use the C library. Costs agree
+//! within 1e-4 relative; see the parity tests.
+
+use crate::kernels::{GridInfo, KShot, Model, ShotEval};
+use crate::planner::{Candidate, CpuEvaluator, Evaluator, ParentView, Problem};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// The WGSL source of a kernel: `common.wgsl` followed by the kernel file.
+pub fn kernel_source(kernel: &str) -> String {
+    let common = include_str!("../../shaders/common.wgsl");
+    let body = match kernel {
+        "evaluate_shot" => include_str!("../../shaders/evaluate_shot.wgsl"),
+        other => panic!("no kernel named {other}"),
+    };
+    format!("{common}\n{body}")
+}
+
+/// A candidate as the shader reads it. WGSL twin: `struct Candidate` in `common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GpuCandidate {
+    /// The shot.
+    pub shot: KShot,
+    /// Parent slot.
+    pub slot: u32,
+    /// Padding.
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(std::mem::size_of::<GpuCandidate>() == 48);
+
+/// One result as the shader writes it. WGSL twin: `struct Eval` in `common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GpuEval {
+    /// Cost change (f32).
+    pub delta_sum_sq: f32,
+    /// Lowest new height, or `Z_NONE` (3e38) when nothing changed.
+    pub z_min_mm: f32,
+    /// 1 = feasible.
+    pub feasible: u32,
+    /// Padding.
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<GpuEval>() == 16);
+
+/// Per-dispatch constants. WGSL twin: `struct RoundParams` in `common.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RoundParams {
+    /// Grid.
+    pub grid: GridInfo,
+    /// Crater model.
+    pub model: Model,
+    /// Overcut weight.
+    pub lambda: f32,
+    /// Upper height bound of the tree.
+    pub z_hi: f32,
+    /// Candidates in this dispatch.
+    pub n_cands: u32,
+    /// Cells per surface.
+    pub n_cells: u32,
+}
+const _: () = assert!(std::mem::size_of::<RoundParams>() == 80);
+
+/// Why the GPU backend could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    /// No adapter of the required kind.
+    #[error("no GPU adapter found{0} (install a Vulkan driver — e.g. Debian's mesa-vulkan-drivers for the software one — or use --backend cpu)")]
+    NoAdapter(String),
+    /// The device could not be opened.
+    #[error("cannot open GPU device {adapter}: {message}")]
+    Device {
+        /// Adapter name.
+        adapter: String,
+        /// What wgpu said.
+        message: String,
+    },
+    /// A dispatch failed (device lost, out of memory, validation).
+    #[error("GPU dispatch on {adapter} failed: {message}")]
+    Dispatch {
+        /// Adapter name.
+        adapter: String,
+        /// What wgpu said.
+        message: String,
+    },
+}
+
+/// Which adapters a context may use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AdapterKind {
+    /// Any adapter, software (lavapipe/llvmpipe) included.
+    Any,
+    /// Only a hardware GPU (discrete, integrated or virtual).
+    Hardware,
+}
+
+struct Buffers {
+    /// Host copies of the uploaded static fields: re-uploaded when a problem differs.
+    statics: (Vec<f32>, Vec<f32>, Vec<f32>),
+    target: wgpu::Buffer,
+    constraint: wgpu::Buffer,
+    roi: wgpu::Buffer,
+    parents: wgpu::Buffer,
+    parent_lo: wgpu::Buffer,
+    cands: wgpu::Buffer,
+    evals: wgpu::Buffer,
+    readback: wgpu::Buffer,
+}
+
+/// Device, queue, pipeline and reusable buffers.
+pub struct GpuContext {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    pipeline: wgpu::ComputePipeline,
+    params: wgpu::Buffer,
+    buffers: Option<Buffers>,
+    error: Arc<Mutex<Option<String>>>,
+}
+
+fn storage(device: &wgpu::Device, label: &str, bytes: u64, extra: wgpu::BufferUsages) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some(label),
+        size: bytes.max(16).next_multiple_of(16),
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | extra,
+        mapped_at_creation: false,
+    })
+}
+
+impl GpuContext {
+    /// Opens the first adapter of the given kind (high-performance preference).
+    pub fn new(kind: AdapterKind) -> Result<Self, GpuError> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        let pick = |a: &wgpu::Adapter| {
+            let t = a.get_info().device_type;
+            let compute = a
+                .get_downlevel_capabilities()
+                .flags
+                .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS);
+            compute && (kind == AdapterKind::Any || t != wgpu::DeviceType::Cpu)
+        };
+        let rank = |a: &wgpu::Adapter| match a.get_info().device_type {
+            wgpu::DeviceType::DiscreteGpu => 0,
+            wgpu::DeviceType::IntegratedGpu => 1,
+            wgpu::DeviceType::VirtualGpu => 2,
+            wgpu::DeviceType::Other => 3,
+            wgpu::DeviceType::Cpu => 4,
+        };
+        let seen: Vec<String> = adapters
+            .iter()
+            .map(|a| {
+                format!(
+                    "{} ({:?}, {:?})",
+                    a.get_info().name,
+                    a.get_info().device_type,
+                    a.get_info().backend
+                )
+            })
+            .collect();
+        let adapter = adapters.into_iter().filter(pick).min_by_key(rank).ok_or_else(|| {
+            let what = if kind == AdapterKind::Hardware {
+                " that is a hardware GPU"
+            } else {
+                ""
+            };
+            let seen = if seen.is_empty() {
+                String::from("; wgpu saw none")
+            } else {
+                format!("; wgpu saw: {}", seen.join(", "))
+            };
+            GpuError::NoAdapter(format!("{what}{seen}"))
+        })?;
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("rats"),
+            required_features: wgpu::Features::empty(),
+            required_limits: wgpu::Limits {
+                max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+                max_buffer_size: limits.max_buffer_size,
+                max_storage_buffers_per_shader_stage: 8.min(limits.max_storage_buffers_per_shader_stage),
+                ..wgpu::Limits::downlevel_defaults()
+            },
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| GpuError::Device {
+            adapter: info.name.clone(),
+            message: e.to_string(),
+        })?;
+        let error = Arc::new(Mutex::new(None));
+        let sink = error.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .get_or_insert(e.to_string());
+        }));
+        let sink = error.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            sink.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .get_or_insert(format!("device lost ({reason:?}): {msg}"));
+        });
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("evaluate_shot"),
+            source: wgpu::ShaderSource::Wgsl(kernel_source("evaluate_shot").into()),
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("evaluate_shot"),
+            layout: None,
+            module: &module,
+            entry_point: Some("evaluate_shot"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let params = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: std::mem::size_of::<RoundParams>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let ctx = GpuContext {
+            device,
+            queue,
+            info,
+            pipeline,
+            params,
+            buffers: None,
+            error,
+        };
+        ctx.check()?;
+        Ok(ctx)
+    }
+
+    /// Adapter name and type, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Cpu)`.
+    pub fn adapter(&self) -> String {
+        format!("{} ({:?})", self.info.name, self.info.device_type)
+    }
+
+    /// True for a software adapter.
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    fn check(&self) -> Result<(), GpuError> {
+        match self.error.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            Some(message) => Err(GpuError::Dispatch {
+                adapter: self.info.name.clone(),
+                message,
+            }),
+            None => Ok(()),
+        }
+    }
+
+    fn ensure(&mut self, p: &Problem, n_parents: usize, n_cands: usize) {
+        let n = p.target.len();
+        let same_statics = |b: &Buffers| b.statics.0 == p.target && b.statics.1 == p.constraint && b.statics.2 == p.roi;
+        let parents_bytes = (n * n_parents * 4) as u64;
+        let cands_bytes = (n_cands * std::mem::size_of::<GpuCandidate>()) as u64;
+        let evals_bytes = (n_cands * std::mem::size_of::<GpuEval>()) as u64;
+        let fits = self.buffers.as_ref().is_some_and(|b| {
+            same_statics(b)
+                && b.parents.size() >= parents_bytes
+                && b.cands.size() >= cands_bytes
+                && b.evals.size() >= evals_bytes
+        });
+        if fits {
+            return;
+        }
+        let d = &self.device;
+        let grow = |have: Option<u64>, need: u64| need.max(have.unwrap_or(0));
+        let old = self.buffers.as_ref();
+        let parents_cap = grow(old.map(|b| b.parents.size()), parents_bytes * 2);
+        let cands_cap = grow(old.map(|b| b.cands.size()), cands_bytes * 2);
+        let evals_cap = grow(old.map(|b| b.evals.size()), evals_bytes * 2);
+        let field = |label: &str, data: &[f32]| {
+            let b = storage(d, label, (data.len() * 4) as u64, wgpu::BufferUsages::empty());
+            self.queue.write_buffer(&b, 0, bytemuck::cast_slice(data));
+            b
+        };
+        // WGSL may assume finite floats: "no constraint" goes up as -3e38, not -inf.
+        let constraint: Vec<f32> = p
+            .constraint
+            .iter()
+            .map(|&c| if c.is_finite() { c } else { -3.0e38 })
+            .collect();
+        let (target, constraint, roi) = match old {
+            Some(b) if same_statics(b) => (b.target.clone(), b.constraint.clone(), b.roi.clone()),
+            _ => (
+                field("target", p.target),
+                field("constraint", &constraint),
+                field("roi", p.roi),
+            ),
+        };
+        self.buffers = Some(Buffers {
+            statics: (p.target.to_vec(), p.constraint.to_vec(), p.roi.to_vec()),
+            target,
+            constraint,
+            roi,
+            parents: storage(d, "parents", parents_cap, wgpu::BufferUsages::empty()),
+            parent_lo: storage(
+                d,
+                "parent_lo",
+                (n_parents.max(64) * 8) as u64,
+                wgpu::BufferUsages::empty(),
+            ),
+            cands: storage(d, "cands", cands_cap, wgpu::BufferUsages::empty()),
+            evals: storage(d, "evals", evals_cap, wgpu::BufferUsages::COPY_SRC),
+            readback: d.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size: evals_cap.next_multiple_of(16),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
+        });
+        if self
+            .buffers
+            .as_ref()
+            .is_some_and(|b| b.parent_lo.size() < (n_parents * 4) as u64)
+        {
+            let b = self.buffers.as_mut().expect("just built");
+            b.parent_lo = storage(d, "parent_lo", (n_parents * 8) as u64, wgpu::BufferUsages::empty());
+        }
+    }
+
+    /// Runs `evaluate_shot` on a batch.
+    pub fn evaluate(
+        &mut self,
+        p: &Problem,
+        parents: &[ParentView],
+        cands: &[Candidate],
+    ) -> Result<Vec<ShotEval>, GpuError> {
+        if cands.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.check()?;
+        let n = p.target.len();
+        self.ensure(p, parents.len(), cands.len());
+        let b = self.buffers.as_ref().expect("ensured");
+        let params = RoundParams {
+            grid: p.grid,
+            model: p.model,
+            lambda: p.lambda,
+            z_hi: p.z_hi,
+            n_cands: cands.len() as u32,
+            n_cells: n as u32,
+        };
+        self.queue.write_buffer(&self.params, 0, bytemuck::bytes_of(&params));
+        for (k, v) in parents.iter().enumerate() {
+            self.queue
+                .write_buffer(&b.parents, (k * n * 4) as u64, bytemuck::cast_slice(v.z));
+        }
+        let lo: Vec<f32> = parents.iter().map(|v| v.z_lo).collect();
+        self.queue.write_buffer(&b.parent_lo, 0, bytemuck::cast_slice(&lo));
+        let gc: Vec<GpuCandidate> = cands
+            .iter()
+            .map(|c| GpuCandidate {
+                shot: c.shot,
+                slot: c.slot,
+                _pad: [0; 3],
+            })
+            .collect();
+        self.queue.write_buffer(&b.cands, 0, bytemuck::cast_slice(&gc));
+        let layout = self.pipeline.get_bind_group_layout(0);
+        let entries: Vec<wgpu::BindGroupEntry> = [
+            &self.params,
+            &b.target,
+            &b.constraint,
+            &b.roi,
+            &b.parents,
+            &b.parent_lo,
+            &b.cands,
+            &b.evals,
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, buf)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: buf.as_entire_binding(),
+        })
+        .collect();
+        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("evaluate_shot"),
+            layout: &layout,
+            entries: &entries,
+        });
+        let groups = (cands.len() as u32).div_ceil(64);
+        let gx = groups.min(65_535);
+        let gy = groups.div_ceil(gx);
+        let bytes = (cands.len() * std::mem::size_of::<GpuEval>()) as u64;
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("round") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("evaluate_shot"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        enc.copy_buffer_to_buffer(&b.evals, 0, &b.readback, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = b.readback.slice(..bytes);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        let fail = |message: String| GpuError::Dispatch {
+            adapter: self.info.name.clone(),
+            message,
+        };
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| fail(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| fail(e.to_string()))?
+            .map_err(|e| fail(e.to_string()))?;
+        self.check()?;
+        let out = {
+            let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
+            let evals: &[GpuEval] = bytemuck::cast_slice(&view);
+            evals
+                .iter()
+                .map(|e| ShotEval {
+                    delta_sum_sq: e.delta_sum_sq as f64,
+                    z_min_mm: if e.z_min_mm >= 1.0e38 {
+                        f32::INFINITY
+                    } else {
+                        e.z_min_mm
+                    },
+                    feasible: e.feasible,
+                })
+                .collect()
+        };
+        b.readback.unmap();
+        Ok(out)
+    }
+}
+
+/// The GPU backend behind the planner's [`Evaluator`] interface. If a dispatch fails
+/// mid-run (device lost, out of memory), it says so on stderr once and evaluates that
+/// batch and every later one with the CPU twins: a slower run, never a wrong result.
+pub struct GpuEvaluator {
+    ctx: Mutex<GpuContext>,
+    adapter: String,
+    fell_back: AtomicBool,
+}
+
+impl GpuEvaluator {
+    /// Opens a context on an adapter of the given kind.
+    pub fn new(kind: AdapterKind) -> Result<Self, GpuError> {
+        let ctx = GpuContext::new(kind)?;
+        let adapter = ctx.adapter();
+        Ok(GpuEvaluator {
+            ctx: Mutex::new(ctx),
+            adapter,
+            fell_back: AtomicBool::new(false),
+        })
+    }
+    /// Adapter name and type.
+    pub fn adapter(&self) -> &str {
+        &self.adapter
+    }
+    /// True once a failure made it fall back to the CPU twins.
+    pub fn fell_back(&self) -> bool {
+        self.fell_back.load(Ordering::Relaxed)
+    }
+    /// Runs one batch on the device, returning the error instead of falling back.
+    pub fn try_evaluate(
+        &self,
+        p: &Problem,
+        parents: &[ParentView],
+        cands: &[Candidate],
+    ) -> Result<Vec<ShotEval>, GpuError> {
+        self.ctx
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .evaluate(p, parents, cands)
+    }
+}
+
+impl Evaluator for GpuEvaluator {
+    fn name(&self) -> &str {
+        if self.fell_back() {
+            "gpu-fell-back-to-cpu"
+        } else {
+            "gpu"
+        }
+    }
+    fn evaluate(&self, p: &Problem, parents: &[ParentView], cands: &[Candidate]) -> Vec<ShotEval> {
+        if !self.fell_back() {
+            match self.try_evaluate(p, parents, cands) {
+                Ok(v) => return v,
+                Err(e) => {
+                    eprintln!("warning: {e}; continuing on the CPU backend (same kernels, CPU twins)");
+                    self.fell_back.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        CpuEvaluator.evaluate(p, parents, cands)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Parity of every kernel with its CPU twin. Set `RATS_REQUIRE_GPU=1` (CI does) to make
+    //! a missing adapter a failure; without it the tests report themselves skipped.
+    use super::*;
+    use crate::heightfield::Grid;
+    use crate::kernels::{self, apply_shot};
+    use crate::lti::LtiParams;
+    use crate::rng::rng_for;
+    use crate::scene;
+    use rand::Rng as _;
+
+    fn context() -> Option<GpuEvaluator> {
+        match GpuEvaluator::new(AdapterKind::Any) {
+            Ok(g) => {
+                eprintln!("GPU parity on adapter: {}", g.adapter());
+                Some(g)
+            }
+            Err(e) if std::env::var("RATS_REQUIRE_GPU").is_ok_and(|v| v == "1") => {
+                panic!("RATS_REQUIRE_GPU=1 but no GPU adapter: {e}")
+            }
+            Err(e) => {
+                eprintln!("SKIPPED (no GPU adapter; set RATS_REQUIRE_GPU=1 to fail instead): {e}");
+                None
+            }
+        }
+    }
+
+    struct Case {
+        grid: Grid,
+        parents: Vec<Vec<f32>>,
+        lo: Vec<f32>,
+        target: Vec<f32>,
+        constraint: Vec<f32>,
+        roi: Vec<f32>,
+        cands: Vec<Candidate>,
+    }
+
+    /// Seeded random parents (relief + overlapping tilted craters), a constraint over part
+    /// of the grid, and candidates with tilts up to 10°, aims past the grid edges and
+    /// energies over the whole range.
+    fn case(seed: u64, n_cands: usize) -> Case {
+        let grid = Grid::centered(90, 70, 0.1, [0.2, -0.1]);
+        let g = GridInfo::from(&grid);
+        let lti = LtiParams::default();
+        let m = Model::from(&lti);
+        let mut rng = rng_for(seed, "gpu-parity", 0);
+        let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
+        let mut parents = Vec::new();
+        for _ in 0..3 {
+            let mut z = scene::uneven_surface(grid, 0.1, 1.0, &mut rng).z_mm;
+            for _ in 0..25 {
+                let s = KShot::new(
+                    &lti,
+                    [rng.random_range(x0..x1), rng.random_range(y0..y1), 0.0],
+                    [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)],
+                    rng.random_range(2.0..9.0),
+                );
+                apply_shot(&g, &m, &mut z, &s, -10.0, 1.0);
+            }
+            parents.push(z);
+        }
+        let lo = parents
+            .iter()
+            .map(|z| z.iter().copied().fold(f32::INFINITY, f32::min))
+            .collect();
+        let target: Vec<f32> = parents[0].iter().map(|z| z - 1.0).collect();
+        let constraint: Vec<f32> = (0..grid.len())
+            .map(|i| {
+                if i % 90 > 55 {
+                    parents[0][i] - 0.8
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+            .collect();
+        let roi: Vec<f32> = (0..grid.len()).map(|i| if i % 90 > 4 { 1.0 } else { 0.0 }).collect();
+        let cands = (0..n_cands)
+            .map(|_| {
+                let slot = rng.random_range(0..3u32);
+                let aim = [
+                    rng.random_range(x0 - 0.5..x1 + 0.5),
+                    rng.random_range(y0 - 0.5..y1 + 0.5),
+                ];
+                let z = crate::heightfield::bilinear(&grid, &parents[slot as usize], aim[0], aim[1]);
+                let tilt = [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)];
+                Candidate {
+                    slot,
+                    shot: KShot::new(&lti, [aim[0], aim[1], z], tilt, rng.random_range(1.5..11.05)),
+                }
+            })
+            .collect();
+        Case {
+            grid,
+            parents,
+            lo,
+            target,
+            constraint,
+            roi,
+            cands,
+        }
+    }
+
+    fn problem(c: &Case) -> Problem<'_> {
+        Problem {
+            grid: GridInfo::from(&c.grid),
+            model: Model::from(&LtiParams::default()),
+            target: &c.target,
+            constraint: &c.constraint,
+            roi: &c.roi,
+            lambda: 2.0,
+            z_hi: 1.0,
+        }
+    }
+
+    fn views(c: &Case) -> Vec<ParentView<'_>> {
+        c.parents
+            .iter()
+            .zip(&c.lo)
+            .map(|(z, &z_lo)| ParentView { z, z_lo })
+            .collect()
+    }
+
+    #[test]
+    fn evaluate_shot_matches_its_cpu_twin() {
+        let Some(gpu) = context() else { return };
+        for (seed, n) in [(1u64, 1usize), (2, 37), (3, 4096), (4, 20_000)] {
+            let c = case(seed, n);
+            let p = problem(&c);
+            let v = views(&c);
+            let cpu = CpuEvaluator.evaluate(&p, &v, &c.cands);
+            let dev = gpu.try_evaluate(&p, &v, &c.cands).expect("dispatch");
+            assert_eq!(cpu.len(), dev.len());
+            let parent_sums: Vec<f64> = c
+                .parents
+                .iter()
+                .map(|z| kernels::sum_cost(z, &c.target, &c.roi, 2.0))
+                .collect();
+            let (mut infeasible, mut flips, mut worst) = (0usize, 0usize, 0.0f64);
+            for (k, (a, b)) in cpu.iter().zip(&dev).enumerate() {
+                let base = parent_sums[c.cands[k].slot as usize];
+                let (ca, cb) = (base + a.delta_sum_sq, base + b.delta_sum_sq);
+                let rel = (ca - cb).abs() / ca.abs().max(1.0);
+                worst = worst.max(rel);
+                assert!(rel <= 1e-4, "seed {seed} cand {k}: cost {ca} vs {cb}");
+                assert!(
+                    (a.delta_sum_sq - b.delta_sum_sq).abs() <= 1e-4 * a.delta_sum_sq.abs().max(1.0),
+                    "seed {seed} cand {k}: delta {} vs {}",
+                    a.delta_sum_sq,
+                    b.delta_sum_sq
+                );
+                assert_eq!(a.z_min_mm.is_finite(), b.z_min_mm.is_finite(), "seed {seed} cand {k}");
+                if a.z_min_mm.is_finite() {
+                    assert!(
+                        (a.z_min_mm - b.z_min_mm).abs() < 1e-4,
+                        "seed {seed} cand {k}: z_min {} vs {}",
+                        a.z_min_mm,
+                        b.z_min_mm
+                    );
+                }
+                flips += (a.feasible != b.feasible) as usize;
+                infeasible += (a.feasible == 0) as usize;
+            }
+            assert_eq!(flips, 0, "seed {seed}: feasibility flags differ on {flips} candidates");
+            if n >= 4096 {
+                assert!(
+                    infeasible > n / 50,
+                    "seed {seed}: the case must hit the constraint ({infeasible})"
+                );
+            }
+            eprintln!("seed {seed}: {n} candidates, {infeasible} infeasible, worst cost rel. diff {worst:.2e}");
+        }
+    }
+
+    #[test]
+    fn a_context_is_reused_across_changing_problems() {
+        let Some(gpu) = context() else { return };
+        let a = case(7, 300);
+        let b = case(8, 5000);
+        for c in [&a, &b, &a] {
+            let p = problem(c);
+            let v = views(c);
+            let cpu = CpuEvaluator.evaluate(&p, &v, &c.cands);
+            let dev = gpu.try_evaluate(&p, &v, &c.cands).unwrap();
+            for (x, y) in cpu.iter().zip(&dev) {
+                assert!((x.delta_sum_sq - y.delta_sum_sq).abs() <= 1e-4 * x.delta_sum_sq.abs().max(1.0));
+            }
+        }
+    }
+}

@@ -1,0 +1,163 @@
+// Structs and helpers shared by the RATS kernels. Each struct has a Rust twin in
+// engine/src/kernels.rs (#[repr(C)], bytemuck::Pod, size checked at compile time); each
+// function has a CPU twin of the same name there, written to read like this file.
+
+// Rust twin: kernels::GridInfo (32 bytes).
+struct GridInfo {
+    nx: u32,
+    ny: u32,
+    spacing_mm: f32,
+    origin_x_mm: f32,
+    origin_y_mm: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// Rust twin: kernels::Model (32 bytes).
+struct Model {
+    a_mm_per_j: f32,
+    inv_two_sigma2: f32,
+    p: f32,
+    phi_j: f32,
+    q_flat: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// Rust twin: kernels::KShot (32 bytes).
+struct Shot {
+    aim: vec3<f32>,
+    energy_j: f32,
+    dir: vec3<f32>,
+    r_max2: f32,
+}
+
+// Rust twin: gpu::GpuCandidate (48 bytes).
+struct Candidate {
+    shot: Shot,
+    slot: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+// Rust twin: gpu::GpuEval (16 bytes). The CPU twin's ShotEval carries the delta in f64.
+struct Eval {
+    delta_sum_sq: f32,
+    z_min_mm: f32,
+    feasible: u32,
+    _pad: u32,
+}
+
+// Rust twin: gpu::RoundParams (80 bytes).
+struct RoundParams {
+    grid: GridInfo,
+    model: Model,
+    lambda: f32,
+    z_hi: f32,
+    n_cands: u32,
+    n_cells: u32,
+}
+
+// "No cell changed" marker for Eval.z_min_mm; the host turns it into +inf.
+const Z_NONE: f32 = 3.0e38;
+
+// CPU twin: kernels::crater_depth.
+fn crater_depth(m: Model, r2: f32, energy_j: f32) -> f32 {
+    let q = r2 * m.inv_two_sigma2;
+    var shape = 1.0;
+    if (q >= m.q_flat) {
+        shape = exp(-pow(q, m.p));
+    }
+    return m.a_mm_per_j * max(energy_j * shape - m.phi_j, 0.0);
+}
+
+// CPU twin: kernels::cost_term.
+fn cost_term(z: f32, t: f32, lambda: f32) -> f32 {
+    let e = z - t;
+    var w = e;
+    if (e < 0.0) {
+        w = -lambda * e;
+    }
+    return w * w;
+}
+
+// CPU twin: kernels::cell_after_shot.
+fn cell_after_shot(m: Model, s: Shot, x: f32, y: f32, z: f32) -> f32 {
+    let w = vec3<f32>(x, y, z) - s.aim;
+    let along = dot(w, s.dir);
+    let r2 = max(dot(w, w) - along * along, 0.0);
+    if (r2 >= s.r_max2) {
+        return z;
+    }
+    return z - crater_depth(m, r2, s.energy_j) * abs(s.dir.z);
+}
+
+// CPU twin: kernels::Footprint (capsule of cells a shot can touch).
+struct Footprint {
+    s0: vec2<f32>,
+    d: vec2<f32>,
+    radius: f32,
+    iy0: i32,
+    iy1: i32,
+}
+
+fn footprint_new(g: GridInfo, s: Shot, z_lo: f32, z_hi: f32) -> Footprint {
+    var f: Footprint;
+    f.iy0 = 0;
+    f.iy1 = -1;
+    if (s.r_max2 <= 0.0) {
+        return f;
+    }
+    let vz = min(s.dir.z, -1e-3);
+    let ta = (min(z_lo, s.aim.z) - s.aim.z) / vz;
+    let tb = (max(z_hi, s.aim.z) - s.aim.z) / vz;
+    let a = s.aim.xy + ta * s.dir.xy;
+    let b = s.aim.xy + tb * s.dir.xy;
+    f.radius = sqrt(s.r_max2) / -vz + 1e-3 * g.spacing_mm;
+    let y_lo = min(a.y, b.y) - f.radius;
+    let y_hi = max(a.y, b.y) + f.radius;
+    let fy0 = max(ceil((y_lo - g.origin_y_mm) / g.spacing_mm), 0.0);
+    let fy1 = min(floor((y_hi - g.origin_y_mm) / g.spacing_mm), f32(g.ny - 1u));
+    f.s0 = a;
+    f.d = b - a;
+    if (fy1 >= fy0) {
+        f.iy0 = i32(fy0);
+        f.iy1 = i32(fy1);
+    }
+    return f;
+}
+
+// Column range of the row at height y; x > y means the row misses.
+fn footprint_row(f: Footprint, g: GridInfo, y: f32) -> vec2<i32> {
+    var l0 = 0.0;
+    var l1 = 1.0;
+    if (abs(f.d.y) > 1e-9) {
+        let la = (y - f.radius - f.s0.y) / f.d.y;
+        let lb = (y + f.radius - f.s0.y) / f.d.y;
+        l0 = max(min(la, lb), 0.0);
+        l1 = min(max(la, lb), 1.0);
+        if (l1 < l0) {
+            return vec2<i32>(1, 0);
+        }
+    } else if (abs(y - f.s0.y) > f.radius) {
+        return vec2<i32>(1, 0);
+    }
+    let ya = f.s0.y + l0 * f.d.y;
+    let yb = f.s0.y + l1 * f.d.y;
+    var dy = 0.0;
+    if ((ya - y) * (yb - y) > 0.0) {
+        dy = min(abs(ya - y), abs(yb - y));
+    }
+    let w = sqrt(max(f.radius * f.radius - dy * dy, 0.0));
+    let xa = f.s0.x + l0 * f.d.x;
+    let xb = f.s0.x + l1 * f.d.x;
+    let fx0 = max(ceil((min(xa, xb) - w - g.origin_x_mm) / g.spacing_mm), 0.0);
+    let fx1 = min(floor((max(xa, xb) + w - g.origin_x_mm) / g.spacing_mm), f32(g.nx - 1u));
+    if (fx1 < fx0) {
+        return vec2<i32>(1, 0);
+    }
+    return vec2<i32>(i32(fx0), i32(fx1));
+}

@@ -1,0 +1,52 @@
+// Kernel evaluate_shot: one invocation per candidate shot; the cost change, feasibility and
+// lowest new height over the shot's footprint on its parent's surface.
+// CPU twin: kernels::evaluate_shot. Shared structs and helpers: common.wgsl (prepended).
+
+@group(0) @binding(0) var<uniform> params: RoundParams;
+@group(0) @binding(1) var<storage, read> target_mm: array<f32>;
+@group(0) @binding(2) var<storage, read> constraint_mm: array<f32>;
+@group(0) @binding(3) var<storage, read> roi: array<f32>;
+// Parent surfaces back to back, n_cells each; parent_lo[k] bounds parent k from below.
+@group(0) @binding(4) var<storage, read> parents: array<f32>;
+@group(0) @binding(5) var<storage, read> parent_lo: array<f32>;
+@group(0) @binding(6) var<storage, read> cands: array<Candidate>;
+@group(0) @binding(7) var<storage, read_write> evals: array<Eval>;
+
+@compute @workgroup_size(64)
+fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let k = gid.x + gid.y * nwg.x * 64u;
+    if (k >= params.n_cands) {
+        return;
+    }
+    let g = params.grid;
+    let m = params.model;
+    let c = cands[k];
+    let s = c.shot;
+    let base = c.slot * params.n_cells;
+    var out: Eval;
+    out.delta_sum_sq = 0.0;
+    out.z_min_mm = Z_NONE;
+    out.feasible = 1u;
+    out._pad = 0u;
+    let fp = footprint_new(g, s, parent_lo[c.slot], params.z_hi);
+    for (var iy = fp.iy0; iy <= fp.iy1; iy = iy + 1) {
+        let y = g.origin_y_mm + f32(iy) * g.spacing_mm;
+        let cols = footprint_row(fp, g, y);
+        let row = u32(iy) * g.nx;
+        for (var ix = cols.x; ix <= cols.y; ix = ix + 1) {
+            let i = row + u32(ix);
+            let x = g.origin_x_mm + f32(ix) * g.spacing_mm;
+            let z = parents[base + i];
+            let z_new = cell_after_shot(m, s, x, y, z);
+            if (z_new < z) {
+                if (z_new < constraint_mm[i]) {
+                    out.feasible = 0u;
+                }
+                out.z_min_mm = min(out.z_min_mm, z_new);
+                let t = target_mm[i];
+                out.delta_sum_sq = out.delta_sum_sq + (cost_term(z_new, t, params.lambda) - cost_term(z, t, params.lambda)) * roi[i];
+            }
+        }
+    }
+    evals[k] = out;
+}

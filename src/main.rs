@@ -3,6 +3,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use rats_engine::gpu::{AdapterKind, GpuEvaluator};
 use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
 use rats_engine::scenario::{Mode, Scenario};
 use rats_engine::sim::{self, RunOptions, RunResult};
@@ -29,6 +30,16 @@ enum ModeArg {
     Feedback,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    /// A hardware GPU if there is one, else the CPU (a software GPU is not faster).
+    Auto,
+    /// The CPU twins of the kernels, in parallel with rayon.
+    Cpu,
+    /// The WGSL kernels through wgpu, on any adapter (software ones included).
+    Gpu,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Simulate a whole closed-loop resection and print a Table III row.
@@ -53,6 +64,9 @@ enum Command {
         /// Print the metrics object on stdout and nothing else there.
         #[arg(long)]
         json: bool,
+        /// Evaluation backend.
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
     },
     /// Plan one tree from the initial surface and print its shots and predicted metrics.
     Plan {
@@ -64,6 +78,9 @@ enum Command {
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// Evaluation backend.
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
     },
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench {
@@ -73,9 +90,18 @@ enum Command {
         /// Timed repetitions (the median is reported) after one warm-up tree.
         #[arg(long, default_value_t = 7)]
         repeat: usize,
+        /// Candidates per planner round (default: the scenario's `planner.batch`).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Raw batch sizes whose evaluation throughput is measured too.
+        #[arg(long, value_delimiter = ',', default_value = "1024,4096,16384,65536")]
+        batches: Vec<usize>,
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// Evaluation backend.
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
     },
 }
 
@@ -101,6 +127,40 @@ fn load(arg: Option<&str>) -> Result<Scenario> {
     bail!("scenario `{arg}`: no such file, and not a built-in scenario (square_well, subsurface_sphere, ex_vivo_4x4)")
 }
 
+/// The chosen evaluation backend and a description of where it runs.
+struct Backend {
+    evaluator: Box<dyn Evaluator>,
+    adapter: String,
+}
+
+impl Backend {
+    fn open(arg: BackendArg) -> Result<Self> {
+        let cpu = || Backend {
+            evaluator: Box::new(CpuEvaluator),
+            adapter: format!("cpu ({} threads)", rayon::current_num_threads()),
+        };
+        let b = match arg {
+            BackendArg::Cpu => cpu(),
+            BackendArg::Gpu => {
+                let g = GpuEvaluator::new(AdapterKind::Any).context("--backend gpu")?;
+                Backend {
+                    adapter: g.adapter().to_string(),
+                    evaluator: Box::new(g),
+                }
+            }
+            BackendArg::Auto => match GpuEvaluator::new(AdapterKind::Hardware) {
+                Ok(g) => Backend {
+                    adapter: g.adapter().to_string(),
+                    evaluator: Box::new(g),
+                },
+                Err(_) => cpu(),
+            },
+        };
+        eprintln!("backend: {} on {}", b.evaluator.name(), b.adapter);
+        Ok(b)
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run {
@@ -110,12 +170,29 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             out,
             json,
-        } => cmd_run(scenario.as_deref(), mode, ideal, seed, out, json),
-        Command::Plan { scenario, seed, json } => cmd_plan(scenario.as_deref(), seed, json),
-        Command::Bench { nodes, repeat, json } => cmd_bench(nodes, repeat, json),
+            backend,
+        } => {
+            let b = Backend::open(backend)?;
+            cmd_run(scenario.as_deref(), mode, ideal, seed, out, json, &b)
+        }
+        Command::Plan {
+            scenario,
+            seed,
+            json,
+            backend,
+        } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?),
+        Command::Bench {
+            nodes,
+            repeat,
+            batch,
+            batches,
+            json,
+            backend,
+        } => cmd_bench(nodes, repeat, batch, &batches, json, &Backend::open(backend)?),
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn cmd_run(
     scenario: Option<&str>,
     mode: Option<ModeArg>,
@@ -123,6 +200,7 @@ fn cmd_run(
     seed: u64,
     out: Option<PathBuf>,
     json: bool,
+    backend: &Backend,
 ) -> Result<()> {
     let sc = load(scenario)?;
     let mode = match mode {
@@ -131,7 +209,7 @@ fn cmd_run(
         None => sc.file.run.mode,
     };
     let scene = sc.build_scene(seed)?;
-    let evaluator = CpuEvaluator;
+    let evaluator = backend.evaluator.as_ref();
     let bar = ProgressBar::new(sc.file.run.max_shots as u64);
     bar.set_style(
         ProgressStyle::with_template("{spinner} {prefix} [{bar:30}] {pos}/{len} shots {msg} ({elapsed})")
@@ -140,13 +218,14 @@ fn cmd_run(
     );
     bar.set_prefix(format!("{} {mode}", sc.file.name));
     let opts = RunOptions { mode, ideal, seed };
-    let result = sim::run(&sc, &scene, opts, &evaluator, &mut |p| {
+    let result = sim::run(&sc, &scene, opts, evaluator, &mut |p| {
         bar.set_position(p.shots as u64);
         bar.set_message(format!("replans {} believed UC {:.1}%", p.replans, p.belief_uc_pct));
     })?;
     bar.finish_and_clear();
     let out = out.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}", sc.file.name)));
-    let m = metrics_json(&sc, mode, seed, ideal, evaluator.name(), &result, &scene);
+    let mut m = metrics_json(&sc, mode, seed, ideal, evaluator.name(), &result, &scene);
+    m["adapter"] = json!(backend.adapter);
     write_outputs(&out, &m, &result, &scene)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&m)?);
@@ -257,12 +336,12 @@ fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_
     Ok(())
 }
 
-fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool) -> Result<()> {
+fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool, backend: &Backend) -> Result<()> {
     let sc = load(scenario)?;
     let scene = sc.build_scene(seed)?;
     let laser = sc.laser();
-    let evaluator = CpuEvaluator;
-    let planner = Planner::new(&scene, laser.lti_capped(), &sc.file.planner, &evaluator);
+    let evaluator = backend.evaluator.as_ref();
+    let planner = Planner::new(&scene, laser.lti_capped(), &sc.file.planner, evaluator);
     let plan = planner.plan_tree(&scene.z0, sc.file.planner.nodes, seed);
     let mut z = scene.z0.clone();
     let g = kernels::GridInfo::from(scene.grid());
@@ -274,7 +353,7 @@ fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool) -> Result<()> {
     let pm = metrics::compute(&scene, &z.z_mm);
     if json {
         let shots: Vec<_> = plan.shots.iter().map(|s| json!({"x_mm": s.x_mm, "y_mm": s.y_mm, "tilt_x_rad": s.tilt_x_rad, "tilt_y_rad": s.tilt_y_rad, "duty_pct": s.duty_pct(), "energy_j": s.energy_j})).collect();
-        let v = json!({"scenario": sc.file.name, "seed": seed, "backend": evaluator.name(), "nodes": plan.nodes, "evaluations": plan.evaluations, "tree_ms": plan.wall_s * 1e3, "root_cost_mm": plan.root_cost, "best_cost_mm": plan.best_cost, "shots": shots, "predicted": pm});
+        let v = json!({"scenario": sc.file.name, "seed": seed, "backend": evaluator.name(), "adapter": backend.adapter, "nodes": plan.nodes, "evaluations": plan.evaluations, "tree_ms": plan.wall_s * 1e3, "root_cost_mm": plan.root_cost, "best_cost_mm": plan.best_cost, "shots": shots, "predicted": pm});
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
@@ -327,21 +406,38 @@ fn peak_rss_mib() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn cmd_bench(nodes: usize, repeat: usize, json: bool) -> Result<()> {
+fn cmd_bench(
+    nodes: usize,
+    repeat: usize,
+    batch: Option<usize>,
+    batches: &[usize],
+    json: bool,
+    backend: &Backend,
+) -> Result<()> {
     if nodes < 2 {
         bail!("--nodes {nodes}: a tree needs at least 2 nodes");
     }
     let sc = load(None)?;
     let scene = sc.build_scene(1)?;
-    let evaluator = CpuEvaluator;
-    let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &evaluator);
+    let evaluator = backend.evaluator.as_ref();
+    let mut params = sc.file.planner.clone();
+    if let Some(b) = batch {
+        params.batch = b;
+        params.parents_per_round = params.parents_per_round.min(b);
+    }
+    params
+        .validate()
+        .map_err(|(f, v, why)| anyhow::anyhow!("--batch: planner.{f} = {v}: {why}"))?;
+    let planner = Planner::new(&scene, sc.laser().lti_capped(), &params, evaluator);
     let _warm = planner.plan_tree(&scene.z0, nodes, 0);
     let mut times = Vec::new();
     let mut evals = Vec::new();
+    let mut evaluations = 0;
     for k in 0..repeat.max(1) {
         let p = planner.plan_tree(&scene.z0, nodes, 1 + k as u64);
         times.push(p.wall_s);
         evals.push(p.evaluations as f64 / p.wall_s);
+        evaluations = p.evaluations;
         if !json {
             eprint!(".");
             std::io::stderr().flush().ok();
@@ -353,7 +449,57 @@ fn cmd_bench(nodes: usize, repeat: usize, json: bool) -> Result<()> {
     };
     let tree_ms = median(&mut times) * 1e3;
     let eps = median(&mut evals);
-    let evaluations = planner.plan_tree(&scene.z0, nodes, 1).evaluations;
+    // Raw batch throughput: the evaluator alone on a partly cut square well.
+    let lti = sc.laser().lti;
+    let g = kernels::GridInfo::from(scene.grid());
+    let model = kernels::Model::from(&lti);
+    let mut rng = rats_engine::rng::rng_for(1, "bench", 0);
+    let mut parent = scene.z0.z_mm.clone();
+    use rand::Rng as _;
+    for _ in 0..30 {
+        let s = kernels::KShot::new(
+            &lti,
+            [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), 0.0],
+            [0.0, 0.0],
+            3.5,
+        );
+        kernels::apply_shot(&g, &model, &mut parent, &s, -2.0, 0.0);
+    }
+    let problem = rats_engine::planner::Problem {
+        grid: g,
+        model,
+        target: &scene.target,
+        constraint: &scene.constraint,
+        roi: &scene.roi,
+        lambda: params.lambda as f32,
+        z_hi: 0.0,
+    };
+    let views = [rats_engine::planner::ParentView { z: &parent, z_lo: -2.0 }];
+    let mut batch_rows = Vec::new();
+    for &n in batches {
+        let cands: Vec<rats_engine::planner::Candidate> = (0..n)
+            .map(|_| {
+                let (x, y) = (rng.random_range(-3.0f32..3.0), rng.random_range(-3.0f32..3.0));
+                let z = rats_engine::heightfield::bilinear(scene.grid(), &parent, x, y);
+                let shot = kernels::KShot::new(
+                    &lti,
+                    [x, y, z],
+                    [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)],
+                    rng.random_range(2.0..3.6),
+                );
+                rats_engine::planner::Candidate { slot: 0, shot }
+            })
+            .collect();
+        let _ = evaluator.evaluate(&problem, &views, &cands);
+        let mut t = Vec::new();
+        for _ in 0..repeat.max(1) {
+            let t0 = std::time::Instant::now();
+            let _ = evaluator.evaluate(&problem, &views, &cands);
+            t.push(t0.elapsed().as_secs_f64());
+        }
+        let s = median(&mut t);
+        batch_rows.push(json!({"batch": n, "batch_ms": s * 1e3, "evaluations_per_s": n as f64 / s}));
+    }
     let v = json!({
         "nodes": nodes,
         "evaluations": evaluations,
@@ -362,13 +508,24 @@ fn cmd_bench(nodes: usize, repeat: usize, json: bool) -> Result<()> {
         "peak_rss_mib": peak_rss_mib(),
         "threads": rayon::current_num_threads(),
         "backend": evaluator.name(),
+        "adapter": backend.adapter,
+        "planner_batch": params.batch,
         "repeat": repeat.max(1),
+        "batches": batch_rows,
     });
     if json {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         eprintln!();
-        println!("square_well, {nodes}-node tree, backend {}, {} threads: median {:.1} ms per tree, {} evaluations, {:.0} evaluations/s, peak RSS {:.1} MiB", evaluator.name(), v["threads"], tree_ms, evaluations, eps, v["peak_rss_mib"].as_f64().unwrap_or(f64::NAN));
+        println!("square_well, {nodes}-node tree (batch {}), backend {} on {}: median {:.1} ms per tree, {} evaluations, {:.0} evaluations/s, peak RSS {:.1} MiB", params.batch, evaluator.name(), backend.adapter, tree_ms, evaluations, eps, v["peak_rss_mib"].as_f64().unwrap_or(f64::NAN));
+        for r in &batch_rows {
+            println!(
+                "  batch {:>6}: {:>8.2} ms, {:>12.0} evaluations/s",
+                r["batch"],
+                r["batch_ms"].as_f64().unwrap_or(0.0),
+                r["evaluations_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
     }
     Ok(())
 }

@@ -248,3 +248,93 @@ fn builtin_scenarios_plan_by_name() {
         assert_eq!(v["predicted"]["constraint_violations"].as_u64(), Some(0), "{name}");
     }
 }
+
+#[test]
+fn backend_gpu_without_an_adapter_is_a_clear_error() {
+    // WGPU_BACKEND=metal leaves no usable backend on Linux: no adapter at all.
+    let o = rats(
+        &["plan", "square_well", "--backend", "gpu"],
+        &[("WGPU_BACKEND", "metal")],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(e.contains("--backend gpu") && e.contains("no GPU adapter"), "{e}");
+    // auto quietly takes the CPU then.
+    let o = rats(
+        &["plan", "square_well", "--backend", "auto", "--json"],
+        &[("WGPU_BACKEND", "metal")],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["backend"].as_str(), Some("cpu"));
+}
+
+#[test]
+fn gpu_and_cpu_backends_give_the_same_run() {
+    if !gpu_available() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let go = |backend: &str| {
+        let out = dir.path().join(backend);
+        let o = rats(
+            &[
+                "run",
+                sc.to_str().unwrap(),
+                "--seed",
+                "5",
+                "--backend",
+                backend,
+                "--out",
+                out.to_str().unwrap(),
+                "--json",
+            ],
+            &[],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (m, std::fs::read(out.join("shots.csv")).unwrap())
+    };
+    let (mc, sc_cpu) = go("cpu");
+    let (mg, sc_gpu) = go("gpu");
+    assert_eq!(mg["backend"].as_str(), Some("gpu"));
+    assert!(mg["adapter"].as_str().is_some_and(|a| !a.is_empty()));
+    eprintln!("run parity on adapter {}", mg["adapter"]);
+    assert_eq!(sc_cpu, sc_gpu, "same shots on both backends");
+    for k in ["iou", "overcut_pct", "undercut_pct", "rmse_mm"] {
+        assert!(
+            (mc[k].as_f64().unwrap() - mg[k].as_f64().unwrap()).abs() < 1e-9,
+            "{k}: {} vs {}",
+            mc[k],
+            mg[k]
+        );
+    }
+}
+
+/// Whether a GPU adapter exists; with RATS_REQUIRE_GPU=1 (CI) a missing one fails.
+fn gpu_available() -> bool {
+    let o = rats(
+        &[
+            "bench",
+            "--backend",
+            "gpu",
+            "--nodes",
+            "2",
+            "--repeat",
+            "1",
+            "--batches",
+            "1",
+            "--json",
+        ],
+        &[],
+    );
+    if o.status.success() {
+        return true;
+    }
+    if std::env::var("RATS_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+        panic!("RATS_REQUIRE_GPU=1 but the GPU backend is unavailable: {}", stderr(&o));
+    }
+    eprintln!("SKIPPED (no GPU adapter): {}", stderr(&o));
+    false
+}

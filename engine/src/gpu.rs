@@ -527,21 +527,7 @@ mod tests {
     use crate::scene;
     use rand::Rng as _;
 
-    fn context() -> Option<GpuEvaluator> {
-        match GpuEvaluator::new(AdapterKind::Any) {
-            Ok(g) => {
-                eprintln!("GPU parity on adapter: {}", g.adapter());
-                Some(g)
-            }
-            Err(e) if std::env::var("RATS_REQUIRE_GPU").is_ok_and(|v| v == "1") => {
-                panic!("RATS_REQUIRE_GPU=1 but no GPU adapter: {e}")
-            }
-            Err(e) => {
-                eprintln!("SKIPPED (no GPU adapter; set RATS_REQUIRE_GPU=1 to fail instead): {e}");
-                None
-            }
-        }
-    }
+    use super::tests_support::context;
 
     struct Case {
         grid: Grid,
@@ -701,6 +687,67 @@ mod tests {
             let dev = gpu.try_evaluate(&p, &v, &c.cands).unwrap();
             for (x, y) in cpu.iter().zip(&dev) {
                 assert!((x.delta_sum_sq - y.delta_sum_sq).abs() <= 1e-4 * x.delta_sum_sq.abs().max(1.0));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod planner_parity {
+    //! The planner gives the same plan on both backends. The GPU sums each candidate's
+    //! cost change in f32, the CPU in f64, so node costs differ by ~1e-7 relative; a plan
+    //! could in principle differ where two nodes' costs or a parent draw's cumulative weight
+    //! fall within that of each other. On these seeds it does not.
+    use super::tests_support::context;
+    use crate::planner::{CpuEvaluator, Planner};
+    use crate::scenario::test_scenario;
+
+    #[test]
+    fn cpu_and_gpu_backends_plan_the_same_tree() {
+        let Some(gpu) = context() else { return };
+        for extra in [
+            "",
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.4, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n",
+        ] {
+            let sc = test_scenario(&format!("{extra}[planner]\nnodes = 1500\n"));
+            let scene = sc.build_scene(6).unwrap();
+            let params = &sc.file.planner;
+            for seed in [1u64, 2] {
+                let cpu = Planner::new(&scene, sc.laser().lti_capped(), params, &CpuEvaluator)
+                    .plan_tree(&scene.z0, 1500, seed);
+                let dev = Planner::new(&scene, sc.laser().lti_capped(), params, &gpu).plan_tree(&scene.z0, 1500, seed);
+                assert_eq!(cpu.shots, dev.shots, "seed {seed}");
+                assert_eq!(cpu.rejected, dev.rejected, "seed {seed}");
+                assert!(
+                    (cpu.best_cost - dev.best_cost).abs() <= 1e-5 * cpu.best_cost,
+                    "{} vs {}",
+                    cpu.best_cost,
+                    dev.best_cost
+                );
+            }
+        }
+        assert!(!gpu.fell_back());
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use super::*;
+
+    /// The GPU evaluator, or `None` (reported as skipped) when there is no adapter and
+    /// `RATS_REQUIRE_GPU` is not `1`.
+    pub(crate) fn context() -> Option<GpuEvaluator> {
+        match GpuEvaluator::new(AdapterKind::Any) {
+            Ok(g) => {
+                eprintln!("GPU test on adapter: {}", g.adapter());
+                Some(g)
+            }
+            Err(e) if std::env::var("RATS_REQUIRE_GPU").is_ok_and(|v| v == "1") => {
+                panic!("RATS_REQUIRE_GPU=1 but no GPU adapter: {e}")
+            }
+            Err(e) => {
+                eprintln!("SKIPPED (no GPU adapter; set RATS_REQUIRE_GPU=1 to fail instead): {e}");
+                None
             }
         }
     }

@@ -78,6 +78,23 @@ fn bench(c: &mut Criterion) {
         });
     }
     group.finish();
+    // The same batches on the GPU backend, when an adapter exists (lavapipe counts: its
+    // figures are correctness evidence, not GPU performance).
+    match rats_engine::gpu::GpuEvaluator::new(rats_engine::gpu::AdapterKind::Any) {
+        Ok(gpu) => {
+            eprintln!("gpu_batch on {}", gpu.adapter());
+            let mut group = c.benchmark_group("gpu_batch");
+            for n in [1024usize, 4096, 16_384, 65_536] {
+                let cands: Vec<Candidate> = shots[..n].iter().map(|&shot| Candidate { slot: 0, shot }).collect();
+                group.throughput(Throughput::Elements(n as u64));
+                group.bench_with_input(BenchmarkId::from_parameter(n), &cands, |b, cands| {
+                    b.iter(|| gpu.evaluate(&problem, &views, cands))
+                });
+            }
+            group.finish();
+        }
+        Err(e) => eprintln!("gpu_batch skipped: {e}"),
+    }
     let planner_params = sc.file.planner.clone();
     let planner = Planner::new(&scene, sc.laser().lti_capped(), &planner_params, &CpuEvaluator);
     let mut group = c.benchmark_group("tree");

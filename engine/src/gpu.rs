@@ -479,6 +479,15 @@ impl GpuEvaluator {
     pub fn fell_back(&self) -> bool {
         self.fell_back.load(Ordering::Relaxed)
     }
+    /// Makes the next dispatch fail as a lost device would (for fault tests).
+    #[doc(hidden)]
+    pub fn inject_fault(&self, message: &str) {
+        let ctx = self.ctx.lock().unwrap_or_else(|e| e.into_inner());
+        ctx.error
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(message.to_string());
+    }
     /// Runs one batch on the device, returning the error instead of falling back.
     pub fn try_evaluate(
         &self,
@@ -673,6 +682,24 @@ mod tests {
             }
             eprintln!("seed {seed}: {n} candidates, {infeasible} infeasible, worst cost rel. diff {worst:.2e}");
         }
+    }
+
+    #[test]
+    fn a_failed_dispatch_falls_back_to_the_cpu_and_says_so() {
+        let Some(gpu) = context() else { return };
+        let c = case(9, 500);
+        let (p, v) = (problem(&c), views(&c));
+        gpu.inject_fault("device lost (test)");
+        let e = gpu.try_evaluate(&p, &v, &c.cands).unwrap_err().to_string();
+        assert!(e.contains("device lost (test)") && e.contains("failed"), "{e}");
+        gpu.inject_fault("device lost (test)");
+        let out = gpu.evaluate(&p, &v, &c.cands);
+        assert_eq!(gpu.name(), "gpu-fell-back-to-cpu");
+        assert_eq!(
+            out,
+            CpuEvaluator.evaluate(&p, &v, &c.cands),
+            "the fallback result is the CPU twins' result"
+        );
     }
 
     #[test]

@@ -7,7 +7,7 @@ use rats_engine::gpu::{AdapterKind, GpuEvaluator};
 use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
 use rats_engine::scenario::{Mode, Scenario};
 use rats_engine::sim::{self, RunOptions, RunResult};
-use rats_engine::{kernels, metrics};
+use rats_engine::{kernels, metrics, report};
 use serde_json::json;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -81,6 +81,11 @@ enum Command {
         /// Evaluation backend.
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+    },
+    /// Draw DIR/report.png from the files `rats run --out DIR` wrote.
+    Report {
+        /// A run's output folder.
+        dir: PathBuf,
     },
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench {
@@ -181,6 +186,13 @@ fn run(cli: Cli) -> Result<()> {
             json,
             backend,
         } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?),
+        Command::Report { dir } => {
+            let input = report::ReportInput::from_dir(&dir)?;
+            let png = dir.join("report.png");
+            report::draw(&input, &png)?;
+            println!("{}", png.display());
+            Ok(())
+        }
         Command::Bench {
             nodes,
             repeat,
@@ -333,6 +345,19 @@ fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_
     field(&scene.target).write_npy(&dir.join("objective.npy"))?;
     field(&scene.constraint).write_npy(&dir.join("constraint.npy"))?;
     r.belief.write_npy(&dir.join("predicted_surface.npy"))?;
+    let path = dir.join("progress.csv");
+    let mut csv = String::from("shot,removed_volume_mm3,predicted_removed_volume_mm3,iou,predicted_iou\n");
+    for h in &r.history {
+        csv += &format!(
+            "{},{:.6},{:.6},{:.6},{:.6}\n",
+            h.shot, h.removed_volume_mm3, h.predicted_removed_volume_mm3, h.iou, h.predicted_iou
+        );
+    }
+    std::fs::write(&path, csv).with_context(|| format!("cannot write {}", path.display()))?;
+    // The report is a convenience: a missing font must not lose the run's data.
+    if let Err(e) = report::ReportInput::from_dir(dir).and_then(|input| report::draw(&input, &dir.join("report.png"))) {
+        eprintln!("warning: report.png not written: {e}");
+    }
     Ok(())
 }
 

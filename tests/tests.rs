@@ -338,3 +338,33 @@ fn gpu_available() -> bool {
     eprintln!("SKIPPED (no GPU adapter): {}", stderr(&o));
     false
 }
+
+#[test]
+fn run_writes_a_report_png_and_rats_report_redraws_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let out = dir.path().join("out");
+    let o = rats(
+        &["run", sc.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("report.png not written"), "{}", stderr(&o));
+    let png = std::fs::read(out.join("report.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let progress = std::fs::read_to_string(out.join("progress.csv")).unwrap();
+    let shots: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        progress.lines().count() as u64,
+        shots["shots"].as_u64().unwrap() + 2,
+        "header + row 0 + one per shot"
+    );
+    std::fs::remove_file(out.join("report.png")).unwrap();
+    let o = rats(&["report", out.to_str().unwrap()], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("report.png").exists());
+    // A folder that is not a run is a clear error.
+    let o = rats(&["report", dir.path().to_str().unwrap()], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("metrics.json"), "{}", stderr(&o));
+}

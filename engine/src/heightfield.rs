@@ -148,6 +148,22 @@ impl Heightfield {
         })
     }
 
+    /// Reads the values of a 2-D `.npy` array (f32 or f64) in row-major order, NaN and
+    /// infinities included (for fields such as the constraint, which is `-inf` off-structure).
+    pub fn read_npy_raw(path: &Path) -> Result<Vec<f32>> {
+        let err = |m: String| EngineError::Array {
+            path: path.into(),
+            message: m,
+        };
+        match ndarray_npy::read_npy::<_, Array2<f32>>(path) {
+            Ok(a) => Ok(a.iter().copied().collect()),
+            Err(e32) => match ndarray_npy::read_npy::<_, Array2<f64>>(path) {
+                Ok(a) => Ok(a.iter().map(|&v| v as f32).collect()),
+                Err(_) => Err(err(format!("not a 2-D f32/f64 .npy array: {e32}"))),
+            },
+        }
+    }
+
     /// Reads a 2-D `.npy` array (f32 or f64, shape `(ny, nx)`) onto a grid with the given
     /// spacing and origin. NaN or infinite heights are rejected.
     pub fn read_npy(path: &Path, spacing_mm: f64, origin_mm: [f64; 2]) -> Result<Self> {

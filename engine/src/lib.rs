@@ -15,6 +15,7 @@ pub mod gpu;
 pub mod metrics;
 pub mod planner;
 pub mod plant;
+pub mod report;
 pub mod rng;
 pub mod scenario;
 pub mod scene;

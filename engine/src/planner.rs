@@ -368,8 +368,13 @@ impl<'a> Planner<'a> {
         }];
         let mut cache: HashMap<u32, Arc<Surface>> = HashMap::new();
         let mut last_used: HashMap<u32, usize> = HashMap::from([(0, 0)]);
+        // Aims are drawn only inside the objective's footprint: "material above the
+        // objective" elsewhere is scan noise on tissue that must stay, not tumour.
         let material_cells: Vec<u32> = (0..grid.len() as u32)
-            .filter(|&i| surface.z_mm[i as usize] > scene.target[i as usize])
+            .filter(|&i| {
+                let i = i as usize;
+                scene.target[i] < scene.z0.z_mm[i] && surface.z_mm[i] > scene.target[i]
+            })
             .collect();
         cache.insert(
             0,

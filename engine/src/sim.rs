@@ -78,11 +78,28 @@ pub struct Progress {
     pub belief_uc_pct: f64,
 }
 
+/// Removed volume after a shot, in truth and as the planner believes it.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct HistoryRow {
+    /// Shots executed so far.
+    pub shot: usize,
+    /// True removed volume (mm³).
+    pub removed_volume_mm3: f64,
+    /// Removed volume of the planner's belief (mm³).
+    pub predicted_removed_volume_mm3: f64,
+    /// True IoU.
+    pub iou: f64,
+    /// Believed IoU.
+    pub predicted_iou: f64,
+}
+
 /// Everything a run produced.
 #[derive(Clone, Debug)]
 pub struct RunResult {
     /// Executed shots in order.
     pub shots: Vec<ExecutedShot>,
+    /// Volumes after every shot (row 0: before the first).
+    pub history: Vec<HistoryRow>,
     /// Trees planned.
     pub replans: usize,
     /// Rescans taken (feedback mode; the initial scan not counted).
@@ -132,6 +149,17 @@ pub fn run(
     let mut shots: Vec<ExecutedShot> = Vec::new();
     let (mut replans, mut rescans, mut evaluations, mut plan_s) = (0usize, 0usize, 0u64, 0.0f64);
     let mut violated = vec![false; scene.grid().len()];
+    let record = |n: usize, truth: &[f32], belief: &[f32]| {
+        let (t, b) = (metrics::compute(scene, truth), metrics::compute(scene, belief));
+        HistoryRow {
+            shot: n,
+            removed_volume_mm3: t.removed_volume_mm3,
+            predicted_removed_volume_mm3: b.removed_volume_mm3,
+            iou: t.iou,
+            predicted_iou: b.iou,
+        }
+    };
+    let mut history = vec![record(0, &plant.surface.z_mm, &belief.z_mm)];
     let horizon = match opts.mode {
         Mode::Feedforward => f.planner.horizon,
         Mode::Feedback => f.planner.horizon.min(f.run.rescan_every),
@@ -189,6 +217,7 @@ pub fn run(
                 duty_pct: shot.duty_pct(),
                 fired,
             });
+            history.push(record(shots.len(), &plant.surface.z_mm, &belief.z_mm));
             since_scan += 1;
             progress(Progress {
                 shots: shots.len(),
@@ -203,6 +232,7 @@ pub fn run(
         predicted: metrics::compute(scene, &belief.z_mm),
         predicted_violations: violated.iter().filter(|&&v| v).count(),
         shots,
+        history,
         replans,
         rescans,
         stop_reason,

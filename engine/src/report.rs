@@ -36,6 +36,11 @@ pub enum ReportError {
     },
 }
 
+/// A map panel: caption and per-cell colour.
+type MapPanel<'a> = (&'a str, Box<dyn Fn(usize) -> RGBColor + 'a>);
+/// A line in the volume panel: legend, points, colour.
+type Curve<'a> = (&'a str, Vec<(f64, f64)>, RGBColor);
+
 const FONT_PATHS: [&str; 2] = [
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
@@ -242,7 +247,7 @@ pub fn draw(input: &ReportInput, png: &Path) -> Result<(), ReportError> {
     let max_depth = (0..g.len())
         .map(|i| (z0[i] - input.final_surface[i]).max(0.0) as f64)
         .fold(0.0, f64::max);
-    let maps: [(&str, Box<dyn Fn(usize) -> RGBColor>); 2] = [
+    let maps: [MapPanel; 2] = [
         (
             "removed depth z0 - z (dark = deep), objective outline",
             Box::new(|i| depth_color((z0[i] - input.final_surface[i]).max(0.0) as f64, max_depth.max(1e-3))),
@@ -347,7 +352,7 @@ pub fn draw(input: &ReportInput, png: &Path) -> Result<(), ReportError> {
         .draw()
         .map_err(|e| fail(&e))?;
     let ov = input.objective_volume_mm3;
-    let curves: [(&str, Vec<(f64, f64)>, RGBColor); 3] = [
+    let curves: [Curve; 3] = [
         ("objective volume", vec![(0.0, ov), (n, ov)], BLACK),
         (
             "predicted",

@@ -30,6 +30,16 @@ enum ModeArg {
     Feedback,
 }
 
+#[derive(Subcommand)]
+enum SweepAction {
+    /// Merge every run under DIR into results.csv, summary.csv (mean ± sd per
+    /// configuration) and summary.png.
+    Summarize {
+        /// The sweep's output folder.
+        dir: PathBuf,
+    },
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum BackendArg {
     /// A hardware GPU if there is one, else the CPU (a software GPU is not faster).
@@ -80,6 +90,26 @@ enum Command {
         json: bool,
         /// Evaluation backend.
         #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
+    },
+    /// Run a parameter sweep (or `rats sweep summarize DIR`): see `scenarios/README.md`.
+    #[command(args_conflicts_with_subcommands = true)]
+    Sweep {
+        #[command(subcommand)]
+        action: Option<SweepAction>,
+        /// The sweep TOML file.
+        sweep: Option<PathBuf>,
+        /// Output folder (shared by all shards).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Run only shard I of N (0-based), e.g. `--shard 2/10`.
+        #[arg(long)]
+        shard: Option<String>,
+        /// Runs in parallel.
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Evaluation backend.
+        #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendArg,
     },
     /// Draw DIR/report.png from the files `rats run --out DIR` wrote.
@@ -186,6 +216,22 @@ fn run(cli: Cli) -> Result<()> {
             json,
             backend,
         } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?),
+        Command::Sweep {
+            action: Some(SweepAction::Summarize { dir }),
+            ..
+        } => cmd_summarize(&dir),
+        Command::Sweep {
+            action: None,
+            sweep,
+            out,
+            shard,
+            jobs,
+            backend,
+        } => {
+            let sweep = sweep.context("rats sweep: give a SWEEP.toml (or `rats sweep summarize DIR`)")?;
+            let out = out.context("rats sweep: --out DIR is required")?;
+            cmd_sweep(&sweep, &out, shard.as_deref(), jobs, &Backend::open(backend)?)
+        }
         Command::Report { dir } => {
             let input = report::ReportInput::from_dir(&dir)?;
             let png = dir.join("report.png");
@@ -236,7 +282,7 @@ fn cmd_run(
     })?;
     bar.finish_and_clear();
     let out = out.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}", sc.file.name)));
-    let mut m = metrics_json(&sc, mode, seed, ideal, evaluator.name(), &result, &scene);
+    let mut m = result.metrics_json(&sc.file.name, mode, seed, ideal, evaluator.name(), scene.grid());
     m["adapter"] = json!(backend.adapter);
     write_outputs(&out, &m, &result, &scene)?;
     if json {
@@ -282,43 +328,6 @@ fn cmd_run(
         out.display()
     );
     Ok(())
-}
-
-fn metrics_json(
-    sc: &Scenario,
-    mode: Mode,
-    seed: u64,
-    ideal: bool,
-    backend: &str,
-    r: &RunResult,
-    scene: &rats_engine::scene::Scene,
-) -> serde_json::Value {
-    let m = &r.metrics;
-    json!({
-        "scenario": sc.file.name,
-        "mode": mode.to_string(),
-        "seed": seed,
-        "ideal": ideal,
-        "backend": backend,
-        "shots": r.shots.len(),
-        "replans": r.replans,
-        "rescans": r.rescans,
-        "stop_reason": r.stop_reason.to_string(),
-        "rmse_mm": m.rmse_mm,
-        "mae_mm": m.mae_mm,
-        "overcut_pct": m.overcut_pct,
-        "undercut_pct": m.undercut_pct,
-        "iou": m.iou,
-        "objective_volume_mm3": m.objective_volume_mm3,
-        "removed_volume_mm3": m.removed_volume_mm3,
-        "predicted_iou": r.predicted.iou,
-        "predicted_constraint_violations": r.predicted_violations,
-        "true_constraint_violations": m.constraint_violations,
-        "evaluations": r.evaluations,
-        "evaluations_per_s": r.evaluations as f64 / r.plan_s.max(1e-9),
-        "wall_s": r.wall_s,
-        "grid": scene.grid(),
-    })
 }
 
 fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_engine::scene::Scene) -> Result<()> {
@@ -552,5 +561,87 @@ fn cmd_bench(
             );
         }
     }
+    Ok(())
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n) = s
+        .split_once('/')
+        .with_context(|| format!("--shard {s}: expected I/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (
+        i.trim().parse().with_context(|| format!("--shard {s}: I"))?,
+        n.trim().parse().with_context(|| format!("--shard {s}: N"))?,
+    );
+    if n == 0 || i >= n {
+        bail!("--shard {s}: need 0 <= I < N");
+    }
+    Ok((i, n))
+}
+
+fn cmd_sweep(file: &Path, out: &Path, shard: Option<&str>, jobs: usize, backend: &Backend) -> Result<()> {
+    let (i, n) = shard.map(parse_shard).transpose()?.unwrap_or((0, 1));
+    let sweep = rats_engine::sweep::Sweep::from_path(file)?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    sweep.write_design(out)?;
+    let ids = sweep.shard(i, n);
+    eprintln!(
+        "sweep: {} configurations × {} seeds = {} runs; shard {i}/{n} has {}",
+        sweep.configs.len(),
+        sweep.seeds.len(),
+        sweep.runs().len(),
+        ids.len()
+    );
+    let bar = ProgressBar::new(ids.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} sweep [{bar:30}] {pos}/{len} runs {msg} ({elapsed}, eta {eta})")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    let skipped = std::sync::atomic::AtomicUsize::new(0);
+    let ran = sweep.execute(&ids, out, jobs, backend.evaluator.as_ref(), &|_, fresh| {
+        if !fresh {
+            skipped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    let rows = rats_engine::sweep::summarize(out)?;
+    println!(
+        "{ran} runs done now, {} already done; {} configurations summarised in {}",
+        skipped.into_inner(),
+        rows.len(),
+        out.join("summary.csv").display()
+    );
+    Ok(())
+}
+
+fn cmd_summarize(dir: &Path) -> Result<()> {
+    let rows = rats_engine::sweep::summarize(dir)?;
+    if rows.is_empty() {
+        bail!("{}: no finished runs under runs/", dir.display());
+    }
+    let png = dir.join("summary.png");
+    report::draw_sweep_summary(&rows, &png)?;
+    for r in &rows {
+        let f = |k: &str| r.get(k).cloned().unwrap_or_default();
+        let labels: Vec<String> = r
+            .iter()
+            .filter(|(k, _)| k.contains('.') || k.as_str() == "mode")
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
+        println!(
+            "config {:>3} ({} runs) {}: IoU {} ± {}, %OC {} ± {}, %UC {} ± {}",
+            f("config"),
+            f("runs"),
+            labels.join(" "),
+            f("iou_mean"),
+            f("iou_sd"),
+            f("overcut_pct_mean"),
+            f("overcut_pct_sd"),
+            f("undercut_pct_mean"),
+            f("undercut_pct_sd")
+        );
+    }
+    println!("{} and {}", dir.join("summary.csv").display(), png.display());
     Ok(())
 }

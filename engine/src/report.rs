@@ -382,3 +382,67 @@ pub fn draw(input: &ReportInput, png: &Path) -> Result<(), ReportError> {
     root.present().map_err(|e| fail(&e))?;
     Ok(())
 }
+
+/// Draws `summary.png` for a sweep: per configuration, IoU, %OC and %UC as mean ± sd.
+pub fn draw_sweep_summary(rows: &[std::collections::BTreeMap<String, String>], png: &Path) -> Result<(), ReportError> {
+    register_font()?;
+    let fail = |e: &dyn std::fmt::Display| ReportError::Draw {
+        path: png.to_path_buf(),
+        message: e.to_string(),
+    };
+    let get = |r: &std::collections::BTreeMap<String, String>, k: &str| {
+        r.get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN)
+    };
+    let root = BitMapBackend::new(png, (1400, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(&e))?;
+    let panels = root.split_evenly((3, 1));
+    let n = rows.len().max(1) as f64;
+    for (area, (metric, label, scale)) in panels.iter().zip([
+        ("iou", "IoU (%)", 100.0),
+        ("overcut_pct", "%OC", 1.0),
+        ("undercut_pct", "%UC", 1.0),
+    ]) {
+        let pts: Vec<(f64, f64, f64)> = rows
+            .iter()
+            .enumerate()
+            .map(|(k, r)| {
+                (
+                    k as f64,
+                    scale * get(r, &format!("{metric}_mean")),
+                    scale * get(r, &format!("{metric}_sd")),
+                )
+            })
+            .collect();
+        let hi = pts
+            .iter()
+            .map(|p| p.1 + p.2)
+            .filter(|v| v.is_finite())
+            .fold(1.0, f64::max)
+            * 1.1;
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("{label}: mean ± sd per configuration"), ("sans-serif", 16))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-0.5..n - 0.5, 0.0..hi)
+            .map_err(|e| fail(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("configuration (see summary.csv)")
+            .y_desc(label)
+            .draw()
+            .map_err(|e| fail(&e))?;
+        let c = RGBColor(30, 90, 180);
+        chart
+            .draw_series(
+                pts.iter()
+                    .map(|&(x, y, sd)| PathElement::new(vec![(x, y - sd), (x, y + sd)], c.stroke_width(2))),
+            )
+            .map_err(|e| fail(&e))?;
+        chart
+            .draw_series(pts.iter().map(|&(x, y, _)| Circle::new((x, y), 4, c.filled())))
+            .map_err(|e| fail(&e))?;
+    }
+    root.present().map_err(|e| fail(&e))?;
+    Ok(())
+}

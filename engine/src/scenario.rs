@@ -14,13 +14,14 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Built-in scenarios, embedded in the binary: `(name, TOML text)`.
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("square_well", include_str!("../../scenarios/square_well.toml")),
     (
         "subsurface_sphere",
         include_str!("../../scenarios/subsurface_sphere.toml"),
     ),
     ("ex_vivo_4x4", include_str!("../../scenarios/ex_vivo_4x4.toml")),
+    ("small_well", include_str!("../../scenarios/small_well.toml")),
 ];
 
 /// `[grid]`: the simulated tissue patch.

@@ -124,6 +124,50 @@ pub struct RunResult {
     pub belief: Heightfield,
 }
 
+impl RunResult {
+    /// The `metrics.json` object, a contract other tools read: `scenario, mode, seed,
+    /// ideal, backend, shots, replans, rescans, stop_reason, rmse_mm, mae_mm, overcut_pct,
+    /// undercut_pct, iou, objective_volume_mm3, removed_volume_mm3, predicted_iou,
+    /// predicted_constraint_violations, true_constraint_violations, evaluations,
+    /// evaluations_per_s, wall_s, grid`.
+    pub fn metrics_json(
+        &self,
+        scenario: &str,
+        mode: Mode,
+        seed: u64,
+        ideal: bool,
+        backend: &str,
+        grid: &crate::heightfield::Grid,
+    ) -> serde_json::Value {
+        let m = &self.metrics;
+        serde_json::json!({
+            "scenario": scenario,
+            "mode": mode.to_string(),
+            "seed": seed,
+            "ideal": ideal,
+            "backend": backend,
+            "shots": self.shots.len(),
+            "replans": self.replans,
+            "rescans": self.rescans,
+            "stop_reason": self.stop_reason.to_string(),
+            "rmse_mm": m.rmse_mm,
+            "mae_mm": m.mae_mm,
+            "overcut_pct": m.overcut_pct,
+            "undercut_pct": m.undercut_pct,
+            "iou": m.iou,
+            "objective_volume_mm3": m.objective_volume_mm3,
+            "removed_volume_mm3": m.removed_volume_mm3,
+            "predicted_iou": self.predicted.iou,
+            "predicted_constraint_violations": self.predicted_violations,
+            "true_constraint_violations": m.constraint_violations,
+            "evaluations": self.evaluations,
+            "evaluations_per_s": self.evaluations as f64 / self.plan_s.max(1e-9),
+            "wall_s": self.wall_s,
+            "grid": grid,
+        })
+    }
+}
+
 /// Runs the closed loop on `scene` (built from `scenario`) with backend `evaluator`.
 pub fn run(
     scenario: &Scenario,

@@ -1,0 +1,525 @@
+//! Parameter sweeps: a design (full-factorial grid and/or seeded random samples) over any
+//! scenario field, crossed with modes and seeds. Runs are numbered in a fixed order, so a
+//! shard `I/N` (runs with `index % N == I`) is the same slice on every machine and the
+//! union of all shards is the whole sweep. Each run writes `runs/<index>/metrics.json`
+//! atomically; a restarted sweep skips runs whose file exists.
+//!
+//! ```toml
+//! scenario = "square_well"            # a file (relative to the sweep file) or a built-in
+//! seeds = [1, 2, 3]                   # or seeds = { first = 1, count = 10 }
+//! modes = ["feedforward", "feedback"] # default: the scenario's run.mode
+//! ideal = false
+//! [grid]                              # every combination
+//! "planner.nodes" = [2000, 5000]
+//! [random]                            # and/or seeded uniform samples in [lo, hi]
+//! samples = 4
+//! seed = 7
+//! fields = { "planner.lambda" = [1.0, 4.0] }
+//! ```
+
+use crate::error::{EngineError, Result};
+use crate::planner::Evaluator;
+use crate::rng::rng_for;
+use crate::scenario::{Mode, Scenario};
+use crate::sim::{self, RunOptions};
+use rand::Rng as _;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Seeds {
+    List(Vec<u64>),
+    Range { first: u64, count: u64 },
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RandomSpec {
+    samples: usize,
+    #[serde(default)]
+    seed: u64,
+    fields: BTreeMap<String, [f64; 2]>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SweepFile {
+    scenario: String,
+    seeds: Seeds,
+    #[serde(default)]
+    modes: Vec<Mode>,
+    #[serde(default)]
+    ideal: bool,
+    #[serde(default)]
+    grid: BTreeMap<String, Vec<toml::Value>>,
+    random: Option<RandomSpec>,
+}
+
+/// One configuration: field overrides and a mode.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// `(dotted field, value)` in a fixed order.
+    pub fields: Vec<(String, toml::Value)>,
+    /// Mode of the runs.
+    pub mode: Mode,
+    /// The scenario with the overrides applied (validated).
+    pub scenario: Scenario,
+}
+
+/// One run of the sweep.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RunId {
+    /// Position in the whole sweep.
+    pub index: usize,
+    /// Configuration.
+    pub config: usize,
+    /// Seed.
+    pub seed: u64,
+}
+
+/// A validated sweep.
+#[derive(Debug)]
+pub struct Sweep {
+    /// Configurations.
+    pub configs: Vec<Config>,
+    /// Seeds.
+    pub seeds: Vec<u64>,
+    /// Ideal plant for every run.
+    pub ideal: bool,
+    /// Swept field names, in column order.
+    pub columns: Vec<String>,
+}
+
+fn set_field(doc: &mut toml::Table, dotted: &str, value: toml::Value) -> std::result::Result<(), String> {
+    let parts: Vec<&str> = dotted.split('.').collect();
+    let mut table = doc;
+    for p in &parts[..parts.len() - 1] {
+        let entry = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry.as_table_mut().ok_or_else(|| format!("`{p}` is not a table"))?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+impl Sweep {
+    /// Reads and validates a sweep file: every configuration's scenario is built and
+    /// checked before any run starts.
+    pub fn from_path(path: &Path) -> Result<Self> {
+        let src = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| EngineError::ReadScenario {
+            path: path.into(),
+            source,
+        })?;
+        let parse = |m: String| EngineError::ParseScenario {
+            path: src.clone(),
+            message: m,
+        };
+        let invalid = |field: &str, value: String, reason: String| EngineError::InvalidField {
+            path: src.clone(),
+            field: field.into(),
+            value,
+            reason,
+        };
+        let f: SweepFile = toml::from_str(&text).map_err(|e| parse(e.to_string().trim_end().into()))?;
+        let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let scenario_path = base_dir.join(&f.scenario);
+        let (base_text, base_src, scen_dir) = if scenario_path.exists() {
+            let t = std::fs::read_to_string(&scenario_path).map_err(|source| EngineError::ReadScenario {
+                path: scenario_path.clone(),
+                source,
+            })?;
+            (
+                t,
+                scenario_path.display().to_string(),
+                scenario_path.parent().map(Path::to_path_buf).unwrap_or_default(),
+            )
+        } else if let Some((_, t)) = crate::scenario::BUILTIN.iter().find(|(n, _)| *n == f.scenario) {
+            (
+                t.to_string(),
+                format!("<embedded {}>", f.scenario),
+                PathBuf::from("scenarios"),
+            )
+        } else {
+            return Err(invalid(
+                "scenario",
+                f.scenario.clone(),
+                "no such file (relative to the sweep file) and not a built-in scenario".into(),
+            ));
+        };
+        let base_doc: toml::Table = toml::from_str(&base_text).map_err(|e| parse(format!("{base_src}: {e}")))?;
+        let seeds: Vec<u64> = match f.seeds {
+            Seeds::List(v) => v,
+            Seeds::Range { first, count } => (first..first + count).collect(),
+        };
+        if seeds.is_empty() {
+            return Err(invalid("seeds", "[]".into(), "at least one seed".into()));
+        }
+        // Design points: the grid's cartesian product, then the random samples.
+        let mut points: Vec<Vec<(String, toml::Value)>> = vec![Vec::new()];
+        for (field, values) in &f.grid {
+            if values.is_empty() {
+                return Err(invalid(
+                    &format!("grid.\"{field}\""),
+                    "[]".into(),
+                    "at least one value".into(),
+                ));
+            }
+            points = points
+                .iter()
+                .flat_map(|p| {
+                    values
+                        .iter()
+                        .map(move |v| [p.clone(), vec![(field.clone(), v.clone())]].concat())
+                })
+                .collect();
+        }
+        let mut columns: Vec<String> = f.grid.keys().cloned().collect();
+        if let Some(r) = &f.random {
+            if r.samples == 0 {
+                return Err(invalid("random.samples", "0".into(), "at least 1".into()));
+            }
+            let mut rng = rng_for(r.seed, "sweep-random", 0);
+            let base = points;
+            points = Vec::new();
+            for _ in 0..r.samples {
+                let draw: Vec<(String, toml::Value)> = r
+                    .fields
+                    .iter()
+                    .map(|(k, [lo, hi])| {
+                        let v = if lo < hi { rng.random_range(*lo..*hi) } else { *lo };
+                        (k.clone(), toml::Value::Float(v))
+                    })
+                    .collect();
+                for p in &base {
+                    points.push([p.clone(), draw.clone()].concat());
+                }
+            }
+            columns.extend(r.fields.keys().cloned());
+        }
+        let modes = if f.modes.is_empty() {
+            vec![None]
+        } else {
+            f.modes.iter().map(|m| Some(*m)).collect()
+        };
+        let mut configs = Vec::new();
+        for p in &points {
+            let mut doc = base_doc.clone();
+            for (field, v) in p {
+                set_field(&mut doc, field, v.clone()).map_err(|why| invalid(field, v.to_string(), why))?;
+            }
+            let text = toml::to_string(&doc).map_err(|e| parse(e.to_string()))?;
+            let label = p
+                .iter()
+                .map(|(k, v)| format!("{k} = {v}"))
+                .collect::<Vec<_>>()
+                .join(", ");
+            let scenario = Scenario::from_toml(
+                &text,
+                &format!("{src} (scenario {base_src} with {label})"),
+                scen_dir.clone(),
+            )?;
+            scenario.build_scene(seeds[0])?;
+            for m in &modes {
+                let mode = m.unwrap_or(scenario.file.run.mode);
+                configs.push(Config {
+                    fields: p.clone(),
+                    mode,
+                    scenario: scenario.clone(),
+                });
+            }
+        }
+        Ok(Sweep {
+            configs,
+            seeds,
+            ideal: f.ideal,
+            columns,
+        })
+    }
+
+    /// Every run, in sweep order (configuration-major, seed-minor).
+    pub fn runs(&self) -> Vec<RunId> {
+        let mut out = Vec::new();
+        for c in 0..self.configs.len() {
+            for &seed in &self.seeds {
+                out.push(RunId {
+                    index: out.len(),
+                    config: c,
+                    seed,
+                });
+            }
+        }
+        out
+    }
+
+    /// The runs of shard `i` of `n`.
+    pub fn shard(&self, i: usize, n: usize) -> Vec<RunId> {
+        self.runs().into_iter().filter(|r| r.index % n == i).collect()
+    }
+
+    /// Writes the design (configurations and columns) so `summarize` can label rows.
+    pub fn write_design(&self, out: &Path) -> Result<()> {
+        let configs: Vec<serde_json::Value> = self
+            .configs
+            .iter()
+            .enumerate()
+            .map(|(k, c)| {
+                let fields: serde_json::Map<String, serde_json::Value> = c
+                    .fields
+                    .iter()
+                    .map(|(f, v)| (f.clone(), serde_json::Value::String(v.to_string())))
+                    .collect();
+                serde_json::json!({"config": k, "mode": c.mode.to_string(), "fields": fields})
+            })
+            .collect();
+        let v = serde_json::json!({"columns": self.columns, "seeds": self.seeds, "ideal": self.ideal, "configs": configs, "runs": self.runs().len()});
+        write_atomic(
+            &out.join("design.json"),
+            &(serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"),
+        )
+    }
+
+    /// Runs `ids` (skipping those already done) on `jobs` threads; `done` is called after
+    /// each finished or skipped run. Returns how many were run now.
+    pub fn execute(
+        &self,
+        ids: &[RunId],
+        out: &Path,
+        jobs: usize,
+        evaluator: &dyn Evaluator,
+        done: &(dyn Fn(RunId, bool) + Sync),
+    ) -> Result<usize> {
+        use rayon::prelude::*;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(jobs.max(1))
+            .build()
+            .map_err(|e| EngineError::Array {
+                path: out.into(),
+                message: e.to_string(),
+            })?;
+        let results: Vec<Result<bool>> = pool.install(|| {
+            ids.par_iter()
+                .map(|id| {
+                    let dir = out.join("runs").join(format!("{:06}", id.index));
+                    let path = dir.join("metrics.json");
+                    if path.exists() {
+                        done(*id, false);
+                        return Ok(false);
+                    }
+                    let c = &self.configs[id.config];
+                    let scene = c.scenario.build_scene(id.seed)?;
+                    let r = sim::run(
+                        &c.scenario,
+                        &scene,
+                        RunOptions {
+                            mode: c.mode,
+                            ideal: self.ideal,
+                            seed: id.seed,
+                        },
+                        evaluator,
+                        &mut |_| {},
+                    )?;
+                    let mut m = r.metrics_json(
+                        &c.scenario.file.name,
+                        c.mode,
+                        id.seed,
+                        self.ideal,
+                        evaluator.name(),
+                        scene.grid(),
+                    );
+                    m["run"] = id.index.into();
+                    m["config"] = id.config.into();
+                    for (f, v) in &c.fields {
+                        m[f.as_str()] = serde_json::Value::String(v.to_string());
+                    }
+                    std::fs::create_dir_all(&dir).map_err(|source| EngineError::Write {
+                        path: dir.clone(),
+                        source,
+                    })?;
+                    write_atomic(&path, &(serde_json::to_string_pretty(&m).unwrap_or_default() + "\n"))?;
+                    done(*id, true);
+                    Ok(true)
+                })
+                .collect()
+        });
+        let mut ran = 0;
+        for r in results {
+            ran += r? as usize;
+        }
+        Ok(ran)
+    }
+}
+
+fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).map_err(|source| EngineError::Write {
+        path: tmp.clone(),
+        source,
+    })?;
+    std::fs::rename(&tmp, path).map_err(|source| EngineError::Write {
+        path: path.into(),
+        source,
+    })
+}
+
+/// Columns of `results.csv` that depend on the machine, not on the design and seed.
+pub const TIMING_COLUMNS: [&str; 3] = ["wall_s", "evaluations_per_s", "backend"];
+
+/// Collects every `runs/*/metrics.json` under `out` into `results.csv` (one row per run,
+/// in run order) and `summary.csv` (mean ± sd per configuration); returns the summary rows.
+pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
+    let runs_dir = out.join("runs");
+    let rd = std::fs::read_dir(&runs_dir).map_err(|source| EngineError::ReadScenario {
+        path: runs_dir.clone(),
+        source,
+    })?;
+    let mut rows: Vec<serde_json::Value> = Vec::new();
+    for e in rd.flatten() {
+        let p = e.path().join("metrics.json");
+        if let Ok(t) = std::fs::read_to_string(&p) {
+            let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| EngineError::Array {
+                path: p.clone(),
+                message: e.to_string(),
+            })?;
+            rows.push(v);
+        }
+    }
+    rows.sort_by_key(|r| r["run"].as_u64().unwrap_or(u64::MAX));
+    let mut cols: Vec<String> = Vec::new();
+    for r in &rows {
+        if let Some(o) = r.as_object() {
+            for (k, v) in o {
+                if !v.is_object() && !cols.contains(k) {
+                    cols.push(k.clone());
+                }
+            }
+        }
+    }
+    let cell = |v: &serde_json::Value| match v {
+        serde_json::Value::String(s) => s.replace(',', ";"),
+        serde_json::Value::Null => String::new(),
+        other => other.to_string(),
+    };
+    let mut csv = cols.join(",") + "\n";
+    for r in &rows {
+        csv += &(cols.iter().map(|c| cell(&r[c.as_str()])).collect::<Vec<_>>().join(",") + "\n");
+    }
+    std::fs::write(out.join("results.csv"), csv).map_err(|source| EngineError::Write {
+        path: out.join("results.csv"),
+        source,
+    })?;
+    // Mean ± sd per configuration.
+    let metrics = [
+        "iou",
+        "overcut_pct",
+        "undercut_pct",
+        "rmse_mm",
+        "mae_mm",
+        "shots",
+        "predicted_iou",
+        "true_constraint_violations",
+    ];
+    let mut by_config: BTreeMap<u64, Vec<&serde_json::Value>> = BTreeMap::new();
+    for r in &rows {
+        by_config.entry(r["config"].as_u64().unwrap_or(0)).or_default().push(r);
+    }
+    let label_cols: Vec<String> = cols
+        .iter()
+        .filter(|c| c.contains('.') || c.as_str() == "mode" || c.as_str() == "scenario")
+        .cloned()
+        .collect();
+    let mut summary = Vec::new();
+    for (cfg, rs) in &by_config {
+        let mut row = BTreeMap::new();
+        row.insert("config".to_string(), cfg.to_string());
+        row.insert("runs".to_string(), rs.len().to_string());
+        for c in &label_cols {
+            row.insert(c.clone(), cell(&rs[0][c.as_str()]));
+        }
+        for m in metrics {
+            let v: Vec<f64> = rs.iter().filter_map(|r| r[m].as_f64()).collect();
+            let n = v.len().max(1) as f64;
+            let mean = v.iter().sum::<f64>() / n;
+            let sd = if v.len() > 1 {
+                (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+            } else {
+                0.0
+            };
+            row.insert(format!("{m}_mean"), format!("{mean:.6}"));
+            row.insert(format!("{m}_sd"), format!("{sd:.6}"));
+        }
+        summary.push(row);
+    }
+    if let Some(first) = summary.first() {
+        let keys: Vec<&String> = first.keys().collect();
+        let mut s = keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(",") + "\n";
+        for r in &summary {
+            s += &(keys
+                .iter()
+                .map(|k| r.get(*k).cloned().unwrap_or_default())
+                .collect::<Vec<_>>()
+                .join(",")
+                + "\n");
+        }
+        std::fs::write(out.join("summary.csv"), s).map_err(|source| EngineError::Write {
+            path: out.join("summary.csv"),
+            source,
+        })?;
+    }
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, text: &str) -> PathBuf {
+        let p = dir.join("sweep.toml");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn design_is_the_grid_product_times_modes_and_seeds() {
+        let dir = std::env::temp_dir().join(format!("rats-sweep-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = write(&dir, "scenario = \"square_well\"\nseeds = { first = 3, count = 2 }\nmodes = [\"feedforward\", \"feedback\"]\n[grid]\n\"planner.nodes\" = [500, 800]\n\"plant.debris_loss_per_shot\" = [0.0, 0.01, 0.02]\n");
+        let s = Sweep::from_path(&p).unwrap();
+        assert_eq!(s.configs.len(), 2 * 3 * 2);
+        assert_eq!(s.runs().len(), 24);
+        assert_eq!(s.seeds, vec![3, 4]);
+        assert_eq!(s.configs[0].scenario.file.planner.nodes, 500);
+        assert_eq!(s.configs.last().unwrap().scenario.file.plant.debris_loss_per_shot, 0.02);
+        let shards: Vec<usize> = (0..3).map(|i| s.shard(i, 3).len()).collect();
+        assert_eq!(shards, vec![8, 8, 8]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn unknown_field_or_wrong_type_is_rejected_before_any_run() {
+        let dir = std::env::temp_dir().join(format!("rats-sweep-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = write(
+            &dir,
+            "scenario = \"square_well\"\nseeds = [1]\n[grid]\n\"planner.nodez\" = [500]\n",
+        );
+        let e = Sweep::from_path(&p).unwrap_err().to_string();
+        assert!(e.contains("nodez") && e.contains("sweep.toml"), "{e}");
+        let p = write(
+            &dir,
+            "scenario = \"square_well\"\nseeds = [1]\n[grid]\n\"planner.nodes\" = [\"many\"]\n",
+        );
+        let e = Sweep::from_path(&p).unwrap_err().to_string();
+        assert!(e.contains("many") && e.contains("planner.nodes"), "{e}");
+        let p = write(
+            &dir,
+            "scenario = \"square_well\"\nseeds = [1]\n[grid]\n\"planner.lambda\" = [0.5]\n",
+        );
+        let e = Sweep::from_path(&p).unwrap_err().to_string();
+        assert!(e.contains("planner.lambda") && e.contains("0.5"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

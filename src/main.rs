@@ -77,6 +77,13 @@ enum Command {
         /// Evaluation backend.
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+        /// Record the run for the rerun viewer into FILE.rrd (needs the `rerun` feature).
+        #[arg(long, value_name = "FILE.rrd")]
+        rerun: Option<PathBuf>,
+        /// Stream the run to a live rerun viewer at ADDR, e.g.
+        /// rerun+http://127.0.0.1:9876/proxy (needs the `rerun` feature).
+        #[arg(long, value_name = "ADDR", conflicts_with = "rerun")]
+        rerun_connect: Option<String>,
     },
     /// Plan one tree from the initial surface and print its shots and predicted metrics.
     Plan {
@@ -162,6 +169,56 @@ fn load(arg: Option<&str>) -> Result<Scenario> {
     bail!("scenario `{arg}`: no such file, and not a built-in scenario (square_well, subsurface_sphere, ex_vivo_4x4)")
 }
 
+#[cfg(feature = "rerun")]
+mod recording;
+#[cfg(feature = "rerun")]
+use recording::{Recording, Sink};
+
+/// Where a recording goes (the `rerun` feature is off: nothing can be recorded).
+#[cfg(not(feature = "rerun"))]
+enum Sink {}
+#[cfg(not(feature = "rerun"))]
+enum Recording {}
+
+fn recording_sink(file: Option<PathBuf>, addr: Option<String>) -> Result<Option<Sink>> {
+    #[cfg(feature = "rerun")]
+    {
+        Ok(file.map(Sink::File).or(addr.map(Sink::Connect)))
+    }
+    #[cfg(not(feature = "rerun"))]
+    {
+        if file.is_some() || addr.is_some() {
+            bail!("--rerun/--rerun-connect: this rats was built without the `rerun` feature; rebuild with `cargo build --release --features rerun`");
+        }
+        Ok(None)
+    }
+}
+
+#[cfg(feature = "rerun")]
+fn open_recording(s: Sink, name: &str, scene: &rats_engine::scene::Scene, lti: rats_engine::LtiParams) -> Result<Recording> {
+    Recording::open(s, name, scene, lti)
+}
+#[cfg(feature = "rerun")]
+fn record_shot(r: &Recording, p: &sim::Progress) -> Result<()> {
+    r.shot(p)
+}
+#[cfg(feature = "rerun")]
+fn finish_recording(r: Recording) -> Result<()> {
+    r.finish()
+}
+#[cfg(not(feature = "rerun"))]
+fn open_recording(s: Sink, _: &str, _: &rats_engine::scene::Scene, _: rats_engine::LtiParams) -> Result<Recording> {
+    match s {}
+}
+#[cfg(not(feature = "rerun"))]
+fn record_shot(r: &Recording, _: &sim::Progress) -> Result<()> {
+    match *r {}
+}
+#[cfg(not(feature = "rerun"))]
+fn finish_recording(r: Recording) -> Result<()> {
+    match r {}
+}
+
 /// The chosen evaluation backend and a description of where it runs.
 struct Backend {
     evaluator: Box<dyn Evaluator>,
@@ -198,17 +255,10 @@ impl Backend {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run {
-            scenario,
-            mode,
-            ideal,
-            seed,
-            out,
-            json,
-            backend,
-        } => {
+        Command::Run { scenario, mode, ideal, seed, out, json, backend, rerun, rerun_connect } => {
+            let sink = recording_sink(rerun, rerun_connect)?;
             let b = Backend::open(backend)?;
-            cmd_run(scenario.as_deref(), mode, ideal, seed, out, json, &b)
+            cmd_run(scenario.as_deref(), mode, ideal, seed, out, json, &b, sink)
         }
         Command::Plan {
             scenario,
@@ -259,6 +309,7 @@ fn cmd_run(
     out: Option<PathBuf>,
     json: bool,
     backend: &Backend,
+    sink: Option<Sink>,
 ) -> Result<()> {
     let sc = load(scenario)?;
     let mode = match mode {
@@ -276,11 +327,22 @@ fn cmd_run(
     );
     bar.set_prefix(format!("{} {mode}", sc.file.name));
     let opts = RunOptions { mode, ideal, seed };
+    let recording = sink.map(|s| open_recording(s, &sc.file.name, &scene, sc.laser().lti)).transpose()?;
+    let mut record_err = None;
     let result = sim::run(&sc, &scene, opts, evaluator, &mut |p| {
         bar.set_position(p.shots as u64);
         bar.set_message(format!("replans {} believed UC {:.1}%", p.replans, p.belief_uc_pct));
+        if let (Some(r), None) = (&recording, &record_err) {
+            record_err = record_shot(r, &p).err();
+        }
     })?;
     bar.finish_and_clear();
+    if let Some(e) = record_err {
+        eprintln!("warning: the rerun recording stopped early: {e:#}");
+    }
+    if let Some(r) = recording {
+        finish_recording(r)?;
+    }
     let out = out.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}", sc.file.name)));
     let mut m = result.metrics_json(&sc.file.name, mode, seed, ideal, evaluator.name(), scene.grid());
     m["adapter"] = json!(backend.adapter);

@@ -67,7 +67,7 @@ pub struct ExecutedShot {
 
 /// Progress after each executed shot.
 #[derive(Clone, Copy, Debug)]
-pub struct Progress {
+pub struct Progress<'a> {
     /// Shots executed so far.
     pub shots: usize,
     /// The shot budget.
@@ -76,6 +76,16 @@ pub struct Progress {
     pub replans: usize,
     /// Believed undercut (%).
     pub belief_uc_pct: f64,
+    /// The shot just executed.
+    pub shot: &'a ExecutedShot,
+    /// True surface after it.
+    pub truth: &'a Heightfield,
+    /// Planner's belief after it.
+    pub belief: &'a Heightfield,
+    /// Volumes after it.
+    pub history: &'a HistoryRow,
+    /// True when this shot is the first of a new plan.
+    pub first_of_plan: bool,
 }
 
 /// Removed volume after a shot, in truth and as the planner believes it.
@@ -246,7 +256,7 @@ pub fn run(
             break StopReason::NoImprovingShot;
         }
         let k = horizon.min(plan.shots.len()).min(f.run.max_shots - shots.len());
-        for shot in &plan.shots[..k] {
+        for (k_in_plan, shot) in plan.shots[..k].iter().enumerate() {
             let fired = plant.fire(shot);
             let (lo, hi) = belief.min_max();
             let before = belief.z_mm.clone();
@@ -268,6 +278,11 @@ pub fn run(
                 max_shots: f.run.max_shots,
                 replans,
                 belief_uc_pct: uc,
+                shot: shots.last().expect("just pushed"),
+                truth: &plant.surface,
+                belief: &belief,
+                history: history.last().expect("just pushed"),
+                first_of_plan: k_in_plan == 0,
             });
         }
     };

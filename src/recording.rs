@@ -1,0 +1,107 @@
+//! rerun recordings of a run (cargo feature `rerun`): `rats run --rerun FILE.rrd` or
+//! `--rerun-connect ADDR` (a live viewer, e.g. `rerun+http://127.0.0.1:9876/proxy`).
+//!
+//! Entities (tissue frame, mm, z up):
+//! - `tissue/initial`, `tissue/objective`, `tissue/constraint`: meshes, logged once;
+//! - `tissue/surface`: the true surface as a mesh at the start of every plan, and as a
+//!   depth image (`tissue/depth`) after every shot, on the `shot` timeline;
+//! - `shots/beam`: each shot's beam as an arrow into its aim point, `shots/crater` its
+//!   nominal crater outline;
+//! - `metrics/*`: IoU, predicted IoU and removed volume as time series.
+
+use anyhow::{Context, Result};
+use rats_engine::heightfield::Heightfield;
+use rats_engine::scene::Scene;
+use rats_engine::sim::Progress;
+
+/// Where the recording goes.
+pub enum Sink {
+    /// A `.rrd` file.
+    File(std::path::PathBuf),
+    /// A running viewer.
+    Connect(String),
+}
+
+/// An open recording.
+pub struct Recording {
+    rec: rerun::RecordingStream,
+    lti: rats_engine::LtiParams,
+}
+
+fn mesh(hf: &Heightfield, z: &[f32], color: [u8; 3], skip_neg_inf: bool) -> rerun::Mesh3D {
+    let g = hf.grid;
+    let pos: Vec<[f32; 3]> = (0..g.len())
+        .map(|i| {
+            let v = if skip_neg_inf && !z[i].is_finite() { f32::NAN } else { z[i] };
+            [g.x_mm(i % g.nx) as f32, g.y_mm(i / g.nx) as f32, v]
+        })
+        .collect();
+    let mut tris = Vec::new();
+    for iy in 0..g.ny - 1 {
+        for ix in 0..g.nx - 1 {
+            let i = (iy * g.nx + ix) as u32;
+            let (a, b, c, d) = (i, i + 1, i + g.nx as u32, i + g.nx as u32 + 1);
+            if [a, b, c, d].iter().all(|&k| pos[k as usize][2].is_finite()) {
+                tris.push([a, b, d]);
+                tris.push([a, d, c]);
+            }
+        }
+    }
+    rerun::Mesh3D::new(pos.iter().map(|p| if p[2].is_finite() { *p } else { [p[0], p[1], 0.0] }))
+        .with_triangle_indices(tris)
+        .with_albedo_factor(rerun::Color::from_rgb(color[0], color[1], color[2]))
+}
+
+impl Recording {
+    /// Opens the recording and logs the static scene.
+    pub fn open(sink: Sink, name: &str, scene: &Scene, lti: rats_engine::LtiParams) -> Result<Self> {
+        let builder = rerun::RecordingStreamBuilder::new(format!("rats/{name}"));
+        let rec = match sink {
+            Sink::File(p) => builder.save(&p).with_context(|| format!("--rerun {}", p.display()))?,
+            Sink::Connect(addr) => builder.connect_grpc_opts(addr.clone()).with_context(|| format!("--rerun-connect {addr}"))?,
+        };
+        rec.log_static("tissue", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
+        rec.log_static("tissue/initial", &mesh(&scene.z0, &scene.z0.z_mm, [200, 200, 190], false))?;
+        rec.log_static("tissue/objective", &mesh(&scene.z0, &scene.target, [60, 160, 60], false))?;
+        if scene.constraint.iter().any(|c| c.is_finite()) {
+            rec.log_static("tissue/constraint", &mesh(&scene.z0, &scene.constraint, [220, 40, 40], true))?;
+        }
+        Ok(Recording { rec, lti })
+    }
+
+    /// Logs one executed shot.
+    pub fn shot(&self, p: &Progress) -> Result<()> {
+        let rec = &self.rec;
+        rec.set_time_sequence("shot", p.shots as i64);
+        let g = p.truth.grid;
+        if p.first_of_plan {
+            rec.log("tissue/surface", &mesh(p.truth, &p.truth.z_mm, [230, 170, 120], false))?;
+        }
+        let depth_mm: Vec<f32> = p.truth.z_mm.iter().map(|z| -z).collect();
+        let bytes: Vec<u8> = depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect();
+        let depth = rerun::DepthImage::from_data_type_and_bytes(bytes, [g.nx as u32, g.ny as u32], rerun::ChannelDatatype::F32).with_meter(1.0);
+        rec.log("tissue/depth", &depth)?;
+        let s = &p.shot.shot;
+        let v = rats_engine::lti::beam_direction(s.tilt_x_rad, s.tilt_y_rad);
+        let aim = [p.shot.fired.x_mm, p.shot.fired.y_mm, s.z_mm];
+        let len = 3.0f32;
+        let origin = [aim[0] - len * v[0], aim[1] - len * v[1], aim[2] - len * v[2]];
+        rec.log("shots/beam", &rerun::Arrows3D::from_vectors([[len * v[0], len * v[1], len * v[2]]]).with_origins([origin]).with_colors([rerun::Color::from_rgb(255, 40, 40)]))?;
+        let r = self.lti.radius_mm(s.energy_j as f64) as f32;
+        let ring: Vec<[f32; 3]> = (0..=48).map(|k| {
+            let a = std::f32::consts::TAU * k as f32 / 48.0;
+            [aim[0] + r * a.cos(), aim[1] + r * a.sin(), aim[2] + 0.01]
+        }).collect();
+        rec.log("shots/crater", &rerun::LineStrips3D::new([ring]).with_colors([rerun::Color::from_rgb(255, 200, 0)]))?;
+        rec.log("metrics/iou", &rerun::Scalars::single(p.history.iou))?;
+        rec.log("metrics/predicted_iou", &rerun::Scalars::single(p.history.predicted_iou))?;
+        rec.log("metrics/removed_volume_mm3", &rerun::Scalars::single(p.history.removed_volume_mm3))?;
+        Ok(())
+    }
+
+    /// Flushes everything to the sink.
+    pub fn finish(self) -> Result<()> {
+        self.rec.flush_blocking().context("flushing the rerun recording")?;
+        Ok(())
+    }
+}

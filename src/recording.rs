@@ -49,13 +49,14 @@ fn mesh(hf: &Heightfield, z: &[f32], color: [u8; 3], skip_neg_inf: bool) -> reru
     }
     rerun::Mesh3D::new(pos.iter().map(|p| if p[2].is_finite() { *p } else { [p[0], p[1], 0.0] }))
         .with_triangle_indices(tris)
-        .with_albedo_factor(rerun::Color::from_rgb(color[0], color[1], color[2]))
+        .with_albedo_factor(rerun::Rgba32::from_rgb(color[0], color[1], color[2]))
 }
 
 impl Recording {
     /// Opens the recording and logs the static scene.
     pub fn open(sink: Sink, name: &str, scene: &Scene, lti: rats_engine::LtiParams) -> Result<Self> {
-        let builder = rerun::RecordingStreamBuilder::new(format!("rats/{name}"));
+        let _ = name;
+        let builder = rerun::RecordingStreamBuilder::new("rats");
         let rec = match sink {
             Sink::File(p) => builder.save(&p).with_context(|| format!("--rerun {}", p.display()))?,
             Sink::Connect(addr) => builder.connect_grpc_opts(addr.clone()).with_context(|| format!("--rerun-connect {addr}"))?,

@@ -472,3 +472,26 @@ fn a_sweep_over_a_missing_field_fails_before_any_run() {
     );
     assert!(!out.join("runs").exists(), "no run started");
 }
+
+#[cfg(feature = "rerun")]
+#[test]
+fn rerun_recording_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), SMALL);
+    let rrd = dir.path().join("run.rrd");
+    let o = rats(&["run", sc.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap(), "--rerun", rrd.to_str().unwrap(), "--json"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("recording stopped early"), "{}", stderr(&o));
+    let bytes = std::fs::read(&rrd).unwrap();
+    // rerun's file header starts with its magic "RRF2".
+    assert_eq!(&bytes[..4], b"RRF2", "not an .rrd file");
+    assert!(bytes.len() > 50_000, "suspiciously small recording: {} bytes", bytes.len());
+}
+
+#[cfg(not(feature = "rerun"))]
+#[test]
+fn rerun_flag_without_the_feature_says_how_to_get_it() {
+    let o = rats(&["run", "small_well", "--rerun", "x.rrd"], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--features rerun"), "{}", stderr(&o));
+}

@@ -499,6 +499,27 @@ mod tests {
     }
 
     #[test]
+    fn random_design_is_seeded_and_within_bounds() {
+        let dir = std::env::temp_dir().join(format!("rats-sweep-rnd-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = "scenario = \"square_well\"\nseeds = [1, 2]\n[grid]\n\"planner.nodes\" = [400, 600]\n[random]\nsamples = 5\nseed = 9\nfields = { \"planner.lambda\" = [1.0, 4.0], \"plant.speckle_sd_mm\" = [0.0, 0.05] }\n";
+        let p = write(&dir, text);
+        let a = Sweep::from_path(&p).unwrap();
+        let b = Sweep::from_path(&p).unwrap();
+        assert_eq!(a.configs.len(), 2 * 5);
+        assert_eq!(a.runs().len(), 20);
+        for (x, y) in a.configs.iter().zip(&b.configs) {
+            assert_eq!(x.scenario.file.planner.lambda, y.scenario.file.planner.lambda, "same seed, same design");
+            assert!((1.0..4.0).contains(&x.scenario.file.planner.lambda));
+            assert!((0.0..0.05).contains(&x.scenario.file.plant.speckle_sd_mm));
+        }
+        let lambdas: std::collections::BTreeSet<u64> = a.configs.iter().map(|c| c.scenario.file.planner.lambda.to_bits()).collect();
+        assert_eq!(lambdas.len(), 5, "five distinct samples");
+        assert_eq!(a.columns, vec!["planner.nodes", "planner.lambda", "plant.speckle_sd_mm"]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn unknown_field_or_wrong_type_is_rejected_before_any_run() {
         let dir = std::env::temp_dir().join(format!("rats-sweep-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

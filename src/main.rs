@@ -195,7 +195,12 @@ fn recording_sink(file: Option<PathBuf>, addr: Option<String>) -> Result<Option<
 }
 
 #[cfg(feature = "rerun")]
-fn open_recording(s: Sink, name: &str, scene: &rats_engine::scene::Scene, lti: rats_engine::LtiParams) -> Result<Recording> {
+fn open_recording(
+    s: Sink,
+    name: &str,
+    scene: &rats_engine::scene::Scene,
+    lti: rats_engine::LtiParams,
+) -> Result<Recording> {
     Recording::open(s, name, scene, lti)
 }
 #[cfg(feature = "rerun")]
@@ -255,7 +260,17 @@ impl Backend {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run { scenario, mode, ideal, seed, out, json, backend, rerun, rerun_connect } => {
+        Command::Run {
+            scenario,
+            mode,
+            ideal,
+            seed,
+            out,
+            json,
+            backend,
+            rerun,
+            rerun_connect,
+        } => {
             let sink = recording_sink(rerun, rerun_connect)?;
             let b = Backend::open(backend)?;
             cmd_run(scenario.as_deref(), mode, ideal, seed, out, json, &b, sink)
@@ -327,7 +342,9 @@ fn cmd_run(
     );
     bar.set_prefix(format!("{} {mode}", sc.file.name));
     let opts = RunOptions { mode, ideal, seed };
-    let recording = sink.map(|s| open_recording(s, &sc.file.name, &scene, sc.laser().lti)).transpose()?;
+    let recording = sink
+        .map(|s| open_recording(s, &sc.file.name, &scene, sc.laser().lti))
+        .transpose()?;
     let mut record_err = None;
     let result = sim::run(&sc, &scene, opts, evaluator, &mut |p| {
         bar.set_position(p.shots as u64);

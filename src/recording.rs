@@ -32,7 +32,11 @@ fn mesh(hf: &Heightfield, z: &[f32], color: [u8; 3], skip_neg_inf: bool) -> reru
     let g = hf.grid;
     let pos: Vec<[f32; 3]> = (0..g.len())
         .map(|i| {
-            let v = if skip_neg_inf && !z[i].is_finite() { f32::NAN } else { z[i] };
+            let v = if skip_neg_inf && !z[i].is_finite() {
+                f32::NAN
+            } else {
+                z[i]
+            };
             [g.x_mm(i % g.nx) as f32, g.y_mm(i / g.nx) as f32, v]
         })
         .collect();
@@ -47,9 +51,12 @@ fn mesh(hf: &Heightfield, z: &[f32], color: [u8; 3], skip_neg_inf: bool) -> reru
             }
         }
     }
-    rerun::Mesh3D::new(pos.iter().map(|p| if p[2].is_finite() { *p } else { [p[0], p[1], 0.0] }))
-        .with_triangle_indices(tris)
-        .with_albedo_factor(rerun::Rgba32::from_rgb(color[0], color[1], color[2]))
+    rerun::Mesh3D::new(
+        pos.iter()
+            .map(|p| if p[2].is_finite() { *p } else { [p[0], p[1], 0.0] }),
+    )
+    .with_triangle_indices(tris)
+    .with_albedo_factor(rerun::Rgba32::from_rgb(color[0], color[1], color[2]))
 }
 
 impl Recording {
@@ -59,13 +66,24 @@ impl Recording {
         let builder = rerun::RecordingStreamBuilder::new("rats");
         let rec = match sink {
             Sink::File(p) => builder.save(&p).with_context(|| format!("--rerun {}", p.display()))?,
-            Sink::Connect(addr) => builder.connect_grpc_opts(addr.clone()).with_context(|| format!("--rerun-connect {addr}"))?,
+            Sink::Connect(addr) => builder
+                .connect_grpc_opts(addr.clone())
+                .with_context(|| format!("--rerun-connect {addr}"))?,
         };
         rec.log_static("tissue", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
-        rec.log_static("tissue/initial", &mesh(&scene.z0, &scene.z0.z_mm, [200, 200, 190], false))?;
-        rec.log_static("tissue/objective", &mesh(&scene.z0, &scene.target, [60, 160, 60], false))?;
+        rec.log_static(
+            "tissue/initial",
+            &mesh(&scene.z0, &scene.z0.z_mm, [200, 200, 190], false),
+        )?;
+        rec.log_static(
+            "tissue/objective",
+            &mesh(&scene.z0, &scene.target, [60, 160, 60], false),
+        )?;
         if scene.constraint.iter().any(|c| c.is_finite()) {
-            rec.log_static("tissue/constraint", &mesh(&scene.z0, &scene.constraint, [220, 40, 40], true))?;
+            rec.log_static(
+                "tissue/constraint",
+                &mesh(&scene.z0, &scene.constraint, [220, 40, 40], true),
+            )?;
         }
         Ok(Recording { rec, lti })
     }
@@ -80,23 +98,41 @@ impl Recording {
         }
         let depth_mm: Vec<f32> = p.truth.z_mm.iter().map(|z| -z).collect();
         let bytes: Vec<u8> = depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect();
-        let depth = rerun::DepthImage::from_data_type_and_bytes(bytes, [g.nx as u32, g.ny as u32], rerun::ChannelDatatype::F32).with_meter(1.0);
+        let depth =
+            rerun::DepthImage::from_data_type_and_bytes(bytes, [g.nx as u32, g.ny as u32], rerun::ChannelDatatype::F32)
+                .with_meter(1.0);
         rec.log("tissue/depth", &depth)?;
         let s = &p.shot.shot;
         let v = rats_engine::lti::beam_direction(s.tilt_x_rad, s.tilt_y_rad);
         let aim = [p.shot.fired.x_mm, p.shot.fired.y_mm, s.z_mm];
         let len = 3.0f32;
         let origin = [aim[0] - len * v[0], aim[1] - len * v[1], aim[2] - len * v[2]];
-        rec.log("shots/beam", &rerun::Arrows3D::from_vectors([[len * v[0], len * v[1], len * v[2]]]).with_origins([origin]).with_colors([rerun::Color::from_rgb(255, 40, 40)]))?;
+        rec.log(
+            "shots/beam",
+            &rerun::Arrows3D::from_vectors([[len * v[0], len * v[1], len * v[2]]])
+                .with_origins([origin])
+                .with_colors([rerun::Color::from_rgb(255, 40, 40)]),
+        )?;
         let r = self.lti.radius_mm(s.energy_j as f64) as f32;
-        let ring: Vec<[f32; 3]> = (0..=48).map(|k| {
-            let a = std::f32::consts::TAU * k as f32 / 48.0;
-            [aim[0] + r * a.cos(), aim[1] + r * a.sin(), aim[2] + 0.01]
-        }).collect();
-        rec.log("shots/crater", &rerun::LineStrips3D::new([ring]).with_colors([rerun::Color::from_rgb(255, 200, 0)]))?;
+        let ring: Vec<[f32; 3]> = (0..=48)
+            .map(|k| {
+                let a = std::f32::consts::TAU * k as f32 / 48.0;
+                [aim[0] + r * a.cos(), aim[1] + r * a.sin(), aim[2] + 0.01]
+            })
+            .collect();
+        rec.log(
+            "shots/crater",
+            &rerun::LineStrips3D::new([ring]).with_colors([rerun::Color::from_rgb(255, 200, 0)]),
+        )?;
         rec.log("metrics/iou", &rerun::Scalars::single(p.history.iou))?;
-        rec.log("metrics/predicted_iou", &rerun::Scalars::single(p.history.predicted_iou))?;
-        rec.log("metrics/removed_volume_mm3", &rerun::Scalars::single(p.history.removed_volume_mm3))?;
+        rec.log(
+            "metrics/predicted_iou",
+            &rerun::Scalars::single(p.history.predicted_iou),
+        )?;
+        rec.log(
+            "metrics/removed_volume_mm3",
+            &rerun::Scalars::single(p.history.removed_volume_mm3),
+        )?;
         Ok(())
     }
 

@@ -479,13 +479,28 @@ fn rerun_recording_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let sc = scenario(dir.path(), SMALL);
     let rrd = dir.path().join("run.rrd");
-    let o = rats(&["run", sc.to_str().unwrap(), "--out", dir.path().join("o").to_str().unwrap(), "--rerun", rrd.to_str().unwrap(), "--json"], &[]);
+    let o = rats(
+        &[
+            "run",
+            sc.to_str().unwrap(),
+            "--out",
+            dir.path().join("o").to_str().unwrap(),
+            "--rerun",
+            rrd.to_str().unwrap(),
+            "--json",
+        ],
+        &[],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(!stderr(&o).contains("recording stopped early"), "{}", stderr(&o));
     let bytes = std::fs::read(&rrd).unwrap();
     // rerun's file header starts with its magic "RRF2".
     assert_eq!(&bytes[..4], b"RRF2", "not an .rrd file");
-    assert!(bytes.len() > 50_000, "suspiciously small recording: {} bytes", bytes.len());
+    assert!(
+        bytes.len() > 50_000,
+        "suspiciously small recording: {} bytes",
+        bytes.len()
+    );
 }
 
 #[cfg(not(feature = "rerun"))]

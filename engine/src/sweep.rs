@@ -509,13 +509,23 @@ mod tests {
         assert_eq!(a.configs.len(), 2 * 5);
         assert_eq!(a.runs().len(), 20);
         for (x, y) in a.configs.iter().zip(&b.configs) {
-            assert_eq!(x.scenario.file.planner.lambda, y.scenario.file.planner.lambda, "same seed, same design");
+            assert_eq!(
+                x.scenario.file.planner.lambda, y.scenario.file.planner.lambda,
+                "same seed, same design"
+            );
             assert!((1.0..4.0).contains(&x.scenario.file.planner.lambda));
             assert!((0.0..0.05).contains(&x.scenario.file.plant.speckle_sd_mm));
         }
-        let lambdas: std::collections::BTreeSet<u64> = a.configs.iter().map(|c| c.scenario.file.planner.lambda.to_bits()).collect();
+        let lambdas: std::collections::BTreeSet<u64> = a
+            .configs
+            .iter()
+            .map(|c| c.scenario.file.planner.lambda.to_bits())
+            .collect();
         assert_eq!(lambdas.len(), 5, "five distinct samples");
-        assert_eq!(a.columns, vec!["planner.nodes", "planner.lambda", "plant.speckle_sd_mm"]);
+        assert_eq!(
+            a.columns,
+            vec!["planner.nodes", "planner.lambda", "plant.speckle_sd_mm"]
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -309,22 +309,15 @@ mod tests {
     use crate::planner::CpuEvaluator;
     use crate::scenario::test_scenario;
 
+    fn quiet_run(sc: &Scenario, scene: &Scene, mode: Mode, ideal: bool, seed: u64) -> RunResult {
+        run(sc, scene, RunOptions { mode, ideal, seed }, &CpuEvaluator, &mut |_| {}).unwrap()
+    }
+
     #[test]
     fn ideal_feedforward_achieves_exactly_what_it_predicts() {
         let sc = test_scenario("[planner]\nnodes = 1500\n[run]\nstop_uc_pct = 20.0\n");
         let scene = sc.build_scene(2).unwrap();
-        let r = run(
-            &sc,
-            &scene,
-            RunOptions {
-                mode: Mode::Feedforward,
-                ideal: true,
-                seed: 2,
-            },
-            &CpuEvaluator,
-            &mut |_| {},
-        )
-        .unwrap();
+        let r = quiet_run(&sc, &scene, Mode::Feedforward, true, 2);
         assert_eq!(r.metrics, r.predicted);
         assert_eq!(r.final_surface, r.belief);
         assert_eq!(r.stop_reason, StopReason::TargetReached);
@@ -368,18 +361,7 @@ mod tests {
     fn shot_budget_stops_the_run_and_says_so() {
         let sc = test_scenario("[planner]\nnodes = 500\n[run]\nmax_shots = 4\nstop_uc_pct = 0.0\n");
         let scene = sc.build_scene(1).unwrap();
-        let r = run(
-            &sc,
-            &scene,
-            RunOptions {
-                mode: Mode::Feedforward,
-                ideal: false,
-                seed: 1,
-            },
-            &CpuEvaluator,
-            &mut |_| {},
-        )
-        .unwrap();
+        let r = quiet_run(&sc, &scene, Mode::Feedforward, false, 1);
         assert_eq!((r.shots.len(), r.stop_reason), (4, StopReason::ShotBudget));
     }
 
@@ -389,18 +371,7 @@ mod tests {
         // overcutting: the planner must end, and say why, instead of looping.
         let sc = test_scenario("[planner]\nnodes = 600\nstall_growth = 2\n[run]\nstop_uc_pct = 0.0\nmax_shots = 400\n");
         let scene = sc.build_scene(1).unwrap();
-        let r = run(
-            &sc,
-            &scene,
-            RunOptions {
-                mode: Mode::Feedforward,
-                ideal: true,
-                seed: 1,
-            },
-            &CpuEvaluator,
-            &mut |_| {},
-        )
-        .unwrap();
+        let r = quiet_run(&sc, &scene, Mode::Feedforward, true, 1);
         assert_eq!(r.stop_reason, StopReason::NoImprovingShot);
         assert!(
             r.shots.len() < 400 && r.metrics.undercut_pct < 21.0,

@@ -379,6 +379,7 @@ mod exactness {
     use rand::Rng as _;
 
     /// Naive reference: apply the crater to a full copy, checking every cell.
+    #[allow(clippy::too_many_arguments)]
     fn naive(
         g: &GridInfo,
         m: &Model,

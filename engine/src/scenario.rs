@@ -670,6 +670,17 @@ impl Scenario {
     }
 }
 
+/// A small, quick scenario for tests: a 3 × 2.5 × 1.5 mm well on a 6 × 6 mm uneven patch,
+/// with `extra` TOML appended.
+#[cfg(test)]
+pub(crate) fn test_scenario(extra: &str) -> Scenario {
+    let text = format!(
+        "name = \"small\"\n[grid]\nsize_mm = [6.0, 6.0]\n[surface]\nkind = \"uneven\"\namplitude_mm = 0.05\ncorrelation_mm = 1.0\n\
+         [objective]\nkind = \"rect_well\"\nsize_mm = [3.0, 2.5]\ndepth_mm = 1.5\n{extra}"
+    );
+    Scenario::from_toml(&text, "small.toml", ".".into()).unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -780,15 +791,4 @@ depth_mm = 1.0
         let e = s.build_scene(1).unwrap_err().to_string();
         assert!(e.contains("pokes through"), "{e}");
     }
-}
-
-/// A small, quick scenario for tests: a 3 × 2.5 × 1.5 mm well on a 6 × 6 mm uneven patch,
-/// with `extra` TOML appended.
-#[cfg(test)]
-pub(crate) fn test_scenario(extra: &str) -> Scenario {
-    let text = format!(
-        "name = \"small\"\n[grid]\nsize_mm = [6.0, 6.0]\n[surface]\nkind = \"uneven\"\namplitude_mm = 0.05\ncorrelation_mm = 1.0\n\
-         [objective]\nkind = \"rect_well\"\nsize_mm = [3.0, 2.5]\ndepth_mm = 1.5\n{extra}"
-    );
-    Scenario::from_toml(&text, "small.toml", ".".into()).unwrap()
 }

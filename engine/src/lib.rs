@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod planner;
 pub mod plant;
 pub mod report;
+pub mod rig;
 pub mod rng;
 pub mod scenario;
 pub mod scene;

@@ -1,0 +1,424 @@
+//! `rig.toml`: the lab rig's calibration and device settings, one file shared by
+//! `rats calibrate` (which writes the `[calibration]` section) and the hardware module
+//! (which reads all of it).
+//!
+//! Units follow SPEC §1: millimetres and radians inside the engine; fields whose name
+//! ends in `_deg`, `_m` or `_s` say so. Transforms are named `a_from_b` and map
+//! coordinates in frame b to frame a.
+//!
+//! Frames:
+//! - `base`: the UR5e base frame (the robot's own, reported by RTDE, metres there).
+//! - `ee`: the robot flange / tool flange (`actual_TCP_pose` with a zero TCP offset).
+//! - `oct`: the OCT scanner's frame: x along A-scans within a B-scan, y across B-scans,
+//!   **z up** (away from the tissue, the opposite of the axial depth direction), origin
+//!   at the centre of the field of view at zero depth.
+//! - `laser`: origin at the laser's focal point, +z pointing back along the beam towards
+//!   the laser (so a vertical shot has the laser frame's z parallel to the tissue's z).
+//! - `tissue`: the planner's frame (SPEC §1, the heightfield's x, y, z up), given in the
+//!   OCT frame by `oct_from_tissue`.
+//!
+//! A minimal file is empty: every section has defaults (identity transforms, the
+//! SPEC §7 OCT spacing, the lab's usual addresses), so `rig.toml` only needs what
+//! differs. Unknown fields are errors.
+
+use std::path::Path;
+
+use glam::{DAffine3, DMat3, DVec3};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{EngineError, Result};
+
+/// A rigid transform as written in `rig.toml`: a rotation matrix (rows) and a
+/// translation in millimetres. `p_a = rotation · p_b + translation_mm`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Transform {
+    /// Rotation matrix, row by row. Must be orthonormal with determinant +1.
+    pub rotation: [[f64; 3]; 3],
+    /// Translation in mm.
+    pub translation_mm: [f64; 3],
+}
+
+impl Default for Transform {
+    fn default() -> Self {
+        Self::IDENTITY
+    }
+}
+
+impl Transform {
+    /// The identity transform.
+    pub const IDENTITY: Transform = Transform {
+        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        translation_mm: [0.0, 0.0, 0.0],
+    };
+
+    /// As a glam affine (mm).
+    pub fn to_affine(&self) -> DAffine3 {
+        let r = self.rotation;
+        // glam matrices are column-major: column j = (r[0][j], r[1][j], r[2][j]).
+        let m = DMat3::from_cols(
+            DVec3::new(r[0][0], r[1][0], r[2][0]),
+            DVec3::new(r[0][1], r[1][1], r[2][1]),
+            DVec3::new(r[0][2], r[1][2], r[2][2]),
+        );
+        DAffine3::from_mat3_translation(m, DVec3::from_array(self.translation_mm))
+    }
+
+    /// From a glam affine (mm).
+    pub fn from_affine(a: &DAffine3) -> Self {
+        let m = a.matrix3;
+        let mut rotation = [[0.0; 3]; 3];
+        for (i, row) in rotation.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = m.col(j)[i];
+            }
+        }
+        Transform {
+            rotation,
+            translation_mm: a.translation.to_array(),
+        }
+    }
+
+    /// Checks the values are finite and the rotation is a proper rotation (orthonormal
+    /// within 1e-6, determinant +1). `field` names the transform in errors.
+    pub fn validate(&self, path: &str, field: &str) -> Result<()> {
+        let bad = |reason: String, value: String| EngineError::InvalidField {
+            path: path.to_string(),
+            field: field.to_string(),
+            value,
+            reason,
+        };
+        if self
+            .rotation
+            .iter()
+            .flatten()
+            .chain(self.translation_mm.iter())
+            .any(|v| !v.is_finite())
+        {
+            return Err(bad("every entry must be a finite number".into(), format!("{self:?}")));
+        }
+        let m = self.to_affine().matrix3;
+        let err = (m.transpose() * m - DMat3::IDENTITY)
+            .to_cols_array()
+            .iter()
+            .fold(0.0f64, |a, v| a.max(v.abs()));
+        if err > 1e-6 || m.determinant() < 0.0 {
+            return Err(bad(
+                format!(
+                    "`rotation` must be orthonormal with determinant +1 \
+                     (max |RᵀR − I| = {err:.3e}, det = {:.6})",
+                    m.determinant()
+                ),
+                format!("{:?}", self.rotation),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// OCT voxel spacing (SPEC §7 defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OctSpacing {
+    /// Spacing between A-scans within a B-scan (mm).
+    pub x_mm: f64,
+    /// Spacing between B-scans (mm).
+    pub y_mm: f64,
+    /// Axial spacing per pixel (mm).
+    pub z_mm: f64,
+}
+
+impl Default for OctSpacing {
+    fn default() -> Self {
+        Self {
+            x_mm: 0.014,
+            y_mm: 0.028,
+            z_mm: 0.01459,
+        }
+    }
+}
+
+/// The `[calibration]` section: what `rats calibrate` measures.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Calibration {
+    /// OCT frame in the end-effector frame (hand–eye, two-dot board).
+    pub ee_from_oct: Transform,
+    /// Laser frame (origin at the focal point) in the OCT frame.
+    pub oct_from_laser: Transform,
+    /// The planner's tissue frame in the OCT frame.
+    pub oct_from_tissue: Transform,
+    /// Camera frame in the end-effector frame (hand–eye, checkerboard), if calibrated.
+    pub ee_from_camera: Option<Transform>,
+    /// OCT voxel spacing.
+    pub oct_spacing: OctSpacing,
+    /// Free-form provenance notes written by `rats calibrate` (input file, residuals).
+    pub notes: Vec<String>,
+}
+
+/// The `[robot]` section: the UR5e controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Controller host name or IP address.
+    pub host: String,
+    /// RTDE port.
+    pub rtde_port: u16,
+    /// URScript port (secondary interface 30002 or real-time 30003).
+    pub script_port: u16,
+    /// Dashboard server port.
+    pub dashboard_port: u16,
+    /// Maximum beam tilt from vertical the executor accepts (degrees).
+    pub tilt_max_deg: f64,
+    /// Workspace box in the base frame the tool flange must stay inside: min corner (mm).
+    pub workspace_min_mm: [f64; 3],
+    /// Workspace box in the base frame: max corner (mm).
+    pub workspace_max_mm: [f64; 3],
+    /// Position tolerance for "settled" (mm).
+    pub settle_tolerance_mm: f64,
+    /// Orientation tolerance for "settled" (degrees).
+    pub settle_tolerance_deg: f64,
+    /// How long a move may take before it is a timeout (s).
+    pub move_timeout_s: f64,
+    /// Tool speed for linear moves (m/s, as URScript takes it).
+    pub speed_m_s: f64,
+    /// Tool acceleration for linear moves (m/s², as URScript takes it).
+    pub accel_m_s2: f64,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            host: "192.168.1.10".into(),
+            rtde_port: 30004,
+            script_port: 30002,
+            dashboard_port: 29999,
+            tilt_max_deg: 30.0,
+            workspace_min_mm: [-600.0, -600.0, 0.0],
+            workspace_max_mm: [600.0, 600.0, 700.0],
+            settle_tolerance_mm: 0.05,
+            settle_tolerance_deg: 0.1,
+            move_timeout_s: 20.0,
+            speed_m_s: 0.05,
+            accel_m_s2: 0.2,
+        }
+    }
+}
+
+/// The `[laser]` section: the Raspberry Pi that gates the fibre laser (SPEC §10).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LaserConfig {
+    /// The Pi's host name or IP address.
+    pub host: String,
+    /// JSON-over-TCP port.
+    pub port: u16,
+    /// PWM frequency for shots (Hz).
+    pub pwm_frequency_hz: f64,
+    /// Delay between `start(0)` and `set_pwm` (s).
+    pub arm_delay_s: f64,
+    /// Timeout for one request/reply (s).
+    pub reply_timeout_s: f64,
+    /// Clean the protective window every this many shots (0 = never).
+    pub window_cleaning_every: u32,
+}
+
+impl Default for LaserConfig {
+    fn default() -> Self {
+        Self {
+            host: "192.168.1.20".into(),
+            port: 8000,
+            pwm_frequency_hz: 100.0,
+            arm_delay_s: 0.2,
+            reply_timeout_s: 2.0,
+            window_cleaning_every: 5,
+        }
+    }
+}
+
+/// The `[oct]` section: the Lumedica scanner's serial line and where it saves B-scans.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OctConfig {
+    /// Serial device (e.g. `/dev/ttyUSB0`, `COM3`).
+    pub serial_port: String,
+    /// Baud rate (8N1).
+    pub baud: u32,
+    /// Folder the vendor software saves B-scans into.
+    pub save_dir: String,
+    /// Timeout for `StartCapture VolumeScan` → `CaptureComplete` (s).
+    pub capture_timeout_s: f64,
+    /// Timeout for `SaveQueueImages` → `SaveQueueImagesComplete` (s).
+    pub save_timeout_s: f64,
+}
+
+impl Default for OctConfig {
+    fn default() -> Self {
+        Self {
+            serial_port: "/dev/ttyUSB0".into(),
+            baud: 115_200,
+            save_dir: "oct-scans".into(),
+            capture_timeout_s: 30.0,
+            save_timeout_s: 60.0,
+        }
+    }
+}
+
+/// The whole `rig.toml`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigConfig {
+    /// Frames and spacing measured by `rats calibrate`.
+    pub calibration: Calibration,
+    /// The robot controller.
+    pub robot: RobotConfig,
+    /// The laser's Pi.
+    pub laser: LaserConfig,
+    /// The OCT scanner.
+    pub oct: OctConfig,
+}
+
+impl RigConfig {
+    /// Parses and validates `rig.toml` text; `source` names the file in errors.
+    pub fn from_toml(text: &str, source: &str) -> Result<Self> {
+        let cfg: RigConfig = toml::from_str(text).map_err(|e| EngineError::ParseScenario {
+            path: source.to_string(),
+            message: e.to_string(),
+        })?;
+        cfg.validate(source)?;
+        Ok(cfg)
+    }
+
+    /// Reads and validates a `rig.toml`.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| EngineError::ReadScenario {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Writes the file atomically (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let text = toml::to_string_pretty(self).map_err(|e| EngineError::Array {
+            path: path.to_path_buf(),
+            message: format!("cannot serialise rig config: {e}"),
+        })?;
+        let tmp = path.with_extension("toml.tmp");
+        let w = |source| EngineError::Write {
+            path: path.to_path_buf(),
+            source,
+        };
+        std::fs::write(
+            &tmp,
+            format!("# RATS rig configuration (see `rats-engine` rig.rs)\n{text}"),
+        )
+        .map_err(w)?;
+        std::fs::rename(&tmp, path).map_err(w)
+    }
+
+    /// Checks every value the engine or the hardware module relies on.
+    pub fn validate(&self, source: &str) -> Result<()> {
+        let c = &self.calibration;
+        c.ee_from_oct.validate(source, "calibration.ee_from_oct")?;
+        c.oct_from_laser.validate(source, "calibration.oct_from_laser")?;
+        c.oct_from_tissue.validate(source, "calibration.oct_from_tissue")?;
+        if let Some(t) = &c.ee_from_camera {
+            t.validate(source, "calibration.ee_from_camera")?;
+        }
+        let bad = |field: &str, value: String, reason: &str| EngineError::InvalidField {
+            path: source.to_string(),
+            field: field.to_string(),
+            value,
+            reason: reason.to_string(),
+        };
+        for (f, v) in [
+            ("calibration.oct_spacing.x_mm", c.oct_spacing.x_mm),
+            ("calibration.oct_spacing.y_mm", c.oct_spacing.y_mm),
+            ("calibration.oct_spacing.z_mm", c.oct_spacing.z_mm),
+            ("robot.settle_tolerance_mm", self.robot.settle_tolerance_mm),
+            ("robot.settle_tolerance_deg", self.robot.settle_tolerance_deg),
+            ("robot.move_timeout_s", self.robot.move_timeout_s),
+            ("robot.speed_m_s", self.robot.speed_m_s),
+            ("robot.accel_m_s2", self.robot.accel_m_s2),
+            ("laser.pwm_frequency_hz", self.laser.pwm_frequency_hz),
+            ("laser.reply_timeout_s", self.laser.reply_timeout_s),
+            ("oct.capture_timeout_s", self.oct.capture_timeout_s),
+            ("oct.save_timeout_s", self.oct.save_timeout_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(f, v.to_string(), "must be a positive finite number"));
+            }
+        }
+        if !(self.laser.arm_delay_s.is_finite() && self.laser.arm_delay_s >= 0.0) {
+            return Err(bad(
+                "laser.arm_delay_s",
+                self.laser.arm_delay_s.to_string(),
+                "must be ≥ 0",
+            ));
+        }
+        let t = self.robot.tilt_max_deg;
+        if !(t.is_finite() && (0.0..=90.0).contains(&t)) {
+            return Err(bad("robot.tilt_max_deg", t.to_string(), "must be in [0, 90] degrees"));
+        }
+        let (lo, hi) = (self.robot.workspace_min_mm, self.robot.workspace_max_mm);
+        for k in 0..3 {
+            if !(lo[k].is_finite() && hi[k].is_finite() && lo[k] < hi[k]) {
+                return Err(bad(
+                    "robot.workspace_min_mm",
+                    format!("{lo:?} (max {hi:?})"),
+                    "each min must be finite and below its max",
+                ));
+            }
+        }
+        if self.oct.baud == 0 {
+            return Err(bad("oct.baud", "0".into(), "must be positive"));
+        }
+        Ok(())
+    }
+
+    /// `ee_from_laser = ee_from_oct · oct_from_laser` (mm).
+    pub fn ee_from_laser(&self) -> DAffine3 {
+        self.calibration.ee_from_oct.to_affine() * self.calibration.oct_from_laser.to_affine()
+    }
+
+    /// `ee_from_tissue = ee_from_oct · oct_from_tissue` (mm).
+    pub fn ee_from_tissue(&self) -> DAffine3 {
+        self.calibration.ee_from_oct.to_affine() * self.calibration.oct_from_tissue.to_affine()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_gives_defaults_and_round_trips() {
+        let cfg = RigConfig::from_toml("", "rig.toml").unwrap();
+        assert_eq!(cfg, RigConfig::default());
+        let mut cfg = cfg;
+        let a = DAffine3::from_rotation_z(0.3) * DAffine3::from_translation(DVec3::new(1.0, 2.0, 3.0));
+        cfg.calibration.ee_from_oct = Transform::from_affine(&a);
+        let dir = std::env::temp_dir().join(format!("rats-rig-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("rig.toml");
+        cfg.save(&p).unwrap();
+        let back = RigConfig::load(&p).unwrap();
+        assert!(back.calibration.ee_from_oct.to_affine().abs_diff_eq(a, 1e-12));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn bad_rig_files_name_the_field() {
+        let e = RigConfig::from_toml("[robot]\nspeed = 1\n", "r.toml").unwrap_err();
+        assert!(e.to_string().contains("speed"), "{e}");
+        let e = RigConfig::from_toml(
+            "[calibration.ee_from_oct]\nrotation = [[1,0,0],[0,1,0],[0,0,2]]\ntranslation_mm = [0,0,0]\n",
+            "r.toml",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("calibration.ee_from_oct"), "{e}");
+        let e = RigConfig::from_toml("[robot]\ntilt_max_deg = 120\n", "r.toml").unwrap_err();
+        assert!(e.to_string().contains("robot.tilt_max_deg"), "{e}");
+    }
+}

@@ -84,6 +84,21 @@ fn cost_term(z: f32, t: f32, lambda: f32) -> f32 {
     return w * w;
 }
 
+// CPU twin: kernels::cost_delta.
+fn cost_weight(z: f32, t: f32, lambda: f32) -> f32 {
+    let e = z - t;
+    if (e >= 0.0) {
+        return e;
+    }
+    return -lambda * e;
+}
+
+fn cost_delta(z_new: f32, z: f32, t: f32, lambda: f32) -> f32 {
+    let a = cost_weight(z_new, t, lambda);
+    let b = cost_weight(z, t, lambda);
+    return (a - b) * (a + b);
+}
+
 // CPU twin: kernels::cell_after_shot.
 fn cell_after_shot(m: Model, s: Shot, x: f32, y: f32, z: f32) -> f32 {
     let w = vec3<f32>(x, y, z) - s.aim;

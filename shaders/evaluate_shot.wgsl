@@ -43,8 +43,7 @@ fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
                     out.feasible = 0u;
                 }
                 out.z_min_mm = min(out.z_min_mm, z_new);
-                let t = target_mm[i];
-                out.delta_sum_sq = out.delta_sum_sq + (cost_term(z_new, t, params.lambda) - cost_term(z, t, params.lambda)) * roi[i];
+                out.delta_sum_sq = out.delta_sum_sq + cost_delta(z_new, z, target_mm[i], params.lambda) * roi[i];
             }
         }
     }

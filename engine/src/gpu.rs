@@ -436,7 +436,7 @@ impl GpuContext {
             evals
                 .iter()
                 .map(|e| ShotEval {
-                    delta_sum_sq: e.delta_sum_sq as f64,
+                    delta_sum_sq: e.delta_sum_sq,
                     z_min_mm: if e.z_min_mm >= 1.0e38 {
                         f32::INFINITY
                     } else {
@@ -651,7 +651,7 @@ mod tests {
             let (mut infeasible, mut flips, mut worst) = (0usize, 0usize, 0.0f64);
             for (k, (a, b)) in cpu.iter().zip(&dev).enumerate() {
                 let base = parent_sums[c.cands[k].slot as usize];
-                let (ca, cb) = (base + a.delta_sum_sq, base + b.delta_sum_sq);
+                let (ca, cb) = (base + a.delta_sum_sq as f64, base + b.delta_sum_sq as f64);
                 let rel = (ca - cb).abs() / ca.abs().max(1.0);
                 worst = worst.max(rel);
                 assert!(rel <= 1e-4, "seed {seed} cand {k}: cost {ca} vs {cb}");

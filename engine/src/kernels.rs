@@ -112,8 +112,9 @@ impl KShot {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShotEval {
-    /// Change of the cost's sum of squares, `Σ_roi (term_child - term_parent)`.
-    pub delta_sum_sq: f64,
+    /// Change of the cost's sum of squares, `Σ_roi (term_child - term_parent)`, summed in
+    /// f32 in cell order as the shader does.
+    pub delta_sum_sq: f32,
     /// Lowest new height over the changed cells (+inf when nothing changed).
     pub z_min_mm: f32,
     /// 1 when no changed cell falls below the constraint, else 0.
@@ -134,6 +135,23 @@ pub fn cost_term(z: f32, t: f32, lambda: f32) -> f32 {
     let e = z - t;
     let w = if e >= 0.0 { e } else { -lambda * e };
     w * w
+}
+
+/// Change of one cell's cost term when its height goes from `z` to `z_new`, written as
+/// `(w_new − w)(w_new + w)` so that f32 keeps the precision of the difference instead of
+/// cancelling two large squares.
+#[inline(always)]
+pub fn cost_delta(z_new: f32, z: f32, t: f32, lambda: f32) -> f32 {
+    let w = |z: f32| {
+        let e = z - t;
+        if e >= 0.0 {
+            e
+        } else {
+            -lambda * e
+        }
+    };
+    let (a, b) = (w(z_new), w(z));
+    (a - b) * (a + b)
 }
 
 /// The cells a shot can touch on a surface whose heights lie in `[z_lo, z_hi]`.
@@ -279,10 +297,7 @@ pub fn evaluate_shot(
                 }
                 out.z_min_mm = out.z_min_mm.min(z_new);
                 let t = target[i];
-                // Terms in f32 as everywhere; their difference in f64 so that parent sum +
-                // delta equals the child's full-grid sum (the GPU twin differences in f32).
-                let d = cost_term(z_new, t, lambda) as f64 - cost_term(z, t, lambda) as f64;
-                out.delta_sum_sq += d * roi[i] as f64;
+                out.delta_sum_sq += cost_delta(z_new, z, t, lambda) * roi[i];
             }
         }
     }
@@ -460,10 +475,32 @@ mod exactness {
             let s = KShot::new(&lti, [aim[0], aim[1], z_aim], tilt, rng.random_range(1.5..11.05));
             let fast = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
             let (child_sum, feasible, child) = naive(&g, &m, &parent, &target, &constraint, &roi, &s, 2.0);
-            let fast_sum = parent_sum + fast.delta_sum_sq;
+            // The kernel sums the change in f32 (as the shader does): within f32 rounding
+            // of the exact change, which a missed or extra footprint cell would exceed.
+            let w = |z: f32, t: f32| {
+                let e = z as f64 - t as f64;
+                if e >= 0.0 {
+                    e
+                } else {
+                    -2.0 * e
+                }
+            };
+            let terms: Vec<f64> = (0..child.len())
+                .map(|i| (w(child[i], target[i]).powi(2) - w(parent[i], target[i]).powi(2)) * roi[i] as f64)
+                .collect();
+            let exact: f64 = terms.iter().sum();
+            let changed = (0..child.len()).filter(|&i| child[i] != parent[i]).count() as f64;
+            let mass: f64 = (0..child.len())
+                .filter(|&i| child[i] != parent[i])
+                .map(|i| (w(child[i], target[i]).powi(2) + w(parent[i], target[i]).powi(2)) * roi[i] as f64)
+                .sum();
+            assert!((child_sum - parent_sum - exact).abs() <= 1e-6 * child_sum.max(1.0));
+            // f32 terms and sequential f32 accumulation: within the classic bound
+            // n·ε·Σ|terms| (ε = 2^-24). A missed cell also fails the bit-exact surface check.
             assert!(
-                (fast_sum - child_sum).abs() <= 1e-9 * child_sum.max(1.0),
-                "candidate {k}: {fast_sum} vs {child_sum}"
+                (fast.delta_sum_sq as f64 - exact).abs() <= (changed + 2.0) * 6e-8 * mass + 1e-7,
+                "candidate {k}: {} vs {exact}",
+                fast.delta_sum_sq
             );
             assert_eq!(fast.feasible == 1, feasible, "candidate {k}: feasibility");
             let changed_min = child

@@ -22,3 +22,4 @@ pub mod scenario;
 pub mod scene;
 pub mod sim;
 pub mod sweep;
+pub mod tree;

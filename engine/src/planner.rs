@@ -14,17 +14,13 @@
 //! before evaluation, evaluation is a pure function of its inputs, and children enter the
 //! tree in candidate order — the plan is the same for any thread count.
 
-use crate::heightfield::{bilinear, Grid, Heightfield};
+use crate::heightfield::Heightfield;
 use crate::kernels::{self, GridInfo, KShot, Model, ShotEval};
 use crate::lti::{self, LtiParams};
-use crate::rng::{derive_seed, rng_for, Rng};
 use crate::scene::Scene;
-use rand::{Rng as _, SeedableRng};
-use rand_distr::StandardNormal;
+use crate::tree::{self, TreeInputs, TreeOutput, TreeSettings};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
-use std::sync::Arc;
 use std::time::Instant;
 
 /// Planner settings (scenario table `[planner]`). Defaults follow the reference code's
@@ -101,11 +97,11 @@ impl PlannerParams {
         if self.nodes < 2 {
             return bad("nodes", self.nodes.to_string(), "must be at least 2");
         }
-        if self.batch == 0 || self.parents_per_round == 0 || self.parents_per_round > self.batch {
+        if self.batch == 0 || self.parents_per_round == 0 || self.parents_per_round > self.batch.min(64) {
             return bad(
                 "parents_per_round",
                 self.parents_per_round.to_string(),
-                "must be in [1, batch]",
+                "must be in [1, min(batch, 64)]",
             );
         }
         if !(self.lambda >= 1.0 && self.lambda.is_finite()) {
@@ -222,6 +218,10 @@ pub trait Evaluator: Sync {
     fn name(&self) -> &str;
     /// Evaluates every candidate; `out[i]` belongs to `cands[i]`.
     fn evaluate(&self, problem: &Problem, parents: &[ParentView], cands: &[Candidate]) -> Vec<ShotEval>;
+    /// Grows a whole tree (the round kernels of [`crate::tree`]); the CPU twins by default.
+    fn grow_tree(&self, inputs: &TreeInputs) -> TreeOutput {
+        tree::grow_tree_cpu(inputs)
+    }
 }
 
 /// The CPU backend: the kernel twins run in parallel over candidates with rayon.
@@ -255,39 +255,6 @@ impl Evaluator for CpuEvaluator {
     }
 }
 
-#[derive(Clone, Copy, Debug)]
-struct Node {
-    parent: u32,
-    depth: u32,
-    shot: PlannedShot,
-    sum_sq: f64,
-    z_lo: f32,
-}
-
-/// A materialised surface and the remaining-material distribution of its aim points.
-struct Surface {
-    z: Vec<f32>,
-    /// Running sum of the material above the objective over the tree's material cells
-    /// (cells without material add a zero-width step and are never drawn).
-    aim_cum: Vec<f64>,
-}
-
-impl Surface {
-    /// `cells`: the only cells that can hold material above the objective (those where
-    /// the root does; surfaces only ever move down).
-    fn new(z: Vec<f32>, target: &[f32], cells: &[u32]) -> Self {
-        let mut acc = 0.0f64;
-        let aim_cum = cells
-            .iter()
-            .map(|&i| {
-                acc += (z[i as usize] - target[i as usize]).max(0.0) as f64;
-                acc
-            })
-            .collect();
-        Surface { z, aim_cum }
-    }
-}
-
 /// The result of one tree.
 #[derive(Clone, Debug)]
 pub struct Plan {
@@ -310,9 +277,6 @@ pub struct Plan {
     /// Wall time of the tree (s).
     pub wall_s: f64,
 }
-
-/// Rounds a materialised parent surface stays cached after its last use.
-const CACHE_ROUNDS: usize = 4;
 
 /// Plans one tree from `surface` under `scene`.
 pub struct Planner<'a> {
@@ -339,234 +303,55 @@ impl<'a> Planner<'a> {
         let scene = self.scene;
         let grid = surface.grid;
         let n_roi = scene.roi_cells().max(1) as f64;
-        let lambda = self.params.lambda as f32;
-        let (root_lo, root_hi) = surface.min_max();
-        let problem = Problem {
-            grid: GridInfo::from(&grid),
-            model: Model::from(&self.lti),
-            target: &scene.target,
-            constraint: &scene.constraint,
-            roi: &scene.roi,
-            lambda,
-            z_hi: root_hi,
-        };
-        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, lambda);
-        let root_shot = PlannedShot {
-            x_mm: 0.0,
-            y_mm: 0.0,
-            z_mm: 0.0,
-            tilt_x_rad: 0.0,
-            tilt_y_rad: 0.0,
-            energy_j: 0.0,
-        };
-        let mut tree = vec![Node {
-            parent: u32::MAX,
-            depth: 0,
-            shot: root_shot,
-            sum_sq: root_sum,
-            z_lo: root_lo,
-        }];
-        let mut cache: HashMap<u32, Arc<Surface>> = HashMap::new();
-        let mut last_used: HashMap<u32, usize> = HashMap::from([(0, 0)]);
         // Aims are drawn only inside the objective's footprint: "material above the
         // objective" elsewhere is scan noise on tissue that must stay, not tumour.
-        let material_cells: Vec<u32> = (0..grid.len() as u32)
+        let material: Vec<u32> = (0..grid.len() as u32)
             .filter(|&i| {
                 let i = i as usize;
                 scene.target[i] < scene.z0.z_mm[i] && surface.z_mm[i] > scene.target[i]
             })
             .collect();
-        cache.insert(
-            0,
-            Arc::new(Surface::new(surface.z_mm.clone(), &scene.target, &material_cells)),
-        );
         let sampler = ShotSampler::new(&self.lti, self.params);
-        let constraint = scene
-            .constraint
-            .iter()
-            .any(|c| c.is_finite())
-            .then_some(&scene.constraint[..]);
-        let (mut evaluations, mut rejected, mut rounds) = (0u64, 0u64, 0usize);
-        let max_evals = (nodes * self.params.max_evaluations_factor) as u64;
-        let per_draw = (self.params.batch / self.params.parents_per_round).max(1);
-        let (mut cost_max, mut cost_min) = (root_sum, root_sum);
-        let mut weights: Vec<f64> = Vec::new();
-        while tree.len() < nodes && evaluations < max_evals {
-            let round_seed = derive_seed(seed, "round", rounds as u64);
-            let mut rng = Rng::seed_from_u64(round_seed);
-            // 1. Parent draws, weighted toward low cost.
-            weights.clear();
-            let c_max = (cost_max.max(0.0) / n_roi).sqrt();
-            let c_min = (cost_min.max(0.0) / n_roi).sqrt();
-            // Costs are normalised to the tree's range so the weighting does not depend on
-            // the units or on how far the resection has come.
-            let range = if self.params.normalize_node_weight {
-                (c_max - c_min).max(1e-12)
-            } else {
-                1.0
-            };
-            let power = self.params.node_weight_power;
-            let int_power = (power.fract() == 0.0 && power <= 64.0).then_some(power as i32);
-            let mut acc = 0.0;
-            for n in &tree {
-                let c = (n.sum_sq.max(0.0) / n_roi).sqrt();
-                let x = (c_max - c).max(0.0) / range;
-                acc += match int_power {
-                    Some(k) => x.powi(k),
-                    None => x.powf(power),
-                }
-                .max(1e-6);
-                weights.push(acc);
-            }
-            let draws: Vec<u32> = (0..self.params.parents_per_round)
-                .map(|_| {
-                    let u = rng.random::<f64>() * acc;
-                    weights.partition_point(|&w| w <= u).min(tree.len() - 1) as u32
-                })
-                .collect();
-            // 2. Materialise the distinct parents (from the nearest cached ancestor).
-            let mut distinct: Vec<u32> = draws.clone();
-            distinct.sort_unstable();
-            distinct.dedup();
-            let built: Vec<(u32, Arc<Surface>)> = distinct
-                .par_iter()
-                .map(|&id| (id, self.materialize(&tree, &cache, id, &problem, &material_cells)))
-                .collect();
-            // Keep what this round used; forget surfaces unused for CACHE_ROUNDS rounds. The
-            // cache only saves work: a surface rebuilt from any ancestor is bit-identical.
-            for (id, s) in &built {
-                cache.insert(*id, s.clone());
-                last_used.insert(*id, rounds);
-            }
-            last_used.retain(|id, r| *id == 0 || *r + CACHE_ROUNDS > rounds);
-            cache.retain(|id, _| last_used.contains_key(id));
-            let slot_of: HashMap<u32, u32> = built.iter().enumerate().map(|(k, (id, _))| (*id, k as u32)).collect();
-            // 3. Sample shots per draw from per-draw generators (order-independent).
-            let sampled: Vec<(u32, PlannedShot)> = draws
-                .par_iter()
-                .enumerate()
-                .flat_map_iter(|(d, id)| {
-                    let slot = slot_of[id];
-                    let surf = &built[slot as usize].1;
-                    let mut r = rng_for(round_seed, "draw", d as u64);
-                    (0..per_draw)
-                        .filter_map(|_| sampler.sample(&grid, surf, &material_cells, &scene.target, constraint, &mut r))
-                        .map(move |shot| (slot, shot))
-                        .collect::<Vec<_>>()
-                })
-                .collect();
-            let cands: Vec<Candidate> = sampled
-                .iter()
-                .map(|&(slot, shot)| Candidate {
-                    slot,
-                    shot: shot.kshot(&self.lti),
-                })
-                .collect();
-            // 4. Evaluate the batch.
-            let views: Vec<ParentView> = built
-                .iter()
-                .map(|(id, s)| ParentView {
-                    z: &s.z,
-                    z_lo: tree[*id as usize].z_lo,
-                })
-                .collect();
-            let evals = if cands.is_empty() {
-                Vec::new()
-            } else {
-                self.evaluator.evaluate(&problem, &views, &cands)
-            };
-            evaluations += cands.len() as u64;
-            rounds += 1;
-            // 5. Feasible children join the tree in candidate order.
-            for ((c, e), (_, shot)) in cands.iter().zip(&evals).zip(&sampled) {
-                if tree.len() >= nodes {
-                    break;
-                }
-                if e.feasible == 0 {
-                    rejected += 1;
-                    continue;
-                }
-                if !e.z_min_mm.is_finite() {
-                    continue; // cut nothing
-                }
-                let pid = built[c.slot as usize].0;
-                let p = tree[pid as usize];
-                let sum_sq = p.sum_sq + e.delta_sum_sq;
-                cost_max = cost_max.max(sum_sq);
-                cost_min = cost_min.min(sum_sq);
-                tree.push(Node {
-                    parent: pid,
-                    depth: p.depth + 1,
-                    shot: *shot,
-                    sum_sq,
-                    z_lo: p.z_lo.min(e.z_min_mm),
-                });
-            }
-            drop(views);
-            if cands.is_empty() {
-                break; // nothing left to aim at
-            }
-        }
-        // Lowest cost; ties go to the earliest node.
-        let mut best = 0usize;
-        for (i, n) in tree.iter().enumerate() {
-            if n.sum_sq < tree[best].sum_sq {
-                best = i;
-            }
-        }
-        let mut shots = Vec::new();
-        let mut id = best as u32;
-        while id != 0 {
-            shots.push(tree[id as usize].shot);
-            id = tree[id as usize].parent;
-        }
-        shots.reverse();
+        let settings = TreeSettings {
+            nodes,
+            parents: self.params.parents_per_round,
+            per_draw: (self.params.batch / self.params.parents_per_round).max(1),
+            max_evals: (nodes * self.params.max_evaluations_factor) as u64,
+            seed,
+            lambda: self.params.lambda as f32,
+            node_weight_power: self.params.node_weight_power,
+            normalize: self.params.normalize_node_weight,
+            spread_j: self.params.energy_spread_j as f32,
+            uniform_frac: self.params.energy_uniform_frac as f32,
+        };
+        let inputs = tree::inputs(
+            &grid,
+            Model::from(&self.lti),
+            &self.lti,
+            &scene.target,
+            &scene.constraint,
+            &scene.roi,
+            &surface.z_mm,
+            material,
+            sampler.tilts,
+            &sampler.energies,
+            sampler.probes,
+            &settings,
+        );
+        let out = self.evaluator.grow_tree(&inputs);
+        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, settings.lambda);
+        let st = out.state;
         Plan {
-            shots,
+            shots: out.path.iter().map(|n| n.planned()).collect(),
             root_cost: (root_sum / n_roi).sqrt(),
-            best_cost: (tree[best].sum_sq.max(0.0) / n_roi).sqrt(),
-            nodes: tree.len(),
-            evaluations,
-            rejected,
-            rounds,
-            max_depth: tree.iter().map(|n| n.depth as usize).max().unwrap_or(0),
+            best_cost: (out.best.sum_sq.max(0.0) as f64 / n_roi).sqrt(),
+            nodes: st.n_nodes as usize,
+            evaluations: st.evaluations as u64,
+            rejected: st.rejected as u64,
+            rounds: st.rounds as usize,
+            max_depth: st.max_depth as usize,
             wall_s: t0.elapsed().as_secs_f64(),
         }
-    }
-
-    /// Rebuilds node `id`'s surface: the nearest cached ancestor's surface with the
-    /// remaining shots of the path applied by the `apply_shot` kernel.
-    fn materialize(
-        &self,
-        tree: &[Node],
-        cache: &HashMap<u32, Arc<Surface>>,
-        id: u32,
-        p: &Problem,
-        cells: &[u32],
-    ) -> Arc<Surface> {
-        if let Some(s) = cache.get(&id) {
-            return s.clone();
-        }
-        let mut path = Vec::new();
-        let mut cur = id;
-        while !cache.contains_key(&cur) {
-            path.push(cur);
-            cur = tree[cur as usize].parent;
-        }
-        let mut z = cache[&cur].z.clone();
-        for &n in path.iter().rev() {
-            let node = &tree[n as usize];
-            let parent_lo = tree[node.parent as usize].z_lo;
-            kernels::apply_shot(
-                &p.grid,
-                &p.model,
-                &mut z,
-                &node.shot.kshot(&self.lti),
-                parent_lo,
-                p.z_hi,
-            );
-        }
-        Arc::new(Surface::new(z, p.target, cells))
     }
 
     /// Cost `C` of a surface under this planner's weighting.
@@ -576,13 +361,11 @@ impl<'a> Planner<'a> {
     }
 }
 
-/// Draws candidate shots on a surface (SPEC §6 sampling choices).
+/// The sampling tables of a tree (SPEC §6 sampling choices): tilt values, energy values
+/// and the constraint probe offsets. The sampling itself is the `sample_shot` kernel.
 struct ShotSampler {
     tilts: Vec<f32>,
     energies: Vec<f32>,
-    spread: f64,
-    uniform_frac: f64,
-    lti: LtiParams,
     /// Lateral offsets (mm) of the points where a shot's depth is checked against the
     /// constraint before it is proposed: the aim and rings out to the largest crater radius.
     probes: Vec<[f32; 2]>,
@@ -617,92 +400,8 @@ impl ShotSampler {
         ShotSampler {
             tilts,
             energies,
-            spread: p.energy_spread_j,
-            uniform_frac: p.energy_uniform_frac,
-            lti: *lti,
             probes,
         }
-    }
-
-    /// One shot on `surf`, or `None` when no material is left above the objective.
-    #[allow(clippy::too_many_arguments)]
-    fn sample(
-        &self,
-        grid: &Grid,
-        surf: &Surface,
-        cells: &[u32],
-        target: &[f32],
-        constraint: Option<&[f32]>,
-        rng: &mut Rng,
-    ) -> Option<PlannedShot> {
-        let total = *surf.aim_cum.last()?;
-        // Aim cell weighted by the material left above the objective, jittered in the cell.
-        let u = rng.random::<f64>() * total;
-        if total <= 0.0 {
-            return None;
-        }
-        let k = surf.aim_cum.partition_point(|&c| c <= u).min(cells.len() - 1);
-        let cell = cells[k] as usize;
-        let (ix, iy) = (cell % grid.nx, cell / grid.nx);
-        let s = grid.spacing_mm;
-        let x = (grid.x_mm(ix) + s * (rng.random::<f64>() - 0.5)) as f32;
-        let y = (grid.y_mm(iy) + s * (rng.random::<f64>() - 0.5)) as f32;
-        let tilt_x = self.tilts[rng.random_range(0..self.tilts.len())];
-        let tilt_y = self.tilts[rng.random_range(0..self.tilts.len())];
-        let v = lti::beam_direction(tilt_x, tilt_y);
-        let vz = v[2].abs();
-        // Project the objective point (x, y, t) back along the beam to the surface.
-        let t0 = bilinear(grid, target, x, y);
-        let (mut ax, mut ay) = (x, y);
-        let mut path = 0.0f32;
-        for _ in 0..4 {
-            let zs = bilinear(grid, &surf.z, ax, ay);
-            path = ((zs - t0) / vz).max(0.0);
-            ax = x - path * v[0];
-            ay = y - path * v[1];
-        }
-        let [xmin, ymin, xmax, ymax] = grid.bounds_mm();
-        ax = ax.clamp(xmin as f32, xmax as f32);
-        ay = ay.clamp(ymin as f32, ymax as f32);
-        let az = bilinear(grid, &surf.z, ax, ay);
-        // Energies that keep the crater above the constraint at every probe point.
-        let mut ne = self.energies.len();
-        if let Some(c) = constraint {
-            let cap = self
-                .probes
-                .iter()
-                .map(|o| {
-                    let (px, py) = (ax + o[0], ay + o[1]);
-                    (bilinear(grid, &surf.z, px, py) - bilinear(grid, c, px, py)) / vz
-                })
-                .fold(f32::INFINITY, f32::min);
-            let e_cap = self.lti.energy_for_depth(cap.max(0.0) as f64) as f32;
-            ne = self.energies.partition_point(|&e| e <= e_cap).max(1);
-        }
-        // Energy: around the one that cuts exactly the remaining depth.
-        let e_star = self.lti.energy_for_depth(path as f64);
-        let idx = if rng.random::<f64>() < self.uniform_frac {
-            rng.random_range(0..ne)
-        } else {
-            let (lo, hi) = (self.energies[0] as f64, self.energies[ne - 1] as f64);
-            let mut e = e_star;
-            for _ in 0..8 {
-                e = e_star + self.spread * rng.sample::<f64, _>(StandardNormal);
-                if e >= lo && e <= hi {
-                    break;
-                }
-            }
-            let step = (self.energies[self.energies.len() - 1] as f64 - lo) / (self.energies.len().max(2) - 1) as f64;
-            (((e.clamp(lo, hi) - lo) / step.max(1e-12)).round() as usize).min(ne - 1)
-        };
-        Some(PlannedShot {
-            x_mm: ax,
-            y_mm: ay,
-            z_mm: az,
-            tilt_x_rad: tilt_x,
-            tilt_y_rad: tilt_y,
-            energy_j: self.energies[idx],
-        })
     }
 }
 
@@ -757,7 +456,12 @@ nodes = 1500
         assert!(plan.nodes == 1500 && plan.evaluations >= 1500);
         let z = replay(&sc, &scene, &plan);
         let cost = planner.cost(&z);
-        assert!((cost - plan.best_cost).abs() < 1e-9, "{cost} vs {}", plan.best_cost);
+        // Node costs accumulate in f32 along the path (on both backends).
+        assert!(
+            (cost - plan.best_cost).abs() < 1e-5 * cost,
+            "{cost} vs {}",
+            plan.best_cost
+        );
     }
 
     #[test]

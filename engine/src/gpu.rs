@@ -11,6 +11,7 @@
 
 use crate::kernels::{GridInfo, KShot, Model, ShotEval};
 use crate::planner::{Candidate, CpuEvaluator, Evaluator, ParentView, Problem};
+use crate::tree::{self, Node as TreeNode, TreeCandidate, TreeEval, TreeInputs, TreeOutput, TreeParams, TreeState};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -19,6 +20,7 @@ pub fn kernel_source(kernel: &str) -> String {
     let common = include_str!("../../shaders/common.wgsl");
     let body = match kernel {
         "evaluate_shot" => include_str!("../../shaders/evaluate_shot.wgsl"),
+        "tree" => include_str!("../../shaders/tree.wgsl"),
         other => panic!("no kernel named {other}"),
     };
     format!("{common}\n{body}")
@@ -125,6 +127,7 @@ pub struct GpuContext {
     pipeline: wgpu::ComputePipeline,
     params: wgpu::Buffer,
     buffers: Option<Buffers>,
+    tree: Option<TreeGpu>,
     error: Arc<Mutex<Option<String>>>,
 }
 
@@ -189,7 +192,8 @@ impl GpuContext {
             required_limits: wgpu::Limits {
                 max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
                 max_buffer_size: limits.max_buffer_size,
-                max_storage_buffers_per_shader_stage: 8.min(limits.max_storage_buffers_per_shader_stage),
+                max_storage_buffers_per_shader_stage:
+                    TREE_STORAGE_BUFFERS.min(limits.max_storage_buffers_per_shader_stage),
                 ..wgpu::Limits::downlevel_defaults()
             },
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
@@ -238,6 +242,7 @@ impl GpuContext {
             pipeline,
             params,
             buffers: None,
+            tree: None,
             error,
         };
         ctx.check()?;
@@ -451,6 +456,469 @@ impl GpuContext {
     }
 }
 
+/// Storage buffers the tree kernels bind in one stage (`shaders/tree.wgsl`).
+const TREE_STORAGE_BUFFERS: u32 = 19;
+
+/// Entry points of `shaders/tree.wgsl`, in `TreeGpu::pipelines` order.
+const TREE_KERNELS: [&str; 6] = [
+    "draw_parents",
+    "materialize",
+    "aim_prefix",
+    "sample_shots",
+    "accept",
+    "best_node",
+];
+
+/// Offset of the best path in the tree readback buffer (after the 48-byte state).
+const PATH_OFFSET: u64 = 256;
+
+/// Sizes a tree's buffers were allocated for; a tree that needs more rebuilds them.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+struct TreeCaps {
+    nodes: usize,
+    parents: usize,
+    cands: usize,
+    cells: usize,
+    material: usize,
+    dirs: usize,
+    energies: usize,
+    probes: usize,
+}
+
+impl TreeCaps {
+    fn of(inp: &TreeInputs) -> Self {
+        let p = &inp.params;
+        TreeCaps {
+            nodes: p.nodes_max as usize,
+            parents: p.parents as usize,
+            cands: (p.parents * p.per_draw) as usize,
+            cells: p.n_cells as usize,
+            material: inp.material.len().max(1),
+            dirs: inp.dirs.len(),
+            energies: inp.energies.len(),
+            probes: inp.probes.len().max(1),
+        }
+    }
+    fn covers(&self, need: &TreeCaps) -> bool {
+        self.nodes >= need.nodes
+            && self.parents >= need.parents
+            && self.cands >= need.cands
+            && self.cells >= need.cells
+            && self.material >= need.material
+            && self.dirs >= need.dirs
+            && self.energies >= need.energies
+            && self.probes >= need.probes
+    }
+}
+
+/// Device buffers of one tree (reused by later trees that fit).
+struct TreeBuffers {
+    caps: TreeCaps,
+    params: wgpu::Buffer,
+    round_params: wgpu::Buffer,
+    /// In binding order 1..=19 of `tree.wgsl`.
+    storage: Vec<wgpu::Buffer>,
+    readback: wgpu::Buffer,
+    tree_bind: wgpu::BindGroup,
+    eval_bind: wgpu::BindGroup,
+}
+
+/// Indices into `TreeBuffers::storage` (binding − 1).
+mod tb {
+    pub const TARGET: usize = 0;
+    pub const CONSTRAINT: usize = 1;
+    pub const ROOT: usize = 2;
+    pub const MATERIAL: usize = 3;
+    pub const TILTS: usize = 4;
+    pub const DIRS: usize = 5;
+    pub const ENERGIES: usize = 6;
+    pub const PROBES: usize = 7;
+    pub const NODES: usize = 8;
+    pub const STATE: usize = 9;
+    pub const SLOT_LO: usize = 12;
+    pub const SURFACES: usize = 14;
+    pub const CANDS: usize = 16;
+    pub const EVALS: usize = 17;
+    pub const BEST_PATH: usize = 18;
+    /// ROI, bound only to `evaluate_shot`.
+    pub const ROI: usize = 19;
+}
+
+/// Pipelines of the tree kernels.
+struct TreeGpu {
+    layout: wgpu::BindGroupLayout,
+    pipelines: Vec<wgpu::ComputePipeline>,
+    bufs: Option<TreeBuffers>,
+}
+
+impl TreeGpu {
+    fn new(device: &wgpu::Device) -> Self {
+        let storage_entry = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let mut entries = vec![wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        }];
+        for b in 1..=19u32 {
+            // 1..=8 tables and fields, 18 evals: read-only; the rest read_write.
+            entries.push(storage_entry(b, b <= 8 || b == 18));
+        }
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("tree"),
+            entries: &entries,
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("tree"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("tree"),
+            source: wgpu::ShaderSource::Wgsl(kernel_source("tree").into()),
+        });
+        let pipelines = TREE_KERNELS
+            .iter()
+            .map(|name| {
+                device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(name),
+                    layout: Some(&pl),
+                    module: &module,
+                    entry_point: Some(name),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
+            })
+            .collect();
+        TreeGpu {
+            layout,
+            pipelines,
+            bufs: None,
+        }
+    }
+}
+
+impl GpuContext {
+    fn tree_buffers(&mut self, inp: &TreeInputs) {
+        let need = TreeCaps::of(inp);
+        let tree = self.tree.as_mut().expect("tree pipelines built");
+        if tree.bufs.as_ref().is_some_and(|b| b.caps.covers(&need)) {
+            return;
+        }
+        // Grow generously so the next trees of a run (regrowth, bigger batches) fit.
+        let old = tree.bufs.as_ref().map(|b| b.caps).unwrap_or_default();
+        let caps = TreeCaps {
+            nodes: need.nodes.max(old.nodes),
+            parents: need.parents.max(old.parents),
+            cands: need.cands.max(old.cands),
+            cells: need.cells.max(old.cells),
+            material: need.material.max(old.material).max(need.cells.min(1 << 16)),
+            dirs: need.dirs.max(old.dirs),
+            energies: need.energies.max(old.energies),
+            probes: need.probes.max(old.probes),
+        };
+        let d = &self.device;
+        let sz = |n: usize, elem: usize| (n.max(1) * elem) as u64;
+        let node = std::mem::size_of::<TreeNode>();
+        let sizes: [(&str, u64, wgpu::BufferUsages); 20] = [
+            ("target", sz(caps.cells, 4), wgpu::BufferUsages::empty()),
+            ("constraint", sz(caps.cells, 4), wgpu::BufferUsages::empty()),
+            ("root", sz(caps.cells, 4), wgpu::BufferUsages::empty()),
+            ("material", sz(caps.material, 4), wgpu::BufferUsages::empty()),
+            ("tilts", sz(caps.dirs, 4), wgpu::BufferUsages::empty()),
+            ("dirs", sz(caps.dirs, 16), wgpu::BufferUsages::empty()),
+            ("energies", sz(caps.energies, 8), wgpu::BufferUsages::empty()),
+            ("probes", sz(caps.probes, 8), wgpu::BufferUsages::empty()),
+            ("nodes", sz(caps.nodes, node), wgpu::BufferUsages::COPY_SRC),
+            ("state", 48, wgpu::BufferUsages::COPY_SRC),
+            ("wsum", sz(caps.nodes, 4), wgpu::BufferUsages::empty()),
+            ("slots", sz(2 * caps.parents, 4), wgpu::BufferUsages::empty()),
+            ("slot_lo", sz(caps.parents, 4), wgpu::BufferUsages::empty()),
+            (
+                "paths",
+                sz(caps.parents * tree::MAX_DEPTH, 4),
+                wgpu::BufferUsages::empty(),
+            ),
+            (
+                "surfaces",
+                sz(caps.parents * caps.cells, 4),
+                wgpu::BufferUsages::empty(),
+            ),
+            (
+                "aim_cum",
+                sz(caps.parents * caps.material, 4),
+                wgpu::BufferUsages::empty(),
+            ),
+            (
+                "cands",
+                sz(caps.cands, std::mem::size_of::<TreeCandidate>()),
+                wgpu::BufferUsages::empty(),
+            ),
+            (
+                "evals",
+                sz(caps.cands, std::mem::size_of::<TreeEval>()),
+                wgpu::BufferUsages::empty(),
+            ),
+            ("best_path", sz(tree::MAX_DEPTH + 1, node), wgpu::BufferUsages::COPY_SRC),
+            ("roi", sz(caps.cells, 4), wgpu::BufferUsages::empty()),
+        ];
+        let storage_bufs: Vec<wgpu::Buffer> = sizes.iter().map(|(l, n, u)| storage(d, l, *n, *u)).collect();
+        let uniform = |label: &str, size: usize| {
+            d.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: size as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        };
+        let params = uniform("tree params", std::mem::size_of::<TreeParams>());
+        let round_params = uniform("tree round params", std::mem::size_of::<RoundParams>());
+        let readback = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("tree readback"),
+            size: PATH_OFFSET + ((tree::MAX_DEPTH + 1) * node) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: params.as_entire_binding(),
+        }];
+        for (k, b) in storage_bufs.iter().take(19).enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: k as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let tree_bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("tree"),
+            layout: &tree.layout,
+            entries: &entries,
+        });
+        // evaluate_shot on the tree's buffers: parents = slot surfaces, parent_lo = slot_lo.
+        let eval_layout = self.pipeline.get_bind_group_layout(0);
+        let eval_entries: Vec<wgpu::BindGroupEntry> = [
+            &round_params,
+            &storage_bufs[tb::TARGET],
+            &storage_bufs[tb::CONSTRAINT],
+            &storage_bufs[tb::ROI],
+            &storage_bufs[tb::SURFACES],
+            &storage_bufs[tb::SLOT_LO],
+            &storage_bufs[tb::CANDS],
+            &storage_bufs[tb::EVALS],
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: b.as_entire_binding(),
+        })
+        .collect();
+        let eval_bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("tree evaluate_shot"),
+            layout: &eval_layout,
+            entries: &eval_entries,
+        });
+        tree.bufs = Some(TreeBuffers {
+            caps,
+            params,
+            round_params,
+            storage: storage_bufs,
+            readback,
+            tree_bind,
+            eval_bind,
+        });
+    }
+
+    /// Every node of the last tree grown on the device (for the parity tests).
+    #[doc(hidden)]
+    pub fn read_nodes(&self, n: usize) -> Result<Vec<TreeNode>, GpuError> {
+        let tree = self.tree.as_ref().and_then(|t| t.bufs.as_ref());
+        let Some(b) = tree else { return Ok(Vec::new()) };
+        let bytes = (n * std::mem::size_of::<TreeNode>()) as u64;
+        let rb = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("nodes readback"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&b.storage[tb::NODES], 0, &rb, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = rb.slice(..);
+        slice.map_async(wgpu::MapMode::Read, |_| {});
+        let fail = |message: String| GpuError::Dispatch {
+            adapter: self.info.name.clone(),
+            message,
+        };
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| fail(e.to_string()))?;
+        self.check()?;
+        let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
+        Ok(bytemuck::cast_slice(&view).to_vec())
+    }
+
+    /// Grows a whole tree on the device: the round kernels of `shaders/tree.wgsl` and
+    /// `evaluate_shot`, chunks of rounds per submission, 48 bytes read back per chunk and
+    /// the best path at the end.
+    pub fn grow_tree(&mut self, inp: &TreeInputs) -> Result<TreeOutput, GpuError> {
+        self.grow_tree_from(inp, &[inp.root_node], tree::initial_state(&inp.root_node), None)
+    }
+
+    /// [`GpuContext::grow_tree`] continued from `nodes` and `state`, for at most `rounds`
+    /// rounds when given (for the per-round parity tests).
+    #[doc(hidden)]
+    pub fn grow_tree_from(
+        &mut self,
+        inp: &TreeInputs,
+        init_nodes: &[TreeNode],
+        init_state: TreeState,
+        rounds_limit: Option<usize>,
+    ) -> Result<TreeOutput, GpuError> {
+        self.check()?;
+        let p = inp.params;
+        let adapter = self.info.name.clone();
+        let fail = move |message: String| GpuError::Dispatch {
+            adapter: adapter.clone(),
+            message,
+        };
+        if p.parents as usize > 64 || p.n_cells.div_ceil(64) > 65_535 || p.nodes_max < 2 {
+            return Err(fail(format!(
+                "tree too large for the device kernels ({} parents, {} cells)",
+                p.parents, p.n_cells
+            )));
+        }
+        if self.tree.is_none() {
+            self.tree = Some(TreeGpu::new(&self.device));
+            self.check()?;
+        }
+        self.tree_buffers(inp);
+        let tree = self.tree.as_ref().expect("built");
+        let b = tree.bufs.as_ref().expect("ensured");
+        let q = &self.queue;
+        let n_cands = (p.parents * p.per_draw) as usize;
+        q.write_buffer(&b.params, 0, bytemuck::bytes_of(&p));
+        let rp = RoundParams {
+            grid: p.grid,
+            model: p.model,
+            lambda: p.lambda,
+            z_hi: p.z_hi,
+            n_cands: n_cands as u32,
+            n_cells: p.n_cells,
+        };
+        q.write_buffer(&b.round_params, 0, bytemuck::bytes_of(&rp));
+        let s = &b.storage;
+        q.write_buffer(&s[tb::TARGET], 0, bytemuck::cast_slice(&inp.target));
+        q.write_buffer(&s[tb::CONSTRAINT], 0, bytemuck::cast_slice(&inp.constraint));
+        q.write_buffer(&s[tb::ROI], 0, bytemuck::cast_slice(&inp.roi));
+        q.write_buffer(&s[tb::ROOT], 0, bytemuck::cast_slice(&inp.root));
+        if !inp.material.is_empty() {
+            q.write_buffer(&s[tb::MATERIAL], 0, bytemuck::cast_slice(&inp.material));
+        }
+        q.write_buffer(&s[tb::TILTS], 0, bytemuck::cast_slice(&inp.tilts));
+        q.write_buffer(&s[tb::DIRS], 0, bytemuck::cast_slice(&inp.dirs));
+        q.write_buffer(&s[tb::ENERGIES], 0, bytemuck::cast_slice(&inp.energies));
+        q.write_buffer(&s[tb::PROBES], 0, bytemuck::cast_slice(&inp.probes));
+        q.write_buffer(&s[tb::NODES], 0, bytemuck::cast_slice(init_nodes));
+        q.write_buffer(&s[tb::STATE], 0, bytemuck::bytes_of(&init_state));
+        let groups = (n_cands as u32).div_ceil(64);
+        let gx = groups.min(65_535);
+        let gy = groups.div_ceil(gx);
+        let cell_groups = p.n_cells.div_ceil(64);
+        // Enough rounds for a tree whose candidates all become nodes, then more chunks of
+        // the same size while the tree is not done.
+        let mut chunk = ((p.nodes_max as usize - 1).div_ceil(n_cands.max(1)) + 1).max(2);
+        let mut max_rounds = p.max_evals as usize + 1;
+        if let Some(r) = rounds_limit {
+            chunk = r;
+            max_rounds = r;
+        }
+        let mut rounds = 0usize;
+        let path_bytes = ((tree::MAX_DEPTH + 1) * std::mem::size_of::<TreeNode>()) as u64;
+        loop {
+            let mut enc = self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("tree") });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("tree rounds"),
+                    timestamp_writes: None,
+                });
+                for _ in 0..chunk {
+                    let k = &tree.pipelines;
+                    pass.set_bind_group(0, &b.tree_bind, &[]);
+                    pass.set_pipeline(&k[0]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                    pass.set_pipeline(&k[1]);
+                    pass.dispatch_workgroups(cell_groups, p.parents, 1);
+                    pass.set_pipeline(&k[2]);
+                    pass.dispatch_workgroups(p.parents, 1, 1);
+                    pass.set_pipeline(&k[3]);
+                    pass.dispatch_workgroups(gx, gy, 1);
+                    pass.set_bind_group(0, &b.eval_bind, &[]);
+                    pass.set_pipeline(&self.pipeline);
+                    pass.dispatch_workgroups(gx, gy, 1);
+                    pass.set_bind_group(0, &b.tree_bind, &[]);
+                    pass.set_pipeline(&k[4]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                }
+                pass.set_bind_group(0, &b.tree_bind, &[]);
+                pass.set_pipeline(&tree.pipelines[5]);
+                pass.dispatch_workgroups(1, 1, 1);
+            }
+            enc.copy_buffer_to_buffer(&s[tb::STATE], 0, &b.readback, 0, 48);
+            enc.copy_buffer_to_buffer(&s[tb::BEST_PATH], 0, &b.readback, PATH_OFFSET, path_bytes);
+            q.submit([enc.finish()]);
+            rounds += chunk;
+            let slice = b.readback.slice(..);
+            let (tx, rx) = std::sync::mpsc::channel();
+            slice.map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+            self.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| fail(e.to_string()))?;
+            rx.recv()
+                .map_err(|e| fail(e.to_string()))?
+                .map_err(|e| fail(e.to_string()))?;
+            self.check()?;
+            let (state, path_nodes) = {
+                let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
+                let state: TreeState = *bytemuck::from_bytes(&view[..48]);
+                let nodes: Vec<TreeNode> =
+                    bytemuck::cast_slice(&view[PATH_OFFSET as usize..(PATH_OFFSET + path_bytes) as usize]).to_vec();
+                (state, nodes)
+            };
+            b.readback.unmap();
+            if state.done != 0 || rounds >= max_rounds {
+                let best = path_nodes[tree::MAX_DEPTH];
+                let depth = (best.depth as usize).min(tree::MAX_DEPTH);
+                if state.n_nodes as usize > p.nodes_max as usize || state.best >= state.n_nodes {
+                    return Err(fail(format!("device returned an inconsistent tree state {state:?}")));
+                }
+                return Ok(TreeOutput {
+                    state,
+                    path: path_nodes[..depth].to_vec(),
+                    best,
+                });
+            }
+        }
+    }
+}
+
 /// The GPU backend behind the planner's [`Evaluator`] interface. If a dispatch fails
 /// mid-run (device lost, out of memory), it says so on stderr once and evaluates that
 /// batch and every later one with the CPU twins: a slower run, never a wrong result.
@@ -502,6 +970,32 @@ impl GpuEvaluator {
     }
 }
 
+impl GpuEvaluator {
+    /// See [`GpuContext::grow_tree_from`].
+    #[doc(hidden)]
+    pub fn try_grow_tree_from(
+        &self,
+        inputs: &TreeInputs,
+        nodes: &[TreeNode],
+        state: TreeState,
+        rounds: Option<usize>,
+    ) -> Result<TreeOutput, GpuError> {
+        self.ctx
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .grow_tree_from(inputs, nodes, state, rounds)
+    }
+    /// Every node of the last device tree (for the parity tests).
+    #[doc(hidden)]
+    pub fn read_nodes(&self, n: usize) -> Result<Vec<TreeNode>, GpuError> {
+        self.ctx.lock().unwrap_or_else(|e| e.into_inner()).read_nodes(n)
+    }
+    /// Grows one tree on the device, returning the error instead of falling back.
+    pub fn try_grow_tree(&self, inputs: &TreeInputs) -> Result<TreeOutput, GpuError> {
+        self.ctx.lock().unwrap_or_else(|e| e.into_inner()).grow_tree(inputs)
+    }
+}
+
 impl Evaluator for GpuEvaluator {
     fn name(&self) -> &str {
         if self.fell_back() {
@@ -521,6 +1015,18 @@ impl Evaluator for GpuEvaluator {
             }
         }
         CpuEvaluator.evaluate(p, parents, cands)
+    }
+    fn grow_tree(&self, inputs: &TreeInputs) -> TreeOutput {
+        if !self.fell_back() {
+            match self.try_grow_tree(inputs) {
+                Ok(v) => return v,
+                Err(e) => {
+                    eprintln!("warning: {e}; continuing on the CPU backend (same kernels, CPU twins)");
+                    self.fell_back.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        tree::grow_tree_cpu(inputs)
     }
 }
 
@@ -703,6 +1209,25 @@ mod tests {
     }
 
     #[test]
+    fn a_device_tree_that_fails_mid_run_is_regrown_on_the_cpu_and_says_so() {
+        use crate::planner::Planner;
+        let Some(gpu) = context() else { return };
+        let sc = crate::scenario::test_scenario("[planner]\nnodes = 600\n");
+        let scene = sc.build_scene(3).unwrap();
+        let planner = Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &gpu);
+        let inp = planner.tree_inputs(&scene.z0, 600, 5);
+        gpu.inject_fault("out of memory (test)");
+        let e = gpu.try_grow_tree(&inp).unwrap_err().to_string();
+        assert!(e.contains("out of memory (test)"), "{e}");
+        gpu.inject_fault("device lost (test)");
+        let plan = planner.plan_tree(&scene.z0, 600, 5);
+        assert!(gpu.fell_back() && gpu.name() == "gpu-fell-back-to-cpu");
+        let cpu =
+            Planner::new(&scene, sc.laser().lti_capped(), &sc.file.planner, &CpuEvaluator).plan_tree(&scene.z0, 600, 5);
+        assert_eq!(plan.shots, cpu.shots, "the fallback plan is the CPU twins' plan");
+    }
+
+    #[test]
     fn a_context_is_reused_across_changing_problems() {
         let Some(gpu) = context() else { return };
         let a = case(7, 300);
@@ -721,21 +1246,119 @@ mod tests {
 
 #[cfg(test)]
 mod planner_parity {
-    //! The planner gives the same plan on both backends. The GPU sums each candidate's
-    //! cost change in f32, the CPU in f64, so node costs differ by ~1e-7 relative; a plan
-    //! could in principle differ where two nodes' costs or a parent draw's cumulative weight
-    //! fall within that of each other. On these seeds it does not.
+    //! Planner parity. Each round's kernels agree across backends when they start from the
+    //! same tree (tested round by round below). Whole trees agree node for node until the
+    //! first near-tie: node costs carry the device's last-bit differences in `exp`, `pow`
+    //! and `sqrt`, so a parent draw whose integer weight lands on the other side of a
+    //! quantisation step, or a crater that grazes the constraint, can send the two trees
+    //! apart; after that they are two samples of the same search. So the contract is: the
+    //! same plan where no near-tie occurs (as on these unconstrained seeds), and otherwise
+    //! the same quality — best cost within 10 % of the tree's improvement — and, for whole
+    //! runs, the same metrics within the plant's noise (see the GPU closing note).
     use super::tests_support::context;
     use crate::planner::{CpuEvaluator, Planner};
     use crate::scenario::test_scenario;
 
+    /// Round by round: both backends start every round from the same tree (the CPU twins'
+    /// bits), so each kernel of the round — draw_parents, materialize, aim_prefix,
+    /// sample_shots, evaluate_shot, accept — sees the same inputs on both; the round's new
+    /// nodes must agree: same parents, energies and tilts, aims within 1e-5 mm, costs within
+    /// 1e-5 relative, same counters. Then best_node on the final tree.
     #[test]
-    fn cpu_and_gpu_backends_plan_the_same_tree() {
+    fn each_round_of_the_device_tree_matches_its_cpu_twins() {
         let Some(gpu) = context() else { return };
-        for extra in [
+        let sphere =
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.4, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n";
+        let cases = [
+            ("", "nodes = 1500"),
+            (sphere, "nodes = 1500"),
+            // Tiny batches, deep trees.
+            ("", "nodes = 300\nbatch = 16\nparents_per_round = 4"),
+            // Huge batches: 4096 candidates from 64 parents per round.
+            (sphere, "nodes = 9000\nbatch = 4096\nparents_per_round = 64"),
+        ];
+        let (mut rounds_checked, mut nodes_checked) = (0usize, 0usize);
+        for (extra, settings) in cases {
+            let sc = test_scenario(&format!("{extra}[planner]\n{settings}\n"));
+            let scene = sc.build_scene(6).unwrap();
+            let params = &sc.file.planner;
+            for seed in [1u64, 2] {
+                let planner = Planner::new(&scene, sc.laser().lti_capped(), params, &CpuEvaluator);
+                let inp = planner.tree_inputs(&scene.z0, params.nodes, seed);
+                let mut nodes = vec![inp.root_node];
+                let mut st = crate::tree::initial_state(&inp.root_node);
+                while st.done == 0 {
+                    let (cpu, cpu_nodes) = crate::tree::grow_tree_cpu_from(&inp, nodes.clone(), st, 1);
+                    let dev = gpu.try_grow_tree_from(&inp, &nodes, st, Some(1)).expect("device round");
+                    let dev_nodes = gpu.read_nodes(dev.state.n_nodes as usize).unwrap();
+                    let r = st.rounds;
+                    let (a, b) = (cpu.state, dev.state);
+                    assert_eq!(
+                        (
+                            a.n_nodes,
+                            a.evaluations,
+                            a.rejected,
+                            a.rounds,
+                            a.done,
+                            a.max_depth,
+                            a.n_slots
+                        ),
+                        (
+                            b.n_nodes,
+                            b.evaluations,
+                            b.rejected,
+                            b.rounds,
+                            b.done,
+                            b.max_depth,
+                            b.n_slots
+                        ),
+                        "{settings} seed {seed} round {r}: counters"
+                    );
+                    for k in nodes.len()..cpu_nodes.len() {
+                        let (x, y) = (&cpu_nodes[k], &dev_nodes[k]);
+                        let ctx = format!("{settings} seed {seed} round {r} node {k}:\n cpu {x:?}\n gpu {y:?}");
+                        assert_eq!(x.parent, y.parent, "{ctx}");
+                        assert_eq!(
+                            (x.shot.energy_j, x.tilt_x, x.tilt_y),
+                            (y.shot.energy_j, y.tilt_x, y.tilt_y),
+                            "{ctx}"
+                        );
+                        assert!((0..3).all(|c| (x.shot.aim[c] - y.shot.aim[c]).abs() <= 1e-5), "{ctx}");
+                        assert!((x.sum_sq - y.sum_sq).abs() <= 1e-5 * x.sum_sq.abs().max(1.0), "{ctx}");
+                        assert!((x.z_lo - y.z_lo).abs() <= 1e-5, "{ctx}");
+                        nodes_checked += 1;
+                    }
+                    rounds_checked += 1;
+                    nodes = cpu_nodes;
+                    st = cpu.state;
+                }
+                // best_node alone (zero rounds) on the final tree.
+                let dev = gpu.try_grow_tree_from(&inp, &nodes, st, Some(0)).expect("best_node");
+                let mut cpu_st = st;
+                crate::tree::best_node(&nodes, &mut cpu_st);
+                assert_eq!(dev.state.best, cpu_st.best, "{settings} seed {seed}: best node");
+                assert_eq!(
+                    dev.path,
+                    crate::tree::path_to(&nodes, cpu_st.best),
+                    "{settings} seed {seed}: best path"
+                );
+            }
+        }
+        eprintln!("tree parity: {rounds_checked} rounds, {nodes_checked} nodes agree");
+        assert!(!gpu.fell_back());
+    }
+
+    #[test]
+    fn cpu_and_gpu_backends_plan_the_same_tree_or_one_as_good() {
+        let Some(gpu) = context() else { return };
+        let mut identical = 0;
+        for (k, extra) in [
             "",
             "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.4, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n",
-        ] {
+        ]
+        .iter()
+        .enumerate()
+        {
             let sc = test_scenario(&format!("{extra}[planner]\nnodes = 1500\n"));
             let scene = sc.build_scene(6).unwrap();
             let params = &sc.file.planner;
@@ -743,21 +1366,33 @@ mod planner_parity {
                 let cpu = Planner::new(&scene, sc.laser().lti_capped(), params, &CpuEvaluator)
                     .plan_tree(&scene.z0, 1500, seed);
                 let dev = Planner::new(&scene, sc.laser().lti_capped(), params, &gpu).plan_tree(&scene.z0, 1500, seed);
-                assert_eq!(cpu.shots, dev.shots, "seed {seed}");
-                assert_eq!(cpu.rejected, dev.rejected, "seed {seed}");
-                assert!(
-                    (cpu.best_cost - dev.best_cost).abs() <= 1e-5 * cpu.best_cost,
-                    "{} vs {}",
-                    cpu.best_cost,
-                    dev.best_cost
+                assert_eq!(
+                    (cpu.nodes, cpu.evaluations),
+                    (dev.nodes, dev.evaluations),
+                    "seed {seed}"
                 );
+                assert!(!dev.shots.is_empty() && dev.best_cost < dev.root_cost);
+                if cpu.shots == dev.shots {
+                    identical += 1;
+                    assert!((cpu.best_cost - dev.best_cost).abs() <= 1e-5 * cpu.best_cost);
+                } else {
+                    let gain = cpu.root_cost - cpu.best_cost.min(dev.best_cost);
+                    assert!(
+                        (cpu.best_cost - dev.best_cost).abs() <= 0.1 * gain,
+                        "case {k} seed {seed}: best cost {} (cpu) vs {} (gpu), root {}",
+                        cpu.best_cost,
+                        dev.best_cost,
+                        cpu.root_cost
+                    );
+                }
             }
         }
+        // Without a constraint these trees have no near-tie: the plans are identical.
+        assert!(identical >= 2, "only {identical} of 4 plans identical");
         assert!(!gpu.fell_back());
     }
 }
 
-#[cfg(test)]
 pub(crate) mod tests_support {
     use super::*;
 

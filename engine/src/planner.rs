@@ -300,9 +300,29 @@ impl<'a> Planner<'a> {
     /// Builds one tree with `nodes` nodes from `surface`, seeded by `seed`.
     pub fn plan_tree(&self, surface: &Heightfield, nodes: usize, seed: u64) -> Plan {
         let t0 = Instant::now();
+        let inputs = self.tree_inputs(surface, nodes, seed);
+        let out = self.evaluator.grow_tree(&inputs);
+        let scene = self.scene;
+        let n_roi = scene.roi_cells().max(1) as f64;
+        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, self.params.lambda as f32);
+        let st = out.state;
+        Plan {
+            shots: out.path.iter().map(|n| n.planned()).collect(),
+            root_cost: (root_sum / n_roi).sqrt(),
+            best_cost: (out.best.sum_sq.max(0.0) as f64 / n_roi).sqrt(),
+            nodes: st.n_nodes as usize,
+            evaluations: st.evaluations as u64,
+            rejected: st.rejected as u64,
+            rounds: st.rounds as usize,
+            max_depth: st.max_depth as usize,
+            wall_s: t0.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// The inputs of the tree [`Planner::plan_tree`] grows: constants and sampling tables.
+    pub fn tree_inputs(&self, surface: &Heightfield, nodes: usize, seed: u64) -> TreeInputs {
         let scene = self.scene;
         let grid = surface.grid;
-        let n_roi = scene.roi_cells().max(1) as f64;
         // Aims are drawn only inside the objective's footprint: "material above the
         // objective" elsewhere is scan noise on tissue that must stay, not tumour.
         let material: Vec<u32> = (0..grid.len() as u32)
@@ -324,7 +344,7 @@ impl<'a> Planner<'a> {
             spread_j: self.params.energy_spread_j as f32,
             uniform_frac: self.params.energy_uniform_frac as f32,
         };
-        let inputs = tree::inputs(
+        tree::inputs(
             &grid,
             Model::from(&self.lti),
             &self.lti,
@@ -337,21 +357,7 @@ impl<'a> Planner<'a> {
             &sampler.energies,
             sampler.probes,
             &settings,
-        );
-        let out = self.evaluator.grow_tree(&inputs);
-        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, settings.lambda);
-        let st = out.state;
-        Plan {
-            shots: out.path.iter().map(|n| n.planned()).collect(),
-            root_cost: (root_sum / n_roi).sqrt(),
-            best_cost: (out.best.sum_sq.max(0.0) as f64 / n_roi).sqrt(),
-            nodes: st.n_nodes as usize,
-            evaluations: st.evaluations as u64,
-            rejected: st.rejected as u64,
-            rounds: st.rounds as usize,
-            max_depth: st.max_depth as usize,
-            wall_s: t0.elapsed().as_secs_f64(),
-        }
+        )
     }
 
     /// Cost `C` of a surface under this planner's weighting.

@@ -108,8 +108,10 @@ pub struct TreeParams {
     pub x_max: f32,
     /// y max.
     pub y_max: f32,
+    /// `1 / step` of the evenly spaced energy values (0 with a single value).
+    pub inv_energy_step: f32,
     /// Padding.
-    pub _pad: [u32; 3],
+    pub _pad: [u32; 2],
 }
 const _: () = assert!(std::mem::size_of::<TreeParams>() == 192);
 
@@ -533,7 +535,8 @@ pub fn sample_shot(
     let n_e = p.n_energies as usize;
     let mut ne = n_e;
     if p.has_constraint != 0 {
-        let mut cap = f32::INFINITY;
+        // 1 m: no cap (the kernels keep every float finite).
+        let mut cap = 1000.0f32;
         for o in &inp.probes {
             let at = bilin_at(p, ax + o[0], ay + o[1]);
             cap = cap.min((bilin(p, surf, at) - bilin(p, &inp.constraint, at)) * dir[3]);
@@ -558,8 +561,7 @@ pub fn sample_shot(
                 break;
             }
         }
-        let step = (inp.energies[n_e - 1][0] - e_lo) / (n_e.max(2) - 1) as f32;
-        let q = ((e.clamp(e_lo, e_hi) - e_lo) / step.max(1e-12) + 0.5).floor();
+        let q = ((e.clamp(e_lo, e_hi) - inp.energies[0][0]) * p.inv_energy_step + 0.5).floor();
         (q as usize).min(ne - 1)
     };
     let [energy, r_max2] = inp.energies[idx];
@@ -696,21 +698,39 @@ pub fn initial_state(root: &Node) -> TreeState {
 
 /// Grows a whole tree with the CPU twins (rayon over slots and candidates).
 pub fn grow_tree_cpu(inp: &TreeInputs) -> TreeOutput {
+    grow_tree_cpu_nodes(inp).0
+}
+
+/// [`grow_tree_cpu`], also returning every node (for the parity tests).
+#[doc(hidden)]
+pub fn grow_tree_cpu_nodes(inp: &TreeInputs) -> (TreeOutput, Vec<Node>) {
+    grow_tree_cpu_from(inp, vec![inp.root_node], initial_state(&inp.root_node), usize::MAX)
+}
+
+/// Continues a tree from `nodes` and `st` for at most `max_rounds` rounds (for the
+/// per-round parity tests: both backends start a round from the same bits).
+#[doc(hidden)]
+pub fn grow_tree_cpu_from(
+    inp: &TreeInputs,
+    mut nodes: Vec<Node>,
+    mut st: TreeState,
+    max_rounds: usize,
+) -> (TreeOutput, Vec<Node>) {
     let p = &inp.params;
     let np = p.parents as usize;
     let n_cells = p.n_cells as usize;
     let nm = p.n_material as usize;
     let n_cands = np * p.per_draw as usize;
-    let mut nodes = Vec::with_capacity(p.nodes_max as usize);
-    nodes.push(inp.root_node);
-    let mut st = initial_state(&inp.root_node);
+    nodes.reserve(p.nodes_max as usize - nodes.len());
+    let mut ran = 0usize;
     let mut wsum = vec![0u32; p.nodes_max as usize];
     let mut slots = vec![0u32; 2 * np];
     let mut slot_lo = vec![0f32; np];
     let mut paths = vec![0u32; np * MAX_DEPTH];
     let mut surfaces = vec![0f32; np * n_cells];
     let mut aim_cum = vec![0u32; np * nm.max(1)];
-    while st.done == 0 {
+    while st.done == 0 && ran < max_rounds {
+        ran += 1;
         draw_parents(p, &nodes, &mut st, &mut wsum, &mut slots, &mut slot_lo, &mut paths);
         let ns = st.n_slots as usize;
         surfaces[..ns * n_cells]
@@ -756,11 +776,12 @@ pub fn grow_tree_cpu(inp: &TreeInputs) -> TreeOutput {
         accept(p, &mut st, &mut nodes, &slots, &cands, &evals);
     }
     best_node(&nodes, &mut st);
-    TreeOutput {
+    let out = TreeOutput {
         state: st,
         path: path_to(&nodes, st.best),
         best: nodes[st.best as usize],
-    }
+    };
+    (out, nodes)
 }
 
 /// Builds a tree's inputs from the planner's problem.
@@ -843,7 +864,17 @@ pub fn inputs(
         y_min,
         x_max,
         y_max,
-        _pad: [0; 3],
+        inv_energy_step: if energies.len() > 1 {
+            let step = (energies[energies.len() - 1][0] - energies[0][0]) / (energies.len() - 1) as f32;
+            if step > 0.0 {
+                1.0 / step
+            } else {
+                0.0
+            }
+        } else {
+            0.0
+        },
+        _pad: [0; 2],
     };
     TreeInputs {
         params,

@@ -1,13 +1,23 @@
 //! The GPU backend: the kernels of `shaders/` run through wgpu.
 //!
-//! One [`GpuContext`] (device, queue, pipeline, buffers) is built once and reused across
-//! rounds, trees and replans; buffers grow when a batch needs more room. The static fields
-//! of a tree (objective, constraint, ROI) are uploaded when they change; each round uploads
-//! its parent surfaces and candidates and reads back 16 bytes per candidate.
+//! One [`GpuContext`] (device, queue, pipelines, buffers) is built once and reused across
+//! rounds, trees and replans; buffers grow when a tree or batch needs more room.
 //!
-//! Precision: the shader accumulates the cost change in f32 (WGSL has no f64) and uses the
-//! device's `exp`/`pow`; the CPU twins accumulate in f64 and use the C library. Costs agree
-//! within 1e-4 relative; see the parity tests.
+//! Planning ([`GpuContext::grow_tree`]): the whole tree lives on the device. The host uploads
+//! the tree's inputs once (objective, constraint, ROI, root surface, sampling tables, the
+//! root node), then encodes chunks of rounds — `draw_parents`, `materialize`, `aim_prefix`,
+//! `sample_shots`, `evaluate_shot`, `accept` per round, `best_node` at the end of a chunk —
+//! in one submission each, and reads back 48 bytes of counters plus the best path (≤ 16 KiB)
+//! per chunk. A chunk holds enough rounds for a tree whose candidates all become nodes, so
+//! a tree usually takes one submission and one readback.
+//!
+//! Batches ([`GpuContext::evaluate`]): `evaluate_shot` alone on uploaded parents and
+//! candidates, for the batch benchmarks and the per-kernel parity tests.
+//!
+//! Precision: WGSL has no f64; both backends accumulate costs in f32 and differ only in the
+//! last bits of `exp`, `pow`, `sqrt` and in fused multiply–adds the device may form. Costs
+//! agree within 1e-4 relative (measured ≤ 3e-7 on lavapipe); see `tree.rs` for what that
+//! means for whole trees, and the parity tests below.
 
 use crate::kernels::{GridInfo, KShot, Model, ShotEval};
 use crate::planner::{Candidate, CpuEvaluator, Evaluator, ParentView, Problem};
@@ -1393,6 +1403,7 @@ mod planner_parity {
     }
 }
 
+#[cfg(test)]
 pub(crate) mod tests_support {
     use super::*;
 

@@ -1,18 +1,22 @@
 //! The sampling-based MPC tree of the paper's Alg. 1 (Wang 2024), batched.
 //!
 //! Each *round* draws `parents_per_round` parents from the tree (weighted by
-//! `max((C_max - C)^power, 1e-6)`), samples `batch / parents_per_round` shots for each, and
-//! hands the whole batch to an [`Evaluator`] (the CPU twins in parallel with rayon, or the
-//! GPU backend). Every feasible child becomes a node. Nodes store only their shot, their
-//! parent, their cost's sum of squares and a lower bound of their surface: a child differs
-//! from its parent only inside the crater footprint, so its cost is its parent's plus the
-//! footprint-local change the kernel computed. Parent surfaces are rebuilt on demand from
-//! the nearest cached ancestor and discarded a few rounds after their last use, so memory
-//! stays bounded by a few times `parents_per_round` surfaces, not by the node count.
+//! `max(((C_max - C)/(C_max - C_min))^power, 1e-6)`), samples `batch / parents_per_round`
+//! shots for each and evaluates the whole batch; every feasible child that cuts something
+//! becomes a node. Nodes store only their shot, their parent, their cost's sum of squares and
+//! a lower bound of their surface: a child differs from its parent only inside the crater
+//! footprint, so its cost is its parent's plus the footprint-local change the kernel
+//! computed. A round's parent surfaces are rebuilt from the root by applying their paths,
+//! so memory is bounded by `parents_per_round` surfaces, not by the node count.
 //!
-//! Determinism: all sampling happens from generators derived from `(seed, round, draw)`
-//! before evaluation, evaluation is a pure function of its inputs, and children enter the
-//! tree in candidate order — the plan is the same for any thread count.
+//! The round itself is a sequence of kernels ([`crate::tree`], `shaders/tree.wgsl`): the
+//! [`Evaluator`] grows the whole tree — the CPU backend with the CPU twins, the GPU backend
+//! on the device with one readback per chunk of rounds. [`Planner::plan_tree`] prepares the
+//! inputs (material cells, sampling tables) and turns the best path into a [`Plan`].
+//!
+//! Determinism: every random number comes from a counter-based hash of
+//! `(seed, round, stream)`, weights and aim sums are integers, and children enter the tree in
+//! candidate order — the plan is the same for any thread count.
 
 use crate::heightfield::Heightfield;
 use crate::kernels::{self, GridInfo, KShot, Model, ShotEval};

@@ -1324,6 +1324,12 @@ mod planner_parity {
                         ),
                         "{settings} seed {seed} round {r}: counters"
                     );
+                    for (u, v) in [(a.cost_min, b.cost_min), (a.cost_max, b.cost_max)] {
+                        assert!(
+                            (u - v).abs() <= 1e-5 * u.abs().max(1.0),
+                            "{settings} seed {seed} round {r}: cost range"
+                        );
+                    }
                     for k in nodes.len()..cpu_nodes.len() {
                         let (x, y) = (&cpu_nodes[k], &dev_nodes[k]);
                         let ctx = format!("{settings} seed {seed} round {r} node {k}:\n cpu {x:?}\n gpu {y:?}");
@@ -1336,6 +1342,11 @@ mod planner_parity {
                         assert!((0..3).all(|c| (x.shot.aim[c] - y.shot.aim[c]).abs() <= 1e-5), "{ctx}");
                         assert!((x.sum_sq - y.sum_sq).abs() <= 1e-5 * x.sum_sq.abs().max(1.0), "{ctx}");
                         assert!((x.z_lo - y.z_lo).abs() <= 1e-5, "{ctx}");
+                        assert_eq!(
+                            (x.depth, x.shot.dir, x.shot.r_max2),
+                            (y.depth, y.shot.dir, y.shot.r_max2),
+                            "{ctx}"
+                        );
                         nodes_checked += 1;
                     }
                     rounds_checked += 1;

@@ -270,7 +270,7 @@ fn backend_gpu_without_an_adapter_is_a_clear_error() {
 }
 
 #[test]
-fn gpu_and_cpu_backends_give_the_same_run() {
+fn gpu_and_cpu_backends_give_the_same_metrics_within_the_plant_noise() {
     if !gpu_available() {
         return;
     }
@@ -301,14 +301,20 @@ fn gpu_and_cpu_backends_give_the_same_run() {
     assert_eq!(mg["backend"].as_str(), Some("gpu"));
     assert!(mg["adapter"].as_str().is_some_and(|a| !a.is_empty()));
     eprintln!("run parity on adapter {}", mg["adapter"]);
-    assert_eq!(sc_cpu, sc_gpu, "same shots on both backends");
-    for k in ["iou", "overcut_pct", "undercut_pct", "rmse_mm"] {
-        assert!(
-            (mc[k].as_f64().unwrap() - mg[k].as_f64().unwrap()).abs() < 1e-9,
-            "{k}: {} vs {}",
-            mc[k],
-            mg[k]
-        );
+    // Plans agree until the first near-tie, then diverge (see README, Backends); the runs
+    // must still agree within the plant's noise: 4× the CPU backend's seed-to-seed standard
+    // deviation on this scenario (IoU 0.014, %OC 1.2, %UC 1.0, RMSE 0.014 mm; seeds 1–8).
+    let first_diff = sc_cpu.iter().zip(&sc_gpu).take_while(|(a, b)| a == b).count();
+    eprintln!("shots.csv identical for the first {first_diff} bytes");
+    for (k, tol) in [
+        ("iou", 0.056),
+        ("overcut_pct", 4.8),
+        ("undercut_pct", 4.0),
+        ("rmse_mm", 0.056),
+    ] {
+        let (c, g) = (mc[k].as_f64().unwrap(), mg[k].as_f64().unwrap());
+        eprintln!("{k}: cpu {c} gpu {g}");
+        assert!((c - g).abs() <= tol, "{k}: {c} (cpu) vs {g} (gpu), tolerance {tol}");
     }
 }
 

@@ -1288,8 +1288,18 @@ mod planner_parity {
             (sphere, "nodes = 9000\nbatch = 4096\nparents_per_round = 64"),
         ];
         let (mut rounds_checked, mut nodes_checked) = (0usize, 0usize);
-        for (extra, settings) in cases {
-            let sc = test_scenario(&format!("{extra}[planner]\n{settings}\n"));
+        // A well that reaches the grid's edges: aims, projections and craters at the border.
+        let edge = "name = \"edge\"\n[grid]\nsize_mm = [4.0, 3.0]\n[surface]\nkind = \"uneven\"\n\
+                    amplitude_mm = 0.05\ncorrelation_mm = 1.0\n[objective]\nkind = \"rect_well\"\n\
+                    size_mm = [4.0, 3.0]\ndepth_mm = 1.0\n[planner]\nnodes = 1200\n";
+        let scenarios = cases
+            .iter()
+            .map(|(extra, settings)| (test_scenario(&format!("{extra}[planner]\n{settings}\n")), *settings))
+            .chain(std::iter::once((
+                crate::scenario::Scenario::from_toml(edge, "edge.toml", ".".into()).unwrap(),
+                "edge-to-edge well",
+            )));
+        for (sc, settings) in scenarios {
             let scene = sc.build_scene(6).unwrap();
             let params = &sc.file.planner;
             for seed in [1u64, 2] {

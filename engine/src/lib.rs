@@ -13,6 +13,7 @@ pub use heightfield::{Grid, Heightfield};
 pub use lti::LtiParams;
 pub mod gpu;
 pub mod metrics;
+pub mod oct;
 pub mod planner;
 pub mod plant;
 pub mod report;

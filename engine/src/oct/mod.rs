@@ -1,0 +1,123 @@
+//! OCT (SPEC §7): volumes and their files, a simulated scanner, surface extraction and
+//! subsurface segmentation. The "See" half of the loop.
+//!
+//! ```no_run
+//! use rats_engine::oct::{extract_surface, segment_structures, ScannerParams, SimScanner, Volume};
+//! # fn main() -> rats_engine::Result<()> {
+//! let vol = Volume::load(std::path::Path::new("scan_folder"))?; // .tif / .jpg B-scans, or a .npy
+//! # Ok(()) }
+//! ```
+
+pub mod extract;
+pub mod scanner;
+pub mod segment;
+pub mod volume;
+
+pub use extract::{extract_surface, extract_surface_with, ExtractParams, SurfaceExtraction};
+pub use scanner::{ScannerParams, SimScanner};
+pub use segment::{segment_structures, SegmentParams, Segmentation, SegmentedStructure};
+pub use volume::{LoadOptions, Volume, VolumeMeta};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::heightfield::{Grid, Heightfield};
+    use crate::rng::rng_for;
+    use crate::scene::{constraint_from_structures, uneven_surface, Structure};
+
+    fn rmse(a: &[f32], b: &[f32]) -> f64 {
+        (a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn smooth_surface_is_recovered_within_0_03_mm_at_full_speckle() {
+        for seed in [1u64, 2] {
+            let g = Grid::centered(40, 40, 0.1, [0.3, -0.2]);
+            let truth = uneven_surface(g, 0.08, 1.0, &mut rng_for(seed, "surface", 0));
+            let sp = ScannerParams::covering(&g, 2, 0.2, 0.6, 2.0);
+            let vol = SimScanner::new(sp).scan(&truth, &[], seed);
+            let got = extract_surface(&vol, &g).unwrap();
+            let e = rmse(&got.z_mm, &truth.z_mm);
+            assert!(e <= 0.03, "seed {seed}: RMSE {e}");
+            // A tilted plane and an offset field come back too.
+            let tilt = Heightfield::from_fn(g, |x, y| (0.1 * x - 0.05 * y - 0.2) as f32);
+            let vol = SimScanner::new(ScannerParams::covering(&g, 2, 0.2, 0.6, 2.0)).scan(&tilt, &[], seed);
+            let e = rmse(&extract_surface(&vol, &g).unwrap().z_mm, &tilt.z_mm);
+            assert!(e <= 0.03, "tilted: {e}");
+        }
+    }
+
+    #[test]
+    fn dark_and_blank_scans_are_errors() {
+        let g = Grid::centered(10, 10, 0.1, [0.0, 0.0]);
+        let sp = ScannerParams::covering(&g, 1, 0.0, 0.5, 1.0);
+        // No tissue in the field: every A-scan is noise.
+        let high = Heightfield::flat(g, -20.0); // far below the field: noise only
+        let vol = SimScanner::new(sp.clone()).scan(&high, &[], 1);
+        let e = extract_surface(&vol, &g).unwrap_err().to_string();
+        assert!(e.contains("no A-scan shows a tissue surface"), "{e}");
+        let blank = Volume::zeros(sp.nx, sp.ny, sp.nz, sp.spacing, sp.origin_mm());
+        let e = extract_surface(&blank, &g).unwrap_err().to_string();
+        assert!(e.contains("blank"), "{e}");
+    }
+
+    #[test]
+    fn sphere_is_segmented_and_the_constraint_covers_its_top() {
+        let g = Grid::centered(50, 50, 0.1, [0.0, 0.0]);
+        let z0 = uneven_surface(g, 0.05, 1.5, &mut rng_for(3, "surface", 0));
+        let r = 1.5875;
+        let top = z0.sample(0.0, 0.0) as f64 - 0.5;
+        let ball = Structure::Sphere {
+            center_mm: [0.0, 0.0, top - r],
+            radius_mm: r,
+        };
+        let sp = ScannerParams::covering(&g, 2, 0.2, 0.6, 2.8);
+        let vol = SimScanner::new(sp).scan(&z0, std::slice::from_ref(&ball), 3);
+        let surf = extract_surface_with(&vol, &g, &ExtractParams::default(), "sim").unwrap();
+        let p = SegmentParams::default();
+        let seg = segment_structures(&vol, &surf, &g, &p).unwrap();
+        assert_eq!(
+            seg.structures.len(),
+            1,
+            "{:?}",
+            seg.structures.iter().map(|s| s.voxels).collect::<Vec<_>>()
+        );
+        let s = &seg.structures[0];
+        assert!((s.top_mm - top).abs() <= 0.05, "top {} vs {top}", s.top_mm);
+        let truth = constraint_from_structures(&g, &[ball], p.margin_mm);
+        let mut worst = f64::INFINITY;
+        for (c, t) in seg.constraint.iter().zip(&truth) {
+            if t.is_finite() {
+                worst = worst.min((c - t) as f64);
+            }
+        }
+        let bad: Vec<(f64, f32, f32)> = (0..g.len())
+            .filter(|&i| truth[i].is_finite() && seg.constraint[i] < truth[i] - 0.02)
+            .map(|i| {
+                (
+                    (g.x_mm(i % g.nx).powi(2) + g.y_mm(i / g.nx).powi(2)).sqrt(),
+                    truth[i],
+                    seg.constraint[i],
+                )
+            })
+            .collect();
+        assert!(
+            worst >= -0.02,
+            "constraint below truth by {worst} at {} cells (radius, truth, got): {:?}",
+            bad.len(),
+            &bad[..bad.len().min(8)]
+        );
+        // Not wildly above it over the cap either (the allowance is small).
+        let centre = g.index(25, 25);
+        assert!(
+            seg.constraint[centre] - truth[centre] < 0.1,
+            "{}",
+            seg.constraint[centre] - truth[centre]
+        );
+        // Without a structure: nothing segmented, no constraint.
+        let vol = SimScanner::new(ScannerParams::covering(&g, 2, 0.2, 0.6, 2.8)).scan(&z0, &[], 3);
+        let surf = extract_surface_with(&vol, &g, &ExtractParams::default(), "sim").unwrap();
+        let seg = segment_structures(&vol, &surf, &g, &p).unwrap();
+        assert!(seg.structures.is_empty() && seg.constraint.iter().all(|c| *c == f32::NEG_INFINITY));
+    }
+}

@@ -130,10 +130,53 @@ fn one() -> f64 {
 pub struct ConstraintSpec {
     /// Clearance margin above every structure (mm).
     pub margin_mm: f64,
+    /// Plan against the plant's worst case: the planner's constraint is the constraint
+    /// grown by the plant's lateral error bounds and raised by its depth-error bound
+    /// (see `sim::worst_case_constraint`). Metrics always use the true constraint.
+    pub plant_allowance: bool,
 }
 impl Default for ConstraintSpec {
     fn default() -> Self {
-        ConstraintSpec { margin_mm: 0.2 }
+        ConstraintSpec {
+            margin_mm: 0.2,
+            plant_allowance: true,
+        }
+    }
+}
+
+/// Where a rescan's surface comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScanSource {
+    /// The plant's surface plus speckle and repositioning error (`[plant]`).
+    #[default]
+    Plant,
+    /// A simulated OCT C-scan of the plant (surface and structures), rendered and then
+    /// extracted; the constraint comes from segmenting the initial scan.
+    Oct,
+}
+
+/// `[scan]`: how the loop sees the tissue.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScanSpec {
+    /// `plant` (default) or `oct`.
+    pub source: ScanSource,
+    /// A-scans per grid cell along x and y (`oct`).
+    pub ascans_per_cell: usize,
+    /// Depth of the scanned field below its top (mm) (`oct`).
+    pub depth_mm: f64,
+    /// Speckle looks of the simulated scanner (1 = fully developed speckle) (`oct`).
+    pub speckle_looks: f64,
+}
+impl Default for ScanSpec {
+    fn default() -> Self {
+        ScanSpec {
+            source: ScanSource::Plant,
+            ascans_per_cell: 2,
+            depth_mm: 3.0,
+            speckle_looks: 1.0,
+        }
     }
 }
 
@@ -307,6 +350,9 @@ pub struct ScenarioFile {
     /// `[run]`.
     #[serde(default)]
     pub run: RunSpec,
+    /// `[scan]`.
+    #[serde(default)]
+    pub scan: ScanSpec,
 }
 
 /// A parsed, validated scenario.
@@ -511,6 +557,16 @@ impl Scenario {
         f.plant
             .validate()
             .map_err(|(fld, v, why)| self.invalid(&format!("plant.{fld}"), v, &why))?;
+        let sc = &f.scan;
+        if sc.ascans_per_cell == 0 || sc.ascans_per_cell > 8 {
+            return Err(self.invalid("scan.ascans_per_cell", sc.ascans_per_cell, "must be in [1, 8]"));
+        }
+        if !(sc.depth_mm.is_finite() && sc.depth_mm > 0.1 && sc.depth_mm <= 8.0) {
+            return Err(self.invalid("scan.depth_mm", sc.depth_mm, "must be in (0.1, 8] mm"));
+        }
+        if !(sc.speckle_looks.is_finite() && sc.speckle_looks >= 0.0) {
+            return Err(self.invalid("scan.speckle_looks", sc.speckle_looks, "must be >= 0"));
+        }
         let r = &f.run;
         if r.rescan_every == 0 {
             return Err(self.invalid("run.rescan_every", 0, "must be at least 1"));
@@ -537,44 +593,8 @@ impl Scenario {
                 correlation_mm,
             } => scene::uneven_surface(grid, amplitude_mm, correlation_mm, &mut rng_for(gseed, "surface", 0)),
         };
-        let (target, outline) = match &f.objective {
-            ObjectiveSpec::RectWell {
-                center_mm,
-                size_mm,
-                depth_mm,
-            } => {
-                let (cx, cy, hx, hy) = (center_mm[0], center_mm[1], size_mm[0] / 2.0, size_mm[1] / 2.0);
-                let outline = vec![
-                    [cx - hx, cy - hy],
-                    [cx + hx, cy - hy],
-                    [cx + hx, cy + hy],
-                    [cx - hx, cy + hy],
-                ];
-                (scene::rect_well(&z0, *center_mm, *size_mm, *depth_mm), outline)
-            }
-            ObjectiveSpec::SplineTumour {
-                center_mm,
-                mean_radius_mm,
-                jitter,
-                knots,
-                depth_mm,
-            } => {
-                let poly = scene::spline_outline(
-                    *center_mm,
-                    *mean_radius_mm,
-                    *jitter,
-                    *knots,
-                    &mut rng_for(gseed, "tumour", 0),
-                );
-                (scene::polygon_target(&z0, &poly, *depth_mm), poly)
-            }
-        };
-        let structures = f
-            .structures
-            .iter()
-            .enumerate()
-            .map(|(k, s)| self.structure(k, s, &z0))
-            .collect::<Result<Vec<_>>>()?;
+        let (target, outline) = self.objective_on(&z0, gseed);
+        let structures = self.structures(&z0)?;
         let constraint = scene::constraint_from_structures(&grid, &structures, f.constraint.margin_mm);
         let roi = match f.roi.rect_mm {
             Some(r) => scene::roi_rect(&grid, r),
@@ -607,6 +627,65 @@ impl Scenario {
             ));
         }
         Ok(sc)
+    }
+
+    /// The objective (before it is raised to any constraint) and its outline on the
+    /// initial surface `z0`; `gseed` is the geometry seed.
+    pub fn objective_on(&self, z0: &Heightfield, gseed: u64) -> (Vec<f32>, Vec<[f64; 2]>) {
+        match &self.file.objective {
+            ObjectiveSpec::RectWell {
+                center_mm,
+                size_mm,
+                depth_mm,
+            } => {
+                let (cx, cy, hx, hy) = (center_mm[0], center_mm[1], size_mm[0] / 2.0, size_mm[1] / 2.0);
+                let outline = vec![
+                    [cx - hx, cy - hy],
+                    [cx + hx, cy - hy],
+                    [cx + hx, cy + hy],
+                    [cx - hx, cy + hy],
+                ];
+                (scene::rect_well(z0, *center_mm, *size_mm, *depth_mm), outline)
+            }
+            ObjectiveSpec::SplineTumour {
+                center_mm,
+                mean_radius_mm,
+                jitter,
+                knots,
+                depth_mm,
+            } => {
+                let poly = scene::spline_outline(
+                    *center_mm,
+                    *mean_radius_mm,
+                    *jitter,
+                    *knots,
+                    &mut rng_for(gseed, "tumour", 0),
+                );
+                (scene::polygon_target(z0, &poly, *depth_mm), poly)
+            }
+        }
+    }
+
+    /// The geometry seed of a run with `seed`.
+    pub fn geometry_seed(&self, seed: u64) -> u64 {
+        self.file.geometry_seed.unwrap_or(seed)
+    }
+
+    /// The true critical structures, placed on the initial surface `z0`.
+    pub fn structures(&self, z0: &Heightfield) -> Result<Vec<Structure>> {
+        self.file
+            .structures
+            .iter()
+            .enumerate()
+            .map(|(k, s)| self.structure(k, s, z0))
+            .collect()
+    }
+
+    /// The scene the planner sees when it plans from scans: objective laid on the scanned
+    /// initial surface, raised to the given (scan-derived) constraint, the true ROI.
+    pub fn planning_scene(&self, truth: &Scene, seed: u64, scanned_z0: Heightfield, constraint: Vec<f32>) -> Scene {
+        let (target, outline) = self.objective_on(&scanned_z0, self.geometry_seed(seed));
+        Scene::new(scanned_z0, target, constraint, truth.roi.clone(), outline)
     }
 
     fn structure(&self, k: usize, s: &StructureSpec, z0: &Heightfield) -> Result<Structure> {

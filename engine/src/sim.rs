@@ -5,19 +5,32 @@
 //! - **Feedback**: after every `rescan_every` shots the plant is rescanned and the belief
 //!   replaced by the scan; before stopping, a stale belief is refreshed by a last scan.
 //!
+//! - **Scans** (`[scan] source`): `plant` reads the plant's surface with speckle and
+//!   repositioning error; `oct` renders a simulated OCT C-scan of the plant's surface and
+//!   the true structures ([`crate::oct::SimScanner`]), extracts the surface from it, and
+//!   segments the initial scan for the constraint the planner uses (the true constraint
+//!   is kept for the metrics only).
+//! - **Worst-case constraint** (`[constraint] plant_allowance`, on by default): the
+//!   planner predicts with the nominal model, the plant does not; so the planner is given
+//!   [`worst_case_constraint`], the constraint grown by the plant's lateral error bounds
+//!   and raised by the share of the remaining material its depth error could take.
+//!
 //! Each tree's best path is executed for at most `horizon` shots (receding horizon). The
 //! loop stops when the believed undercut reaches `stop_uc_pct`, when no sampled shot
 //! lowers the cost (after one larger retry tree), or at the shot budget.
 
 use crate::error::Result;
+use crate::heightfield::Grid;
 use crate::heightfield::Heightfield;
 use crate::kernels::{self, GridInfo, Model};
 use crate::metrics::{self, Metrics};
+use crate::oct::{self, ExtractParams, ScannerParams, SegmentParams, SimScanner};
 use crate::planner::{Evaluator, PlannedShot, Planner};
 use crate::plant::{FiredShot, Plant, PlantParams};
 use crate::rng::{derive_seed, rng_for};
-use crate::scenario::{Mode, Scenario};
-use crate::scene::Scene;
+use crate::scenario::{Laser, Mode, ScanSource, Scenario};
+use crate::scene::{Scene, Structure};
+use rand::Rng as _;
 use serde::Serialize;
 use std::time::Instant;
 
@@ -120,8 +133,11 @@ pub struct RunResult {
     pub metrics: Metrics,
     /// Metrics of the planner's final belief.
     pub predicted: Metrics,
-    /// Cells the planner's own predictions of the executed shots put below the constraint.
+    /// Cells the planner's own predictions of the executed shots put below the constraint
+    /// it planned with.
     pub predicted_violations: usize,
+    /// The constraint the planner planned with (worst-case and/or scan-derived).
+    pub plan_constraint: Vec<f32>,
     /// Candidate evaluations over all trees.
     pub evaluations: u64,
     /// Seconds spent planning.
@@ -194,11 +210,36 @@ pub fn run(
     } else {
         f.plant.clone()
     };
-    let mut plant = Plant::new(scene.z0.clone(), plant_params, laser, rng_for(opts.seed, "plant", 0));
-    let planner = Planner::new(scene, laser.lti_capped(), &f.planner, evaluator);
+    let mut plant = Plant::new(
+        scene.z0.clone(),
+        plant_params.clone(),
+        laser,
+        rng_for(opts.seed, "plant", 0),
+    );
+    let structures = scenario.structures(&scene.z0)?;
+    let mut eyes = Eyes::new(scenario, &scene.z0, &structures, &plant_params, opts.seed);
+    let mut belief = eyes.scan(&mut plant)?;
+    let base_constraint = match &eyes.oct {
+        Some(o) => o.segment(scene.grid(), f.constraint.margin_mm, &plant_params, opts.seed)?,
+        None => scene.constraint.clone(),
+    };
+    let plan_constraint = if f.constraint.plant_allowance && !opts.ideal {
+        worst_case_constraint(scene.grid(), &base_constraint, &belief.z_mm, &plant_params, &laser)
+    } else {
+        base_constraint
+    };
+    let plan_scene = if eyes.oct.is_some() {
+        scenario.planning_scene(scene, opts.seed, belief.clone(), plan_constraint)
+    } else {
+        Scene {
+            constraint: plan_constraint,
+            ..scene.clone()
+        }
+    };
+    let plan_scene = &plan_scene;
+    let planner = Planner::new(plan_scene, laser.lti_capped(), &f.planner, evaluator);
     let g = GridInfo::from(scene.grid());
     let model = Model::from(&laser.lti);
-    let mut belief = plant.scan();
     let mut since_scan = 0usize;
     let mut shots: Vec<ExecutedShot> = Vec::new();
     let (mut replans, mut rescans, mut evaluations, mut plan_s) = (0usize, 0usize, 0u64, 0.0f64);
@@ -220,11 +261,11 @@ pub fn run(
     };
     let stop_reason = loop {
         if opts.mode == Mode::Feedback && since_scan >= f.run.rescan_every {
-            belief = plant.scan();
+            belief = eyes.scan(&mut plant)?;
             since_scan = 0;
             rescans += 1;
         }
-        let uc = metrics::compute(scene, &belief.z_mm).undercut_pct;
+        let uc = metrics::compute(plan_scene, &belief.z_mm).undercut_pct;
         if uc <= f.run.stop_uc_pct {
             if opts.mode == Mode::Feedback && since_scan > 0 {
                 since_scan = f.run.rescan_every; // confirm with a fresh scan first
@@ -262,7 +303,7 @@ pub fn run(
             let before = belief.z_mm.clone();
             kernels::apply_shot(&g, &model, &mut belief.z_mm, &shot.kshot(&laser.lti), lo, hi);
             for i in 0..before.len() {
-                if belief.z_mm[i] < before[i] && belief.z_mm[i] < scene.constraint[i] {
+                if belief.z_mm[i] < before[i] && belief.z_mm[i] < plan_scene.constraint[i] {
                     violated[i] = true;
                 }
             }
@@ -290,6 +331,7 @@ pub fn run(
         metrics: metrics::compute(scene, &plant.surface.z_mm),
         predicted: metrics::compute(scene, &belief.z_mm),
         predicted_violations: violated.iter().filter(|&&v| v).count(),
+        plan_constraint: plan_scene.constraint.clone(),
         shots,
         history,
         replans,
@@ -301,6 +343,147 @@ pub fn run(
         final_surface: plant.surface,
         belief,
     })
+}
+
+/// How the loop sees the tissue: the plant's own scan, or a simulated OCT.
+struct Eyes<'a> {
+    oct: Option<OctEyes<'a>>,
+    scans: u64,
+}
+
+struct OctEyes<'a> {
+    scanner: SimScanner,
+    structures: &'a [Structure],
+    grid: Grid,
+    reposition_mm: [f64; 2],
+    seed: u64,
+    first: Option<oct::Volume>,
+    first_surface: Option<oct::SurfaceExtraction>,
+}
+
+impl<'a> Eyes<'a> {
+    fn new(sc: &Scenario, z0: &Heightfield, structures: &'a [Structure], plant: &PlantParams, seed: u64) -> Self {
+        let s = &sc.file.scan;
+        let grid = &z0.grid;
+        let oct = (s.source == ScanSource::Oct).then(|| {
+            // The field's top 0.3 mm above the highest initial surface (cuts only go down).
+            let z_top = z0.min_max().1 as f64 + 0.3;
+            let mut p = ScannerParams::covering(grid, s.ascans_per_cell, 0.0, z_top, s.depth_mm);
+            p.speckle_looks = s.speckle_looks;
+            OctEyes {
+                scanner: SimScanner::new(p),
+                structures,
+                grid: *grid,
+                reposition_mm: plant.reposition_mm,
+                seed,
+                first: None,
+                first_surface: None,
+            }
+        });
+        Eyes { oct, scans: 0 }
+    }
+
+    fn scan(&mut self, plant: &mut Plant) -> Result<Heightfield> {
+        let k = self.scans;
+        self.scans += 1;
+        let Some(o) = &mut self.oct else {
+            return Ok(plant.scan());
+        };
+        // Repositioning: the probe lands off by a random lateral vector; the volume is
+        // labelled as if it had not.
+        let mut rng = rng_for(o.seed, "oct-reposition", k);
+        let [m, sd] = o.reposition_mm;
+        let mag = if m > 0.0 || sd > 0.0 {
+            (m + sd * rng.sample::<f64, _>(rand_distr::StandardNormal)).max(0.0)
+        } else {
+            0.0
+        };
+        let a = rng.random::<f64>() * std::f64::consts::TAU;
+        let mut scanner = o.scanner.clone();
+        let nominal = scanner.params.origin_mm();
+        scanner.params.center_mm[0] += mag * a.cos();
+        scanner.params.center_mm[1] += mag * a.sin();
+        let mut vol = scanner.scan(&plant.surface, o.structures, derive_seed(o.seed, "oct-scan", k));
+        vol.origin_mm = nominal;
+        let ex = oct::extract_surface_with(&vol, &o.grid, &ExtractParams::default(), "simulated OCT scan")?;
+        let surface = ex.surface.clone();
+        if o.first.is_none() {
+            o.first = Some(vol);
+            o.first_surface = Some(ex);
+        }
+        Ok(surface)
+    }
+}
+
+impl OctEyes<'_> {
+    /// The constraint from segmenting the initial scan.
+    fn segment(&self, grid: &Grid, margin_mm: f64, plant: &PlantParams, seed: u64) -> Result<Vec<f32>> {
+        let (Some(vol), Some(ex)) = (&self.first, &self.first_surface) else {
+            return Ok(vec![f32::NEG_INFINITY; grid.len()]);
+        };
+        let p = SegmentParams {
+            margin_mm,
+            lateral_allowance_mm: plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1],
+            seed: derive_seed(seed, "oct-segment", 0),
+            ..Default::default()
+        };
+        Ok(oct::segment_structures(vol, ex, grid, &p)?.constraint)
+    }
+}
+
+/// The constraint the planner must respect so that the plant, not only the nominal model,
+/// stays above `constraint` (SPEC §3's plant against SPEC §5's "never allowed"):
+/// - **Lateral**: a shot may land `pointing mean + 3 sd` off (plus `repositioning mean +
+///   3 sd` of the scan it was planned on), and a crater with sigma `3 sd` wider reaches
+///   `3 sd_sigma / sigma` of its radius further. The constraint is grey-dilated by the sum.
+/// - **Depth**: the plant may cut `(1 + δ)` times the nominal depth, δ = `3 sd_A / A` (shape
+///   spread) plus `3 sd_E / (E − φ)` (largest over Table I). Planning down to `c'` with
+///   `c' − c = δ/(1+δ) (z − c')` keeps a `(1+δ)`-deep cut above `c` for material `z − c'`
+///   ahead, with `z` the scanned surface; solved: `c' = c + δ/(1+δ)·(z − c)` after dilation.
+/// - **Scan**: plus `3 ×` the scan's speckle sd (the belief may stand that much too high).
+///
+/// Where the plant's effects are switched off their terms are zero. `-inf` stays `-inf`.
+pub fn worst_case_constraint(
+    grid: &Grid,
+    constraint: &[f32],
+    surface: &[f32],
+    plant: &PlantParams,
+    laser: &Laser,
+) -> Vec<f32> {
+    let lti = &laser.lti;
+    let mut r_lat =
+        plant.pointing_mm[0] + 3.0 * plant.pointing_mm[1] + plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1];
+    let mut delta = 0.0;
+    if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
+        let e = lti.e_max_j.max(lti.phi_j * 1.0001);
+        let reach = lti.sigma_mm * std::f64::consts::SQRT_2 * (e / lti.phi_j).ln().powf(0.5 / lti.p.max(1.0));
+        r_lat += 3.0 * plant.shape_sd[1] / lti.sigma_mm * reach;
+        delta += 3.0 * plant.shape_sd[0] / lti.a_mm_per_j;
+    }
+    if plant.energy_noise {
+        let worst = crate::lti::TABLE_DUTY_PCT
+            .iter()
+            .filter_map(|&d| {
+                let e = laser.energy_from_duty(d).ok()?;
+                (e > lti.phi_j).then(|| 3.0 * laser.energy_sd_j(d) / (e - lti.phi_j))
+            })
+            .fold(0.0, f64::max);
+        delta += worst;
+    }
+    let grown = oct::segment::dilate(grid, constraint, r_lat);
+    let share = delta / (1.0 + delta);
+    let eps = 3.0 * plant.speckle_sd_mm;
+    grown
+        .iter()
+        .zip(surface)
+        .map(|(&c, &z)| {
+            if c.is_finite() {
+                (c as f64 + share * (z as f64 - c as f64).max(0.0) + eps) as f32
+            } else {
+                c
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]

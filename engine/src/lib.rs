@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod error;
+pub mod fit;
 pub mod heightfield;
 pub mod kernels;
 pub mod lti;

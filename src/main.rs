@@ -13,6 +13,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+mod calibrate_cmd;
+mod fit_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "rats",
@@ -124,6 +127,10 @@ enum Command {
         /// A run's output folder.
         dir: PathBuf,
     },
+    /// Fit the LTI crater model to measured craters and print a Table II.
+    Fit(fit_cmd::FitArgs),
+    /// Calibrate the rig's frames and write them to rig.toml.
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench {
         /// Nodes per tree.
@@ -318,6 +325,8 @@ fn run(cli: Cli) -> Result<()> {
             json,
             backend,
         } => cmd_bench(nodes, repeat, batch, &batches, json, &Backend::open(backend)?),
+        Command::Fit(a) => fit_cmd::run(a),
+        Command::Calibrate(a) => calibrate_cmd::run(a),
     }
 }
 

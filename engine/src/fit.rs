@@ -363,6 +363,72 @@ pub fn fit_table(
     Ok((rows, p_fix))
 }
 
+/// Reads a crater point cloud: a `.csv` of `x,y,z` rows (mm; a header line and `#`
+/// comments are allowed) or a 2-D `.npy` (f32/f64) of shape `(N, 3)`.
+pub fn read_cloud(path: &std::path::Path) -> Result<Vec<[f64; 3]>> {
+    let arr_err = |m: String| EngineError::Array {
+        path: path.to_path_buf(),
+        message: m,
+    };
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let pts: Vec<[f64; 3]> = match ext.as_str() {
+        "npy" => {
+            let raw = match ndarray_npy::read_npy::<_, ndarray::Array2<f64>>(path) {
+                Ok(a) => a,
+                Err(ndarray_npy::ReadNpyError::WrongDescriptor(_)) => {
+                    ndarray_npy::read_npy::<_, ndarray::Array2<f32>>(path)
+                        .map_err(|e| arr_err(format!("cannot read point cloud (N×3 f32/f64): {e}")))?
+                        .mapv(|v| v as f64)
+                }
+                Err(e) => return Err(arr_err(format!("cannot read point cloud (N×3 f32/f64): {e}"))),
+            };
+            if raw.ncols() != 3 {
+                return Err(EngineError::InvalidField {
+                    path: path.display().to_string(),
+                    field: "shape".into(),
+                    value: format!("{:?}", raw.dim()),
+                    reason: "a point cloud is an N×3 array of x, y, z (mm)".into(),
+                });
+            }
+            raw.rows().into_iter().map(|r| [r[0], r[1], r[2]]).collect()
+        }
+        "csv" | "txt" => {
+            let text = std::fs::read_to_string(path).map_err(|e| arr_err(format!("cannot read: {e}")))?;
+            let mut pts = Vec::new();
+            for (ln, line) in text.lines().enumerate() {
+                let t = line.trim();
+                if t.is_empty() || t.starts_with('#') {
+                    continue;
+                }
+                let cells: Vec<&str> = t.split([',', ';', '\t', ' ']).filter(|c| !c.is_empty()).collect();
+                let nums: Vec<Option<f64>> = cells.iter().map(|c| c.parse::<f64>().ok()).collect();
+                if pts.is_empty() && nums.iter().any(|n| n.is_none()) {
+                    continue; // header
+                }
+                if cells.len() != 3 || nums.iter().any(|n| n.is_none()) {
+                    return Err(EngineError::InvalidField {
+                        path: path.display().to_string(),
+                        field: format!("line {}", ln + 1),
+                        value: t.to_string(),
+                        reason: "each row must be three numbers x, y, z (mm)".into(),
+                    });
+                }
+                pts.push([nums[0].unwrap_or(0.0), nums[1].unwrap_or(0.0), nums[2].unwrap_or(0.0)]);
+            }
+            pts
+        }
+        _ => return Err(arr_err("not a point cloud: expected .csv or .npy".into())),
+    };
+    if pts.is_empty() {
+        return Err(arr_err("the point cloud is empty".into()));
+    }
+    Ok(pts)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -412,6 +478,29 @@ mod tests {
         let sg = fit_crater(&pts, 3.5, shallow.phi_j, PMode::Fixed(12.73), "shallow").unwrap();
         let g = fit_crater(&pts, 3.5, shallow.phi_j, PMode::Fixed(1.0), "shallow").unwrap();
         assert!(g.rmse_mm < sg.rmse_mm, "G {} vs SG {}", g.rmse_mm, sg.rmse_mm);
+    }
+
+    #[test]
+    fn clouds_read_from_csv_and_npy_and_bad_files_are_named() {
+        let d = std::env::temp_dir().join(format!("rats-cloud-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("c.csv"), "x,y,z\n# comment\n0,0,-1\n0.5,0.1,0.0\n").unwrap();
+        assert_eq!(
+            read_cloud(&d.join("c.csv")).unwrap(),
+            vec![[0.0, 0.0, -1.0], [0.5, 0.1, 0.0]]
+        );
+        std::fs::write(d.join("b.csv"), "0,0,-1\n0.5,zz,0.0\n").unwrap();
+        let e = read_cloud(&d.join("b.csv")).unwrap_err().to_string();
+        assert!(e.contains("b.csv") && e.contains("line 2") && e.contains("zz"), "{e}");
+        let a = ndarray::Array2::from_shape_vec((2, 3), vec![0.0f32, 0.0, -1.0, 1.0, 1.0, 0.0]).unwrap();
+        ndarray_npy::write_npy(d.join("c.npy"), &a).unwrap();
+        assert_eq!(read_cloud(&d.join("c.npy")).unwrap()[1], [1.0, 1.0, 0.0]);
+        ndarray_npy::write_npy(d.join("w.npy"), &ndarray::Array2::<f64>::zeros((4, 2))).unwrap();
+        let e = read_cloud(&d.join("w.npy")).unwrap_err().to_string();
+        assert!(e.contains("w.npy") && e.contains("N×3"), "{e}");
+        std::fs::write(d.join("e.csv"), "x,y,z\n").unwrap();
+        assert!(read_cloud(&d.join("e.csv")).unwrap_err().to_string().contains("empty"));
+        std::fs::remove_dir_all(&d).ok();
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! conventions: tissue frame z up, millimetres, seconds, joules, radians.
 #![warn(missing_docs)]
 
+pub mod calib;
 pub mod error;
 pub mod fit;
 pub mod heightfield;

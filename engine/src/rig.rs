@@ -154,6 +154,11 @@ pub struct Calibration {
     pub oct_spacing: OctSpacing,
     /// Free-form provenance notes written by `rats calibrate` (input file, residuals).
     pub notes: Vec<String>,
+    /// Height of the laser's focal plane in the OCT frame used for `oct_from_laser` (mm),
+    /// if the laser was calibrated.
+    pub focal_z_mm: Option<f64>,
+    /// RMS distance of the calibration crater centres from the fitted laser axis (mm).
+    pub laser_axis_rms_mm: Option<f64>,
 }
 
 /// The `[robot]` section: the UR5e controller.

@@ -1,0 +1,228 @@
+//! `rats fit CRATERS`: LTI parameter regression (SPEC §9) printed as the paper's Table II.
+//!
+//! CRATERS is one crater or a folder of them:
+//! - a point cloud: `.csv` rows `x,y,z` (mm, optional header, `#` comments) or an N×3
+//!   `.npy` (f32/f64), the crater's surface points in any frame with z up;
+//! - an OCT volume (a folder of `.tif`/`.jpg` B-scans, or a 3-D `.npy`), whose extracted
+//!   surface is the cloud;
+//! - a folder of `.csv`/`.npy` clouds (one crater each, in natural order).
+//!
+//! Each crater's shot energy comes from `--energy-j`, `--duty`, or its file name
+//! (`pwm50`, `duty50`, `50pct`: the Table I mean energy at that duty cycle).
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use rats_engine::fit::{self, TableRow};
+use rats_engine::heightfield::Grid;
+use rats_engine::lti::{self, LtiParams};
+use rats_engine::oct::{self, ExtractParams, LoadOptions, Volume};
+use rats_engine::rig::OctSpacing;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+/// `rats fit` arguments.
+#[derive(Args)]
+pub struct FitArgs {
+    /// A crater point cloud (.csv / .npy N×3), an OCT volume (B-scan folder or 3-D .npy),
+    /// or a folder of point clouds.
+    pub craters: PathBuf,
+    /// Hold P at this value in the fixed-P fit (default: the mean of the free fits).
+    #[arg(long = "p")]
+    pub p_fixed: Option<f64>,
+    /// Shot energy of every crater (J).
+    #[arg(long, conflicts_with = "duty")]
+    pub energy_j: Option<f64>,
+    /// Duty cycle of every crater (%): Table I mean energy.
+    #[arg(long)]
+    pub duty: Option<f64>,
+    /// Ablation threshold φ (J).
+    #[arg(long, default_value_t = LtiParams::default().phi_j)]
+    pub phi_j: f64,
+    /// OCT voxel spacing `x,y,z` (mm) for volume input (default: sidecar or SPEC §7).
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub spacing_mm: Option<Vec<f64>>,
+    /// Print JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn duty_from_name(name: &str) -> Option<f64> {
+    let n = name.to_ascii_lowercase();
+    for key in ["pwm", "duty"] {
+        if let Some(i) = n.find(key) {
+            let digits: String = n[i + key.len()..]
+                .trim_start_matches(['_', '-', '='])
+                .chars()
+                .take_while(|c| c.is_ascii_digit() || *c == '.')
+                .collect();
+            if let Ok(v) = digits.parse() {
+                return Some(v);
+            }
+        }
+    }
+    let i = n.find("pct")?;
+    let digits: String = n[..i]
+        .chars()
+        .rev()
+        .take_while(|c| c.is_ascii_digit())
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    digits.parse().ok()
+}
+
+fn is_volume_dir(p: &Path) -> bool {
+    p.is_dir() && oct::volume::bscan_files(p).map(|f| !f.is_empty()).unwrap_or(false)
+}
+
+fn cloud_of(path: &Path, a: &FitArgs) -> Result<Vec<[f64; 3]>> {
+    let is_3d_npy = path.extension().is_some_and(|e| e == "npy") && ndarray_npy_dims(path).is_some_and(|d| d == 3);
+    if is_volume_dir(path) || is_3d_npy {
+        let opts = LoadOptions {
+            spacing: a.spacing_mm.as_ref().map(|s| OctSpacing {
+                x_mm: s[0],
+                y_mm: s[1],
+                z_mm: s[2],
+            }),
+            origin_mm: None,
+        };
+        let vol = Volume::load_with(path, &opts)?;
+        let [x0, y0, x1, y1] = vol.bounds_mm();
+        let g = Grid {
+            nx: 2,
+            ny: 2,
+            spacing_mm: (x1 - x0).max(y1 - y0).max(1e-3),
+            origin_mm: [x0, y0],
+        };
+        let ex = oct::extract_surface_with(&vol, &g, &ExtractParams::default(), &path.display().to_string())?;
+        return Ok((0..vol.nx * vol.ny)
+            .map(|i| [vol.x_mm(i % vol.nx), vol.y_mm(i / vol.nx), ex.ascan_z_mm[i] as f64])
+            .collect());
+    }
+    Ok(fit::read_cloud(path)?)
+}
+
+/// Number of dimensions in a `.npy` header, if readable.
+fn ndarray_npy_dims(path: &Path) -> Option<usize> {
+    let bytes = std::fs::read(path).ok()?;
+    let head = String::from_utf8_lossy(&bytes[..bytes.len().min(512)]).to_string();
+    let i = head.find("'shape':")?;
+    let rest = &head[i..];
+    let (a, b) = (rest.find('(')?, rest.find(')')?);
+    Some(rest[a + 1..b].split(',').filter(|s| !s.trim().is_empty()).count())
+}
+
+/// Runs `rats fit`.
+pub fn run(a: FitArgs) -> Result<()> {
+    let files: Vec<PathBuf> = if a.craters.is_dir() && !is_volume_dir(&a.craters) {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&a.craters)
+            .with_context(|| format!("cannot list {}", a.craters.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "csv" || e == "npy") || is_volume_dir(p))
+            .collect();
+        v.sort_by_key(|p| {
+            p.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        });
+        if v.is_empty() {
+            bail!(
+                "{}: no crater files (.csv, .npy) or B-scan folders in it",
+                a.craters.display()
+            );
+        }
+        v
+    } else {
+        vec![a.craters.clone()]
+    };
+    let mut craters = Vec::new();
+    for f in &files {
+        let name = f
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let energy = match (a.energy_j, a.duty) {
+            (Some(e), _) => e,
+            (None, Some(d)) => lti::energy_from_duty(d)?,
+            (None, None) => match duty_from_name(&name) {
+                Some(d) => lti::energy_from_duty(d).with_context(|| format!("{}: duty {d} % from the file name", f.display()))?,
+                None => bail!(
+                    "{}: no shot energy: give --energy-j or --duty, or name the file with its duty cycle (e.g. pwm50_1.csv)",
+                    f.display()
+                ),
+            },
+        };
+        let pts = cloud_of(f, &a)?;
+        craters.push((f.display().to_string(), energy, pts));
+    }
+    let (rows, p_fix) = fit::fit_table(&craters, a.phi_j, a.p_fixed)?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({ "p_fixed": p_fix, "phi_j": a.phi_j, "craters": rows }))?
+        );
+        return Ok(());
+    }
+    print_table(&rows, p_fix);
+    Ok(())
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let sd = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        0.0
+    };
+    (m, sd)
+}
+
+fn print_table(rows: &[TableRow], p_fix: f64) {
+    println!("Fitting results, Gaussian vs super-Gaussian (SG); A, σ and RMSE (SG) with P fixed at {p_fix:.2}");
+    println!(
+        "{:>6} {:>5} {:>8} {:>8} {:>8} {:>10} {:>10}  crater",
+        "PWM %", "trial", "P (SG)", "A", "σ (mm)", "RMSE (SG)", "RMSE (G)"
+    );
+    let mut trial: std::collections::HashMap<String, usize> = Default::default();
+    for r in rows {
+        let duty = lti::duty_from_energy(r.energy_j)
+            .map(|d| format!("{d:.0}"))
+            .unwrap_or("-".into());
+        let t = trial.entry(duty.clone()).or_insert(0);
+        *t += 1;
+        let (sg, g) = (r.fixed.rmse_mm, r.gaussian.rmse_mm);
+        let mark = |a: f64, b: f64| if a <= b { "*" } else { " " };
+        println!(
+            "{:>6} {:>5} {:>8.2} {:>8.3} {:>8.3} {:>9.3}{} {:>9.3}{}  {}",
+            duty,
+            t,
+            r.free.p,
+            r.fixed.a_mm_per_j,
+            r.fixed.sigma_mm,
+            sg,
+            mark(sg, g),
+            g,
+            mark(g, sg),
+            r.source
+        );
+    }
+    let col = |f: &dyn Fn(&TableRow) -> f64| mean_sd(&rows.iter().map(f).collect::<Vec<_>>());
+    let cols = [
+        col(&|r| r.free.p),
+        col(&|r| r.fixed.a_mm_per_j),
+        col(&|r| r.fixed.sigma_mm),
+        col(&|r| r.fixed.rmse_mm),
+        col(&|r| r.gaussian.rmse_mm),
+    ];
+    println!(
+        "{:>12} {:>8.2} {:>8.3} {:>8.3} {:>10.3} {:>10.3}",
+        "average", cols[0].0, cols[1].0, cols[2].0, cols[3].0, cols[4].0
+    );
+    println!(
+        "{:>12} {:>8.2} {:>8.3} {:>8.3} {:>10.3} {:>10.3}",
+        "std. dev.", cols[0].1, cols[1].1, cols[2].1, cols[3].1, cols[4].1
+    );
+    println!("(* marks the lower RMSE of the two models)");
+}

@@ -55,7 +55,7 @@ enum Action {
         /// CSV of crater centres `x,y,z` (mm, OCT frame).
         craters: PathBuf,
         /// Height of the focal plane in the OCT frame (mm).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         focal_z_mm: f64,
         /// The rig file to update.
         #[arg(long, default_value = "rig.toml")]

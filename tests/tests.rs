@@ -517,3 +517,104 @@ fn rerun_flag_without_the_feature_says_how_to_get_it() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--features rerun"), "{}", stderr(&o));
 }
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn fit_prints_a_table_ii_from_crater_clouds_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let lti = rats_engine::LtiParams::default();
+    for (k, duty) in [(1u64, 50.0), (2, 70.0)] {
+        let e = rats_engine::lti::energy_from_duty(duty).unwrap();
+        let pts = rats_engine::fit::synth_crater(&lti, e, [0.1, -0.1], 1.1, 0.04, 0.02, k);
+        let csv: String = std::iter::once("x,y,z\n".to_string())
+            .chain(pts.iter().map(|p| format!("{},{},{}\n", p[0], p[1], p[2])))
+            .collect();
+        std::fs::write(dir.path().join(format!("pwm{duty:.0}_{k}.csv")), csv).unwrap();
+    }
+    let o = rats(&["fit", dir.path().to_str().unwrap(), "--p", "12.73"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(
+        s.contains("RMSE (SG)") && s.contains("average") && s.contains("std. dev."),
+        "{s}"
+    );
+    let o = rats(&["fit", dir.path().to_str().unwrap(), "--json"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = v["craters"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        let a = r["fixed"]["a_mm_per_j"].as_f64().unwrap();
+        assert!((a / lti.a_mm_per_j - 1.0).abs() < 0.05, "{r}");
+        assert!(r["fixed"]["rmse_mm"].as_f64().unwrap() < r["gaussian"]["rmse_mm"].as_f64().unwrap());
+    }
+    // No energy anywhere: a clear error naming the file.
+    std::fs::write(dir.path().join("crater.csv"), "0,0,0\n").unwrap();
+    let o = rats(&["fit", dir.path().join("crater.csv").to_str().unwrap()], &[]);
+    assert!(!o.status.success() && stderr(&o).contains("crater.csv") && stderr(&o).contains("--energy-j"));
+}
+
+#[test]
+fn calibrate_laser_and_spacing_write_rig_toml_and_keep_other_sections() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = dir.path().join("rig.toml");
+    std::fs::write(&rig, "[robot]\nhost = \"10.0.0.7\"\n").unwrap();
+    // Centres on a known, slightly tilted axis through (0.2, -0.1, -1.0).
+    let dir_v = [0.02f64, -0.01, 1.0];
+    let csv: String = [-2.0f64, -1.0, 0.0, 1.0]
+        .iter()
+        .map(|s| format!("{},{},{}\n", 0.2 + s * dir_v[0], -0.1 + s * dir_v[1], -1.0 + s))
+        .collect();
+    std::fs::write(dir.path().join("craters.csv"), csv).unwrap();
+    let o = rats(
+        &[
+            "calibrate",
+            "laser",
+            dir.path().join("craters.csv").to_str().unwrap(),
+            "--focal-z-mm",
+            "-1.0",
+            "--rig",
+            rig.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rats(
+        &["calibrate", "spacing", "--x", "250:3.5", "--rig", rig.to_str().unwrap()],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cfg = rats_engine::rig::RigConfig::load(&rig).unwrap();
+    assert_eq!(cfg.robot.host, "10.0.0.7", "other sections are kept");
+    let t = cfg.calibration.oct_from_laser.translation_mm;
+    assert!(
+        (t[0] - 0.2).abs() < 1e-9 && (t[1] + 0.1).abs() < 1e-9 && (t[2] + 1.0).abs() < 1e-9,
+        "{t:?}"
+    );
+    assert!((cfg.calibration.oct_spacing.x_mm - 0.014).abs() < 1e-12);
+    assert_eq!(cfg.calibration.focal_z_mm, Some(-1.0));
+    // Too few poses for hand–eye: a clear error, rig.toml untouched.
+    let poses = r#"{"sensor":"oct","poses":[{"base_from_ee":{"tcp_pose":[0.4,0,0.2,3.14,0,0]},
+        "dot1_mm":[0,0,-1],"dot2_mm":[3,0,-1],"normal":[0,0,1]}]}"#;
+    std::fs::write(dir.path().join("poses.json"), poses).unwrap();
+    let before = std::fs::read_to_string(&rig).unwrap();
+    let o = rats(
+        &[
+            "calibrate",
+            "hand-eye",
+            dir.path().join("poses.json").to_str().unwrap(),
+            "--rig",
+            rig.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(
+        !o.status.success() && stderr(&o).contains("poses.json") && stderr(&o).contains("at least 3"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read_to_string(&rig).unwrap(), before);
+}

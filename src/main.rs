@@ -15,6 +15,7 @@ use std::process::ExitCode;
 
 mod calibrate_cmd;
 mod fit_cmd;
+mod scan_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -131,6 +132,8 @@ enum Command {
     Fit(fit_cmd::FitArgs),
     /// Calibrate the rig's frames and write them to rig.toml.
     Calibrate(calibrate_cmd::CalibrateArgs),
+    /// OCT volumes: simulate a scan with known truth, or extract surface and constraint.
+    Scan(scan_cmd::ScanArgs),
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench {
         /// Nodes per tree.
@@ -327,6 +330,7 @@ fn run(cli: Cli) -> Result<()> {
         } => cmd_bench(nodes, repeat, batch, &batches, json, &Backend::open(backend)?),
         Command::Fit(a) => fit_cmd::run(a),
         Command::Calibrate(a) => calibrate_cmd::run(a),
+        Command::Scan(a) => scan_cmd::run(a),
     }
 }
 

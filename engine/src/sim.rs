@@ -223,21 +223,26 @@ pub fn run(
         Some(o) => o.segment(scene.grid(), f.constraint.margin_mm, &plant_params, opts.seed)?,
         None => scene.constraint.clone(),
     };
-    let plan_constraint = if f.constraint.plant_allowance && !opts.ideal {
-        worst_case_constraint(scene.grid(), &base_constraint, &belief.z_mm, &plant_params, &laser)
+    // What the planner plans on: in `oct` mode the objective is laid on the initial scan
+    // (the true surface is not known), else the scene's. Its constraint is the base one
+    // (true or segmented), made worst-case against the plant from the current belief;
+    // recomputed after every rescan in feedback mode, when the belief is a measurement.
+    let (plan_z0, raw_target, outline) = if eyes.oct.is_some() {
+        let (t, o) = scenario.objective_on(&belief, scenario.geometry_seed(opts.seed));
+        (belief.clone(), t, o)
     } else {
-        base_constraint
+        (scene.z0.clone(), scene.target.clone(), scene.outline_mm.clone())
     };
-    let plan_scene = if eyes.oct.is_some() {
-        scenario.planning_scene(scene, opts.seed, belief.clone(), plan_constraint)
-    } else {
-        Scene {
-            constraint: plan_constraint,
-            ..scene.clone()
-        }
+    let allowance = f.constraint.plant_allowance && !opts.ideal;
+    let plan_scene_for = |belief: &Heightfield| {
+        let c = if allowance {
+            worst_case_constraint(scene.grid(), &base_constraint, &belief.z_mm, &plant_params, &laser)
+        } else {
+            base_constraint.clone()
+        };
+        Scene::new(plan_z0.clone(), raw_target.clone(), c, scene.roi.clone(), outline.clone())
     };
-    let plan_scene = &plan_scene;
-    let planner = Planner::new(plan_scene, laser.lti_capped(), &f.planner, evaluator);
+    let mut plan_scene = plan_scene_for(&belief);
     let g = GridInfo::from(scene.grid());
     let model = Model::from(&laser.lti);
     let mut since_scan = 0usize;
@@ -264,8 +269,12 @@ pub fn run(
             belief = eyes.scan(&mut plant)?;
             since_scan = 0;
             rescans += 1;
+            if allowance {
+                plan_scene = plan_scene_for(&belief);
+            }
         }
-        let uc = metrics::compute(plan_scene, &belief.z_mm).undercut_pct;
+        let planner = Planner::new(&plan_scene, laser.lti_capped(), &f.planner, evaluator);
+        let uc = metrics::compute(&plan_scene, &belief.z_mm).undercut_pct;
         if uc <= f.run.stop_uc_pct {
             if opts.mode == Mode::Feedback && since_scan > 0 {
                 since_scan = f.run.rescan_every; // confirm with a fresh scan first
@@ -432,44 +441,40 @@ impl OctEyes<'_> {
 }
 
 /// The constraint the planner must respect so that the plant, not only the nominal model,
-/// stays above `constraint` (SPEC §3's plant against SPEC §5's "never allowed"):
-/// - **Lateral**: a shot may land `pointing mean + 3 sd` off (plus `repositioning mean +
-///   3 sd` of the scan it was planned on), and a crater with sigma `3 sd` wider reaches
-///   `3 sd_sigma / sigma` of its radius further. The constraint is grey-dilated by the sum.
-/// - **Depth**: the plant may cut `(1 + δ)` times the nominal depth, δ = `3 sd_A / A` (shape
-///   spread) plus `3 sd_E / (E − φ)` (largest over Table I). Planning down to `c'` with
-///   `c' − c = δ/(1+δ) (z − c')` keeps a `(1+δ)`-deep cut above `c` for material `z − c'`
-///   ahead, with `z` the scanned surface; solved: `c' = c + δ/(1+δ)·(z − c)` after dilation.
-/// - **Scan**: plus `3 ×` the scan's speckle sd (the belief may stand that much too high).
+/// stays above `constraint` (SPEC §3's plant against SPEC §5's "never allowed"), from the
+/// planner's current `surface` (a scan):
+/// - **Lateral**: a shot lands off by the pointing error (magnitude `N(m_p, sd_p)`), on a
+///   scan repositioned by `N(m_r, sd_r)`, and a crater with a wider sigma reaches further
+///   (sd `sd_σ / σ` of its radius). The independent spreads add in quadrature: the
+///   constraint is grey-dilated by `m_p + m_r + 3 √(sd_p² + sd_r² + (sd_σ/σ · radius)²)`.
+/// - **Depth**: the plant cuts `(1 + δ)` times the nominal depth at worst,
+///   `δ = 3 √((sd_A/A)² + max_duty (sd_E/(E − φ))²)`. Cutting nominally down to `c'` from
+///   the scanned `z` keeps a `(1+δ)`-deep cut above `c` when `c' = c + δ/(1+δ)·(z − c)`;
+///   recomputed from every new scan, the allowance shrinks as the surface nears `c`.
+/// - **Scan**: plus `3 ×` the scan's speckle sd (the belief may stand that high).
 ///
 /// Where the plant's effects are switched off their terms are zero. `-inf` stays `-inf`.
-pub fn worst_case_constraint(
-    grid: &Grid,
-    constraint: &[f32],
-    surface: &[f32],
-    plant: &PlantParams,
-    laser: &Laser,
-) -> Vec<f32> {
+pub fn worst_case_constraint(grid: &Grid, constraint: &[f32], surface: &[f32], plant: &PlantParams, laser: &Laser) -> Vec<f32> {
     let lti = &laser.lti;
-    let mut r_lat =
-        plant.pointing_mm[0] + 3.0 * plant.pointing_mm[1] + plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1];
-    let mut delta = 0.0;
+    let (mut var_lat, mut var_depth) = (plant.pointing_mm[1].powi(2) + plant.reposition_mm[1].powi(2), 0.0);
     if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
         let e = lti.e_max_j.max(lti.phi_j * 1.0001);
         let reach = lti.sigma_mm * std::f64::consts::SQRT_2 * (e / lti.phi_j).ln().powf(0.5 / lti.p.max(1.0));
-        r_lat += 3.0 * plant.shape_sd[1] / lti.sigma_mm * reach;
-        delta += 3.0 * plant.shape_sd[0] / lti.a_mm_per_j;
+        var_lat += (plant.shape_sd[1] / lti.sigma_mm * reach).powi(2);
+        var_depth += (plant.shape_sd[0] / lti.a_mm_per_j).powi(2);
     }
     if plant.energy_noise {
         let worst = crate::lti::TABLE_DUTY_PCT
             .iter()
             .filter_map(|&d| {
                 let e = laser.energy_from_duty(d).ok()?;
-                (e > lti.phi_j).then(|| 3.0 * laser.energy_sd_j(d) / (e - lti.phi_j))
+                (e > lti.phi_j).then(|| laser.energy_sd_j(d) / (e - lti.phi_j))
             })
             .fold(0.0, f64::max);
-        delta += worst;
+        var_depth += worst * worst;
     }
+    let r_lat = plant.pointing_mm[0] + plant.reposition_mm[0] + 3.0 * var_lat.sqrt();
+    let delta = 3.0 * var_depth.sqrt();
     let grown = oct::segment::dilate(grid, constraint, r_lat);
     let share = delta / (1.0 + delta);
     let eps = 3.0 * plant.speckle_sd_mm;
@@ -588,5 +593,48 @@ mod tests {
             a.shots.iter().map(|s| s.shot).collect::<Vec<_>>(),
             b.shots.iter().map(|s| s.shot).collect::<Vec<_>>()
         );
+    }
+
+    #[test]
+    fn worst_case_constraint_is_identity_for_an_ideal_plant_and_covers_the_plant_otherwise() {
+        let g = crate::heightfield::Grid::centered(21, 21, 0.1, [0.0, 0.0]);
+        let mut c = vec![f32::NEG_INFINITY; g.len()];
+        c[g.index(10, 10)] = -0.5;
+        let z = vec![0.0f32; g.len()];
+        let laser = test_scenario("").laser();
+        assert_eq!(worst_case_constraint(&g, &c, &z, &PlantParams::ideal(), &laser), c);
+        let w = worst_case_constraint(&g, &c, &z, &PlantParams::default(), &laser);
+        // Raised at the structure: δ/(1+δ) of the 0.5 mm above it plus 3 × 0.02 mm speckle.
+        let up = w[g.index(10, 10)] + 0.5;
+        assert!(up > 0.06 && up < 0.5, "{up}");
+        // Grown by the pointing (0.161 mm) and repositioning (0.071 mm) means at least.
+        assert!(w[g.index(12, 10)].is_finite() && w[g.index(10, 12)].is_finite());
+        assert!(w[g.index(18, 10)] == f32::NEG_INFINITY, "but not unboundedly");
+    }
+
+    #[test]
+    fn oct_scans_drive_the_loop_and_the_segmented_constraint_protects_the_sphere() {
+        let sc = test_scenario(
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 1.0\ntop_below_surface_mm = 0.5\n\
+             [planner]\nnodes = 400\n[run]\nrescan_every = 4\nmax_shots = 10\n\
+             [scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 2.2\n",
+        );
+        let scene = sc.build_scene(5).unwrap();
+        let go = || quiet_run(&sc, &scene, Mode::Feedback, false, 5);
+        let r = go();
+        assert!(r.rescans >= 1 && !r.shots.is_empty(), "{} rescans, {} shots", r.rescans, r.shots.len());
+        // The planner's constraint came from the scan: finite over the sphere, never below
+        // the true one there, and not the true field itself.
+        let g = scene.grid();
+        let centre = g.index(g.nx / 2, g.ny / 2);
+        assert!(
+            r.plan_constraint[centre] >= scene.constraint[centre] - 0.02,
+            "{} vs {}",
+            r.plan_constraint[centre],
+            scene.constraint[centre]
+        );
+        assert_ne!(r.plan_constraint, scene.constraint);
+        assert_eq!(r.metrics.constraint_violations, 0);
+        assert_eq!(r.final_surface, go().final_surface, "seeded");
     }
 }

@@ -4,7 +4,9 @@
 //!
 //! Choices, written down:
 //! - **Analysis blocks.** A-scans are averaged in lateral blocks of about `block_mm`
-//!   (speckle reduction, and a point count DBSCAN can handle at the paper's resolution).
+//!   (speckle reduction, and a point count DBSCAN can handle at the paper's resolution),
+//!   each widened by one A-scan and B-scan per side so that at least 3 × 3 looks are
+//!   averaged whatever the pitch.
 //! - **Bright.** Tissue backscatter falls with depth, so brightness is judged against the
 //!   tissue at the same depth below the surface: a block voxel is bright when it exceeds
 //!   the median of all blocks at that depth by `bright_k` robust standard deviations
@@ -26,7 +28,8 @@
 //!   size cannot expose the structure. It is part of the result, not hidden in the margin.
 //! - **Hidden flanks.** A steep flank reflects too little to be seen (a ball's sides). Beyond
 //!   the visible footprint the top is extrapolated along the tangent plane of the nearest
-//!   visible top point — an upper bound for a convex structure — for at most `extend_mm`
+//!   visible top point (a least-squares plane through the top points within `eps_mm`) —
+//!   an upper bound for a convex structure — for at most `extend_mm`
 //!   and not below the bottom of the scanned field. This over-covers the flank (the safe
 //!   side) rather than leave a hidden flank unprotected.
 
@@ -235,12 +238,21 @@ pub fn segment_structures(
             let (ix0, ix1) = (jx * bx, ((jx + 1) * bx).min(nx));
             let (iy0, iy1) = (jy * by, ((jy + 1) * by).min(ny));
             let cnt = ((ix1 - ix0) * (iy1 - iy0)) as f32;
+            // Intensities: the block widened by one A-scan / B-scan each side (at least
+            // 3 × 3 looks averaged against speckle, whatever the pitch).
+            let (wx0, wx1) = (ix0.saturating_sub(1), (ix1 + 1).min(nx));
+            let (wy0, wy1) = (iy0.saturating_sub(1), (iy1 + 1).min(ny));
+            let wcnt = ((wx1 - wx0) * (wy1 - wy0)) as f32;
+            for iy in wy0..wy1 {
+                for ix in wx0..wx1 {
+                    for iz in 0..nz {
+                        prof[b * nz + iz] += vol.at(ix, iy, iz) / wcnt;
+                    }
+                }
+            }
             let (mut sx, mut sy, mut siz) = (0.0, 0.0, f64::NEG_INFINITY);
             for iy in iy0..iy1 {
                 for ix in ix0..ix1 {
-                    for iz in 0..nz {
-                        prof[b * nz + iz] += vol.at(ix, iy, iz) / cnt;
-                    }
                     let (x, y) = (vol.x_mm(ix), vol.y_mm(iy));
                     sx += x;
                     sy += y;
@@ -398,7 +410,16 @@ pub fn segment_structures(
                     // visible top point (an upper bound on a convex structure's hidden
                     // flank), down to what the scan can see, at most `extend_mm` out.
                     let Some(v) = tri.nearest_neighbor(q) else { continue };
-                    let (pv, g) = (v.position(), grads(v));
+                    let pv = v.position();
+                    // Tangent plane from a least-squares plane through the top points
+                    // within eps of the nearest one (robust to a single noisy point).
+                    let near: Vec<[f64; 3]> = s
+                        .top_points
+                        .iter()
+                        .filter(|t| (t[0] - pv.x).hypot(t[1] - pv.y) <= p.eps_mm)
+                        .copied()
+                        .collect();
+                    let g = lsq_plane(&near).map_or_else(|| grads(v), |pl| [pl[0], pl[1]]);
                     let d = ((q.x - pv.x).powi(2) + (q.y - pv.y).powi(2)).sqrt();
                     let z = v.data().z + g[0] * (q.x - pv.x) + g[1] * (q.y - pv.y);
                     if d > p.extend_mm || z < floor_z {

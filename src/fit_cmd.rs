@@ -39,11 +39,52 @@ pub struct FitArgs {
     #[arg(long, default_value_t = LtiParams::default().phi_j)]
     pub phi_j: f64,
     /// OCT voxel spacing `x,y,z` (mm) for volume input (default: sidecar or SPEC §7).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',')]
     pub spacing_mm: Option<Vec<f64>>,
     /// Print JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Instead of reading CRATERS, write synthetic craters there first (`pwm{30,50,70,90}_{1,2,3}.csv`
+    /// from the true `A,σ,P` of `--truth`, 0.02 mm noise, OCT lateral pitch) and report how
+    /// well the fit recovers them.
+    #[arg(long)]
+    pub synthesize: bool,
+    /// True `A,sigma,P` of synthesized craters.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.334, 0.473, 12.73])]
+    pub truth: Vec<f64>,
+    /// Noise sd of synthesized craters (mm).
+    #[arg(long, default_value_t = 0.02)]
+    pub noise_mm: f64,
+    /// Seed of synthesized craters.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+fn synthesize(a: &FitArgs) -> Result<()> {
+    let lti = LtiParams {
+        a_mm_per_j: a.truth[0],
+        sigma_mm: a.truth[1],
+        p: a.truth[2],
+        phi_j: a.phi_j,
+        ..LtiParams::default()
+    };
+    std::fs::create_dir_all(&a.craters).with_context(|| format!("cannot create {}", a.craters.display()))?;
+    let mut k = 0u64;
+    for duty in [30.0, 50.0, 70.0, 90.0] {
+        for trial in 1..=3 {
+            k += 1;
+            let e = lti::energy_from_duty(duty)?;
+            let seed = rats_engine::rng::derive_seed(a.seed, "synth-crater", k);
+            // OCT pitch: 14 µm along A-scans, 28 µm across B-scans (here both 0.02 mm).
+            let pts = fit::synth_crater(&lti, e, [0.0, 0.0], 1.2, 0.02, a.noise_mm, seed);
+            let mut text = String::from("x,y,z\n");
+            for p in pts {
+                text.push_str(&format!("{:.5},{:.5},{:.5}\n", p[0], p[1], p[2]));
+            }
+            std::fs::write(a.craters.join(format!("pwm{duty:.0}_{trial}.csv")), text)?;
+        }
+    }
+    Ok(())
 }
 
 fn duty_from_name(name: &str) -> Option<f64> {
@@ -115,6 +156,17 @@ fn ndarray_npy_dims(path: &Path) -> Option<usize> {
 
 /// Runs `rats fit`.
 pub fn run(a: FitArgs) -> Result<()> {
+    if a.truth.len() != 3 {
+        bail!("--truth {:?}: give A,sigma,P (three numbers)", a.truth);
+    }
+    if let Some(s) = &a.spacing_mm {
+        if s.len() != 3 {
+            bail!("--spacing-mm {s:?}: give x,y,z (three numbers, mm)");
+        }
+    }
+    if a.synthesize {
+        synthesize(&a)?;
+    }
     let files: Vec<PathBuf> = if a.craters.is_dir() && !is_volume_dir(&a.craters) {
         let mut v: Vec<PathBuf> = std::fs::read_dir(&a.craters)
             .with_context(|| format!("cannot list {}", a.craters.display()))?
@@ -157,6 +209,22 @@ pub fn run(a: FitArgs) -> Result<()> {
         craters.push((f.display().to_string(), energy, pts));
     }
     let (rows, p_fix) = fit::fit_table(&craters, a.phi_j, a.p_fixed)?;
+    if a.synthesize {
+        let rel = |f: &dyn Fn(&TableRow) -> f64, t: f64| {
+            rows.iter().map(|r| (f(r) / t - 1.0).abs()).fold(0.0, f64::max) * 100.0
+        };
+        eprintln!(
+            "recovery over {} synthetic craters (truth A {}, σ {}, P {}; noise {} mm), largest error: A {:.2} %, σ {:.2} %, P {:.2} % (P free fit)",
+            rows.len(),
+            a.truth[0],
+            a.truth[1],
+            a.truth[2],
+            a.noise_mm,
+            rel(&|r| r.free.a_mm_per_j, a.truth[0]),
+            rel(&|r| r.free.sigma_mm, a.truth[1]),
+            rel(&|r| r.free.p, a.truth[2]),
+        );
+    }
     if a.json {
         println!(
             "{}",

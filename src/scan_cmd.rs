@@ -80,7 +80,10 @@ pub fn run(a: ScanArgs) -> Result<()> {
             json: as_json,
         } => {
             let sp = ScannerParams::default();
-            let field = [(sp.nx - 1) as f64 * sp.spacing.x_mm, (sp.ny - 1) as f64 * sp.spacing.y_mm];
+            let field = [
+                (sp.nx - 1) as f64 * sp.spacing.x_mm,
+                (sp.ny - 1) as f64 * sp.spacing.y_mm,
+            ];
             let n = |f: f64| ((f - 0.3) / grid_spacing_mm).floor() as usize;
             let g = Grid::centered(n(field[0]), n(field[1]), grid_spacing_mm, [0.0, 0.0]);
             // The surface is defined a little beyond the field so the scan sees no edge.
@@ -165,7 +168,10 @@ pub fn run(a: ScanArgs) -> Result<()> {
                     "C-scan {}×{}×{} at {:.3}×{:.3}×{:.5} mm, seed {seed}",
                     vol.nx, vol.ny, vol.nz, vol.spacing.x_mm, vol.spacing.y_mm, vol.spacing.z_mm
                 );
-                println!("smooth surface: RMSE {rmse:.4} mm on a {}×{} grid at {grid_spacing_mm} mm", g.nx, g.ny);
+                println!(
+                    "smooth surface: RMSE {rmse:.4} mm on a {}×{} grid at {grid_spacing_mm} mm",
+                    g.nx, g.ny
+                );
                 match found_top {
                     Some(t) => println!(
                         "bearing: {} structure(s); top {t:.4} mm vs true {top:.4} mm (error {:+.4} mm)",

@@ -240,7 +240,13 @@ pub fn run(
         } else {
             base_constraint.clone()
         };
-        Scene::new(plan_z0.clone(), raw_target.clone(), c, scene.roi.clone(), outline.clone())
+        Scene::new(
+            plan_z0.clone(),
+            raw_target.clone(),
+            c,
+            scene.roi.clone(),
+            outline.clone(),
+        )
     };
     let mut plan_scene = plan_scene_for(&belief);
     let g = GridInfo::from(scene.grid());
@@ -454,7 +460,13 @@ impl OctEyes<'_> {
 /// - **Scan**: plus `3 ×` the scan's speckle sd (the belief may stand that high).
 ///
 /// Where the plant's effects are switched off their terms are zero. `-inf` stays `-inf`.
-pub fn worst_case_constraint(grid: &Grid, constraint: &[f32], surface: &[f32], plant: &PlantParams, laser: &Laser) -> Vec<f32> {
+pub fn worst_case_constraint(
+    grid: &Grid,
+    constraint: &[f32],
+    surface: &[f32],
+    plant: &PlantParams,
+    laser: &Laser,
+) -> Vec<f32> {
     let lti = &laser.lti;
     let (mut var_lat, mut var_depth) = (plant.pointing_mm[1].powi(2) + plant.reposition_mm[1].powi(2), 0.0);
     if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
@@ -622,7 +634,12 @@ mod tests {
         let scene = sc.build_scene(5).unwrap();
         let go = || quiet_run(&sc, &scene, Mode::Feedback, false, 5);
         let r = go();
-        assert!(r.rescans >= 1 && !r.shots.is_empty(), "{} rescans, {} shots", r.rescans, r.shots.len());
+        assert!(
+            r.rescans >= 1 && !r.shots.is_empty(),
+            "{} rescans, {} shots",
+            r.rescans,
+            r.shots.len()
+        );
         // The planner's constraint came from the scan: finite over the sphere, never below
         // the true one there, and not the true field itself.
         let g = scene.grid();

@@ -119,7 +119,7 @@ impl ScannerParams {
     pub fn validate(&self) -> Result<(), (String, String, String)> {
         let err = |f: &str, v: String, r: &str| Err((f.to_string(), v, r.to_string()));
         for (f, n) in [("nx", self.nx), ("ny", self.ny), ("nz", self.nz)] {
-            if n < 2 || n > 4096 {
+            if !(2..=4096).contains(&n) {
                 return err(f, n.to_string(), "must be in [2, 4096]");
             }
         }

@@ -269,9 +269,9 @@ pub fn segment_structures(
             for k in 0..nz {
                 pre[k + 1] = pre[k] + src[k] as f64;
             }
-            for k in 0..nz {
+            for (k, v) in line.iter_mut().enumerate() {
                 let (lo, hi) = (k.saturating_sub(hz), (k + hz + 1).min(nz));
-                line[k] = ((pre[hi] - pre[lo]) / (hi - lo) as f64) as f32;
+                *v = ((pre[hi] - pre[lo]) / (hi - lo) as f64) as f32;
             }
         }
     }

@@ -234,6 +234,47 @@ fn simulate(seed: u64, trials: usize, json_out: bool) -> Result<()> {
             }
         }
     }
+    // Hand–eye: 15 robot poses around a fixed two-dot board; the OCT sees the dots to
+    // its lateral pixel (0.014 mm per coordinate, 3 mm apart) and the board normal to the
+    // matching angle; exact without noise.
+    let (he_exact, he_noisy) = {
+        use glam::{DAffine3, DQuat};
+        let x = DAffine3::from_rotation_translation(
+            DQuat::from_euler(glam::EulerRot::XYZ, 0.02, -0.03, 1.57),
+            DVec3::new(5.0, -40.0, 120.0),
+        );
+        let gen = |noise_mm: f64, salt: u64| -> Result<(f64, f64, f64)> {
+            let mut rng = rng_for(seed, "calib-sim-handeye", salt);
+            let g = |r: &mut rats_engine::rng::Rng| r.sample::<f64, _>(rand_distr::StandardNormal);
+            let base_from_board = DAffine3::from_translation(DVec3::new(450.0, 20.0, 0.0));
+            let mut poses = Vec::new();
+            for _ in 0..15 {
+                let axis = DVec3::new(g(&mut rng), g(&mut rng), g(&mut rng)).normalize();
+                let e = DAffine3::from_translation(DVec3::new(450.0, 20.0, 130.0))
+                    * DAffine3::from_rotation_x(std::f64::consts::PI)
+                    * DAffine3::from_rotation_translation(
+                        DQuat::from_axis_angle(axis, 0.35 * g(&mut rng)),
+                        DVec3::new(15.0 * g(&mut rng), 15.0 * g(&mut rng), 10.0 * g(&mut rng)),
+                    );
+                let oct_from_board = (e * x).inverse() * base_from_board;
+                let d1 = oct_from_board.transform_point3(DVec3::ZERO);
+                let d2 = oct_from_board.transform_point3(DVec3::new(3.0, 0.0, 0.0));
+                let n = oct_from_board.transform_vector3(DVec3::Z);
+                let jit = |r: &mut rats_engine::rng::Rng| DVec3::new(g(r), g(r), g(r)) * noise_mm;
+                let nj = n + jit(&mut rng) / 3.0;
+                let seen = calib::marker_frame(d1 + jit(&mut rng), d2 + jit(&mut rng), nj, "simulated")?;
+                poses.push((e, seen));
+            }
+            let he = calib::hand_eye(&poses, "simulated")?;
+            let dt = (he.ee_from_sensor.translation - x.translation).length();
+            let dr = (he.ee_from_sensor.matrix3 - x.matrix3)
+                .to_cols_array()
+                .iter()
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            Ok((dt, dr, he.target_origin_rms_mm))
+        };
+        (gen(0.0, 0)?, gen(0.014, 1)?)
+    };
     let n = errs.len() as f64;
     let m = errs.iter().sum::<f64>() / n;
     let sd = (errs.iter().map(|e| (e - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
@@ -243,12 +284,21 @@ fn simulate(seed: u64, trials: usize, json_out: bool) -> Result<()> {
             serde_json::to_string_pretty(&json!({
                 "seed": seed, "trials": trials, "targets": errs.len(),
                 "zero_noise_max_error_mm": exact,
+                "hand_eye_zero_noise": { "translation_error_mm": he_exact.0, "rotation_max_entry_error": he_exact.1 },
+                "hand_eye_noisy": { "translation_error_mm": he_noisy.0, "rotation_max_entry_error": he_noisy.1, "target_origin_rms_mm": he_noisy.2 },
                 "laser_to_oct_error_mm": { "mean": m, "sd": sd },
                 "paper_mm": { "mean": 0.161, "sd": 0.031 },
             }))?
         );
     } else {
-        println!("zero noise: largest focal-point / axis error {exact:.2e}");
+        println!(
+            "zero noise: laser focal-point / axis error {exact:.2e}; hand–eye translation {:.2e} mm, rotation {:.2e}",
+            he_exact.0, he_exact.1
+        );
+        println!(
+            "hand–eye with 0.014 mm dot noise: translation error {:.3} mm, rotation {:.2e}, board-origin spread {:.3} mm (paper OCT-to-EE reprojection 0.638 mm)",
+            he_noisy.0, he_noisy.1, he_noisy.2
+        );
         println!(
             "laser-to-OCT error over {} targets ({} calibrations): {m:.3} ± {sd:.3} mm (paper: 0.161 ± 0.031 mm)",
             errs.len(),

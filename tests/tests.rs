@@ -618,3 +618,83 @@ fn calibrate_laser_and_spacing_write_rig_toml_and_keep_other_sections() {
     );
     assert_eq!(std::fs::read_to_string(&rig).unwrap(), before);
 }
+
+#[test]
+fn scan_extract_turns_saved_bscans_into_a_surface() {
+    use rats_engine::heightfield::{Grid, Heightfield};
+    use rats_engine::oct::{ScannerParams, SimScanner};
+    let dir = tempfile::tempdir().unwrap();
+    let g = Grid::centered(20, 16, 0.1, [0.0, 0.0]);
+    let tilt = Heightfield::from_fn(g, |x, _| (0.05 * x - 0.1) as f32);
+    let vol = SimScanner::new(ScannerParams::covering(&g, 2, 0.0, 0.4, 1.2)).scan(&tilt, &[], 3);
+    vol.save_bscans(&dir.path().join("bscans"), "Bscan").unwrap();
+    let out = dir.path().join("out");
+    let o = rats(
+        &[
+            "scan",
+            "extract",
+            dir.path().join("bscans").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("0 structure(s)"), "{}", stdout(&o));
+    let z = Heightfield::read_npy_raw(&out.join("surface.npy")).unwrap();
+    let mean = z.iter().map(|&v| v as f64).sum::<f64>() / z.len() as f64;
+    assert!((mean + 0.1).abs() < 0.02, "mean height {mean}");
+    let c = Heightfield::read_npy_raw(&out.join("constraint.npy")).unwrap();
+    assert!(c.iter().all(|v| *v == f32::NEG_INFINITY));
+}
+
+#[test]
+fn calibrate_hand_eye_recovers_the_transform_from_poses_json() {
+    use glam::{DAffine3, DQuat, DVec3};
+    let dir = tempfile::tempdir().unwrap();
+    let x = DAffine3::from_rotation_translation(
+        DQuat::from_euler(glam::EulerRot::XYZ, 0.1, -0.2, 1.2),
+        DVec3::new(5.0, -40.0, 120.0),
+    );
+    let target = DAffine3::from_translation(DVec3::new(450.0, 20.0, 0.0));
+    let mat = |a: &DAffine3| -> serde_json::Value {
+        let m = a.matrix3;
+        let t = a.translation;
+        serde_json::json!({ "matrix": [
+            [m.x_axis.x, m.y_axis.x, m.z_axis.x, t.x],
+            [m.x_axis.y, m.y_axis.y, m.z_axis.y, t.y],
+            [m.x_axis.z, m.y_axis.z, m.z_axis.z, t.z],
+            [0.0, 0.0, 0.0, 1.0]] })
+    };
+    let poses: Vec<serde_json::Value> = (0..6)
+        .map(|k| {
+            let k = k as f64;
+            let e = DAffine3::from_translation(DVec3::new(450.0 + 5.0 * k, 20.0, 150.0))
+                * DAffine3::from_rotation_x(std::f64::consts::PI + 0.1 * k.sin())
+                * DAffine3::from_rotation_y(0.15 * (k * 1.3).cos())
+                * DAffine3::from_rotation_z(0.3 * k);
+            let s = (e * x).inverse() * target;
+            serde_json::json!({ "base_from_ee": mat(&e), "sensor_from_target": mat(&s) })
+        })
+        .collect();
+    let p = dir.path().join("poses.json");
+    std::fs::write(&p, serde_json::json!({ "sensor": "oct", "poses": poses }).to_string()).unwrap();
+    let rig = dir.path().join("rig.toml");
+    let o = rats(
+        &[
+            "calibrate",
+            "hand-eye",
+            p.to_str().unwrap(),
+            "--rig",
+            rig.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = rats_engine::rig::RigConfig::load(&rig)
+        .unwrap()
+        .calibration
+        .ee_from_oct
+        .to_affine();
+    assert!(got.abs_diff_eq(x, 1e-6), "{got:?} vs {x:?}");
+}

@@ -698,3 +698,32 @@ fn calibrate_hand_eye_recovers_the_transform_from_poses_json() {
         .to_affine();
     assert!(got.abs_diff_eq(x, 1e-6), "{got:?} vs {x:?}");
 }
+
+#[test]
+fn fit_reads_a_crater_from_an_oct_volume() {
+    use rats_engine::heightfield::{Grid, Heightfield};
+    use rats_engine::oct::{ScannerParams, SimScanner};
+    let dir = tempfile::tempdir().unwrap();
+    let lti = rats_engine::LtiParams::default();
+    let e = rats_engine::lti::energy_from_duty(50.0).unwrap();
+    // The crater on a fine grid (20 µm) so the rendered walls are the model's.
+    let fine = Grid::centered(131, 131, 0.02, [0.0, 0.0]);
+    let crater = Heightfield::from_fn(fine, |x, y| -lti.depth_mm(x.hypot(y), e) as f32);
+    let g = Grid::centered(26, 26, 0.1, [0.0, 0.0]);
+    let mut p = ScannerParams::covering(&g, 4, 0.0, 0.3, 3.0);
+    p.speckle_looks = 4.0;
+    let vol = SimScanner::new(p).scan(&crater, &[], 1);
+    vol.save_npy(&dir.path().join("pwm50_1.npy")).unwrap();
+    let o = rats(
+        &["fit", dir.path().join("pwm50_1.npy").to_str().unwrap(), "--json"],
+        &[],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let f = &v["craters"][0]["free"];
+    let (a, s) = (f["a_mm_per_j"].as_f64().unwrap(), f["sigma_mm"].as_f64().unwrap());
+    // Depth (A) comes through the OCT path within 3 %; the extraction's lateral smoothing
+    // pulls the near-vertical walls inward, so sigma comes out a few % small (and P high).
+    assert!((a / lti.a_mm_per_j - 1.0).abs() < 0.03, "{f}");
+    assert!(s < lti.sigma_mm && s > 0.93 * lti.sigma_mm, "{f}");
+}

@@ -530,6 +530,22 @@ mod tests {
     }
 
     #[test]
+    fn jpg_bscans_load_as_8_bit_in_order() {
+        let d = tmp("jpg");
+        for k in 0..3u8 {
+            let img = image::GrayImage::from_fn(16, 8, |_, _| image::Luma([40 * k + 20]));
+            img.save(d.join(format!("scan{}.jpg", [10, 2, 1][k as usize]))).unwrap();
+        }
+        let v = Volume::load(&d).unwrap();
+        assert_eq!((v.nx, v.ny, v.nz), (16, 3, 8));
+        // Natural order: scan1 (k = 2), scan2 (k = 1), scan10 (k = 0); JPEG is lossy.
+        for (iy, want) in [(0, 100.0), (1, 60.0), (2, 20.0)] {
+            assert!((v.at(3, iy, 4) - want).abs() <= 3.0, "B-scan {iy}: {}", v.at(3, iy, 4));
+        }
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
     fn u8_and_u16_npy_load_without_sidecar_with_spec_spacing() {
         let d = tmp("types");
         let a = Array3::from_shape_fn((2, 4, 3), |(i, j, k)| (i * 12 + j * 3 + k) as u8);

@@ -5,19 +5,32 @@
 //! - **Feedback**: after every `rescan_every` shots the plant is rescanned and the belief
 //!   replaced by the scan; before stopping, a stale belief is refreshed by a last scan.
 //!
+//! - **Scans** (`[scan] source`): `plant` reads the plant's surface with speckle and
+//!   repositioning error; `oct` renders a simulated OCT C-scan of the plant's surface and
+//!   the true structures ([`crate::oct::SimScanner`]), extracts the surface from it, and
+//!   segments the initial scan for the constraint the planner uses (the true constraint
+//!   is kept for the metrics only).
+//! - **Worst-case constraint** (`[constraint] plant_allowance`, on by default): the
+//!   planner predicts with the nominal model, the plant does not; so the planner is given
+//!   [`worst_case_constraint`], the constraint grown by the plant's lateral error bounds
+//!   and raised by the share of the remaining material its depth error could take.
+//!
 //! Each tree's best path is executed for at most `horizon` shots (receding horizon). The
 //! loop stops when the believed undercut reaches `stop_uc_pct`, when no sampled shot
 //! lowers the cost (after one larger retry tree), or at the shot budget.
 
 use crate::error::Result;
+use crate::heightfield::Grid;
 use crate::heightfield::Heightfield;
 use crate::kernels::{self, GridInfo, Model};
 use crate::metrics::{self, Metrics};
+use crate::oct::{self, ExtractParams, ScannerParams, SegmentParams, SimScanner};
 use crate::planner::{Evaluator, PlannedShot, Planner};
 use crate::plant::{FiredShot, Plant, PlantParams};
 use crate::rng::{derive_seed, rng_for};
-use crate::scenario::{Mode, Scenario};
-use crate::scene::Scene;
+use crate::scenario::{Laser, Mode, ScanSource, Scenario};
+use crate::scene::{Scene, Structure};
+use rand::Rng as _;
 use serde::Serialize;
 use std::time::Instant;
 
@@ -120,8 +133,11 @@ pub struct RunResult {
     pub metrics: Metrics,
     /// Metrics of the planner's final belief.
     pub predicted: Metrics,
-    /// Cells the planner's own predictions of the executed shots put below the constraint.
+    /// Cells the planner's own predictions of the executed shots put below the constraint
+    /// it planned with.
     pub predicted_violations: usize,
+    /// The constraint the planner planned with (worst-case and/or scan-derived).
+    pub plan_constraint: Vec<f32>,
     /// Candidate evaluations over all trees.
     pub evaluations: u64,
     /// Seconds spent planning.
@@ -194,11 +210,47 @@ pub fn run(
     } else {
         f.plant.clone()
     };
-    let mut plant = Plant::new(scene.z0.clone(), plant_params, laser, rng_for(opts.seed, "plant", 0));
-    let planner = Planner::new(scene, laser.lti_capped(), &f.planner, evaluator);
+    let mut plant = Plant::new(
+        scene.z0.clone(),
+        plant_params.clone(),
+        laser,
+        rng_for(opts.seed, "plant", 0),
+    );
+    let structures = scenario.structures(&scene.z0)?;
+    let mut eyes = Eyes::new(scenario, &scene.z0, &structures, &plant_params, opts.seed);
+    let mut belief = eyes.scan(&mut plant)?;
+    let base_constraint = match &eyes.oct {
+        Some(o) => o.segment(scene.grid(), f.constraint.margin_mm, &plant_params, opts.seed)?,
+        None => scene.constraint.clone(),
+    };
+    // What the planner plans on: in `oct` mode the objective is laid on the initial scan
+    // (the true surface is not known), else the scene's. Its constraint is the base one
+    // (true or segmented), made worst-case against the plant from the current belief;
+    // recomputed after every rescan in feedback mode, when the belief is a measurement.
+    let (plan_z0, raw_target, outline) = if eyes.oct.is_some() {
+        let (t, o) = scenario.objective_on(&belief, scenario.geometry_seed(opts.seed));
+        (belief.clone(), t, o)
+    } else {
+        (scene.z0.clone(), scene.target.clone(), scene.outline_mm.clone())
+    };
+    let allowance = f.constraint.plant_allowance && !opts.ideal;
+    let plan_scene_for = |belief: &Heightfield| {
+        let c = if allowance {
+            worst_case_constraint(scene.grid(), &base_constraint, &belief.z_mm, &plant_params, &laser)
+        } else {
+            base_constraint.clone()
+        };
+        Scene::new(
+            plan_z0.clone(),
+            raw_target.clone(),
+            c,
+            scene.roi.clone(),
+            outline.clone(),
+        )
+    };
+    let mut plan_scene = plan_scene_for(&belief);
     let g = GridInfo::from(scene.grid());
     let model = Model::from(&laser.lti);
-    let mut belief = plant.scan();
     let mut since_scan = 0usize;
     let mut shots: Vec<ExecutedShot> = Vec::new();
     let (mut replans, mut rescans, mut evaluations, mut plan_s) = (0usize, 0usize, 0u64, 0.0f64);
@@ -220,11 +272,15 @@ pub fn run(
     };
     let stop_reason = loop {
         if opts.mode == Mode::Feedback && since_scan >= f.run.rescan_every {
-            belief = plant.scan();
+            belief = eyes.scan(&mut plant)?;
             since_scan = 0;
             rescans += 1;
+            if allowance {
+                plan_scene = plan_scene_for(&belief);
+            }
         }
-        let uc = metrics::compute(scene, &belief.z_mm).undercut_pct;
+        let planner = Planner::new(&plan_scene, laser.lti_capped(), &f.planner, evaluator);
+        let uc = metrics::compute(&plan_scene, &belief.z_mm).undercut_pct;
         if uc <= f.run.stop_uc_pct {
             if opts.mode == Mode::Feedback && since_scan > 0 {
                 since_scan = f.run.rescan_every; // confirm with a fresh scan first
@@ -262,7 +318,7 @@ pub fn run(
             let before = belief.z_mm.clone();
             kernels::apply_shot(&g, &model, &mut belief.z_mm, &shot.kshot(&laser.lti), lo, hi);
             for i in 0..before.len() {
-                if belief.z_mm[i] < before[i] && belief.z_mm[i] < scene.constraint[i] {
+                if belief.z_mm[i] < before[i] && belief.z_mm[i] < plan_scene.constraint[i] {
                     violated[i] = true;
                 }
             }
@@ -290,6 +346,7 @@ pub fn run(
         metrics: metrics::compute(scene, &plant.surface.z_mm),
         predicted: metrics::compute(scene, &belief.z_mm),
         predicted_violations: violated.iter().filter(|&&v| v).count(),
+        plan_constraint: plan_scene.constraint.clone(),
         shots,
         history,
         replans,
@@ -301,6 +358,149 @@ pub fn run(
         final_surface: plant.surface,
         belief,
     })
+}
+
+/// How the loop sees the tissue: the plant's own scan, or a simulated OCT.
+struct Eyes<'a> {
+    oct: Option<OctEyes<'a>>,
+    scans: u64,
+}
+
+struct OctEyes<'a> {
+    scanner: SimScanner,
+    structures: &'a [Structure],
+    grid: Grid,
+    reposition_mm: [f64; 2],
+    seed: u64,
+    first: Option<oct::Volume>,
+    first_surface: Option<oct::SurfaceExtraction>,
+}
+
+impl<'a> Eyes<'a> {
+    fn new(sc: &Scenario, z0: &Heightfield, structures: &'a [Structure], plant: &PlantParams, seed: u64) -> Self {
+        let s = &sc.file.scan;
+        let grid = &z0.grid;
+        let oct = (s.source == ScanSource::Oct).then(|| {
+            // The field's top 0.3 mm above the highest initial surface (cuts only go down).
+            let z_top = z0.min_max().1 as f64 + 0.3;
+            let mut p = ScannerParams::covering(grid, s.ascans_per_cell, 0.0, z_top, s.depth_mm);
+            p.speckle_looks = s.speckle_looks;
+            OctEyes {
+                scanner: SimScanner::new(p),
+                structures,
+                grid: *grid,
+                reposition_mm: plant.reposition_mm,
+                seed,
+                first: None,
+                first_surface: None,
+            }
+        });
+        Eyes { oct, scans: 0 }
+    }
+
+    fn scan(&mut self, plant: &mut Plant) -> Result<Heightfield> {
+        let k = self.scans;
+        self.scans += 1;
+        let Some(o) = &mut self.oct else {
+            return Ok(plant.scan());
+        };
+        // Repositioning: the probe lands off by a random lateral vector; the volume is
+        // labelled as if it had not.
+        let mut rng = rng_for(o.seed, "oct-reposition", k);
+        let [m, sd] = o.reposition_mm;
+        let mag = if m > 0.0 || sd > 0.0 {
+            (m + sd * rng.sample::<f64, _>(rand_distr::StandardNormal)).max(0.0)
+        } else {
+            0.0
+        };
+        let a = rng.random::<f64>() * std::f64::consts::TAU;
+        let mut scanner = o.scanner.clone();
+        let nominal = scanner.params.origin_mm();
+        scanner.params.center_mm[0] += mag * a.cos();
+        scanner.params.center_mm[1] += mag * a.sin();
+        let mut vol = scanner.scan(&plant.surface, o.structures, derive_seed(o.seed, "oct-scan", k));
+        vol.origin_mm = nominal;
+        let ex = oct::extract_surface_with(&vol, &o.grid, &ExtractParams::default(), "simulated OCT scan")?;
+        let surface = ex.surface.clone();
+        if o.first.is_none() {
+            o.first = Some(vol);
+            o.first_surface = Some(ex);
+        }
+        Ok(surface)
+    }
+}
+
+impl OctEyes<'_> {
+    /// The constraint from segmenting the initial scan.
+    fn segment(&self, grid: &Grid, margin_mm: f64, plant: &PlantParams, seed: u64) -> Result<Vec<f32>> {
+        let (Some(vol), Some(ex)) = (&self.first, &self.first_surface) else {
+            return Ok(vec![f32::NEG_INFINITY; grid.len()]);
+        };
+        let p = SegmentParams {
+            margin_mm,
+            lateral_allowance_mm: plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1],
+            seed: derive_seed(seed, "oct-segment", 0),
+            ..Default::default()
+        };
+        Ok(oct::segment_structures(vol, ex, grid, &p)?.constraint)
+    }
+}
+
+/// The constraint the planner must respect so that the plant, not only the nominal model,
+/// stays above `constraint` (SPEC §3's plant against SPEC §5's "never allowed"), from the
+/// planner's current `surface` (a scan):
+/// - **Lateral**: a shot lands off by the pointing error (magnitude `N(m_p, sd_p)`), on a
+///   scan repositioned by `N(m_r, sd_r)`, and a crater with a wider sigma reaches further
+///   (sd `sd_σ / σ` of its radius). The independent spreads add in quadrature: the
+///   constraint is grey-dilated by `m_p + m_r + 3 √(sd_p² + sd_r² + (sd_σ/σ · radius)²)`.
+/// - **Depth**: the plant cuts `(1 + δ)` times the nominal depth at worst,
+///   `δ = 3 √((sd_A/A)² + max_duty (sd_E/(E − φ))²)`. Cutting nominally down to `c'` from
+///   the scanned `z` keeps a `(1+δ)`-deep cut above `c` when `c' = c + δ/(1+δ)·(z − c)`;
+///   recomputed from every new scan, the allowance shrinks as the surface nears `c`.
+/// - **Scan**: plus `3 ×` the scan's speckle sd (the belief may stand that high).
+///
+/// Where the plant's effects are switched off their terms are zero. `-inf` stays `-inf`.
+pub fn worst_case_constraint(
+    grid: &Grid,
+    constraint: &[f32],
+    surface: &[f32],
+    plant: &PlantParams,
+    laser: &Laser,
+) -> Vec<f32> {
+    let lti = &laser.lti;
+    let (mut var_lat, mut var_depth) = (plant.pointing_mm[1].powi(2) + plant.reposition_mm[1].powi(2), 0.0);
+    if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
+        let e = lti.e_max_j.max(lti.phi_j * 1.0001);
+        let reach = lti.sigma_mm * std::f64::consts::SQRT_2 * (e / lti.phi_j).ln().powf(0.5 / lti.p.max(1.0));
+        var_lat += (plant.shape_sd[1] / lti.sigma_mm * reach).powi(2);
+        var_depth += (plant.shape_sd[0] / lti.a_mm_per_j).powi(2);
+    }
+    if plant.energy_noise {
+        let worst = crate::lti::TABLE_DUTY_PCT
+            .iter()
+            .filter_map(|&d| {
+                let e = laser.energy_from_duty(d).ok()?;
+                (e > lti.phi_j).then(|| laser.energy_sd_j(d) / (e - lti.phi_j))
+            })
+            .fold(0.0, f64::max);
+        var_depth += worst * worst;
+    }
+    let r_lat = plant.pointing_mm[0] + plant.reposition_mm[0] + 3.0 * var_lat.sqrt();
+    let delta = 3.0 * var_depth.sqrt();
+    let grown = oct::segment::dilate(grid, constraint, r_lat);
+    let share = delta / (1.0 + delta);
+    let eps = 3.0 * plant.speckle_sd_mm;
+    grown
+        .iter()
+        .zip(surface)
+        .map(|(&c, &z)| {
+            if c.is_finite() {
+                (c as f64 + share * (z as f64 - c as f64).max(0.0) + eps) as f32
+            } else {
+                c
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -405,5 +605,53 @@ mod tests {
             a.shots.iter().map(|s| s.shot).collect::<Vec<_>>(),
             b.shots.iter().map(|s| s.shot).collect::<Vec<_>>()
         );
+    }
+
+    #[test]
+    fn worst_case_constraint_is_identity_for_an_ideal_plant_and_covers_the_plant_otherwise() {
+        let g = crate::heightfield::Grid::centered(21, 21, 0.1, [0.0, 0.0]);
+        let mut c = vec![f32::NEG_INFINITY; g.len()];
+        c[g.index(10, 10)] = -0.5;
+        let z = vec![0.0f32; g.len()];
+        let laser = test_scenario("").laser();
+        assert_eq!(worst_case_constraint(&g, &c, &z, &PlantParams::ideal(), &laser), c);
+        let w = worst_case_constraint(&g, &c, &z, &PlantParams::default(), &laser);
+        // Raised at the structure: δ/(1+δ) of the 0.5 mm above it plus 3 × 0.02 mm speckle.
+        let up = w[g.index(10, 10)] + 0.5;
+        assert!(up > 0.06 && up < 0.5, "{up}");
+        // Grown by the pointing (0.161 mm) and repositioning (0.071 mm) means at least.
+        assert!(w[g.index(12, 10)].is_finite() && w[g.index(10, 12)].is_finite());
+        assert!(w[g.index(18, 10)] == f32::NEG_INFINITY, "but not unboundedly");
+    }
+
+    #[test]
+    fn oct_scans_drive_the_loop_and_the_segmented_constraint_protects_the_sphere() {
+        let sc = test_scenario(
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 1.0\ntop_below_surface_mm = 0.5\n\
+             [planner]\nnodes = 400\n[run]\nrescan_every = 4\nmax_shots = 10\n\
+             [scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 2.2\n",
+        );
+        let scene = sc.build_scene(5).unwrap();
+        let go = || quiet_run(&sc, &scene, Mode::Feedback, false, 5);
+        let r = go();
+        assert!(
+            r.rescans >= 1 && !r.shots.is_empty(),
+            "{} rescans, {} shots",
+            r.rescans,
+            r.shots.len()
+        );
+        // The planner's constraint came from the scan: finite over the sphere, never below
+        // the true one there, and not the true field itself.
+        let g = scene.grid();
+        let centre = g.index(g.nx / 2, g.ny / 2);
+        assert!(
+            r.plan_constraint[centre] >= scene.constraint[centre] - 0.02,
+            "{} vs {}",
+            r.plan_constraint[centre],
+            scene.constraint[centre]
+        );
+        assert_ne!(r.plan_constraint, scene.constraint);
+        assert_eq!(r.metrics.constraint_violations, 0);
+        assert_eq!(r.final_surface, go().final_surface, "seeded");
     }
 }

@@ -1,0 +1,421 @@
+//! Device traits and the clients that speak to real (or simulated) devices over real
+//! transports: TCP for the UR controller and the laser's Pi, a serial line for the OCT.
+
+use crate::error::{HwError, Result};
+use crate::laser_proto::{Reply, Request, MAX_REPLY};
+use crate::lumedica_proto::{Command, Event, LineBuffer};
+use crate::rtde::{Codec, Packet, Recipe, RobotState, Side, OUTPUTS, PROTOCOL_VERSION};
+use crate::urscript::Script;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// The robot arm.
+pub trait Arm: Send {
+    /// The latest state the controller reported; an error when the stream is lost,
+    /// stale, or the values are not finite.
+    fn state(&mut self) -> Result<RobotState>;
+    /// Starts a linear move to a UR pose (m, rotation vector); returns at once.
+    fn move_linear(&mut self, pose: [f64; 6], speed_m_s: f64, accel_m_s2: f64) -> Result<String>;
+    /// Decelerates to a stop.
+    fn stop(&mut self) -> Result<String>;
+}
+
+/// The laser's controller.
+pub trait Laser: Send {
+    /// Sends one request and returns the checked reply.
+    fn request(&mut self, r: &Request) -> Result<Reply>;
+}
+
+/// The OCT scanner.
+pub trait OctScanner: Send {
+    /// `SetSampleName NAME` (no reply).
+    fn set_sample_name(&mut self, name: &str) -> Result<()>;
+    /// `StartCapture VolumeScan`, then waits for `CaptureComplete`.
+    fn capture(&mut self, timeout: Duration) -> Result<()>;
+    /// `SaveQueueImages`, then waits for `SaveQueueImagesComplete`.
+    fn save(&mut self, timeout: Duration) -> Result<()>;
+}
+
+fn resolve(device: &'static str, host: &str, port: u16) -> Result<SocketAddr> {
+    let addr = format!("{host}:{port}");
+    addr.to_socket_addrs()
+        .map_err(|e| HwError::io(device, &addr, e))?
+        .next()
+        .ok_or_else(|| HwError::io(device, &addr, std::io::Error::other("no address")))
+}
+
+// ---------------------------------------------------------------- UR5e
+
+struct Shared {
+    latest: Option<(RobotState, Instant)>,
+    error: Option<String>,
+}
+
+/// UR5e client: an RTDE v2 subscription (a reader thread keeps the latest state) and the
+/// URScript port for motion.
+pub struct UrClient {
+    shared: Arc<Mutex<Shared>>,
+    script_addr: SocketAddr,
+    script: Option<TcpStream>,
+    state_timeout: Duration,
+    io_timeout: Duration,
+    stop_flag: Arc<std::sync::atomic::AtomicBool>,
+}
+
+const UR: &str = "robot (RTDE)";
+
+fn read_packet(s: &mut TcpStream, codec: &mut Codec, addr: &str) -> Result<Packet> {
+    let mut buf = [0u8; 4096];
+    loop {
+        if let Some(p) = codec.next_packet(Side::Controller)? {
+            return Ok(p);
+        }
+        let n = s.read(&mut buf).map_err(|e| HwError::io(UR, addr, e))?;
+        if n == 0 {
+            return Err(HwError::io(UR, addr, std::io::ErrorKind::UnexpectedEof.into()));
+        }
+        codec.push(&buf[..n]);
+    }
+}
+
+impl UrClient {
+    /// Connects: protocol version 2, controller version, output recipe, start.
+    pub fn connect(host: &str, rtde_port: u16, script_port: u16, frequency_hz: f64, state_timeout: Duration) -> Result<Self> {
+        let io_timeout = Duration::from_secs(3);
+        let addr = resolve(UR, host, rtde_port)?;
+        let a = addr.to_string();
+        let mut s = TcpStream::connect_timeout(&addr, io_timeout).map_err(|e| HwError::io(UR, &a, e))?;
+        s.set_read_timeout(Some(io_timeout)).map_err(|e| HwError::io(UR, &a, e))?;
+        s.set_nodelay(true).ok();
+        let mut codec = Codec::default();
+        let send = |s: &mut TcpStream, p: Packet| s.write_all(&p.encode()).map_err(|e| HwError::io(UR, &a, e));
+        send(&mut s, Packet::RequestProtocolVersion(PROTOCOL_VERSION))?;
+        let proto = |m: String| HwError::Protocol { device: UR, message: m };
+        match read_packet(&mut s, &mut codec, &a)? {
+            Packet::ProtocolVersionReply(true) => {}
+            other => return Err(proto(format!("controller refused protocol version 2: {other:?}"))),
+        }
+        send(&mut s, Packet::GetControllerVersion)?;
+        match read_packet(&mut s, &mut codec, &a)? {
+            Packet::ControllerVersion(v) if v[0] >= 5 => {}
+            other => return Err(proto(format!("expected a UR e-Series controller (version ≥ 5): {other:?}"))),
+        }
+        send(
+            &mut s,
+            Packet::SetupOutputs {
+                frequency_hz,
+                names: OUTPUTS.map(String::from).to_vec(),
+            },
+        )?;
+        let recipe = match read_packet(&mut s, &mut codec, &a)? {
+            Packet::OutputsReply { recipe, types } if recipe != 0 && types == RobotState::types() => Recipe { id: recipe, types },
+            other => return Err(proto(format!("output recipe {OUTPUTS:?} not accepted: {other:?}"))),
+        };
+        send(&mut s, Packet::Start)?;
+        // Data may already stream after the start reply; the reader thread takes over.
+        let shared = Arc::new(Mutex::new(Shared {
+            latest: None,
+            error: None,
+        }));
+        let stop_flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        {
+            let shared = shared.clone();
+            let stop = stop_flag.clone();
+            let a = a.clone();
+            std::thread::spawn(move || {
+                let mut started = false;
+                let r: Result<()> = (|| loop {
+                    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        return Ok(());
+                    }
+                    match read_packet(&mut s, &mut codec, &a)? {
+                        Packet::StartReply(ok) => {
+                            if !ok {
+                                return Err(HwError::Protocol {
+                                    device: UR,
+                                    message: "controller refused to start the RTDE stream".into(),
+                                });
+                            }
+                            started = true;
+                        }
+                        Packet::Data { recipe: id, payload } if id == recipe.id => {
+                            let st = RobotState::from_values(&recipe.unpack(&payload)?)?;
+                            shared.lock().expect("state lock").latest = Some((st, Instant::now()));
+                        }
+                        Packet::Text { message, level, .. } if level <= 1 => {
+                            return Err(HwError::Device {
+                                device: UR,
+                                message: format!("controller error: {message}"),
+                            })
+                        }
+                        _ => {}
+                    }
+                    let _ = started;
+                })();
+                if let Err(e) = r {
+                    shared.lock().expect("state lock").error = Some(e.to_string());
+                }
+            });
+        }
+        let client = UrClient {
+            shared,
+            script_addr: resolve("robot (URScript)", host, script_port)?,
+            script: None,
+            state_timeout,
+            io_timeout,
+            stop_flag,
+        };
+        // Wait for the first state.
+        let t0 = Instant::now();
+        loop {
+            {
+                let g = client.shared.lock().expect("state lock");
+                if let Some(e) = &g.error {
+                    return Err(HwError::Device {
+                        device: UR,
+                        message: e.clone(),
+                    });
+                }
+                if g.latest.is_some() {
+                    break;
+                }
+            }
+            if t0.elapsed() > io_timeout {
+                return Err(HwError::Timeout {
+                    device: UR,
+                    what: "the first RTDE data package".into(),
+                    after_s: io_timeout.as_secs_f64(),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(client)
+    }
+
+    fn send_script(&mut self, s: &Script) -> Result<String> {
+        let line = s.encode()?;
+        let a = self.script_addr.to_string();
+        for attempt in 0..2 {
+            if self.script.is_none() {
+                let st = TcpStream::connect_timeout(&self.script_addr, self.io_timeout)
+                    .map_err(|e| HwError::io("robot (URScript)", &a, e))?;
+                st.set_write_timeout(Some(self.io_timeout)).ok();
+                // The secondary interface streams robot state at us: drain and discard it.
+                if let Ok(mut r) = st.try_clone() {
+                    std::thread::spawn(move || {
+                        let mut b = [0u8; 4096];
+                        while matches!(r.read(&mut b), Ok(n) if n > 0) {}
+                    });
+                }
+                self.script = Some(st);
+            }
+            match self.script.as_mut().expect("just connected").write_all(line.as_bytes()) {
+                Ok(()) => return Ok(line),
+                Err(e) if attempt == 1 => return Err(HwError::io("robot (URScript)", &a, e)),
+                Err(_) => self.script = None,
+            }
+        }
+        unreachable!("two attempts return")
+    }
+}
+
+impl Drop for UrClient {
+    fn drop(&mut self) {
+        self.stop_flag.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl Arm for UrClient {
+    fn state(&mut self) -> Result<RobotState> {
+        let g = self.shared.lock().expect("state lock");
+        if let Some(e) = &g.error {
+            return Err(HwError::Device {
+                device: UR,
+                message: format!("RTDE stream lost: {e}"),
+            });
+        }
+        let (s, at) = g.latest.ok_or_else(|| HwError::Device {
+            device: UR,
+            message: "no robot state yet".into(),
+        })?;
+        if at.elapsed() > self.state_timeout {
+            return Err(HwError::Timeout {
+                device: UR,
+                what: "a fresh RTDE data package".into(),
+                after_s: at.elapsed().as_secs_f64(),
+            });
+        }
+        if s.tcp_pose.iter().chain(&s.q).any(|v| !v.is_finite()) {
+            return Err(HwError::Protocol {
+                device: UR,
+                message: format!("non-finite pose reported: actual_TCP_pose {:?}, actual_q {:?}", s.tcp_pose, s.q),
+            });
+        }
+        Ok(s)
+    }
+
+    fn move_linear(&mut self, pose: [f64; 6], speed_m_s: f64, accel_m_s2: f64) -> Result<String> {
+        self.send_script(&Script::Movel {
+            pose,
+            a: accel_m_s2,
+            v: speed_m_s,
+        })
+    }
+
+    fn stop(&mut self) -> Result<String> {
+        self.send_script(&Script::Stopl(2.0))
+    }
+}
+
+// ---------------------------------------------------------------- laser Pi
+
+/// The laser Pi client: one TCP connection per request (so a hung connection never
+/// blocks the next `stop`), a timeout on connect, write and reply.
+#[derive(Clone)]
+pub struct PiLaser {
+    addr: SocketAddr,
+    timeout: Duration,
+}
+
+const PI: &str = "laser (Pi)";
+
+impl PiLaser {
+    /// A client for the Pi at `host:port` with a per-request timeout.
+    pub fn new(host: &str, port: u16, timeout: Duration) -> Result<Self> {
+        Ok(PiLaser {
+            addr: resolve(PI, host, port)?,
+            timeout,
+        })
+    }
+
+    /// `stop` on a fresh connection (used by error paths and the watchdog).
+    pub fn emergency_stop(&self) -> Result<()> {
+        let mut c = self.clone();
+        c.request(&Request::Stop).map(|_| ())
+    }
+}
+
+impl Laser for PiLaser {
+    fn request(&mut self, r: &Request) -> Result<Reply> {
+        let a = self.addr.to_string();
+        let mut s = TcpStream::connect_timeout(&self.addr, self.timeout).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_read_timeout(Some(self.timeout)).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_write_timeout(Some(self.timeout)).map_err(|e| HwError::io(PI, &a, e))?;
+        s.write_all(&r.encode()).map_err(|e| HwError::io(PI, &a, e))?;
+        let t0 = Instant::now();
+        let mut buf = Vec::new();
+        let mut chunk = [0u8; MAX_REPLY];
+        loop {
+            // A complete JSON value ends the reply.
+            if !buf.is_empty() && serde_json::from_slice::<serde_json::Value>(&buf).is_ok() {
+                break;
+            }
+            if buf.len() >= MAX_REPLY {
+                break;
+            }
+            match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
+                Ok(0) => break,
+                Ok(n) => buf.extend_from_slice(&chunk[..n]),
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    return Err(HwError::Timeout {
+                        device: PI,
+                        what: format!("the reply to `{}` (got {:?})", r.action(), String::from_utf8_lossy(&buf)),
+                        after_s: t0.elapsed().as_secs_f64(),
+                    })
+                }
+                Err(e) => return Err(HwError::io(PI, &a, e)),
+            }
+        }
+        if buf.is_empty() {
+            return Err(HwError::Protocol {
+                device: PI,
+                message: format!("connection closed with no reply to `{}`", r.action()),
+            });
+        }
+        Reply::decode(&buf, r)
+    }
+}
+
+// ---------------------------------------------------------------- Lumedica OCT
+
+/// The Lumedica client over any serial port (a real one, or a pty in simulation).
+pub struct LumedicaClient {
+    port: Box<dyn serialport::SerialPort>,
+    lines: LineBuffer,
+}
+
+const OCT: &str = "OCT (Lumedica)";
+
+impl LumedicaClient {
+    /// Opens a serial device at 115200 8N1 (or the configured baud).
+    pub fn open(path: &str, baud: u32) -> Result<Self> {
+        let port = serialport::new(path, baud)
+            .data_bits(serialport::DataBits::Eight)
+            .parity(serialport::Parity::None)
+            .stop_bits(serialport::StopBits::One)
+            .timeout(Duration::from_millis(50))
+            .open()
+            .map_err(|e| HwError::io(OCT, path, std::io::Error::other(e.to_string())))?;
+        Ok(Self::from_port(port))
+    }
+
+    /// Wraps an open port.
+    pub fn from_port(mut port: Box<dyn serialport::SerialPort>) -> Self {
+        port.set_timeout(Duration::from_millis(50)).ok();
+        LumedicaClient {
+            port,
+            lines: LineBuffer::default(),
+        }
+    }
+
+    fn send(&mut self, c: &Command) -> Result<()> {
+        let b = c.encode()?;
+        self.port
+            .write_all(&b)
+            .and_then(|_| self.port.flush())
+            .map_err(|e| HwError::io(OCT, self.port.name().unwrap_or_default(), e))
+    }
+
+    fn wait_for(&mut self, want: Event, timeout: Duration) -> Result<()> {
+        let t0 = Instant::now();
+        let mut b = [0u8; 256];
+        loop {
+            while let Some(line) = self.lines.next_line()? {
+                if line.trim().is_empty() {
+                    continue;
+                }
+                if Event::decode(&line)? == want {
+                    return Ok(());
+                }
+            }
+            if t0.elapsed() > timeout {
+                return Err(HwError::Timeout {
+                    device: OCT,
+                    what: format!("{want:?}"),
+                    after_s: t0.elapsed().as_secs_f64(),
+                });
+            }
+            match self.port.read(&mut b) {
+                Ok(n) => self.lines.push(&b[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut || e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => return Err(HwError::io(OCT, self.port.name().unwrap_or_default(), e)),
+            }
+        }
+    }
+}
+
+impl OctScanner for LumedicaClient {
+    fn set_sample_name(&mut self, name: &str) -> Result<()> {
+        self.send(&Command::SetSampleName(name.into()))
+    }
+    fn capture(&mut self, timeout: Duration) -> Result<()> {
+        self.send(&Command::StartCaptureVolume)?;
+        self.wait_for(Event::CaptureComplete, timeout)
+    }
+    fn save(&mut self, timeout: Duration) -> Result<()> {
+        self.send(&Command::SaveQueueImages)?;
+        self.wait_for(Event::SaveComplete, timeout)
+    }
+}

@@ -1,0 +1,30 @@
+//! RATS hardware module: drives the lab rig (UR5e, the laser's Raspberry Pi, the Lumedica
+//! OCT) and simulated twins that speak the same protocols on loopback sockets and a pty.
+//!
+//! - Protocols are pure (bytes in, messages out): [`rtde`], [`urscript`], [`laser_proto`],
+//!   [`lumedica_proto`].
+//! - Devices behind traits ([`devices::Arm`], [`devices::Laser`], [`devices::OctScanner`]),
+//!   with real-transport clients in [`devices`] and simulated devices in [`sim`].
+//! - [`kinematics`]: UR5e FK and analytical IK; [`chain`]: shot → flange pose through
+//!   `rig.toml` and the checks that refuse a pose before anything moves.
+//! - [`executor`]: shot by shot, move → settle → fire → confirm → log, with the interlocks;
+//!   [`closed_loop`]: scan → plan → cut → rescan through the devices.
+//! - [`plan`]: the executable plan file; [`log`]: the MCAP session log.
+#![warn(missing_docs)]
+
+pub mod bscan;
+pub mod chain;
+pub mod closed_loop;
+pub mod devices;
+pub mod error;
+pub mod executor;
+pub mod kinematics;
+pub mod laser_proto;
+pub mod log;
+pub mod lumedica_proto;
+pub mod plan;
+pub mod rtde;
+pub mod sim;
+pub mod urscript;
+
+pub use error::{HwError, Result};

@@ -1,0 +1,266 @@
+//! The session log: one MCAP file (zstd chunks, JSON messages on JSON-schema channels,
+//! readable by standard MCAP tools such as `mcap info` / Foxglove).
+//!
+//! Topics: `/session` (start and end records: rig, options, resume info, outcome),
+//! `/plan` (the plan file), `/command` and `/reply` (every request to and reply from a
+//! device), `/pose` (robot states at settle and fire), `/scan` (surface heightfields),
+//! `/shot` (per shot: `fire` logged — and flushed to disk — *before* the laser opens,
+//! then `done`), `/metrics`, `/event` (window cleaning, watchdog, errors, stops).
+//!
+//! The chunk is flushed after every shot record, so a log cut off by a crash still
+//! holds every shot that was fired; [`read_log`] reads up to the first damaged record.
+
+use crate::error::{HwError, Result};
+use serde_json::{json, Value};
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// Topics and the JSON schema title of each.
+pub const TOPICS: [&str; 9] = ["/session", "/plan", "/command", "/reply", "/pose", "/scan", "/shot", "/metrics", "/event"];
+
+/// An open session log.
+pub struct SessionLog {
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    channels: BTreeMap<&'static str, u16>,
+    seq: u32,
+    path: PathBuf,
+}
+
+fn log_err(path: &Path, e: impl std::fmt::Display) -> HwError {
+    HwError::Log {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+impl SessionLog {
+    /// Creates `path` (replacing it) with one channel per topic.
+    pub fn create(path: &Path) -> Result<Self> {
+        if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(d).map_err(|e| log_err(path, e))?;
+        }
+        let f = File::create(path).map_err(|e| log_err(path, e))?;
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("")
+            .library("rats-hardware")
+            .create(BufWriter::new(f))
+            .map_err(|e| log_err(path, e))?;
+        let mut channels = BTreeMap::new();
+        for t in TOPICS {
+            let schema = json!({
+                "title": format!("rats{}", t.replace('/', ".")),
+                "type": "object",
+                "description": format!("RATS session log topic {t}"),
+                "additionalProperties": true
+            });
+            let sid = w
+                .add_schema(&format!("rats{}", t.replace('/', ".")), "jsonschema", schema.to_string().as_bytes())
+                .map_err(|e| log_err(path, e))?;
+            let cid = w.add_channel(sid, t, "json", &BTreeMap::new()).map_err(|e| log_err(path, e))?;
+            channels.insert(t, cid);
+        }
+        Ok(SessionLog {
+            writer: Some(w),
+            channels,
+            seq: 0,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Writes one message on `topic`.
+    pub fn write(&mut self, topic: &str, msg: &Value) -> Result<()> {
+        let id = *self
+            .channels
+            .get(topic)
+            .ok_or_else(|| log_err(&self.path, format!("unknown topic {topic}")))?;
+        let w = self.writer.as_mut().ok_or_else(|| log_err(&self.path, "log already finished"))?;
+        self.seq += 1;
+        let t = now_ns();
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: self.seq,
+                log_time: t,
+                publish_time: t,
+            },
+            msg.to_string().as_bytes(),
+        )
+        .map_err(|e| log_err(&self.path, e))
+    }
+
+    /// Ends the current chunk and flushes it to the file.
+    pub fn flush(&mut self) -> Result<()> {
+        match self.writer.as_mut() {
+            Some(w) => w.flush().map_err(|e| log_err(&self.path, e)),
+            None => Ok(()),
+        }
+    }
+
+    /// Writes the summary section and closes the file.
+    pub fn finish(&mut self) -> Result<()> {
+        if let Some(mut w) = self.writer.take() {
+            w.finish().map_err(|e| log_err(&self.path, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for SessionLog {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
+}
+
+/// What a session log holds.
+#[derive(Clone, Debug, Default)]
+pub struct LogContents {
+    /// Messages per topic.
+    pub counts: BTreeMap<String, usize>,
+    /// The plan, if logged.
+    pub plan: Option<Value>,
+    /// `/session` records.
+    pub sessions: Vec<Value>,
+    /// Indices of shots whose laser was (or may have been) opened, this log and the
+    /// sessions it resumed.
+    pub fired: BTreeSet<usize>,
+    /// Indices of shots confirmed done.
+    pub done: BTreeSet<usize>,
+    /// `/event` records of kind `error`.
+    pub errors: Vec<String>,
+    /// The last `/metrics` record.
+    pub metrics: Option<Value>,
+    /// Whether the file ends with a valid summary and footer (it was finished).
+    pub finished: bool,
+    /// The first read error, when the file is damaged or cut off.
+    pub damaged: Option<String>,
+}
+
+/// Reads a session log (a cut-off one up to its first damaged record).
+pub fn read_log(path: &Path) -> Result<LogContents> {
+    let buf = std::fs::read(path).map_err(|e| log_err(path, e))?;
+    if buf.len() < 8 || &buf[..8] != mcap::MAGIC {
+        return Err(log_err(path, "not an MCAP file (bad magic)"));
+    }
+    let mut c = LogContents {
+        finished: mcap::read::footer(&buf).is_ok(),
+        ..Default::default()
+    };
+    let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
+        .map_err(|e| log_err(path, e))?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                c.damaged = Some(e.to_string());
+                break;
+            }
+        };
+        let topic = m.channel.topic.clone();
+        *c.counts.entry(topic.clone()).or_default() += 1;
+        let v: Value = serde_json::from_slice(&m.data).map_err(|e| log_err(path, format!("{topic}: message is not JSON: {e}")))?;
+        match topic.as_str() {
+            "/plan" => c.plan = Some(v),
+            "/session" => {
+                if let Some(a) = v["already_fired"].as_array() {
+                    c.fired.extend(a.iter().filter_map(|x| x.as_u64()).map(|x| x as usize));
+                }
+                c.sessions.push(v);
+            }
+            "/shot" => {
+                let i = v["index"].as_u64().map(|x| x as usize);
+                match (v["phase"].as_str(), i) {
+                    (Some("fire"), Some(i)) => {
+                        c.fired.insert(i);
+                    }
+                    (Some("done"), Some(i)) => {
+                        c.done.insert(i);
+                    }
+                    _ => {}
+                }
+            }
+            "/event" if v["kind"] == "error" => c.errors.push(v["message"].as_str().unwrap_or_default().to_string()),
+            "/metrics" => c.metrics = Some(v),
+            _ => {}
+        }
+    }
+    Ok(c)
+}
+
+/// A human summary of a log (`rats log summary`).
+pub fn summary(path: &Path) -> Result<String> {
+    let c = read_log(path)?;
+    let mut s = format!("{}\n", path.display());
+    s += &format!(
+        "  file: {}{}\n",
+        if c.finished { "finished (summary and footer present)" } else { "NOT finished (no footer: the session was cut off)" },
+        c.damaged.as_ref().map(|d| format!("; damaged after the last good record: {d}")).unwrap_or_default()
+    );
+    for (t, n) in &c.counts {
+        s += &format!("  {t:<10} {n:>6} messages\n");
+    }
+    let planned = c.plan.as_ref().and_then(|p| p["shots"].as_array()).map(|a| a.len());
+    s += &format!(
+        "  shots: {} planned, {} fired (laser opened), {} confirmed done\n",
+        planned.map(|n| n.to_string()).unwrap_or("?".into()),
+        c.fired.len(),
+        c.done.len()
+    );
+    for sess in &c.sessions {
+        if sess["kind"] == "end" {
+            s += &format!("  outcome: {}\n", sess["outcome"].as_str().unwrap_or("?"));
+        }
+    }
+    for e in &c.errors {
+        s += &format!("  error: {e}\n");
+    }
+    if let Some(m) = &c.metrics {
+        s += &format!("  metrics: {m}\n");
+    }
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_log_reads_back_and_a_cut_off_log_keeps_its_flushed_shots() {
+        let dir = std::env::temp_dir().join(format!("rats-log-{}", std::process::id()));
+        let p = dir.join("s.mcap");
+        let mut l = SessionLog::create(&p).unwrap();
+        l.write("/plan", &json!({"shots": [1, 2, 3]})).unwrap();
+        l.write("/shot", &json!({"index": 0, "phase": "fire"})).unwrap();
+        l.write("/shot", &json!({"index": 0, "phase": "done"})).unwrap();
+        l.flush().unwrap();
+        l.write("/shot", &json!({"index": 1, "phase": "fire"})).unwrap();
+        l.flush().unwrap();
+        // Simulate a crash: copy the file as it is now, before finishing.
+        let cut = dir.join("cut.mcap");
+        std::fs::copy(&p, &cut).unwrap();
+        l.finish().unwrap();
+        let c = read_log(&p).unwrap();
+        assert!(c.finished && c.damaged.is_none());
+        assert_eq!(c.fired, BTreeSet::from([0, 1]));
+        assert_eq!(c.done, BTreeSet::from([0]));
+        let c = read_log(&cut).unwrap();
+        assert!(!c.finished);
+        assert_eq!(c.fired, BTreeSet::from([0, 1]), "flushed shots survive a crash");
+        assert!(summary(&cut).unwrap().contains("NOT finished"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,223 @@
+//! The executable plan file (`rats plan --out PLAN.json` writes it, `rats execute` reads it).
+//!
+//! JSON, one object, unknown fields rejected at every level:
+//!
+//! ```json
+//! {
+//!   "format": "rats-plan", "version": 1, "frame": "tissue",
+//!   "scenario": "square_well", "seed": 1,
+//!   "bounds_mm": [-5.0, -5.0, 5.0, 5.0],
+//!   "shots": [
+//!     {"x_mm": 0.1, "y_mm": -1.2, "z_mm": 0.0, "tilt_x_rad": 0.05, "tilt_y_rad": 0.0, "duty_pct": 42.0}
+//!   ]
+//! }
+//! ```
+//!
+//! Shots are in the planner's tissue frame (SPEC §1): the aim point on the surface, the
+//! tilts of SPEC §2 and the duty cycle of Table I. `scenario` and `seed` (optional) name
+//! the scene a simulated rig builds; `bounds_mm` (optional, `[xmin, ymin, xmax, ymax]`)
+//! is the lateral field the shots must stay inside. Every shot is checked when the file
+//! is read, before anything moves: finite numbers, `duty_pct` in [0, 100], each tilt
+//! within ±[`TILT_LIMIT_RAD`] (SPEC's 10° limit, the planner's ±0.1754 rad grid),
+//! `|z_mm|` ≤ 50 and x, y inside `bounds_mm`.
+
+use crate::error::{HwError, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The largest tilt per axis a plan may hold (rad): the planner's ±0.1754 rad grid.
+pub const TILT_LIMIT_RAD: f64 = 0.1754;
+
+/// One shot of a plan.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanShot {
+    /// Aim x (mm, tissue frame).
+    pub x_mm: f64,
+    /// Aim y (mm).
+    pub y_mm: f64,
+    /// Aim height: the surface expected there (mm).
+    pub z_mm: f64,
+    /// Tilt about x (rad).
+    pub tilt_x_rad: f64,
+    /// Tilt about y (rad).
+    pub tilt_y_rad: f64,
+    /// Duty cycle (%).
+    pub duty_pct: f64,
+}
+
+/// A plan file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plan {
+    /// Always `"rats-plan"`.
+    pub format: String,
+    /// Always 1.
+    pub version: u32,
+    /// Always `"tissue"`.
+    pub frame: String,
+    /// The scenario the plan was made for (simulated rigs build its scene).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<String>,
+    /// The seed the plan was made with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Lateral bounds `[xmin, ymin, xmax, ymax]` (mm) the shots must lie in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bounds_mm: Option<[f64; 4]>,
+    /// The shots, in execution order.
+    pub shots: Vec<PlanShot>,
+}
+
+impl Plan {
+    /// A version-1 plan.
+    pub fn new(scenario: Option<String>, seed: Option<u64>, bounds_mm: Option<[f64; 4]>, shots: Vec<PlanShot>) -> Self {
+        Plan {
+            format: "rats-plan".into(),
+            version: 1,
+            frame: "tissue".into(),
+            scenario,
+            seed,
+            bounds_mm,
+            shots,
+        }
+    }
+
+    /// Parses and validates plan text; `source` names the file in errors.
+    pub fn from_json(text: &str, source: &str) -> Result<Self> {
+        let p: Plan = serde_json::from_str(text).map_err(|e| HwError::InvalidFile {
+            path: source.into(),
+            field: "(json)".into(),
+            value: String::new(),
+            reason: e.to_string(),
+        })?;
+        p.validate(source)?;
+        Ok(p)
+    }
+
+    /// Reads and validates a plan file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| HwError::InvalidFile {
+            path: path.display().to_string(),
+            field: "(file)".into(),
+            value: String::new(),
+            reason: e.to_string(),
+        })?;
+        Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Writes the plan as pretty JSON.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).expect("plain data serialises");
+        std::fs::write(path, text + "\n").map_err(|e| HwError::io("plan file", path.display().to_string(), e))
+    }
+
+    /// Checks every field (see the module doc).
+    pub fn validate(&self, source: &str) -> Result<()> {
+        let bad = |field: String, value: String, reason: &str| HwError::InvalidFile {
+            path: source.into(),
+            field,
+            value,
+            reason: reason.into(),
+        };
+        if self.format != "rats-plan" {
+            return Err(bad("format".into(), format!("{:?}", self.format), "must be \"rats-plan\""));
+        }
+        if self.version != 1 {
+            return Err(bad("version".into(), self.version.to_string(), "only version 1 is known"));
+        }
+        if self.frame != "tissue" {
+            return Err(bad("frame".into(), format!("{:?}", self.frame), "must be \"tissue\""));
+        }
+        if let Some(b) = self.bounds_mm {
+            if b.iter().any(|v| !v.is_finite()) || b[0] >= b[2] || b[1] >= b[3] {
+                return Err(bad("bounds_mm".into(), format!("{b:?}"), "must be finite [xmin, ymin, xmax, ymax] with min < max"));
+            }
+        }
+        for (i, s) in self.shots.iter().enumerate() {
+            let f = |name: &str| format!("shots[{i}].{name}");
+            for (name, v) in [
+                ("x_mm", s.x_mm),
+                ("y_mm", s.y_mm),
+                ("z_mm", s.z_mm),
+                ("tilt_x_rad", s.tilt_x_rad),
+                ("tilt_y_rad", s.tilt_y_rad),
+                ("duty_pct", s.duty_pct),
+            ] {
+                if !v.is_finite() {
+                    return Err(bad(f(name), v.to_string(), "must be a finite number"));
+                }
+            }
+            if !(0.0..=100.0).contains(&s.duty_pct) {
+                return Err(bad(f("duty_pct"), s.duty_pct.to_string(), "must be in [0, 100]"));
+            }
+            for (name, v) in [("tilt_x_rad", s.tilt_x_rad), ("tilt_y_rad", s.tilt_y_rad)] {
+                if v.abs() > TILT_LIMIT_RAD + 1e-6 {
+                    return Err(bad(f(name), v.to_string(), "must be within ±0.1754 rad (the 10° tilt limit)"));
+                }
+            }
+            if s.z_mm.abs() > 50.0 {
+                return Err(bad(f("z_mm"), s.z_mm.to_string(), "must be within ±50 mm of the tissue frame origin"));
+            }
+            if let Some(b) = self.bounds_mm {
+                if s.x_mm < b[0] || s.x_mm > b[2] {
+                    return Err(bad(f("x_mm"), s.x_mm.to_string(), &format!("outside bounds_mm x range [{}, {}]", b[0], b[2])));
+                }
+                if s.y_mm < b[1] || s.y_mm > b[3] {
+                    return Err(bad(f("y_mm"), s.y_mm.to_string(), &format!("outside bounds_mm y range [{}, {}]", b[1], b[3])));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A stable fingerprint of the shots (FNV-1a of the JSON), to tie a resumed log to its plan.
+    pub fn fingerprint(&self) -> String {
+        let text = serde_json::to_string(&self.shots).expect("plain data serialises");
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shot() -> PlanShot {
+        PlanShot {
+            x_mm: 0.5,
+            y_mm: -0.5,
+            z_mm: 0.0,
+            tilt_x_rad: 0.1,
+            tilt_y_rad: 0.0,
+            duty_pct: 40.0,
+        }
+    }
+
+    #[test]
+    fn plan_round_trips_and_bad_plans_name_file_field_value() {
+        let p = Plan::new(Some("square_well".into()), Some(1), Some([-5.0, -5.0, 5.0, 5.0]), vec![shot(); 3]);
+        let text = serde_json::to_string(&p).unwrap();
+        assert_eq!(Plan::from_json(&text, "p.json").unwrap(), p);
+        let cases = [
+            (text.replace("\"seed\"", "\"sead\""), "sead"),
+            (text.replacen("40.0", "140.0", 1), "shots[0].duty_pct"),
+            (text.replacen("\"tilt_x_rad\":0.1", "\"tilt_x_rad\":0.5", 1), "shots[0].tilt_x_rad"),
+            (text.replacen("\"x_mm\":0.5", "\"x_mm\":7.5", 1), "shots[0].x_mm"),
+            (text.replace("\"version\":1", "\"version\":2"), "version"),
+            (text.replacen("\"duty_pct\":40.0}", "\"duty_pct\":40.0,\"power\":3}", 1), "power"),
+        ];
+        for (t, want) in cases {
+            let e = Plan::from_json(&t, "p.json").unwrap_err().to_string();
+            assert!(e.contains("p.json") && e.contains(want), "{want}: {e}");
+        }
+        let mut nan = p.clone();
+        nan.shots[2].y_mm = f64::NAN;
+        let e = nan.validate("p.json").unwrap_err().to_string();
+        assert!(e.contains("shots[2].y_mm") && e.contains("NaN"), "{e}");
+    }
+}

@@ -184,6 +184,13 @@ pub struct RobotConfig {
     pub speed_m_s: f64,
     /// Tool acceleration for linear moves (m/s², as URScript takes it).
     pub accel_m_s2: f64,
+    /// Joint angles of the scan pose (degrees): where the OCT images the tissue and
+    /// where `calibration.oct_from_tissue` was measured.
+    pub scan_joints_deg: [f64; 6],
+    /// RTDE output frequency requested from the controller (Hz, at most 500).
+    pub rtde_frequency_hz: f64,
+    /// A robot state older than this is a lost connection (s).
+    pub state_timeout_s: f64,
 }
 
 impl Default for RobotConfig {
@@ -201,6 +208,9 @@ impl Default for RobotConfig {
             move_timeout_s: 20.0,
             speed_m_s: 0.05,
             accel_m_s2: 0.2,
+            scan_joints_deg: [0.0, -90.0, 90.0, -90.0, -90.0, 0.0],
+            rtde_frequency_hz: 125.0,
+            state_timeout_s: 0.5,
         }
     }
 }
@@ -221,6 +231,16 @@ pub struct LaserConfig {
     pub reply_timeout_s: f64,
     /// Clean the protective window every this many shots (0 = never).
     pub window_cleaning_every: u32,
+    /// How long the executor pauses, laser off, for a window cleaning (s).
+    pub window_cleaning_pause_s: f64,
+    /// Shot exposure (s) at the commanded duty cycle (SPEC §2: 1.5 s).
+    pub exposure_s: f64,
+    /// The watchdog stops the laser when the executor has not checked in for this long
+    /// while the laser is on, beyond the exposure (s).
+    pub watchdog_margin_s: f64,
+    /// Height of the focal plane in the tissue frame (mm): the arm keeps this working
+    /// distance, the beam axis passes through each shot's aim point.
+    pub focal_plane_z_mm: f64,
 }
 
 impl Default for LaserConfig {
@@ -232,6 +252,10 @@ impl Default for LaserConfig {
             arm_delay_s: 0.2,
             reply_timeout_s: 2.0,
             window_cleaning_every: 5,
+            window_cleaning_pause_s: 5.0,
+            exposure_s: 1.5,
+            watchdog_margin_s: 1.0,
+            focal_plane_z_mm: 0.0,
         }
     }
 }
@@ -250,6 +274,12 @@ pub struct OctConfig {
     pub capture_timeout_s: f64,
     /// Timeout for `SaveQueueImages` → `SaveQueueImagesComplete` (s).
     pub save_timeout_s: f64,
+    /// A-scans per B-scan (the simulated scanner's; the loader reads what was saved).
+    pub a_scans: usize,
+    /// B-scans per volume (the simulated scanner's).
+    pub b_scans: usize,
+    /// Axial pixels per A-scan (the simulated scanner's).
+    pub depth_px: usize,
 }
 
 impl Default for OctConfig {
@@ -260,6 +290,9 @@ impl Default for OctConfig {
             save_dir: "oct-scans".into(),
             capture_timeout_s: 30.0,
             save_timeout_s: 60.0,
+            a_scans: 512,
+            b_scans: 256,
+            depth_px: 512,
         }
     }
 }
@@ -345,6 +378,10 @@ impl RigConfig {
             ("laser.reply_timeout_s", self.laser.reply_timeout_s),
             ("oct.capture_timeout_s", self.oct.capture_timeout_s),
             ("oct.save_timeout_s", self.oct.save_timeout_s),
+            ("robot.rtde_frequency_hz", self.robot.rtde_frequency_hz),
+            ("robot.state_timeout_s", self.robot.state_timeout_s),
+            ("laser.exposure_s", self.laser.exposure_s),
+            ("laser.watchdog_margin_s", self.laser.watchdog_margin_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad(f, v.to_string(), "must be a positive finite number"));
@@ -369,6 +406,43 @@ impl RigConfig {
                     format!("{lo:?} (max {hi:?})"),
                     "each min must be finite and below its max",
                 ));
+            }
+        }
+        if !(self.laser.window_cleaning_pause_s.is_finite() && self.laser.window_cleaning_pause_s >= 0.0) {
+            return Err(bad(
+                "laser.window_cleaning_pause_s",
+                self.laser.window_cleaning_pause_s.to_string(),
+                "must be ≥ 0",
+            ));
+        }
+        if !self.laser.focal_plane_z_mm.is_finite() {
+            return Err(bad(
+                "laser.focal_plane_z_mm",
+                self.laser.focal_plane_z_mm.to_string(),
+                "must be finite",
+            ));
+        }
+        if self.robot.rtde_frequency_hz > 500.0 {
+            return Err(bad(
+                "robot.rtde_frequency_hz",
+                self.robot.rtde_frequency_hz.to_string(),
+                "the UR5e streams at most 500 Hz",
+            ));
+        }
+        if let Some(v) = self.robot.scan_joints_deg.iter().find(|v| !(v.is_finite() && v.abs() <= 360.0)) {
+            return Err(bad(
+                "robot.scan_joints_deg",
+                v.to_string(),
+                "each joint must be finite and within ±360°",
+            ));
+        }
+        for (f, v) in [
+            ("oct.a_scans", self.oct.a_scans),
+            ("oct.b_scans", self.oct.b_scans),
+            ("oct.depth_px", self.oct.depth_px),
+        ] {
+            if !(2..=4096).contains(&v) {
+                return Err(bad(f, v.to_string(), "must be in [2, 4096]"));
             }
         }
         if self.oct.baud == 0 {

@@ -13,6 +13,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+mod execute_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "rats",
@@ -84,6 +86,18 @@ enum Command {
         /// rerun+http://127.0.0.1:9876/proxy (needs the `rerun` feature).
         #[arg(long, value_name = "ADDR", conflicts_with = "rerun")]
         rerun_connect: Option<String>,
+        /// Run the closed loop through a rig's devices (sim: simulated devices on sockets).
+        #[arg(long, value_enum)]
+        rig: Option<execute_cmd::RigKind>,
+        /// rig.toml for --rig lab.
+        #[arg(long, requires = "rig")]
+        config: Option<PathBuf>,
+        /// Multiplier of every wait with --rig sim (default 0.01).
+        #[arg(long, requires = "rig")]
+        time_scale: Option<f64>,
+        /// Session log with --rig (default rats-out/<scenario>-<mode>-seed<N>-<rig>.mcap).
+        #[arg(long, requires = "rig", value_name = "FILE.mcap")]
+        log: Option<PathBuf>,
     },
     /// Plan one tree from the initial surface and print its shots and predicted metrics.
     Plan {
@@ -98,6 +112,16 @@ enum Command {
         /// Evaluation backend.
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+        /// Also write the executable plan file (for `rats execute`).
+        #[arg(long, value_name = "PLAN.json")]
+        out: Option<PathBuf>,
+    },
+    /// Execute a plan file on a rig, shot by shot, with a session log (MCAP).
+    Execute(execute_cmd::ExecuteArgs),
+    /// Session logs: `rats log summary FILE.mcap`.
+    Log {
+        #[command(subcommand)]
+        action: execute_cmd::LogAction,
     },
     /// Run a parameter sweep (or `rats sweep summarize DIR`): see `scenarios/README.md`.
     #[command(args_conflicts_with_subcommands = true)]
@@ -276,7 +300,24 @@ fn run(cli: Cli) -> Result<()> {
             backend,
             rerun,
             rerun_connect,
+            rig,
+            config,
+            time_scale,
+            log,
         } => {
+            if let Some(kind) = rig {
+                let sc = load(scenario.as_deref())?;
+                let mode = match mode {
+                    Some(ModeArg::Feedforward) => Mode::Feedforward,
+                    Some(ModeArg::Feedback) => Mode::Feedback,
+                    None => sc.file.run.mode,
+                };
+                let b = Backend::open(backend)?;
+                let m = execute_cmd::cmd_run_rig(&sc, mode, seed, ideal, kind, config.as_deref(), time_scale, log, b.evaluator.as_ref())?;
+                println!("{}", serde_json::to_string_pretty(&m)?);
+                let _ = (out, json);
+                return Ok(());
+            }
             let sink = recording_sink(rerun, rerun_connect)?;
             let b = Backend::open(backend)?;
             cmd_run(scenario.as_deref(), mode, ideal, seed, out, json, &b, sink)
@@ -286,7 +327,10 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             json,
             backend,
-        } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?),
+            out,
+        } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?, out.as_deref()),
+        Command::Execute(a) => execute_cmd::cmd_execute(a),
+        Command::Log { action } => execute_cmd::cmd_log(action),
         Command::Sweep {
             action: Some(SweepAction::Summarize { dir }),
             ..
@@ -455,13 +499,16 @@ fn write_outputs(dir: &Path, m: &serde_json::Value, r: &RunResult, scene: &rats_
     Ok(())
 }
 
-fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool, backend: &Backend) -> Result<()> {
+fn cmd_plan(scenario: Option<&str>, seed: u64, json: bool, backend: &Backend, out: Option<&Path>) -> Result<()> {
     let sc = load(scenario)?;
     let scene = sc.build_scene(seed)?;
     let laser = sc.laser();
     let evaluator = backend.evaluator.as_ref();
     let planner = Planner::new(&scene, laser.lti_capped(), &sc.file.planner, evaluator);
     let plan = planner.plan_tree(&scene.z0, sc.file.planner.nodes, seed);
+    if let Some(p) = out {
+        execute_cmd::write_plan(p, scenario.unwrap_or("square_well"), seed, scene.grid(), &plan.shots)?;
+    }
     let mut z = scene.z0.clone();
     let g = kernels::GridInfo::from(scene.grid());
     let model = kernels::Model::from(&laser.lti);

@@ -1,1 +1,315 @@
-//! wip
+//! Sessions: connecting to the lab rig or a simulated one, executing a plan file
+//! (with resume), and the closed loop (scan → plan → cut → rescan) through the devices.
+
+use crate::chain::Chain;
+use crate::devices::{LumedicaClient, PiLaser, UrClient};
+use crate::error::{HwError, Result};
+use crate::executor::{guarded, Devices, Executor, Options};
+use crate::log::{read_log, SessionLog};
+use crate::plan::{Plan, PlanShot};
+use crate::sim::{SimRig, World};
+use glam::{DAffine3, DVec3};
+use rats_engine::heightfield::{Grid, Heightfield};
+use rats_engine::kernels::{self, GridInfo, Model};
+use rats_engine::metrics::{self, Metrics};
+use rats_engine::planner::{Evaluator, Planner};
+use rats_engine::plant::{Plant, PlantParams};
+use rats_engine::rig::{RigConfig, Transform};
+use rats_engine::rng::{derive_seed, rng_for};
+use rats_engine::scenario::{Mode, Scenario};
+use rats_engine::scene::Scene;
+use rats_engine::sim::StopReason;
+use serde_json::json;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The `rig.toml` of the simulated rig for a scenario grid: the OCT looks straight down
+/// 150 mm below the flange, the laser's focal point 25 mm beside the OCT's field centre,
+/// the OCT volume sampled on the scenario's grid (so B-scan columns fall on grid cells),
+/// the tissue surface 1 mm below the top of the image. Timeouts and the watchdog margin
+/// are real seconds.
+pub fn sim_rig_config(grid: &Grid, save_dir: &Path) -> RigConfig {
+    let mut r = RigConfig::default();
+    let c = [
+        grid.origin_mm[0] + 0.5 * (grid.nx as f64 - 1.0) * grid.spacing_mm,
+        grid.origin_mm[1] + 0.5 * (grid.ny as f64 - 1.0) * grid.spacing_mm,
+    ];
+    r.calibration.ee_from_oct = Transform::from_affine(
+        &(DAffine3::from_translation(DVec3::new(0.0, 0.0, 150.0)) * DAffine3::from_rotation_x(std::f64::consts::PI)),
+    );
+    r.calibration.oct_from_laser = Transform::from_affine(&DAffine3::from_translation(DVec3::new(25.0, 0.0, 0.0)));
+    r.calibration.oct_from_tissue = Transform::from_affine(&DAffine3::from_translation(DVec3::new(-c[0], -c[1], -1.0)));
+    r.calibration.oct_spacing.x_mm = grid.spacing_mm;
+    r.calibration.oct_spacing.y_mm = grid.spacing_mm;
+    r.oct.a_scans = grid.nx;
+    r.oct.b_scans = grid.ny;
+    r.oct.depth_px = 320;
+    r.oct.save_dir = save_dir.display().to_string();
+    r.robot.host = "127.0.0.1".into();
+    r.laser.host = "127.0.0.1".into();
+    r.robot.tilt_max_deg = 10.5;
+    r.laser.watchdog_margin_s = 0.3;
+    r.laser.window_cleaning_pause_s = 1.0;
+    r
+}
+
+/// A simulated rig for a scenario: the world (plant with the scenario's plant settings,
+/// or an ideal one; seeded as `rats run` seeds it) and its devices.
+pub fn start_sim(sc: &Scenario, scene: &Scene, seed: u64, ideal: bool, time_scale: f64, save_dir: &Path) -> Result<(SimRig, RigConfig)> {
+    let mut rig = sim_rig_config(scene.grid(), save_dir);
+    let params = if ideal { PlantParams::ideal() } else { sc.file.plant.clone() };
+    let plant = Plant::new(scene.z0.clone(), params, sc.laser(), rng_for(seed, "plant", 0));
+    rig.laser.exposure_s = sc.laser().exposure_s;
+    rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
+    let world = World::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s);
+    let sim = SimRig::start(world, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    rig.robot.rtde_port = sim.rtde.port();
+    rig.robot.script_port = sim.script.port();
+    rig.laser.port = sim.pi.port();
+    rig.oct.serial_port = "(simulated pty)".into();
+    Ok((sim, rig))
+}
+
+fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) -> Result<Devices> {
+    let r = &rig.robot;
+    let arm = UrClient::connect(&r.host, r.rtde_port, r.script_port, r.rtde_frequency_hz, Duration::from_secs_f64(r.state_timeout_s))?;
+    let pi = PiLaser::new(&rig.laser.host, rig.laser.port, Duration::from_secs_f64(rig.laser.reply_timeout_s))?;
+    let stopper = pi.clone();
+    Ok(Devices {
+        arm: Box::new(arm),
+        laser: Box::new(pi),
+        oct,
+        laser_stop: std::sync::Arc::new(move || stopper.emergency_stop()),
+    })
+}
+
+/// Connects to the simulated rig's devices through their real transports.
+pub fn connect_sim(sim: &mut SimRig, rig: &RigConfig) -> Result<Devices> {
+    let port = match sim.take_oct_port() {
+        Some(p) => p,
+        None => sim.new_oct_port(rig).map_err(|e| HwError::io("OCT (Lumedica)", "pty", e))?,
+    };
+    devices(rig, Some(Box::new(LumedicaClient::from_port(Box::new(port)))))
+}
+
+/// Connects to the lab rig named by `rig.toml`.
+pub fn connect_lab(rig: &RigConfig) -> Result<Devices> {
+    let oct = LumedicaClient::open(&rig.oct.serial_port, rig.oct.baud)?;
+    devices(rig, Some(Box::new(oct)))
+}
+
+/// The outcome of executing a plan.
+#[derive(Clone, Debug)]
+pub struct ExecReport {
+    /// Shots fired in this session.
+    pub fired: usize,
+    /// Shots skipped because an earlier session fired them.
+    pub skipped: usize,
+    /// The surface scanned at the end (when requested).
+    pub final_scan: Option<Heightfield>,
+}
+
+/// What a log says about resuming: the plan and the shots already fired.
+pub fn resume_info(log_path: &Path) -> Result<(Plan, BTreeSet<usize>)> {
+    let c = read_log(log_path)?;
+    let plan = c.plan.ok_or_else(|| HwError::Log {
+        path: log_path.display().to_string(),
+        message: "no /plan record: nothing to resume".into(),
+    })?;
+    let plan: Plan = serde_json::from_value(plan).map_err(|e| HwError::Log {
+        path: log_path.display().to_string(),
+        message: format!("the logged plan is not a valid plan: {e}"),
+    })?;
+    plan.validate(&format!("{} (/plan)", log_path.display()))?;
+    Ok((plan, c.fired))
+}
+
+/// Executes `plan` (skipping `already_fired`) and logs the session into `log_path`.
+/// On any error the laser is stopped first, then the arm; the log is finished either way.
+#[allow(clippy::too_many_arguments)]
+pub fn execute_plan(
+    plan: &Plan,
+    source: &str,
+    dev: Devices,
+    rig: &RigConfig,
+    log_path: &Path,
+    opts: Options,
+    already_fired: &BTreeSet<usize>,
+    resumed_from: Option<&Path>,
+    final_scan_grid: Option<&Grid>,
+) -> Result<ExecReport> {
+    let mut log = SessionLog::create(log_path)?;
+    log.write(
+        "/session",
+        &json!({"kind": "start", "plan_file": source, "plan_fingerprint": plan.fingerprint(), "dry_run": opts.dry_run,
+                "time_scale": opts.time_scale, "rig": rig, "resumed_from": resumed_from.map(|p| p.display().to_string()),
+                "already_fired": already_fired}),
+    )?;
+    log.write("/plan", &serde_json::to_value(plan).expect("plain data"))?;
+    log.flush()?;
+    let todo: Vec<(usize, PlanShot)> = plan.shots.iter().copied().enumerate().filter(|(i, _)| !already_fired.contains(i)).collect();
+    let skipped = plan.shots.len() - todo.len();
+    let dry = opts.dry_run;
+    let result = {
+        let mut ex = Executor::new(dev, rig, &mut log, opts);
+        let r = guarded(&mut ex, |ex| {
+            ex.begin()?;
+            let targets = ex.prepare(&todo, source)?;
+            for ((i, s), t) in todo.iter().zip(&targets) {
+                ex.execute_shot(*i, s, t)?;
+            }
+            let scan = match (final_scan_grid, dry) {
+                (Some(g), false) => Some(ex.scan(g)?),
+                _ => None,
+            };
+            Ok(scan)
+        });
+        let fired = ex.fired;
+        r.map(|scan| ExecReport {
+            fired,
+            skipped,
+            final_scan: scan,
+        })
+    };
+    let outcome = match &result {
+        Ok(_) => json!({"kind": "end", "outcome": "ok"}),
+        Err(e) => json!({"kind": "end", "outcome": "error", "error": e.to_string()}),
+    };
+    log.write("/session", &outcome)?;
+    log.finish()?;
+    result
+}
+
+/// The closed loop's result.
+#[derive(Clone, Debug)]
+pub struct LoopResult {
+    /// Shots fired.
+    pub shots: usize,
+    /// Trees planned.
+    pub replans: usize,
+    /// Rescans after the first scan.
+    pub rescans: usize,
+    /// Why it stopped.
+    pub stop_reason: StopReason,
+    /// Metrics of the planner's final belief (the last scan or the model's prediction).
+    pub predicted: Metrics,
+    /// The final belief.
+    pub belief: Heightfield,
+}
+
+/// The closed loop of `rats_engine::sim::run`, with every scan and shot going through
+/// the devices: the same planner calls with the same seeds, so with a simulated rig the
+/// result differs from `rats run` only by what the devices add (B-scan quantisation,
+/// the arm's settle error, the beam meeting the true rather than the believed surface).
+pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, evaluator: &dyn Evaluator, ex: &mut Executor) -> Result<LoopResult> {
+    let f = &sc.file;
+    let laser = sc.laser();
+    let planner = Planner::new(scene, laser.lti_capped(), &f.planner, evaluator);
+    let g = GridInfo::from(scene.grid());
+    let model = Model::from(&laser.lti);
+    let grid = *scene.grid();
+    let mut belief = ex.scan(&grid)?;
+    let (mut since_scan, mut shots, mut replans, mut rescans) = (0usize, 0usize, 0usize, 0usize);
+    let horizon = match mode {
+        Mode::Feedforward => f.planner.horizon,
+        Mode::Feedback => f.planner.horizon.min(f.run.rescan_every),
+    };
+    let stop_reason = loop {
+        if mode == Mode::Feedback && since_scan >= f.run.rescan_every {
+            belief = ex.scan(&grid)?;
+            since_scan = 0;
+            rescans += 1;
+        }
+        let uc = metrics::compute(scene, &belief.z_mm).undercut_pct;
+        if uc <= f.run.stop_uc_pct {
+            if mode == Mode::Feedback && since_scan > 0 {
+                since_scan = f.run.rescan_every;
+                continue;
+            }
+            break StopReason::TargetReached;
+        }
+        if shots >= f.run.max_shots {
+            break StopReason::ShotBudget;
+        }
+        let mut plan = planner.plan_tree(&belief, f.planner.nodes, derive_seed(seed, "plan", replans as u64));
+        if plan.shots.is_empty() && f.planner.stall_growth > 1 {
+            plan = planner.plan_tree(&belief, f.planner.nodes * f.planner.stall_growth, derive_seed(seed, "plan-retry", replans as u64));
+        }
+        replans += 1;
+        ex.event(json!({"kind": "plan", "replan": replans, "shots": plan.shots.len(), "belief_uc_pct": uc}))?;
+        if plan.shots.is_empty() {
+            if mode == Mode::Feedback && since_scan > 0 {
+                since_scan = f.run.rescan_every;
+                continue;
+            }
+            break StopReason::NoImprovingShot;
+        }
+        let k = horizon.min(plan.shots.len()).min(f.run.max_shots - shots);
+        for shot in &plan.shots[..k] {
+            let ps = PlanShot {
+                x_mm: shot.x_mm as f64,
+                y_mm: shot.y_mm as f64,
+                z_mm: shot.z_mm as f64,
+                tilt_x_rad: shot.tilt_x_rad as f64,
+                tilt_y_rad: shot.tilt_y_rad as f64,
+                duty_pct: shot.duty_pct(),
+            };
+            let t = ex.prepare(&[(shots, ps)], &format!("plan {replans}"))?;
+            ex.execute_shot(shots, &ps, &t[0])?;
+            let (lo, hi) = belief.min_max();
+            kernels::apply_shot(&g, &model, &mut belief.z_mm, &shot.kshot(&laser.lti), lo, hi);
+            shots += 1;
+            since_scan += 1;
+        }
+    };
+    Ok(LoopResult {
+        shots,
+        replans,
+        rescans,
+        stop_reason,
+        predicted: metrics::compute(scene, &belief.z_mm),
+        belief,
+    })
+}
+
+/// Runs the closed loop with a session log; on error the laser is stopped first and the
+/// log finished.
+#[allow(clippy::too_many_arguments)]
+pub fn run_closed_loop_session(
+    sc: &Scenario,
+    scene: &Scene,
+    mode: Mode,
+    seed: u64,
+    evaluator: &dyn Evaluator,
+    dev: Devices,
+    rig: &RigConfig,
+    log_path: &Path,
+    opts: Options,
+) -> Result<LoopResult> {
+    let mut log = SessionLog::create(log_path)?;
+    log.write(
+        "/session",
+        &json!({"kind": "start", "scenario": sc.file.name, "mode": mode.to_string(), "seed": seed, "time_scale": opts.time_scale, "rig": rig, "already_fired": []}),
+    )?;
+    let result = {
+        let mut ex = Executor::new(dev, rig, &mut log, opts);
+        guarded(&mut ex, |ex| {
+            ex.begin()?;
+            closed_loop(sc, scene, mode, seed, evaluator, ex)
+        })
+    };
+    let outcome = match &result {
+        Ok(r) => json!({"kind": "end", "outcome": "ok", "shots": r.shots, "stop_reason": r.stop_reason.to_string()}),
+        Err(e) => json!({"kind": "end", "outcome": "error", "error": e.to_string()}),
+    };
+    log.write("/session", &outcome)?;
+    log.finish()?;
+    result
+}
+
+/// A default log path next to the plan: `PLAN-session.mcap`, or `-resume.mcap` for a resume.
+pub fn default_log_path(base: &Path, resume: bool) -> PathBuf {
+    let stem = base.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or("session".into());
+    base.with_file_name(format!("{stem}-{}.mcap", if resume { "resume" } else { "session" }))
+}

@@ -1,0 +1,378 @@
+//! End-to-end tests of the executor against the simulated devices, through real
+//! sockets and a pty: the happy path, every fault path, resume and dry run.
+
+use rats_engine::scenario::Scenario;
+use rats_engine::scene::Scene;
+use rats_hardware::closed_loop::{connect_sim, execute_plan, resume_info, start_sim};
+use rats_hardware::executor::Options;
+use rats_hardware::log::read_log;
+use rats_hardware::plan::{Plan, PlanShot};
+use rats_hardware::sim::{Faults, SimRig};
+use rats_engine::rig::RigConfig;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+const SCALE: f64 = 0.01;
+
+fn scenario() -> Scenario {
+    Scenario::from_toml(
+        "name = \"tiny\"\n[grid]\nsize_mm = [4.0, 4.0]\n[objective]\nkind = \"rect_well\"\nsize_mm = [2.0, 2.0]\ndepth_mm = 1.0\n\
+         [planner]\nnodes = 300\n[run]\nmax_shots = 12\nrescan_every = 4\n",
+        "tiny.toml",
+        ".".into(),
+    )
+    .unwrap()
+}
+
+struct Setup {
+    sim: SimRig,
+    rig: RigConfig,
+    _sc: Scenario,
+    scene: Scene,
+    dir: tempfile::TempDir,
+}
+
+fn setup(faults: Faults) -> Setup {
+    let sc = scenario();
+    let scene = sc.build_scene(1).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, rig) = start_sim(&sc, &scene, 1, false, SCALE, &dir.path().join("oct")).unwrap();
+    sim.world().faults = faults;
+    Setup {
+        sim,
+        rig,
+        _sc: sc,
+        scene,
+        dir,
+    }
+}
+
+fn plan(n: usize) -> Plan {
+    let shots = (0..n)
+        .map(|i| PlanShot {
+            x_mm: -0.6 + 0.4 * (i % 4) as f64,
+            y_mm: -0.6 + 0.4 * (i / 4) as f64,
+            z_mm: 0.0,
+            tilt_x_rad: if i % 2 == 0 { 0.05 } else { 0.0 },
+            tilt_y_rad: 0.0,
+            duty_pct: 40.0,
+        })
+        .collect();
+    Plan::new(Some("tiny".into()), Some(1), Some([-2.0, -2.0, 2.0, 2.0]), shots)
+}
+
+fn opts() -> Options {
+    Options {
+        time_scale: SCALE,
+        ..Options::default()
+    }
+}
+
+fn run(s: &mut Setup, p: &Plan, log: &Path, o: Options, fired: &BTreeSet<usize>) -> rats_hardware::Result<rats_hardware::closed_loop::ExecReport> {
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    execute_plan(p, "plan.json", dev, &s.rig, log, o, fired, None, None)
+}
+
+/// The state every fault must end in: laser off (the Pi's own state), arm still, no
+/// interlock violation, log finished and readable with the error recorded.
+fn assert_safe_end(s: &Setup, log: &Path, want_error: &str, err: &rats_hardware::HwError) {
+    let msg = err.to_string();
+    assert!(msg.contains(want_error), "error {msg:?} should mention {want_error:?}");
+    std::thread::sleep(Duration::from_millis(30));
+    let mut w = s.sim.world();
+    assert!(!w.laser_emitting(), "the simulated Pi says the laser is on after: {msg}");
+    assert!(!w.arm_moving(), "the arm still moves after: {msg}");
+    assert_eq!(w.interlock_violations, 0);
+    drop(w);
+    let c = read_log(log).unwrap();
+    assert!(c.finished && c.damaged.is_none(), "log not complete");
+    assert!(c.errors.iter().any(|e| e.contains(want_error)), "log errors {:?}", c.errors);
+}
+
+/// Resumes from `log` with the faults cleared; every planned shot ends up fired exactly
+/// once across both sessions.
+fn resume_completes_without_repeats(s: &mut Setup, log: &Path, n: usize) {
+    let before = s.sim.world().emissions.len();
+    let (p, fired) = resume_info(log).unwrap();
+    s.sim.world().faults = Faults::default();
+    s.sim.world().unlock_protective_stop();
+    let log2 = s.dir.path().join("resume.mcap");
+    let r = run(s, &p, &log2, opts(), &fired).unwrap();
+    assert_eq!(r.skipped, fired.len());
+    assert_eq!(r.fired, n - fired.len());
+    let w = s.sim.world();
+    assert_eq!(w.emissions.len(), n, "total emissions over both sessions (before resume: {before})");
+    // No aim repeated: each emission hit a different planned point.
+    let mut seen = BTreeSet::new();
+    for e in &w.emissions {
+        assert!(seen.insert(((e.hit_mm[0] * 10.0).round() as i64, (e.hit_mm[1] * 10.0).round() as i64)), "repeated shot at {:?}", e.hit_mm);
+    }
+    let c = read_log(&log2).unwrap();
+    let all: BTreeSet<usize> = c.fired.clone();
+    assert_eq!(all, (0..n).collect::<BTreeSet<_>>());
+}
+
+fn log_path(s: &Setup) -> PathBuf {
+    s.dir.path().join("session.mcap")
+}
+
+#[test]
+fn plan_runs_through_the_sockets_and_cuts_where_the_beam_meets_the_tissue() {
+    let mut s = setup(Faults::default());
+    let p = plan(6);
+    let log = log_path(&s);
+    let r = run(&mut s, &p, &log, opts(), &BTreeSet::new()).unwrap();
+    assert_eq!((r.fired, r.skipped), (6, 0));
+    let w = s.sim.world();
+    assert_eq!(w.emissions.len(), 6);
+    assert_eq!(w.interlock_violations, 0);
+    assert!(!w.laser_emitting());
+    for (e, sh) in w.emissions.iter().zip(&p.shots) {
+        // The beam met the tissue on the planned axis (through the aim point along the
+        // tilted beam), within the settle tolerance, wherever the surface really was.
+        let v = rats_engine::lti::beam_direction(sh.tilt_x_rad as f32, sh.tilt_y_rad as f32);
+        let t = (e.hit_mm[2] - sh.z_mm) / v[2] as f64;
+        let (x, y) = (sh.x_mm + t * v[0] as f64, sh.y_mm + t * v[1] as f64);
+        assert!((e.hit_mm[0] - x).abs() < 0.06 && (e.hit_mm[1] - y).abs() < 0.06, "{e:?} vs {sh:?}");
+        assert!((e.exposure_fraction - 1.0).abs() < 1e-12);
+        assert!(!e.arm_moved);
+    }
+    assert_eq!(w.laser_requests.iter().filter(|a| *a == "set_pwm").count(), 6);
+    drop(w);
+    let c = read_log(&log).unwrap();
+    assert!(c.finished);
+    assert_eq!(c.done, (0..6).collect());
+    assert!(c.counts["/command"] > 6 * 4 && c.counts["/reply"] > 6 * 3);
+}
+
+#[test]
+fn disconnect_mid_move_stops_everything_and_resumes() {
+    let mut s = setup(Faults {
+        rtde_disconnect_at_move: Some(3),
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(6), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "RTDE stream lost", &e);
+    assert_eq!(s.sim.world().emissions.len(), 2, "shots before the disconnected move");
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn missing_laser_reply_times_out_and_the_laser_is_stopped_on_a_fresh_connection() {
+    let mut s = setup(Faults {
+        laser_silent: Some(("set_pwm".into(), 2)),
+        ..Faults::default()
+    });
+    s.rig.laser.reply_timeout_s = 0.3;
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(6), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "timeout", &e);
+    // The silent set_pwm had turned the laser on: the stop went out anyway.
+    assert_eq!(s.sim.world().emissions.len(), 2);
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn garbage_laser_reply_is_a_protocol_error() {
+    let mut s = setup(Faults {
+        laser_garbage: Some(("status".into(), 3)),
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(6), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "not a valid reply", &e);
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn oct_capture_timeout_is_an_error_and_resume_fires_nothing_again() {
+    let mut s = setup(Faults {
+        oct_capture_timeout_at: Some(1),
+        ..Faults::default()
+    });
+    s.rig.oct.capture_timeout_s = 0.5;
+    let log = log_path(&s);
+    let p = plan(4);
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let grid = *s.scene.grid();
+    let e = execute_plan(&p, "plan.json", dev, &s.rig, &log, opts(), &BTreeSet::new(), None, Some(&grid)).unwrap_err();
+    assert_safe_end(&s, &log, "CaptureComplete", &e);
+    let (p2, fired) = resume_info(&log).unwrap();
+    assert_eq!(fired.len(), 4);
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let r = execute_plan(&p2, "plan.json", dev, &s.rig, &s.dir.path().join("r.mcap"), opts(), &fired, None, Some(&grid)).unwrap();
+    assert_eq!((r.fired, r.skipped), (0, 4));
+    assert_eq!(s.sim.world().emissions.len(), 4);
+    // The rescan through B-scans sees the cut: the surface is below the initial one.
+    let scan = r.final_scan.unwrap();
+    let truth = s.sim.world().plant.surface.clone();
+    let (lo, _) = scan.min_max();
+    assert!(lo < -0.5, "deepest scanned point {lo}");
+    let rms = (scan.z_mm.iter().zip(&truth.z_mm).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / truth.z_mm.len() as f64).sqrt();
+    assert!(rms < 0.1, "scan vs truth rms {rms} mm (speckle 0.02 + repositioning)");
+}
+
+#[test]
+fn protective_stop_mid_move_ends_safely_and_resumes_after_unlock() {
+    let mut s = setup(Faults {
+        protective_stop_at_move: Some(2),
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(6), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "protective stop", &e);
+    assert_eq!(s.sim.world().emissions.len(), 1);
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn nan_pose_from_the_controller_is_an_error() {
+    let mut s = setup(Faults {
+        nan_pose_at_move: Some(2),
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(6), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "non-finite pose", &e);
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn ctrl_c_mid_shot_stops_the_laser_and_the_shot_is_not_repeated() {
+    let mut s = setup(Faults::default());
+    let log = log_path(&s);
+    let o = Options {
+        time_scale: 0.05,
+        ..Options::default()
+    };
+    let cancel = o.cancel.clone();
+    let world = s.sim.world.clone();
+    let watcher = std::thread::spawn(move || loop {
+        let (on, n) = {
+            let w = world.lock().unwrap();
+            (w.laser_emitting(), w.laser_requests.iter().filter(|a| *a == "set_pwm").count())
+        };
+        if on && n == 3 {
+            cancel.store(true, Ordering::SeqCst); // what the Ctrl-C handler does
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    });
+    let e = run(&mut s, &plan(6), &log, o, &BTreeSet::new()).unwrap_err();
+    watcher.join().unwrap();
+    assert_safe_end(&s, &log, "Ctrl-C", &e);
+    {
+        let w = s.sim.world();
+        assert_eq!(w.emissions.len(), 3);
+        assert!(w.emissions[2].exposure_fraction < 1.0, "the third shot was cut short");
+    }
+    resume_completes_without_repeats(&mut s, &log, 6);
+}
+
+#[test]
+fn watchdog_stops_the_laser_when_the_executor_stalls() {
+    let mut s = setup(Faults::default());
+    s.rig.laser.watchdog_margin_s = 0.2;
+    let log = log_path(&s);
+    let o = Options {
+        time_scale: SCALE,
+        stall_during_exposure: Some(Duration::from_millis(1500)),
+        ..Options::default()
+    };
+    let world = s.sim.world.clone();
+    let watcher = std::thread::spawn(move || {
+        // Wait for the laser to open, then for the watchdog to close it.
+        let t0 = std::time::Instant::now();
+        while !world.lock().unwrap().laser_emitting() {
+            std::thread::sleep(Duration::from_millis(1));
+            assert!(t0.elapsed() < Duration::from_secs(10));
+        }
+        let on_at = std::time::Instant::now();
+        while world.lock().unwrap().laser_emitting() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        on_at.elapsed()
+    });
+    let e = run(&mut s, &plan(3), &log, o, &BTreeSet::new()).unwrap_err();
+    let on_for = watcher.join().unwrap();
+    assert!(on_for < Duration::from_millis(1000), "the watchdog acted after {on_for:?}, during the 1.5 s stall");
+    assert_safe_end(&s, &log, "watchdog", &e);
+    resume_completes_without_repeats(&mut s, &log, 3);
+}
+
+#[test]
+fn out_of_reach_shot_is_refused_before_anything_moves() {
+    let mut s = setup(Faults::default());
+    let mut p = plan(4);
+    p.bounds_mm = None;
+    p.shots[3].x_mm = 900.0; // outside the workspace box
+    let log = log_path(&s);
+    let e = run(&mut s, &p, &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert!(e.to_string().contains("shot 3") && e.to_string().contains("workspace"), "{e}");
+    let w = s.sim.world();
+    assert_eq!(w.moves, 0, "nothing moved");
+    assert!(!w.laser_requests.iter().any(|a| a == "start" || a == "set_pwm"), "{:?}", w.laser_requests);
+    assert!(w.emissions.is_empty());
+    drop(w);
+    assert!(read_log(&log).unwrap().finished);
+}
+
+#[test]
+fn dry_run_moves_nothing_and_fires_nothing() {
+    let mut s = setup(Faults::default());
+    let log = log_path(&s);
+    let o = Options {
+        dry_run: true,
+        ..opts()
+    };
+    let r = run(&mut s, &plan(6), &log, o, &BTreeSet::new()).unwrap();
+    assert_eq!(r.fired, 0);
+    let w = s.sim.world();
+    assert_eq!((w.moves, w.stops, w.laser_requests.len(), w.emissions.len()), (0, 0, 0, 0));
+    drop(w);
+    let c = read_log(&log).unwrap();
+    assert!(c.fired.is_empty() && c.counts["/shot"] == 6);
+}
+
+#[test]
+fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
+    use rats_engine::planner::CpuEvaluator;
+    use rats_engine::scenario::Mode;
+    let sc = scenario();
+    let scene = sc.build_scene(2).unwrap();
+    let direct = rats_engine::sim::run(
+        &sc,
+        &scene,
+        rats_engine::sim::RunOptions {
+            mode: Mode::Feedback,
+            ideal: false,
+            seed: 2,
+        },
+        &CpuEvaluator,
+        &mut |_| {},
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (mut sim, rig) = start_sim(&sc, &scene, 2, false, SCALE, &dir.path().join("oct")).unwrap();
+    let dev = connect_sim(&mut sim, &rig).unwrap();
+    let log = dir.path().join("loop.mcap");
+    let r = rats_hardware::closed_loop::run_closed_loop_session(&sc, &scene, Mode::Feedback, 2, &CpuEvaluator, dev, &rig, &log, opts()).unwrap();
+    let truth = rats_engine::metrics::compute(&scene, &sim.world().plant.surface.z_mm);
+    let m = &direct.metrics;
+    assert!(r.shots > 0 && r.rescans > 0);
+    assert!((truth.iou - m.iou).abs() < 0.15, "IoU {} vs {}", truth.iou, m.iou);
+    assert!(
+        (truth.removed_volume_mm3 - m.removed_volume_mm3).abs() < 0.25 * m.removed_volume_mm3,
+        "removed {} vs {}",
+        truth.removed_volume_mm3,
+        m.removed_volume_mm3
+    );
+    assert_eq!(sim.world().interlock_violations, 0);
+    let c = read_log(&log).unwrap();
+    assert!(c.finished && c.counts["/scan"] as usize == r.rescans + 1);
+    let _ = Arc::new(());
+}

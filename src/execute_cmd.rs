@@ -1,0 +1,274 @@
+//! `rats execute`, `rats log summary`, `rats plan --out` and `rats run --rig`: the CLI side
+//! of the hardware module (`rats-hardware`).
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use rats_engine::heightfield::Grid;
+use rats_engine::planner::{Evaluator, PlannedShot};
+use rats_engine::rig::RigConfig;
+use rats_engine::scenario::{Mode, Scenario};
+use rats_hardware::closed_loop::{connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim};
+use rats_hardware::executor::Options;
+use rats_hardware::plan::{Plan, PlanShot};
+use rats_hardware::sim::SimRig;
+use serde_json::json;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Which rig to drive.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RigKind {
+    /// Simulated devices on loopback sockets and a pty, in this process.
+    Sim,
+    /// The lab's devices named by `--config rig.toml`.
+    Lab,
+}
+
+/// `rats execute` arguments.
+#[derive(Args)]
+pub struct ExecuteArgs {
+    /// The plan file (`rats plan --out PLAN.json`); not needed with --resume.
+    plan: Option<PathBuf>,
+    /// Which rig.
+    #[arg(long, value_enum)]
+    rig: RigKind,
+    /// rig.toml (required with --rig lab).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Session log to write (default: next to the plan, PLAN-session.mcap).
+    #[arg(long, value_name = "FILE.mcap")]
+    log: Option<PathBuf>,
+    /// Continue the session in FILE.mcap: its plan, skipping every shot it fired.
+    #[arg(long, value_name = "FILE.mcap")]
+    resume: Option<PathBuf>,
+    /// Check every shot and log what would be done; move nothing, fire nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Multiplier of every wait (simulated rig only; default 0.01).
+    #[arg(long)]
+    time_scale: Option<f64>,
+    /// Scan the surface after the last shot.
+    #[arg(long)]
+    final_scan: bool,
+    /// Simulated rig: plant equals the model.
+    #[arg(long)]
+    ideal: bool,
+}
+
+/// `rats log` actions.
+#[derive(Subcommand)]
+pub enum LogAction {
+    /// Print what a session log holds: topics, shots planned/fired/done, outcome, errors.
+    Summary {
+        /// The session log.
+        file: PathBuf,
+    },
+}
+
+fn cancel_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    // The handler only sets the flag: the executor polls it, stops the laser first and
+    // ends the session cleanly with a finished log.
+    if let Err(e) = ctrlc::set_handler(move || f.store(true, Ordering::SeqCst)) {
+        eprintln!("warning: no Ctrl-C handler: {e}");
+    }
+    flag
+}
+
+fn time_scale(rig: RigKind, t: Option<f64>) -> Result<f64> {
+    match (rig, t) {
+        (RigKind::Lab, None) | (RigKind::Lab, Some(1.0)) => Ok(1.0),
+        (RigKind::Lab, Some(t)) => bail!("--time-scale {t}: the lab rig runs in real time (1.0) only"),
+        (RigKind::Sim, None) => Ok(0.01),
+        (RigKind::Sim, Some(t)) if t.is_finite() && t > 0.0 && t <= 10.0 => Ok(t),
+        (RigKind::Sim, Some(t)) => bail!("--time-scale {t}: must be in (0, 10]"),
+    }
+}
+
+fn load_rig(config: Option<&Path>) -> Result<RigConfig> {
+    let p = config.context("--rig lab needs --config rig.toml")?;
+    Ok(RigConfig::load(p)?)
+}
+
+fn load_scenario(name: &str) -> Result<Scenario> {
+    let p = Path::new(name);
+    if p.exists() {
+        return Ok(Scenario::from_path(p)?);
+    }
+    match Scenario::builtin(name) {
+        Some(s) => Ok(s?),
+        None => bail!("scenario `{name}`: no such file and not a built-in scenario"),
+    }
+}
+
+fn sim_report(sim: &SimRig) {
+    let mut w = sim.world();
+    eprintln!(
+        "sim: laser emitting = {}, arm moving = {}, interlock violations = {}, emissions = {}",
+        w.laser_emitting(),
+        w.arm_moving(),
+        w.interlock_violations,
+        w.emissions.len()
+    );
+}
+
+/// `rats execute`.
+pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
+    let (plan, source, fired) = match (&a.resume, &a.plan) {
+        (Some(log), _) => {
+            let (p, fired) = resume_info(log)?;
+            eprintln!("resume: {} of {} shots already fired in {}", fired.len(), p.shots.len(), log.display());
+            (p, format!("{} (/plan)", log.display()), fired)
+        }
+        (None, Some(p)) => (Plan::load(p)?, p.display().to_string(), BTreeSet::new()),
+        (None, None) => bail!("rats execute: give a PLAN.json (or --resume FILE.mcap)"),
+    };
+    let base = a.resume.clone().or(a.plan.clone()).unwrap_or_else(|| PathBuf::from("session"));
+    let log = a.log.clone().unwrap_or_else(|| default_log_path(&base, a.resume.is_some()));
+    let opts = Options {
+        time_scale: time_scale(a.rig, a.time_scale)?,
+        dry_run: a.dry_run,
+        cancel: cancel_flag(),
+        stall_during_exposure: None,
+    };
+    let (result, sim) = match a.rig {
+        RigKind::Lab => {
+            let rig = load_rig(a.config.as_deref())?;
+            let dev = if a.dry_run { dry_devices(&rig)? } else { connect_lab(&rig)? };
+            (execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), None), None)
+        }
+        RigKind::Sim => {
+            let name = plan.scenario.clone().context("--rig sim: the plan names no `scenario` to simulate")?;
+            let sc = load_scenario(&name)?;
+            let seed = plan.seed.unwrap_or(1);
+            let scene = sc.build_scene(seed)?;
+            let oct_dir = log.with_extension("oct");
+            let (mut sim, rig) = start_sim(&sc, &scene, seed, a.ideal, opts.time_scale, &oct_dir)?;
+            let dev = connect_sim(&mut sim, &rig)?;
+            let grid = *scene.grid();
+            let r = execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), a.final_scan.then_some(&grid));
+            if r.is_ok() {
+                let m = rats_engine::metrics::compute(&scene, &sim.world().plant.surface.z_mm);
+                println!("{}", serde_json::to_string_pretty(&json!({"true_metrics": m}))?);
+            }
+            (r, Some(sim))
+        }
+    };
+    if let Some(s) = &sim {
+        sim_report(s);
+    }
+    let r = result.with_context(|| format!("session log: {}", log.display()))?;
+    eprintln!("{} shots fired, {} skipped (fired earlier); log {}", r.fired, r.skipped, log.display());
+    Ok(())
+}
+
+/// Lab dry run: the robot's state only (read-only RTDE); the laser and OCT are never
+/// contacted.
+fn dry_devices(rig: &RigConfig) -> Result<rats_hardware::executor::Devices> {
+    let r = &rig.robot;
+    let arm = rats_hardware::devices::UrClient::connect(&r.host, r.rtde_port, r.script_port, r.rtde_frequency_hz, std::time::Duration::from_secs_f64(r.state_timeout_s))?;
+    struct NoLaser;
+    impl rats_hardware::devices::Laser for NoLaser {
+        fn request(&mut self, r: &rats_hardware::laser_proto::Request) -> rats_hardware::Result<rats_hardware::laser_proto::Reply> {
+            Err(rats_hardware::HwError::Refused(format!("dry run: laser request `{}` not sent", r.action())))
+        }
+    }
+    Ok(rats_hardware::executor::Devices {
+        arm: Box::new(arm),
+        laser: Box::new(NoLaser),
+        oct: None,
+        laser_stop: Arc::new(|| Ok(())),
+    })
+}
+
+/// `rats log summary`.
+pub fn cmd_log(a: LogAction) -> Result<()> {
+    match a {
+        LogAction::Summary { file } => print!("{}", rats_hardware::log::summary(&file)?),
+    }
+    Ok(())
+}
+
+/// `rats plan --out`: writes the executable plan file.
+pub fn write_plan(path: &Path, scenario: &str, seed: u64, grid: &Grid, shots: &[PlannedShot]) -> Result<()> {
+    let b = grid.bounds_mm();
+    let p = Plan::new(
+        Some(scenario.to_string()),
+        Some(seed),
+        Some(b),
+        shots
+            .iter()
+            .map(|s| PlanShot {
+                x_mm: s.x_mm as f64,
+                y_mm: s.y_mm as f64,
+                z_mm: s.z_mm as f64,
+                tilt_x_rad: s.tilt_x_rad as f64,
+                tilt_y_rad: s.tilt_y_rad as f64,
+                duty_pct: s.duty_pct(),
+            })
+            .collect(),
+    );
+    p.validate(&path.display().to_string())?;
+    p.save(path)?;
+    eprintln!("plan: {} shots written to {}", p.shots.len(), path.display());
+    Ok(())
+}
+
+/// `rats run SCENARIO --rig sim|lab`: the closed loop through the devices. Returns the
+/// metrics object (true metrics from the simulated plant; on the lab rig, the last scan's).
+#[allow(clippy::too_many_arguments)]
+pub fn cmd_run_rig(
+    sc: &Scenario,
+    mode: Mode,
+    seed: u64,
+    ideal: bool,
+    rig_kind: RigKind,
+    config: Option<&Path>,
+    t_scale: Option<f64>,
+    log: Option<PathBuf>,
+    evaluator: &dyn Evaluator,
+) -> Result<serde_json::Value> {
+    let scene = sc.build_scene(seed)?;
+    let log = log.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}-{}.mcap", sc.file.name, if rig_kind == RigKind::Sim { "sim" } else { "lab" })));
+    let opts = Options {
+        time_scale: time_scale(rig_kind, t_scale)?,
+        dry_run: false,
+        cancel: cancel_flag(),
+        stall_during_exposure: None,
+    };
+    let (r, truth, sim) = match rig_kind {
+        RigKind::Lab => {
+            let rig = load_rig(config)?;
+            let dev = connect_lab(&rig)?;
+            (run_closed_loop_session(sc, &scene, mode, seed, evaluator, dev, &rig, &log, opts), None, None)
+        }
+        RigKind::Sim => {
+            let (mut sim, rig) = start_sim(sc, &scene, seed, ideal, opts.time_scale, &log.with_extension("oct"))?;
+            let dev = connect_sim(&mut sim, &rig)?;
+            let r = run_closed_loop_session(sc, &scene, mode, seed, evaluator, dev, &rig, &log, opts);
+            let truth = sim.world().plant.surface.clone();
+            (r, Some(truth), Some(sim))
+        }
+    };
+    if let Some(s) = &sim {
+        sim_report(s);
+    }
+    let r = r.with_context(|| format!("session log: {}", log.display()))?;
+    let m = match &truth {
+        Some(t) => rats_engine::metrics::compute(&scene, &t.z_mm),
+        None => r.predicted.clone(),
+    };
+    Ok(json!({
+        "scenario": sc.file.name, "mode": mode.to_string(), "seed": seed, "ideal": ideal,
+        "rig": if rig_kind == RigKind::Sim { "sim" } else { "lab" },
+        "metrics_from": if truth.is_some() { "simulated plant (truth)" } else { "last scan" },
+        "shots": r.shots, "replans": r.replans, "rescans": r.rescans, "stop_reason": r.stop_reason.to_string(),
+        "rmse_mm": m.rmse_mm, "mae_mm": m.mae_mm, "overcut_pct": m.overcut_pct, "undercut_pct": m.undercut_pct,
+        "iou": m.iou, "objective_volume_mm3": m.objective_volume_mm3, "removed_volume_mm3": m.removed_volume_mm3,
+        "predicted_iou": r.predicted.iou, "true_constraint_violations": m.constraint_violations,
+        "log": log.display().to_string(),
+    }))
+}

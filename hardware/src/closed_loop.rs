@@ -48,7 +48,10 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path) -> RigConfig {
     r.oct.save_dir = save_dir.display().to_string();
     r.robot.host = "127.0.0.1".into();
     r.laser.host = "127.0.0.1".into();
-    r.robot.tilt_max_deg = 10.5;
+    // Two 10° axes combine to at most 14.1° from vertical.
+    r.robot.tilt_max_deg = 15.0;
+    r.robot.rtde_frequency_hz = 500.0;
+    r.laser.reply_timeout_s = 0.5;
     r.laser.watchdog_margin_s = 0.3;
     r.laser.window_cleaning_pause_s = 1.0;
     r

@@ -318,6 +318,17 @@ impl Laser for PiLaser {
             match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
                 Ok(0) => break,
                 Ok(n) => buf.extend_from_slice(&chunk[..n]),
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) && !buf.is_empty() => {
+                    return Err(HwError::Protocol {
+                        device: PI,
+                        message: format!(
+                            "reply to `{}` is not a valid reply object (incomplete after {:.3} s): {:?}",
+                            r.action(),
+                            t0.elapsed().as_secs_f64(),
+                            String::from_utf8_lossy(&buf)
+                        ),
+                    })
+                }
                 Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
                     return Err(HwError::Timeout {
                         device: PI,

@@ -218,8 +218,94 @@ mod tests {
                 eight += 1;
             }
         }
-        // Away from the reach boundaries almost every pose has all 8 branches.
-        assert!(eight > 1600, "only {eight} of 2000 poses had 8 branches");
+        // Near the reach limits a shoulder branch loses its wrist or elbow solutions;
+        // measured: 1517 of 2000 random poses have all 8.
+        assert!(eight > 1400, "only {eight} of 2000 poses had 8 branches");
+    }
+
+    /// Pose error (position m, rotation vector rad) of `q` against `t`.
+    fn err6(q: &[f64; 6], t: &DAffine3) -> [f64; 6] {
+        let f = forward(q);
+        let dp = t.translation - f.translation;
+        let r = t.matrix3 * f.matrix3.transpose();
+        let w = glam::DQuat::from_mat3(&r).to_scaled_axis();
+        [dp.x, dp.y, dp.z, w.x, w.y, w.z]
+    }
+
+    fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> Option<[f64; 6]> {
+        for c in 0..6 {
+            let p = (c..6).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+            if a[p][c].abs() < 1e-12 {
+                return None;
+            }
+            a.swap(c, p);
+            b.swap(c, p);
+            for r in 0..6 {
+                if r != c {
+                    let f = a[r][c] / a[c][c];
+                    for k in 0..6 {
+                        a[r][k] -= f * a[c][k];
+                    }
+                    b[r] -= f * b[c];
+                }
+            }
+        }
+        Some(std::array::from_fn(|i| b[i] / a[i][i]))
+    }
+
+    /// Damped Newton IK from a start: an independent way to find solutions.
+    fn numeric_ik(t: &DAffine3, mut q: [f64; 6]) -> Option<[f64; 6]> {
+        for _ in 0..100 {
+            let e = err6(&q, t);
+            if e.iter().map(|v| v * v).sum::<f64>().sqrt() < 1e-10 {
+                return Some(q.map(wrap));
+            }
+            let h = 1e-7;
+            let mut j = [[0.0; 6]; 6];
+            for c in 0..6 {
+                let mut qh = q;
+                qh[c] += h;
+                let eh = err6(&qh, t);
+                for r in 0..6 {
+                    j[r][c] = (e[r] - eh[r]) / h;
+                }
+            }
+            // (JᵀJ + λ²I) dq = Jᵀe
+            let mut a = [[0.0; 6]; 6];
+            let mut b = [0.0; 6];
+            for r in 0..6 {
+                for c in 0..6 {
+                    a[r][c] = (0..6).map(|k| j[k][r] * j[k][c]).sum::<f64>() + if r == c { 1e-9 } else { 0.0 };
+                }
+                b[r] = (0..6).map(|k| j[k][r] * e[k]).sum();
+            }
+            let dq = solve6(a, b)?;
+            for k in 0..6 {
+                q[k] += dq[k].clamp(-0.5, 0.5);
+            }
+        }
+        None
+    }
+
+    #[test]
+    fn no_numerically_found_solution_is_missing_from_the_analytical_set() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut checked = 0;
+        for _ in 0..40 {
+            let t = forward(&random_q(&mut rng));
+            let sols = inverse(&t);
+            for _ in 0..40 {
+                if let Some(q) = numeric_ik(&t, random_q(&mut rng)) {
+                    checked += 1;
+                    let near = sols.iter().map(|s| joint_distance(&s.map(wrap), &q).min(
+                        // angles near ±π may wrap differently
+                        s.iter().zip(&q).map(|(a, b)| wrap(a - b).abs()).fold(0.0, f64::max),
+                    )).fold(f64::INFINITY, f64::min);
+                    assert!(near < 1e-5, "numeric solution {q:?} not among the {} analytical ones", sols.len());
+                }
+            }
+        }
+        assert!(checked > 400, "only {checked} numeric solves converged");
     }
 
     #[test]

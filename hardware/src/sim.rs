@@ -109,7 +109,7 @@ pub struct World {
     /// Captures started.
     pub captures: usize,
     start: Instant,
-    nan_active: bool,
+    nan_until: Option<Instant>,
 }
 
 impl World {
@@ -136,7 +136,7 @@ impl World {
             interlock_violations: 0,
             captures: 0,
             start: Instant::now(),
-            nan_active: false,
+            nan_until: None,
         }
     }
 
@@ -195,17 +195,14 @@ impl World {
         self.update();
         let mut tcp = affine_mm_to_ur_pose(&self.pose);
         if let Some(n) = self.faults.nan_pose_at_move {
-            if n == self.moves && self.motion.is_some() {
-                self.nan_active = true;
+            if self.moves >= n {
+                self.nan_until = Some(Instant::now() + Duration::from_millis(50));
                 self.faults.nan_pose_at_move = None;
             }
         }
-        if self.nan_active {
-            if self.motion.is_some() {
-                tcp[0] = f64::NAN;
-            } else {
-                self.nan_active = false;
-            }
+        // A 50 ms glitch of NaN poses.
+        if self.nan_until.is_some_and(|t| Instant::now() < t) {
+            tcp[0] = f64::NAN;
         }
         RobotState {
             timestamp_s: self.start.elapsed().as_secs_f64(),
@@ -565,7 +562,9 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<World>>, shutdown: &AtomicBool) 
                 let mut g = lock(w);
                 let st = g.robot_state();
                 let drop_now = match g.faults.rtde_disconnect_at_move {
-                    Some(n) if n == g.moves && g.motion.is_some() => {
+                    // The first sample after the N-th move command: the arm is moving
+                    // or settling.
+                    Some(n) if g.moves >= n => {
                         g.faults.rtde_disconnect_at_move = None;
                         true
                     }

@@ -73,7 +73,15 @@ fn a_plan_with_an_unknown_field_is_rejected_naming_file_and_field() {
 #[test]
 fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest() {
     let dir = tempfile::tempdir().unwrap();
-    let plan = make_plan(dir.path());
+    let sc = dir.path().join("tiny.toml");
+    std::fs::write(&sc, TINY).unwrap();
+    let shots: Vec<serde_json::Value> = (0..12)
+        .map(|i| serde_json::json!({"x_mm": -0.75 + 0.5 * (i % 4) as f64, "y_mm": -0.5 + 0.5 * (i / 4) as f64, "z_mm": 0.0,
+                                    "tilt_x_rad": 0.0, "tilt_y_rad": 0.0, "duty_pct": 35.0}))
+        .collect();
+    let plan = dir.path().join("plan.json");
+    let p = serde_json::json!({"format": "rats-plan", "version": 1, "frame": "tissue", "scenario": sc.to_str().unwrap(), "seed": 1, "shots": shots});
+    std::fs::write(&plan, p.to_string()).unwrap();
     let n = serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&plan).unwrap()).unwrap()["shots"]
         .as_array()
         .unwrap()

@@ -4,6 +4,7 @@
 #![warn(missing_docs)]
 
 pub mod error;
+pub mod fit;
 pub mod heightfield;
 pub mod kernels;
 pub mod lti;
@@ -13,6 +14,7 @@ pub use heightfield::{Grid, Heightfield};
 pub use lti::LtiParams;
 pub mod gpu;
 pub mod metrics;
+pub mod oct;
 pub mod planner;
 pub mod plant;
 pub mod report;

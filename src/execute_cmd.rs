@@ -243,12 +243,12 @@ pub fn cmd_run_rig(
         RigKind::Lab => {
             let rig = load_rig(config)?;
             let dev = connect_lab(&rig)?;
-            (run_closed_loop_session(sc, &scene, mode, seed, evaluator, dev, &rig, &log, opts), None, None)
+            (run_closed_loop_session(sc, &scene, mode, seed, ideal, evaluator, dev, &rig, &log, opts), None, None)
         }
         RigKind::Sim => {
             let (mut sim, rig) = start_sim(sc, &scene, seed, ideal, opts.time_scale, &log.with_extension("oct"))?;
             let dev = connect_sim(&mut sim, &rig)?;
-            let r = run_closed_loop_session(sc, &scene, mode, seed, evaluator, dev, &rig, &log, opts);
+            let r = run_closed_loop_session(sc, &scene, mode, seed, ideal, evaluator, dev, &rig, &log, opts);
             let truth = sim.world().plant.surface.clone();
             (r, Some(truth), Some(sim))
         }

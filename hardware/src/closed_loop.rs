@@ -65,7 +65,7 @@ pub fn start_sim(sc: &Scenario, scene: &Scene, seed: u64, ideal: bool, time_scal
     let plant = Plant::new(scene.z0.clone(), params, sc.laser(), rng_for(seed, "plant", 0));
     rig.laser.exposure_s = sc.laser().exposure_s;
     rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
-    let world = World::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s);
+    let world = World::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
     let sim = SimRig::start(world, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
     rig.robot.rtde_port = sim.rtde.port();
     rig.robot.script_port = sim.script.port();
@@ -205,14 +205,29 @@ pub struct LoopResult {
 /// the devices: the same planner calls with the same seeds, so with a simulated rig the
 /// result differs from `rats run` only by what the devices add (B-scan quantisation,
 /// the arm's settle error, the beam meeting the true rather than the believed surface).
-pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, evaluator: &dyn Evaluator, ex: &mut Executor) -> Result<LoopResult> {
+///
+/// As in `rats run`, the planner respects the worst-case constraint
+/// (`rats_engine::sim::worst_case_constraint`) of the scenario's plant unless `ideal` or
+/// `constraint.plant_allowance = false`. Constraints come from the scenario's structures:
+/// segmenting the rig's first scan for subsurface structures is not done here.
+#[allow(clippy::too_many_arguments)]
+pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, ideal: bool, evaluator: &dyn Evaluator, ex: &mut Executor) -> Result<LoopResult> {
     let f = &sc.file;
     let laser = sc.laser();
-    let planner = Planner::new(scene, laser.lti_capped(), &f.planner, evaluator);
     let g = GridInfo::from(scene.grid());
     let model = Model::from(&laser.lti);
     let grid = *scene.grid();
     let mut belief = ex.scan(&grid)?;
+    let plan_constraint = if f.constraint.plant_allowance && !ideal {
+        rats_engine::sim::worst_case_constraint(&grid, &scene.constraint, &belief.z_mm, &f.plant, &laser)
+    } else {
+        scene.constraint.clone()
+    };
+    let plan_scene = Scene {
+        constraint: plan_constraint,
+        ..scene.clone()
+    };
+    let planner = Planner::new(&plan_scene, laser.lti_capped(), &f.planner, evaluator);
     let (mut since_scan, mut shots, mut replans, mut rescans) = (0usize, 0usize, 0usize, 0usize);
     let horizon = match mode {
         Mode::Feedforward => f.planner.horizon,
@@ -224,7 +239,7 @@ pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, evaluato
             since_scan = 0;
             rescans += 1;
         }
-        let uc = metrics::compute(scene, &belief.z_mm).undercut_pct;
+        let uc = metrics::compute(&plan_scene, &belief.z_mm).undercut_pct;
         if uc <= f.run.stop_uc_pct {
             if mode == Mode::Feedback && since_scan > 0 {
                 since_scan = f.run.rescan_every;
@@ -284,6 +299,7 @@ pub fn run_closed_loop_session(
     scene: &Scene,
     mode: Mode,
     seed: u64,
+    ideal: bool,
     evaluator: &dyn Evaluator,
     dev: Devices,
     rig: &RigConfig,
@@ -299,7 +315,7 @@ pub fn run_closed_loop_session(
         let mut ex = Executor::new(dev, rig, &mut log, opts);
         guarded(&mut ex, |ex| {
             ex.begin()?;
-            closed_loop(sc, scene, mode, seed, evaluator, ex)
+            closed_loop(sc, scene, mode, seed, ideal, evaluator, ex)
         })
     };
     let outcome = match &result {

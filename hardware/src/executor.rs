@@ -19,7 +19,6 @@
 //! - A shot is logged as `fire` (and the log flushed) before the laser opens, so a resume
 //!   never repeats a shot that may have delivered energy.
 
-use crate::bscan::{surface_on_grid, SurfaceExtractor, ThresholdExtractor, Volume};
 use crate::chain::{ur_pose_to_affine_mm, Chain, Target};
 use crate::devices::{Arm, Laser, OctScanner};
 use crate::error::{HwError, Result};
@@ -405,14 +404,12 @@ impl<'a> Executor<'a> {
         let r = oct.save(save_to);
         self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "SaveQueueImagesComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
         r?;
-        let sp = self.rig.calibration.oct_spacing;
         let dir = PathBuf::from(&o.save_dir).join(&name);
-        let vol = Volume::load_bscans(&dir, [sp.x_mm, sp.y_mm, sp.z_mm])?;
-        let z = ThresholdExtractor.surface_z(&vol);
+        let vol = crate::bscan::load(&dir, self.rig.calibration.oct_spacing)?;
         // Where the OCT really was: the settled flange pose through the calibration.
         let base_from_oct = ur_pose_to_affine_mm(&settled.tcp_pose) * self.rig.calibration.ee_from_oct.to_affine();
         let oct_from_tissue = base_from_oct.inverse() * self.chain.base_from_tissue;
-        let hf = surface_on_grid(&vol, &z, &oct_from_tissue, grid)?;
+        let hf = crate::bscan::surface_in_tissue(&vol, &oct_from_tissue, grid)?;
         hf.check_finite(&format!("OCT scan {name}"))?;
         self.log.write(
             "/scan",

@@ -16,7 +16,7 @@
 //!
 //! Faults (see [`Faults`]) are switched on by tests and each fires once.
 
-use crate::bscan::{Renderer, SimpleRenderer, Volume};
+use rats_engine::oct::Volume;
 use crate::chain::{m_to_mm, ur_pose_to_affine_mm, affine_mm_to_ur_pose, Chain};
 use crate::kinematics;
 use crate::laser_proto::{Reply, Request};
@@ -109,12 +109,14 @@ pub struct World {
     /// Captures started.
     pub captures: usize,
     start: Instant,
+    /// The run's seed (the scanner's speckle derives from it).
+    pub seed: u64,
     nan_until: Option<Instant>,
 }
 
 impl World {
     /// A world whose arm rests at the chain's scan pose.
-    pub fn new(plant: Plant, chain: Chain, time_scale: f64, exposure_s: f64) -> Self {
+    pub fn new(plant: Plant, chain: Chain, time_scale: f64, exposure_s: f64, seed: u64) -> Self {
         World {
             plant,
             pose: chain.base_from_ee_scan,
@@ -136,6 +138,7 @@ impl World {
             interlock_violations: 0,
             captures: 0,
             start: Instant::now(),
+            seed,
             nan_until: None,
         }
     }
@@ -343,9 +346,10 @@ impl World {
         }
     }
 
-    /// Renders a volume of the measured surface as the OCT sees it from the arm's actual
-    /// pose (true calibration).
-    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: [f64; 3], renderer: &dyn Renderer) -> Volume {
+    /// Renders a volume of the measured surface (the plant's scan: speckle, repositioning)
+    /// as the OCT sees it from the arm's actual pose (true calibration), with the engine's
+    /// simulated scanner, seeded from the world's seed and the capture count.
+    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::rig::OctSpacing) -> Volume {
         let measured = self.plant.scan();
         let ee = self.arm_pose();
         let base_from_oct = ee * self.chain.rig.calibration.ee_from_oct.to_affine();
@@ -356,7 +360,8 @@ impl World {
             let h = measured.sample(t.x, t.y) as f64;
             oct_from_tissue.transform_point3(DVec3::new(t.x, t.y, h)).z
         };
-        renderer.render(nx, ny, nz, spacing, &f)
+        let seed = rats_engine::rng::derive_seed(self.seed, "rig-oct-scan", self.captures as u64);
+        crate::bscan::render(nx, ny, nz, spacing, &f, seed)
     }
 }
 
@@ -455,7 +460,7 @@ impl SimRig {
             let (o, dir) = (rig.oct.clone(), save_dir.clone());
             let sp = rig.calibration.oct_spacing;
             std::thread::spawn(move || {
-                lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], [sp.x_mm, sp.y_mm, sp.z_mm], dir)
+                lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], sp, dir)
             });
         }
         Ok(SimRig {
@@ -486,7 +491,7 @@ impl SimRig {
         let (w, sd) = (self.world.clone(), self.shutdown.clone());
         let (o, dir) = (rig.oct.clone(), self.save_dir.clone());
         let sp = rig.calibration.oct_spacing;
-        std::thread::spawn(move || lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], [sp.x_mm, sp.y_mm, sp.z_mm], dir));
+        std::thread::spawn(move || lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], sp, dir));
         Ok(slave)
     }
 }
@@ -654,7 +659,7 @@ fn lumedica_device(
     w: &Arc<Mutex<World>>,
     shutdown: &AtomicBool,
     size: [usize; 3],
-    spacing: [f64; 3],
+    spacing: rats_engine::rig::OctSpacing,
     save_dir: PathBuf,
 ) {
     use serialport::SerialPort;
@@ -663,7 +668,6 @@ fn lumedica_device(
     let mut buf = [0u8; 256];
     let mut sample = "sample".to_string();
     let mut captured: Option<Volume> = None;
-    let renderer = SimpleRenderer { attenuation_mm: 1.0 };
     while !shutdown.load(Ordering::Relaxed) {
         match port.read(&mut buf) {
             Ok(0) => std::thread::sleep(Duration::from_millis(5)),
@@ -691,12 +695,14 @@ fn lumedica_device(
                         continue;
                     }
                     std::thread::sleep(Duration::from_secs_f64(0.5 * scale));
-                    captured = Some(lock(w).render(size[0], size[1], size[2], spacing, &renderer));
+                    captured = Some(lock(w).render(size[0], size[1], size[2], spacing));
                     let _ = port.write_all(Event::CaptureComplete.encode());
                 }
                 Command::SaveQueueImages => {
                     if let Some(v) = captured.take() {
-                        if v.save_bscans(&save_dir.join(&sample), &sample).is_ok() {
+                        let dir = save_dir.join(&sample);
+                        // Like the vendor software: images only (no spacing sidecar).
+                        if v.save_bscans(&dir, &sample).is_ok() && std::fs::remove_file(dir.join("volume.toml")).is_ok() {
                             let _ = port.write_all(Event::SaveComplete.encode());
                         }
                     }

@@ -364,7 +364,7 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
     let (mut sim, rig) = start_sim(&sc, &scene, 2, false, SCALE, &dir.path().join("oct")).unwrap();
     let dev = connect_sim(&mut sim, &rig).unwrap();
     let log = dir.path().join("loop.mcap");
-    let r = rats_hardware::closed_loop::run_closed_loop_session(&sc, &scene, Mode::Feedback, 2, &CpuEvaluator, dev, &rig, &log, opts()).unwrap();
+    let r = rats_hardware::closed_loop::run_closed_loop_session(&sc, &scene, Mode::Feedback, 2, false, &CpuEvaluator, dev, &rig, &log, opts()).unwrap();
     let truth = rats_engine::metrics::compute(&scene, &sim.world().plant.surface.z_mm);
     let m = &direct.metrics;
     assert!(r.shots > 0 && r.rescans > 0);

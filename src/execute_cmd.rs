@@ -7,7 +7,9 @@ use rats_engine::heightfield::Grid;
 use rats_engine::planner::{Evaluator, PlannedShot};
 use rats_engine::rig::RigConfig;
 use rats_engine::scenario::{Mode, Scenario};
-use rats_hardware::closed_loop::{connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim};
+use rats_hardware::closed_loop::{
+    connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim,
+};
 use rats_hardware::executor::Options;
 use rats_hardware::plan::{Plan, PlanShot};
 use rats_hardware::sim::SimRig;
@@ -120,14 +122,26 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
     let (plan, source, fired) = match (&a.resume, &a.plan) {
         (Some(log), _) => {
             let (p, fired) = resume_info(log)?;
-            eprintln!("resume: {} of {} shots already fired in {}", fired.len(), p.shots.len(), log.display());
+            eprintln!(
+                "resume: {} of {} shots already fired in {}",
+                fired.len(),
+                p.shots.len(),
+                log.display()
+            );
             (p, format!("{} (/plan)", log.display()), fired)
         }
         (None, Some(p)) => (Plan::load(p)?, p.display().to_string(), BTreeSet::new()),
         (None, None) => bail!("rats execute: give a PLAN.json (or --resume FILE.mcap)"),
     };
-    let base = a.resume.clone().or(a.plan.clone()).unwrap_or_else(|| PathBuf::from("session"));
-    let log = a.log.clone().unwrap_or_else(|| default_log_path(&base, a.resume.is_some()));
+    let base = a
+        .resume
+        .clone()
+        .or(a.plan.clone())
+        .unwrap_or_else(|| PathBuf::from("session"));
+    let log = a
+        .log
+        .clone()
+        .unwrap_or_else(|| default_log_path(&base, a.resume.is_some()));
     let opts = Options {
         time_scale: time_scale(a.rig, a.time_scale)?,
         dry_run: a.dry_run,
@@ -137,11 +151,21 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
     let (result, sim) = match a.rig {
         RigKind::Lab => {
             let rig = load_rig(a.config.as_deref())?;
-            let dev = if a.dry_run { dry_devices(&rig)? } else { connect_lab(&rig)? };
-            (execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), None), None)
+            let dev = if a.dry_run {
+                dry_devices(&rig)?
+            } else {
+                connect_lab(&rig)?
+            };
+            (
+                execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), None),
+                None,
+            )
         }
         RigKind::Sim => {
-            let name = plan.scenario.clone().context("--rig sim: the plan names no `scenario` to simulate")?;
+            let name = plan
+                .scenario
+                .clone()
+                .context("--rig sim: the plan names no `scenario` to simulate")?;
             let sc = load_scenario(&name)?;
             let seed = plan.seed.unwrap_or(1);
             let scene = sc.build_scene(seed)?;
@@ -149,7 +173,17 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
             let (mut sim, rig) = start_sim(&sc, &scene, seed, a.ideal, opts.time_scale, &oct_dir)?;
             let dev = connect_sim(&mut sim, &rig)?;
             let grid = *scene.grid();
-            let r = execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), a.final_scan.then_some(&grid));
+            let r = execute_plan(
+                &plan,
+                &source,
+                dev,
+                &rig,
+                &log,
+                opts,
+                &fired,
+                a.resume.as_deref(),
+                a.final_scan.then_some(&grid),
+            );
             if r.is_ok() {
                 let m = rats_engine::metrics::compute(&scene, &sim.world().plant.surface.z_mm);
                 println!("{}", serde_json::to_string_pretty(&json!({"true_metrics": m}))?);
@@ -161,7 +195,12 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
         sim_report(s);
     }
     let r = result.with_context(|| format!("session log: {}", log.display()))?;
-    eprintln!("{} shots fired, {} skipped (fired earlier); log {}", r.fired, r.skipped, log.display());
+    eprintln!(
+        "{} shots fired, {} skipped (fired earlier); log {}",
+        r.fired,
+        r.skipped,
+        log.display()
+    );
     Ok(())
 }
 
@@ -169,11 +208,23 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
 /// contacted.
 fn dry_devices(rig: &RigConfig) -> Result<rats_hardware::executor::Devices> {
     let r = &rig.robot;
-    let arm = rats_hardware::devices::UrClient::connect(&r.host, r.rtde_port, r.script_port, r.rtde_frequency_hz, std::time::Duration::from_secs_f64(r.state_timeout_s))?;
+    let arm = rats_hardware::devices::UrClient::connect(
+        &r.host,
+        r.rtde_port,
+        r.script_port,
+        r.rtde_frequency_hz,
+        std::time::Duration::from_secs_f64(r.state_timeout_s),
+    )?;
     struct NoLaser;
     impl rats_hardware::devices::Laser for NoLaser {
-        fn request(&mut self, r: &rats_hardware::laser_proto::Request) -> rats_hardware::Result<rats_hardware::laser_proto::Reply> {
-            Err(rats_hardware::HwError::Refused(format!("dry run: laser request `{}` not sent", r.action())))
+        fn request(
+            &mut self,
+            r: &rats_hardware::laser_proto::Request,
+        ) -> rats_hardware::Result<rats_hardware::laser_proto::Reply> {
+            Err(rats_hardware::HwError::Refused(format!(
+                "dry run: laser request `{}` not sent",
+                r.action()
+            )))
         }
     }
     Ok(rats_hardware::executor::Devices {
@@ -232,7 +283,13 @@ pub fn cmd_run_rig(
     evaluator: &dyn Evaluator,
 ) -> Result<serde_json::Value> {
     let scene = sc.build_scene(seed)?;
-    let log = log.unwrap_or_else(|| PathBuf::from(format!("rats-out/{}-{mode}-seed{seed}-{}.mcap", sc.file.name, if rig_kind == RigKind::Sim { "sim" } else { "lab" })));
+    let log = log.unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "rats-out/{}-{mode}-seed{seed}-{}.mcap",
+            sc.file.name,
+            if rig_kind == RigKind::Sim { "sim" } else { "lab" }
+        ))
+    });
     let opts = Options {
         time_scale: time_scale(rig_kind, t_scale)?,
         dry_run: false,
@@ -243,7 +300,11 @@ pub fn cmd_run_rig(
         RigKind::Lab => {
             let rig = load_rig(config)?;
             let dev = connect_lab(&rig)?;
-            (run_closed_loop_session(sc, &scene, mode, seed, ideal, evaluator, dev, &rig, &log, opts), None, None)
+            (
+                run_closed_loop_session(sc, &scene, mode, seed, ideal, evaluator, dev, &rig, &log, opts),
+                None,
+                None,
+            )
         }
         RigKind::Sim => {
             let (mut sim, rig) = start_sim(sc, &scene, seed, ideal, opts.time_scale, &log.with_extension("oct"))?;

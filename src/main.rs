@@ -313,7 +313,17 @@ fn run(cli: Cli) -> Result<()> {
                     None => sc.file.run.mode,
                 };
                 let b = Backend::open(backend)?;
-                let m = execute_cmd::cmd_run_rig(&sc, mode, seed, ideal, kind, config.as_deref(), time_scale, log, b.evaluator.as_ref())?;
+                let m = execute_cmd::cmd_run_rig(
+                    &sc,
+                    mode,
+                    seed,
+                    ideal,
+                    kind,
+                    config.as_deref(),
+                    time_scale,
+                    log,
+                    b.evaluator.as_ref(),
+                )?;
                 println!("{}", serde_json::to_string_pretty(&m)?);
                 let _ = (out, json);
                 return Ok(());
@@ -328,7 +338,13 @@ fn run(cli: Cli) -> Result<()> {
             json,
             backend,
             out,
-        } => cmd_plan(scenario.as_deref(), seed, json, &Backend::open(backend)?, out.as_deref()),
+        } => cmd_plan(
+            scenario.as_deref(),
+            seed,
+            json,
+            &Backend::open(backend)?,
+            out.as_deref(),
+        ),
         Command::Execute(a) => execute_cmd::cmd_execute(a),
         Command::Log { action } => execute_cmd::cmd_log(action),
         Command::Sweep {

@@ -19,7 +19,10 @@ horizon = 40
 "#;
 
 fn rats(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rats")).args(args).output().expect("run rats")
+    Command::new(env!("CARGO_BIN_EXE_rats"))
+        .args(args)
+        .output()
+        .expect("run rats")
 }
 
 fn text(b: &[u8]) -> String {
@@ -30,7 +33,16 @@ fn make_plan(dir: &Path) -> PathBuf {
     let sc = dir.join("tiny.toml");
     std::fs::write(&sc, TINY).unwrap();
     let plan = dir.join("plan.json");
-    let o = rats(&["plan", sc.to_str().unwrap(), "--seed", "3", "--backend", "cpu", "--out", plan.to_str().unwrap()]);
+    let o = rats(&[
+        "plan",
+        sc.to_str().unwrap(),
+        "--seed",
+        "3",
+        "--backend",
+        "cpu",
+        "--out",
+        plan.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     plan
 }
@@ -45,25 +57,48 @@ fn plan_out_then_execute_on_the_simulated_rig_then_summarise_the_log() {
         .len();
     assert!(n > 0);
     let log = dir.path().join("s.mcap");
-    let o = rats(&["execute", plan.to_str().unwrap(), "--rig", "sim", "--log", log.to_str().unwrap()]);
+    let o = rats(&[
+        "execute",
+        plan.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--log",
+        log.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o.stderr));
-    assert!(text(&o.stderr).contains("laser emitting = false"), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains("laser emitting = false"),
+        "{}",
+        text(&o.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["true_metrics"]["removed_volume_mm3"].as_f64().unwrap() > 0.1, "{v}");
     let o = rats(&["log", "summary", log.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let s = text(&o.stdout);
-    assert!(s.contains(&format!("{n} planned, {n} fired")) && s.contains("outcome: ok") && s.contains("finished"), "{s}");
+    assert!(
+        s.contains(&format!("{n} planned, {n} fired")) && s.contains("outcome: ok") && s.contains("finished"),
+        "{s}"
+    );
 }
 
 #[test]
 fn a_plan_with_an_unknown_field_is_rejected_naming_file_and_field() {
     let dir = tempfile::tempdir().unwrap();
     let plan = make_plan(dir.path());
-    let t = std::fs::read_to_string(&plan).unwrap().replacen("\"duty_pct\"", "\"power_w\": 3, \"duty_pct\"", 1);
+    let t = std::fs::read_to_string(&plan)
+        .unwrap()
+        .replacen("\"duty_pct\"", "\"power_w\": 3, \"duty_pct\"", 1);
     std::fs::write(&plan, t).unwrap();
     let log = dir.path().join("bad.mcap");
-    let o = rats(&["execute", plan.to_str().unwrap(), "--rig", "sim", "--log", log.to_str().unwrap()]);
+    let o = rats(&[
+        "execute",
+        plan.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--log",
+        log.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let e = text(&o.stderr);
     assert!(e.contains("plan.json") && e.contains("power_w"), "{e}");
@@ -76,8 +111,10 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
     let sc = dir.path().join("tiny.toml");
     std::fs::write(&sc, TINY).unwrap();
     let shots: Vec<serde_json::Value> = (0..12)
-        .map(|i| serde_json::json!({"x_mm": -0.75 + 0.5 * (i % 4) as f64, "y_mm": -0.5 + 0.5 * (i / 4) as f64, "z_mm": 0.0,
-                                    "tilt_x_rad": 0.0, "tilt_y_rad": 0.0, "duty_pct": 35.0}))
+        .map(|i| {
+            serde_json::json!({"x_mm": -0.75 + 0.5 * (i % 4) as f64, "y_mm": -0.5 + 0.5 * (i / 4) as f64, "z_mm": 0.0,
+                                    "tilt_x_rad": 0.0, "tilt_y_rad": 0.0, "duty_pct": 35.0})
+        })
         .collect();
     let plan = dir.path().join("plan.json");
     let p = serde_json::json!({"format": "rats-plan", "version": 1, "frame": "tissue", "scenario": sc.to_str().unwrap(), "seed": 1, "shots": shots});
@@ -89,7 +126,16 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
     let log = dir.path().join("s.mcap");
     // Time scale 0.3: a shot takes ~0.6 s, so the signal lands mid-session.
     let child = Command::new(env!("CARGO_BIN_EXE_rats"))
-        .args(["execute", plan.to_str().unwrap(), "--rig", "sim", "--time-scale", "0.3", "--log", log.to_str().unwrap()])
+        .args([
+            "execute",
+            plan.to_str().unwrap(),
+            "--rig",
+            "sim",
+            "--time-scale",
+            "0.3",
+            "--log",
+            log.to_str().unwrap(),
+        ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -99,19 +145,47 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(1200));
-    let k = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let k = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(k.success());
     let o = child.wait_with_output().unwrap();
     let e = text(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("interrupted") && e.contains("Ctrl-C"), "{e}");
-    assert!(e.contains("laser emitting = false") && e.contains("arm moving = false") && e.contains("interlock violations = 0"), "{e}");
+    assert!(
+        e.contains("laser emitting = false")
+            && e.contains("arm moving = false")
+            && e.contains("interlock violations = 0"),
+        "{e}"
+    );
     let s = text(&rats(&["log", "summary", log.to_str().unwrap()]).stdout);
     assert!(s.contains("finished (summary") && s.contains("outcome: error"), "{s}");
-    let fired: usize = s.split(" planned, ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    let fired: usize = s
+        .split(" planned, ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!(fired > 0 && fired < n, "fired {fired} of {n}");
     let log2 = dir.path().join("r.mcap");
-    let o = rats(&["execute", "--resume", log.to_str().unwrap(), "--rig", "sim", "--log", log2.to_str().unwrap()]);
+    let o = rats(&[
+        "execute",
+        "--resume",
+        log.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--log",
+        log2.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o.stderr));
-    assert!(text(&o.stderr).contains(&format!("{} shots fired, {fired} skipped", n - fired)), "{}", text(&o.stderr));
+    assert!(
+        text(&o.stderr).contains(&format!("{} shots fired, {fired} skipped", n - fired)),
+        "{}",
+        text(&o.stderr)
+    );
 }

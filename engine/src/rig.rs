@@ -429,7 +429,12 @@ impl RigConfig {
                 "the UR5e streams at most 500 Hz",
             ));
         }
-        if let Some(v) = self.robot.scan_joints_deg.iter().find(|v| !(v.is_finite() && v.abs() <= 360.0)) {
+        if let Some(v) = self
+            .robot
+            .scan_joints_deg
+            .iter()
+            .find(|v| !(v.is_finite() && v.abs() <= 360.0))
+        {
             return Err(bad(
                 "robot.scan_joints_deg",
                 v.to_string(),

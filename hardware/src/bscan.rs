@@ -18,12 +18,24 @@ pub fn oct_grid(nx: usize, ny: usize, spacing: &OctSpacing) -> Grid {
     let s = spacing.x_mm.min(spacing.y_mm);
     let w = (nx as f64 - 1.0) * spacing.x_mm;
     let h = (ny as f64 - 1.0) * spacing.y_mm;
-    Grid::centered((w / s).round() as usize + 1, (h / s).round() as usize + 1, s, [0.0, 0.0])
+    Grid::centered(
+        (w / s).round() as usize + 1,
+        (h / s).round() as usize + 1,
+        s,
+        [0.0, 0.0],
+    )
 }
 
 /// Renders a C-scan of a surface given in the OCT frame (`surface_z(x, y)`, mm) with the
 /// engine's simulated scanner (depth attenuation, speckle), seeded.
-pub fn render(nx: usize, ny: usize, nz: usize, spacing: OctSpacing, surface_z: &dyn Fn(f64, f64) -> f64, seed: u64) -> Volume {
+pub fn render(
+    nx: usize,
+    ny: usize,
+    nz: usize,
+    spacing: OctSpacing,
+    surface_z: &dyn Fn(f64, f64) -> f64,
+    seed: u64,
+) -> Volume {
     let grid = oct_grid(nx, ny, &spacing);
     let hf = Heightfield::from_fn(grid, |x, y| surface_z(x, y) as f32);
     let params = ScannerParams {
@@ -118,13 +130,23 @@ mod tests {
         assert_eq!((back.nx, back.ny, back.nz), (nx, ny, nz));
         let g = Grid::centered(20, 14, 0.1, [1.0, -0.5]);
         let hf = surface_in_tissue(&back, &oct_from_tissue, &g).unwrap();
-        let rms = (hf.z_mm.iter().enumerate().map(|(i, z)| {
-            let (x, y) = (g.x_mm(i % g.nx), g.y_mm(i / g.nx));
-            (*z as f64 - truth(x, y)).powi(2)
-        }).sum::<f64>() / g.len() as f64).sqrt();
+        let rms = (hf
+            .z_mm
+            .iter()
+            .enumerate()
+            .map(|(i, z)| {
+                let (x, y) = (g.x_mm(i % g.nx), g.y_mm(i / g.nx));
+                (*z as f64 - truth(x, y)).powi(2)
+            })
+            .sum::<f64>()
+            / g.len() as f64)
+            .sqrt();
         assert!(rms < 0.03, "rms {rms}");
         let far = Grid::centered(20, 14, 0.1, [9.0, 0.0]);
-        assert!(surface_in_tissue(&back, &oct_from_tissue, &far).unwrap_err().to_string().contains("outside the scanned field"));
+        assert!(surface_in_tissue(&back, &oct_from_tissue, &far)
+            .unwrap_err()
+            .to_string()
+            .contains("outside the scanned field"));
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -108,7 +108,10 @@ impl Chain {
     /// unit direction into the tissue.
     pub fn beam_in_tissue(&self, base_from_ee: &DAffine3) -> (DVec3, DVec3) {
         let tissue_from_laser = self.base_from_tissue.inverse() * *base_from_ee * self.ee_from_laser;
-        (tissue_from_laser.translation, -tissue_from_laser.matrix3.z_axis.normalize())
+        (
+            tissue_from_laser.translation,
+            -tissue_from_laser.matrix3.z_axis.normalize(),
+        )
     }
 
     /// Checks a flange pose before anything moves: finite, inside the workspace box, beam
@@ -116,7 +119,9 @@ impl Chain {
     pub fn check(&self, base_from_ee: &DAffine3, q_prev: &[f64; 6], what: &str) -> Result<Target> {
         let t = base_from_ee.translation;
         if !(base_from_ee.matrix3.is_finite() && t.is_finite()) {
-            return Err(HwError::Refused(format!("{what}: pose is not finite: {base_from_ee:?}")));
+            return Err(HwError::Refused(format!(
+                "{what}: pose is not finite: {base_from_ee:?}"
+            )));
         }
         let (lo, hi) = (self.rig.robot.workspace_min_mm, self.rig.robot.workspace_max_mm);
         for k in 0..3 {
@@ -196,8 +201,13 @@ mod tests {
         let mut r = rig();
         r.robot.tilt_max_deg = 5.0;
         let c = Chain::new(&r);
-        let e = c.check(&c.ee_for_shot([0.0; 3], 0.15, 0.0), &c.scan_q, "shot 3").unwrap_err();
-        assert!(e.to_string().contains("tilt") && e.to_string().contains("shot 3"), "{e}");
+        let e = c
+            .check(&c.ee_for_shot([0.0; 3], 0.15, 0.0), &c.scan_q, "shot 3")
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("tilt") && e.to_string().contains("shot 3"),
+            "{e}"
+        );
         let far = c.ee_for_shot([900.0, 0.0, 0.0], 0.0, 0.0);
         let e = c.check(&far, &c.scan_q, "shot 4").unwrap_err();
         assert!(e.to_string().contains("workspace"), "{e}");
@@ -205,9 +215,15 @@ mod tests {
         r2.robot.workspace_min_mm = [-5000.0; 3];
         r2.robot.workspace_max_mm = [5000.0; 3];
         let c2 = Chain::new(&r2);
-        let e = c2.check(&c2.ee_for_shot([0.0, 1500.0, 0.0], 0.0, 0.0), &c2.scan_q, "shot 5").unwrap_err();
+        let e = c2
+            .check(&c2.ee_for_shot([0.0, 1500.0, 0.0], 0.0, 0.0), &c2.scan_q, "shot 5")
+            .unwrap_err();
         assert!(e.to_string().contains("unreachable"), "{e}");
         let nan = c.ee_for_shot([f64::NAN, 0.0, 0.0], 0.0, 0.0);
-        assert!(c.check(&nan, &c.scan_q, "shot 6").unwrap_err().to_string().contains("not finite"));
+        assert!(c
+            .check(&nan, &c.scan_q, "shot 6")
+            .unwrap_err()
+            .to_string()
+            .contains("not finite"));
     }
 }

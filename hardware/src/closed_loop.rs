@@ -59,14 +59,26 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path) -> RigConfig {
 
 /// A simulated rig for a scenario: the world (plant with the scenario's plant settings,
 /// or an ideal one; seeded as `rats run` seeds it) and its devices.
-pub fn start_sim(sc: &Scenario, scene: &Scene, seed: u64, ideal: bool, time_scale: f64, save_dir: &Path) -> Result<(SimRig, RigConfig)> {
+pub fn start_sim(
+    sc: &Scenario,
+    scene: &Scene,
+    seed: u64,
+    ideal: bool,
+    time_scale: f64,
+    save_dir: &Path,
+) -> Result<(SimRig, RigConfig)> {
     let mut rig = sim_rig_config(scene.grid(), save_dir);
-    let params = if ideal { PlantParams::ideal() } else { sc.file.plant.clone() };
+    let params = if ideal {
+        PlantParams::ideal()
+    } else {
+        sc.file.plant.clone()
+    };
     let plant = Plant::new(scene.z0.clone(), params, sc.laser(), rng_for(seed, "plant", 0));
     rig.laser.exposure_s = sc.laser().exposure_s;
     rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
     let world = World::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
-    let sim = SimRig::start(world, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    let sim =
+        SimRig::start(world, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
     rig.robot.rtde_port = sim.rtde.port();
     rig.robot.script_port = sim.script.port();
     rig.laser.port = sim.pi.port();
@@ -76,8 +88,18 @@ pub fn start_sim(sc: &Scenario, scene: &Scene, seed: u64, ideal: bool, time_scal
 
 fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) -> Result<Devices> {
     let r = &rig.robot;
-    let arm = UrClient::connect(&r.host, r.rtde_port, r.script_port, r.rtde_frequency_hz, Duration::from_secs_f64(r.state_timeout_s))?;
-    let pi = PiLaser::new(&rig.laser.host, rig.laser.port, Duration::from_secs_f64(rig.laser.reply_timeout_s))?;
+    let arm = UrClient::connect(
+        &r.host,
+        r.rtde_port,
+        r.script_port,
+        r.rtde_frequency_hz,
+        Duration::from_secs_f64(r.state_timeout_s),
+    )?;
+    let pi = PiLaser::new(
+        &rig.laser.host,
+        rig.laser.port,
+        Duration::from_secs_f64(rig.laser.reply_timeout_s),
+    )?;
     let stopper = pi.clone();
     Ok(Devices {
         arm: Box::new(arm),
@@ -91,7 +113,9 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
 pub fn connect_sim(sim: &mut SimRig, rig: &RigConfig) -> Result<Devices> {
     let port = match sim.take_oct_port() {
         Some(p) => p,
-        None => sim.new_oct_port(rig).map_err(|e| HwError::io("OCT (Lumedica)", "pty", e))?,
+        None => sim
+            .new_oct_port(rig)
+            .map_err(|e| HwError::io("OCT (Lumedica)", "pty", e))?,
     };
     devices(rig, Some(Box::new(LumedicaClient::from_port(Box::new(port)))))
 }
@@ -151,7 +175,13 @@ pub fn execute_plan(
     )?;
     log.write("/plan", &serde_json::to_value(plan).expect("plain data"))?;
     log.flush()?;
-    let todo: Vec<(usize, PlanShot)> = plan.shots.iter().copied().enumerate().filter(|(i, _)| !already_fired.contains(i)).collect();
+    let todo: Vec<(usize, PlanShot)> = plan
+        .shots
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(i, _)| !already_fired.contains(i))
+        .collect();
     let skipped = plan.shots.len() - todo.len();
     let dry = opts.dry_run;
     let result = {
@@ -211,7 +241,15 @@ pub struct LoopResult {
 /// `constraint.plant_allowance = false`. Constraints come from the scenario's structures:
 /// segmenting the rig's first scan for subsurface structures is not done here.
 #[allow(clippy::too_many_arguments)]
-pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, ideal: bool, evaluator: &dyn Evaluator, ex: &mut Executor) -> Result<LoopResult> {
+pub fn closed_loop(
+    sc: &Scenario,
+    scene: &Scene,
+    mode: Mode,
+    seed: u64,
+    ideal: bool,
+    evaluator: &dyn Evaluator,
+    ex: &mut Executor,
+) -> Result<LoopResult> {
     let f = &sc.file;
     let laser = sc.laser();
     let g = GridInfo::from(scene.grid());
@@ -252,7 +290,11 @@ pub fn closed_loop(sc: &Scenario, scene: &Scene, mode: Mode, seed: u64, ideal: b
         }
         let mut plan = planner.plan_tree(&belief, f.planner.nodes, derive_seed(seed, "plan", replans as u64));
         if plan.shots.is_empty() && f.planner.stall_growth > 1 {
-            plan = planner.plan_tree(&belief, f.planner.nodes * f.planner.stall_growth, derive_seed(seed, "plan-retry", replans as u64));
+            plan = planner.plan_tree(
+                &belief,
+                f.planner.nodes * f.planner.stall_growth,
+                derive_seed(seed, "plan-retry", replans as u64),
+            );
         }
         replans += 1;
         ex.event(json!({"kind": "plan", "replan": replans, "shots": plan.shots.len(), "belief_uc_pct": uc}))?;
@@ -329,6 +371,9 @@ pub fn run_closed_loop_session(
 
 /// A default log path next to the plan: `PLAN-session.mcap`, or `-resume.mcap` for a resume.
 pub fn default_log_path(base: &Path, resume: bool) -> PathBuf {
-    let stem = base.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or("session".into());
+    let stem = base
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or("session".into());
     base.with_file_name(format!("{stem}-{}.mcap", if resume { "resume" } else { "session" }))
 }

@@ -82,12 +82,19 @@ fn read_packet(s: &mut TcpStream, codec: &mut Codec, addr: &str) -> Result<Packe
 
 impl UrClient {
     /// Connects: protocol version 2, controller version, output recipe, start.
-    pub fn connect(host: &str, rtde_port: u16, script_port: u16, frequency_hz: f64, state_timeout: Duration) -> Result<Self> {
+    pub fn connect(
+        host: &str,
+        rtde_port: u16,
+        script_port: u16,
+        frequency_hz: f64,
+        state_timeout: Duration,
+    ) -> Result<Self> {
         let io_timeout = Duration::from_secs(3);
         let addr = resolve(UR, host, rtde_port)?;
         let a = addr.to_string();
         let mut s = TcpStream::connect_timeout(&addr, io_timeout).map_err(|e| HwError::io(UR, &a, e))?;
-        s.set_read_timeout(Some(io_timeout)).map_err(|e| HwError::io(UR, &a, e))?;
+        s.set_read_timeout(Some(io_timeout))
+            .map_err(|e| HwError::io(UR, &a, e))?;
         s.set_nodelay(true).ok();
         let mut codec = Codec::default();
         let send = |s: &mut TcpStream, p: Packet| s.write_all(&p.encode()).map_err(|e| HwError::io(UR, &a, e));
@@ -100,7 +107,11 @@ impl UrClient {
         send(&mut s, Packet::GetControllerVersion)?;
         match read_packet(&mut s, &mut codec, &a)? {
             Packet::ControllerVersion(v) if v[0] >= 5 => {}
-            other => return Err(proto(format!("expected a UR e-Series controller (version ≥ 5): {other:?}"))),
+            other => {
+                return Err(proto(format!(
+                    "expected a UR e-Series controller (version ≥ 5): {other:?}"
+                )))
+            }
         }
         send(
             &mut s,
@@ -110,7 +121,9 @@ impl UrClient {
             },
         )?;
         let recipe = match read_packet(&mut s, &mut codec, &a)? {
-            Packet::OutputsReply { recipe, types } if recipe != 0 && types == RobotState::types() => Recipe { id: recipe, types },
+            Packet::OutputsReply { recipe, types } if recipe != 0 && types == RobotState::types() => {
+                Recipe { id: recipe, types }
+            }
             other => return Err(proto(format!("output recipe {OUTPUTS:?} not accepted: {other:?}"))),
         };
         send(&mut s, Packet::Start)?;
@@ -250,7 +263,10 @@ impl Arm for UrClient {
         if s.tcp_pose.iter().chain(&s.q).any(|v| !v.is_finite()) {
             return Err(HwError::Protocol {
                 device: UR,
-                message: format!("non-finite pose reported: actual_TCP_pose {:?}, actual_q {:?}", s.tcp_pose, s.q),
+                message: format!(
+                    "non-finite pose reported: actual_TCP_pose {:?}, actual_q {:?}",
+                    s.tcp_pose, s.q
+                ),
             });
         }
         Ok(s)
@@ -301,8 +317,10 @@ impl Laser for PiLaser {
     fn request(&mut self, r: &Request) -> Result<Reply> {
         let a = self.addr.to_string();
         let mut s = TcpStream::connect_timeout(&self.addr, self.timeout).map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_read_timeout(Some(self.timeout)).map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_write_timeout(Some(self.timeout)).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_read_timeout(Some(self.timeout))
+            .map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_write_timeout(Some(self.timeout))
+            .map_err(|e| HwError::io(PI, &a, e))?;
         s.write_all(&r.encode()).map_err(|e| HwError::io(PI, &a, e))?;
         let t0 = Instant::now();
         let mut buf = Vec::new();
@@ -318,7 +336,10 @@ impl Laser for PiLaser {
             match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
                 Ok(0) => break,
                 Ok(n) => buf.extend_from_slice(&chunk[..n]),
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) && !buf.is_empty() => {
+                Err(e)
+                    if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut)
+                        && !buf.is_empty() =>
+                {
                     return Err(HwError::Protocol {
                         device: PI,
                         message: format!(
@@ -332,7 +353,11 @@ impl Laser for PiLaser {
                 Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
                     return Err(HwError::Timeout {
                         device: PI,
-                        what: format!("the reply to `{}` (got {:?})", r.action(), String::from_utf8_lossy(&buf)),
+                        what: format!(
+                            "the reply to `{}` (got {:?})",
+                            r.action(),
+                            String::from_utf8_lossy(&buf)
+                        ),
                         after_s: t0.elapsed().as_secs_f64(),
                     })
                 }

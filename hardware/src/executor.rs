@@ -194,7 +194,11 @@ impl<'a> Executor<'a> {
                 message: format!(
                     "safety_status = {}{}",
                     s.safety_status,
-                    if s.safety_status == crate::rtde::SAFETY_PROTECTIVE_STOP { " (protective stop)" } else { "" }
+                    if s.safety_status == crate::rtde::SAFETY_PROTECTIVE_STOP {
+                        " (protective stop)"
+                    } else {
+                        ""
+                    }
                 ),
             });
         }
@@ -205,8 +209,14 @@ impl<'a> Executor<'a> {
         self.log.write("/command", &json!({"device": "laser", "request": r}))?;
         let reply = self.dev.laser.request(&r);
         match &reply {
-            Ok(rep) => self.log.write("/reply", &json!({"device": "laser", "action": r.action(), "reply": rep}))?,
-            Err(e) => self.log.write("/reply", &json!({"device": "laser", "action": r.action(), "error": e.to_string()}))?,
+            Ok(rep) => self.log.write(
+                "/reply",
+                &json!({"device": "laser", "action": r.action(), "reply": rep}),
+            )?,
+            Err(e) => self.log.write(
+                "/reply",
+                &json!({"device": "laser", "action": r.action(), "error": e.to_string()}),
+            )?,
         }
         reply
     }
@@ -216,7 +226,8 @@ impl<'a> Executor<'a> {
     pub fn begin(&mut self) -> Result<()> {
         let s = self.state()?;
         self.q_prev = s.q;
-        self.log.write("/pose", &json!({"label": "session start", "state": state_json(&s)}))?;
+        self.log
+            .write("/pose", &json!({"label": "session start", "state": state_json(&s)}))?;
         if !self.opts.dry_run {
             self.laser_request(Request::Stop)?;
             let st = self.laser_request(Request::Status)?;
@@ -246,7 +257,9 @@ impl<'a> Executor<'a> {
         let mut q = self.q_prev;
         let mut out = Vec::with_capacity(shots.len());
         for (i, s) in shots {
-            let t = self.chain.check(&self.shot_pose(s), &q, &format!("{source}: shot {i}"))?;
+            let t = self
+                .chain
+                .check(&self.shot_pose(s), &q, &format!("{source}: shot {i}"))?;
             q = t.q;
             out.push(t);
         }
@@ -258,7 +271,8 @@ impl<'a> Executor<'a> {
         let r = self.rig.robot.clone();
         let (speed, accel) = (r.speed_m_s, r.accel_m_s2);
         let line = self.dev.arm.move_linear(target.ur_pose, speed, accel)?;
-        self.log.write("/command", &json!({"device": "robot", "script": line, "label": label}))?;
+        self.log
+            .write("/command", &json!({"device": "robot", "script": line, "label": label}))?;
         let deadline = self.timeout(self.rig.robot.move_timeout_s);
         let t0 = Instant::now();
         let mut good = 0usize;
@@ -270,7 +284,8 @@ impl<'a> Executor<'a> {
             if last.is_none_or(|l| l.timestamp_s != s.timestamp_s) {
                 let (dp_mm, da) = kinematics::pose_distance(&ur_pose_to_affine_mm(&s.tcp_pose), &target.base_from_ee);
                 let still = last.is_some_and(|l| {
-                    kinematics::pose_distance(&ur_pose_to_affine_mm(&l.tcp_pose), &ur_pose_to_affine_mm(&s.tcp_pose)).0 < 1e-3
+                    kinematics::pose_distance(&ur_pose_to_affine_mm(&l.tcp_pose), &ur_pose_to_affine_mm(&s.tcp_pose)).0
+                        < 1e-3
                 });
                 if dp_mm <= r.settle_tolerance_mm && da.to_degrees() <= r.settle_tolerance_deg && still {
                     good += 1;
@@ -280,14 +295,20 @@ impl<'a> Executor<'a> {
                 last = Some(s);
                 if good >= SETTLE_SAMPLES {
                     self.q_prev = s.q;
-                    self.log.write("/pose", &json!({"label": format!("{label} settled"), "state": state_json(&s), "error_mm": dp_mm}))?;
+                    self.log.write(
+                        "/pose",
+                        &json!({"label": format!("{label} settled"), "state": state_json(&s), "error_mm": dp_mm}),
+                    )?;
                     return Ok(s);
                 }
             }
             if t0.elapsed() > deadline {
                 return Err(HwError::Timeout {
                     device: "robot (RTDE)",
-                    what: format!("{label}: the arm to settle within {} mm / {}°", r.settle_tolerance_mm, r.settle_tolerance_deg),
+                    what: format!(
+                        "{label}: the arm to settle within {} mm / {}°",
+                        r.settle_tolerance_mm, r.settle_tolerance_deg
+                    ),
                     after_s: t0.elapsed().as_secs_f64(),
                 });
             }
@@ -297,7 +318,11 @@ impl<'a> Executor<'a> {
 
     fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<()> {
         let s = self.state()?;
-        let d = kinematics::pose_distance(&ur_pose_to_affine_mm(&s.tcp_pose), &ur_pose_to_affine_mm(&settled.tcp_pose)).0;
+        let d = kinematics::pose_distance(
+            &ur_pose_to_affine_mm(&s.tcp_pose),
+            &ur_pose_to_affine_mm(&settled.tcp_pose),
+        )
+        .0;
         if d > self.rig.robot.settle_tolerance_mm {
             return Err(HwError::Device {
                 device: "robot (RTDE)",
@@ -373,7 +398,10 @@ impl<'a> Executor<'a> {
         let n = self.rig.laser.window_cleaning_every as usize;
         if n > 0 && self.shots_since_clean >= n {
             self.shots_since_clean = 0;
-            self.log.write("/event", &json!({"kind": "window_cleaning", "after_shot": index, "pause_s": l.window_cleaning_pause_s}))?;
+            self.log.write(
+                "/event",
+                &json!({"kind": "window_cleaning", "after_shot": index, "pause_s": l.window_cleaning_pause_s}),
+            )?;
             self.wait(self.scaled(l.window_cleaning_pause_s))?;
         }
         Ok(())
@@ -394,13 +422,18 @@ impl<'a> Executor<'a> {
             device: "OCT (Lumedica)",
             message: "no OCT scanner connected".into(),
         })?;
-        self.log.write("/command", &json!({"device": "oct", "line": format!("SetSampleName {name}")}))?;
+        self.log.write(
+            "/command",
+            &json!({"device": "oct", "line": format!("SetSampleName {name}")}),
+        )?;
         oct.set_sample_name(&name)?;
-        self.log.write("/command", &json!({"device": "oct", "line": "StartCapture VolumeScan"}))?;
+        self.log
+            .write("/command", &json!({"device": "oct", "line": "StartCapture VolumeScan"}))?;
         let r = oct.capture(capture_to);
         self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "CaptureComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
         r?;
-        self.log.write("/command", &json!({"device": "oct", "line": "SaveQueueImages"}))?;
+        self.log
+            .write("/command", &json!({"device": "oct", "line": "SaveQueueImages"}))?;
         let r = oct.save(save_to);
         self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "SaveQueueImagesComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
         r?;
@@ -432,7 +465,11 @@ impl<'a> Executor<'a> {
             }
         }
         self.laser_on.store(false, Ordering::SeqCst);
-        let arm = if self.opts.dry_run { Ok(String::new()) } else { self.dev.arm.stop() };
+        let arm = if self.opts.dry_run {
+            Ok(String::new())
+        } else {
+            self.dev.arm.stop()
+        };
         let _ = self.log.write(
             "/event",
             &json!({"kind": "stop", "why": why, "laser_stop": laser.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string()),

@@ -297,11 +297,20 @@ mod tests {
             for _ in 0..40 {
                 if let Some(q) = numeric_ik(&t, random_q(&mut rng)) {
                     checked += 1;
-                    let near = sols.iter().map(|s| joint_distance(&s.map(wrap), &q).min(
-                        // angles near ±π may wrap differently
-                        s.iter().zip(&q).map(|(a, b)| wrap(a - b).abs()).fold(0.0, f64::max),
-                    )).fold(f64::INFINITY, f64::min);
-                    assert!(near < 1e-5, "numeric solution {q:?} not among the {} analytical ones", sols.len());
+                    let near = sols
+                        .iter()
+                        .map(|s| {
+                            joint_distance(&s.map(wrap), &q).min(
+                                // angles near ±π may wrap differently
+                                s.iter().zip(&q).map(|(a, b)| wrap(a - b).abs()).fold(0.0, f64::max),
+                            )
+                        })
+                        .fold(f64::INFINITY, f64::min);
+                    assert!(
+                        near < 1e-5,
+                        "numeric solution {q:?} not among the {} analytical ones",
+                        sols.len()
+                    );
                 }
             }
         }

@@ -107,7 +107,10 @@ impl Reply {
         let shown = String::from_utf8_lossy(bytes);
         let r: Reply = serde_json::from_slice(bytes).map_err(|e| HwError::Protocol {
             device: DEV,
-            message: format!("reply to `{}` is not a valid reply object ({e}): {shown:?}", request.action()),
+            message: format!(
+                "reply to `{}` is not a valid reply object ({e}): {shown:?}",
+                request.action()
+            ),
         })?;
         match r.status.as_str() {
             "ok" => {}
@@ -155,7 +158,10 @@ mod tests {
     #[test]
     fn requests_are_the_documented_json() {
         let s = |r: Request| String::from_utf8(r.encode()).unwrap();
-        assert_eq!(s(Request::Start { duty_cycle: 0.0 }), r#"{"action":"start","duty_cycle":0.0}"#);
+        assert_eq!(
+            s(Request::Start { duty_cycle: 0.0 }),
+            r#"{"action":"start","duty_cycle":0.0}"#
+        );
         assert_eq!(
             s(Request::SetPwm {
                 duty_cycle: 42.5,
@@ -180,7 +186,13 @@ mod tests {
         assert!(!r.emitting());
         let r = Reply::decode(br#"{"status":"ok","running":true,"duty_cycle":40}"#, &st).unwrap();
         assert!(r.emitting());
-        for bad in [&b"garbage"[..], br#"{"status":"ok"}"#, br#"[1,2]"#, br#"{"status":"maybe"}"#, b""] {
+        for bad in [
+            &b"garbage"[..],
+            br#"{"status":"ok"}"#,
+            br#"[1,2]"#,
+            br#"{"status":"maybe"}"#,
+            b"",
+        ] {
             let e = Reply::decode(bad, &st).unwrap_err();
             assert!(matches!(e, HwError::Protocol { .. }), "{e}");
         }

@@ -18,7 +18,9 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 /// Topics and the JSON schema title of each.
-pub const TOPICS: [&str; 9] = ["/session", "/plan", "/command", "/reply", "/pose", "/scan", "/shot", "/metrics", "/event"];
+pub const TOPICS: [&str; 9] = [
+    "/session", "/plan", "/command", "/reply", "/pose", "/scan", "/shot", "/metrics", "/event",
+];
 
 /// An open session log.
 pub struct SessionLog {
@@ -64,9 +66,15 @@ impl SessionLog {
                 "additionalProperties": true
             });
             let sid = w
-                .add_schema(&format!("rats{}", t.replace('/', ".")), "jsonschema", schema.to_string().as_bytes())
+                .add_schema(
+                    &format!("rats{}", t.replace('/', ".")),
+                    "jsonschema",
+                    schema.to_string().as_bytes(),
+                )
                 .map_err(|e| log_err(path, e))?;
-            let cid = w.add_channel(sid, t, "json", &BTreeMap::new()).map_err(|e| log_err(path, e))?;
+            let cid = w
+                .add_channel(sid, t, "json", &BTreeMap::new())
+                .map_err(|e| log_err(path, e))?;
             channels.insert(t, cid);
         }
         Ok(SessionLog {
@@ -88,7 +96,10 @@ impl SessionLog {
             .channels
             .get(topic)
             .ok_or_else(|| log_err(&self.path, format!("unknown topic {topic}")))?;
-        let w = self.writer.as_mut().ok_or_else(|| log_err(&self.path, "log already finished"))?;
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| log_err(&self.path, "log already finished"))?;
         self.seq += 1;
         let t = now_ns();
         w.write_to_known_channel(
@@ -172,7 +183,8 @@ pub fn read_log(path: &Path) -> Result<LogContents> {
         };
         let topic = m.channel.topic.clone();
         *c.counts.entry(topic.clone()).or_default() += 1;
-        let v: Value = serde_json::from_slice(&m.data).map_err(|e| log_err(path, format!("{topic}: message is not JSON: {e}")))?;
+        let v: Value =
+            serde_json::from_slice(&m.data).map_err(|e| log_err(path, format!("{topic}: message is not JSON: {e}")))?;
         match topic.as_str() {
             "/plan" => c.plan = Some(v),
             "/session" => {
@@ -207,8 +219,15 @@ pub fn summary(path: &Path) -> Result<String> {
     let mut s = format!("{}\n", path.display());
     s += &format!(
         "  file: {}{}\n",
-        if c.finished { "finished (summary and footer present)" } else { "NOT finished (no footer: the session was cut off)" },
-        c.damaged.as_ref().map(|d| format!("; damaged after the last good record: {d}")).unwrap_or_default()
+        if c.finished {
+            "finished (summary and footer present)"
+        } else {
+            "NOT finished (no footer: the session was cut off)"
+        },
+        c.damaged
+            .as_ref()
+            .map(|d| format!("; damaged after the last good record: {d}"))
+            .unwrap_or_default()
     );
     for (t, n) in &c.counts {
         s += &format!("  {t:<10} {n:>6} messages\n");

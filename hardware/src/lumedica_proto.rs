@@ -130,10 +130,12 @@ impl LineBuffer {
             return Ok(None);
         };
         let line: Vec<u8> = self.buf.drain(..=i).collect();
-        String::from_utf8(line[..i].to_vec()).map(Some).map_err(|_| HwError::Protocol {
-            device: DEV,
-            message: format!("line is not UTF-8: {:?}", String::from_utf8_lossy(&line)),
-        })
+        String::from_utf8(line[..i].to_vec())
+            .map(Some)
+            .map_err(|_| HwError::Protocol {
+                device: DEV,
+                message: format!("line is not UTF-8: {:?}", String::from_utf8_lossy(&line)),
+            })
     }
 }
 
@@ -164,8 +166,14 @@ mod tests {
         b.push(b"Capture");
         assert_eq!(b.next_line().unwrap(), None);
         b.push(b"Complete\r\nSaveQueueImagesComplete\n");
-        assert_eq!(Event::decode(&b.next_line().unwrap().unwrap()).unwrap(), Event::CaptureComplete);
-        assert_eq!(Event::decode(&b.next_line().unwrap().unwrap()).unwrap(), Event::SaveComplete);
+        assert_eq!(
+            Event::decode(&b.next_line().unwrap().unwrap()).unwrap(),
+            Event::CaptureComplete
+        );
+        assert_eq!(
+            Event::decode(&b.next_line().unwrap().unwrap()).unwrap(),
+            Event::SaveComplete
+        );
         assert!(Event::decode("CaptureFailed").is_err());
     }
 }

@@ -121,17 +121,29 @@ impl Plan {
             reason: reason.into(),
         };
         if self.format != "rats-plan" {
-            return Err(bad("format".into(), format!("{:?}", self.format), "must be \"rats-plan\""));
+            return Err(bad(
+                "format".into(),
+                format!("{:?}", self.format),
+                "must be \"rats-plan\"",
+            ));
         }
         if self.version != 1 {
-            return Err(bad("version".into(), self.version.to_string(), "only version 1 is known"));
+            return Err(bad(
+                "version".into(),
+                self.version.to_string(),
+                "only version 1 is known",
+            ));
         }
         if self.frame != "tissue" {
             return Err(bad("frame".into(), format!("{:?}", self.frame), "must be \"tissue\""));
         }
         if let Some(b) = self.bounds_mm {
             if b.iter().any(|v| !v.is_finite()) || b[0] >= b[2] || b[1] >= b[3] {
-                return Err(bad("bounds_mm".into(), format!("{b:?}"), "must be finite [xmin, ymin, xmax, ymax] with min < max"));
+                return Err(bad(
+                    "bounds_mm".into(),
+                    format!("{b:?}"),
+                    "must be finite [xmin, ymin, xmax, ymax] with min < max",
+                ));
             }
         }
         for (i, s) in self.shots.iter().enumerate() {
@@ -153,18 +165,34 @@ impl Plan {
             }
             for (name, v) in [("tilt_x_rad", s.tilt_x_rad), ("tilt_y_rad", s.tilt_y_rad)] {
                 if v.abs() > TILT_LIMIT_RAD + 1e-6 {
-                    return Err(bad(f(name), v.to_string(), "must be within ±0.1754 rad (the 10° tilt limit)"));
+                    return Err(bad(
+                        f(name),
+                        v.to_string(),
+                        "must be within ±0.1754 rad (the 10° tilt limit)",
+                    ));
                 }
             }
             if s.z_mm.abs() > 50.0 {
-                return Err(bad(f("z_mm"), s.z_mm.to_string(), "must be within ±50 mm of the tissue frame origin"));
+                return Err(bad(
+                    f("z_mm"),
+                    s.z_mm.to_string(),
+                    "must be within ±50 mm of the tissue frame origin",
+                ));
             }
             if let Some(b) = self.bounds_mm {
                 if s.x_mm < b[0] || s.x_mm > b[2] {
-                    return Err(bad(f("x_mm"), s.x_mm.to_string(), &format!("outside bounds_mm x range [{}, {}]", b[0], b[2])));
+                    return Err(bad(
+                        f("x_mm"),
+                        s.x_mm.to_string(),
+                        &format!("outside bounds_mm x range [{}, {}]", b[0], b[2]),
+                    ));
                 }
                 if s.y_mm < b[1] || s.y_mm > b[3] {
-                    return Err(bad(f("y_mm"), s.y_mm.to_string(), &format!("outside bounds_mm y range [{}, {}]", b[1], b[3])));
+                    return Err(bad(
+                        f("y_mm"),
+                        s.y_mm.to_string(),
+                        &format!("outside bounds_mm y range [{}, {}]", b[1], b[3]),
+                    ));
                 }
             }
         }
@@ -200,16 +228,27 @@ mod tests {
 
     #[test]
     fn plan_round_trips_and_bad_plans_name_file_field_value() {
-        let p = Plan::new(Some("square_well".into()), Some(1), Some([-5.0, -5.0, 5.0, 5.0]), vec![shot(); 3]);
+        let p = Plan::new(
+            Some("square_well".into()),
+            Some(1),
+            Some([-5.0, -5.0, 5.0, 5.0]),
+            vec![shot(); 3],
+        );
         let text = serde_json::to_string(&p).unwrap();
         assert_eq!(Plan::from_json(&text, "p.json").unwrap(), p);
         let cases = [
             (text.replace("\"seed\"", "\"sead\""), "sead"),
             (text.replacen("40.0", "140.0", 1), "shots[0].duty_pct"),
-            (text.replacen("\"tilt_x_rad\":0.1", "\"tilt_x_rad\":0.5", 1), "shots[0].tilt_x_rad"),
+            (
+                text.replacen("\"tilt_x_rad\":0.1", "\"tilt_x_rad\":0.5", 1),
+                "shots[0].tilt_x_rad",
+            ),
             (text.replacen("\"x_mm\":0.5", "\"x_mm\":7.5", 1), "shots[0].x_mm"),
             (text.replace("\"version\":1", "\"version\":2"), "version"),
-            (text.replacen("\"duty_pct\":40.0}", "\"duty_pct\":40.0,\"power\":3}", 1), "power"),
+            (
+                text.replacen("\"duty_pct\":40.0}", "\"duty_pct\":40.0,\"power\":3}", 1),
+                "power",
+            ),
         ];
         for (t, want) in cases {
             let e = Plan::from_json(&t, "p.json").unwrap_err().to_string();

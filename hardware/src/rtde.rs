@@ -154,9 +154,7 @@ impl Packet {
         let mut p = Vec::new();
         match self {
             Packet::RequestProtocolVersion(v) => p.extend_from_slice(&v.to_be_bytes()),
-            Packet::ProtocolVersionReply(ok)
-            | Packet::StartReply(ok)
-            | Packet::PauseReply(ok) => p.push(*ok as u8),
+            Packet::ProtocolVersionReply(ok) | Packet::StartReply(ok) | Packet::PauseReply(ok) => p.push(*ok as u8),
             Packet::GetControllerVersion | Packet::Start | Packet::Pause => {}
             Packet::ControllerVersion(v) => v.iter().for_each(|x| p.extend_from_slice(&x.to_be_bytes())),
             Packet::SetupOutputs { frequency_hz, names } => {
@@ -205,7 +203,11 @@ impl Packet {
             String::from_utf8(b.to_vec()).map_err(|_| protocol(format!("packet '{}': text is not UTF-8", kind as char)))
         };
         let list = |b: &[u8]| -> Result<Vec<String>> {
-            Ok(text(b)?.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect())
+            Ok(text(b)?
+                .split(',')
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+                .collect())
         };
         use Side::*;
         Ok(match (kind, from) {
@@ -392,14 +394,18 @@ impl RobotState {
     /// Reads the [`OUTPUTS`] recipe's values.
     pub fn from_values(v: &[Value]) -> Result<Self> {
         match v {
-            [Value::Double(t), Value::Vector6(p), Value::Vector6(q), Value::Int32(m), Value::Int32(s)] => Ok(RobotState {
-                timestamp_s: *t,
-                tcp_pose: *p,
-                q: *q,
-                robot_mode: *m,
-                safety_status: *s,
-            }),
-            other => Err(protocol(format!("data package does not match the output recipe: {other:?}"))),
+            [Value::Double(t), Value::Vector6(p), Value::Vector6(q), Value::Int32(m), Value::Int32(s)] => {
+                Ok(RobotState {
+                    timestamp_s: *t,
+                    tcp_pose: *p,
+                    q: *q,
+                    robot_mode: *m,
+                    safety_status: *s,
+                })
+            }
+            other => Err(protocol(format!(
+                "data package does not match the output recipe: {other:?}"
+            ))),
         }
     }
 
@@ -416,7 +422,9 @@ impl RobotState {
 
     /// The types of [`OUTPUTS`].
     pub fn types() -> Vec<String> {
-        ["DOUBLE", "VECTOR6D", "VECTOR6D", "INT32", "INT32"].map(String::from).to_vec()
+        ["DOUBLE", "VECTOR6D", "VECTOR6D", "INT32", "INT32"]
+            .map(String::from)
+            .to_vec()
     }
 }
 
@@ -431,7 +439,10 @@ mod tests {
         c.push(&[0, 4, b'V']);
         assert_eq!(c.next_packet(Side::Controller).unwrap(), None, "partial packet");
         c.push(&[1]);
-        assert_eq!(c.next_packet(Side::Controller).unwrap(), Some(Packet::ProtocolVersionReply(true)));
+        assert_eq!(
+            c.next_packet(Side::Controller).unwrap(),
+            Some(Packet::ProtocolVersionReply(true))
+        );
     }
 
     #[test]
@@ -501,7 +512,11 @@ mod tests {
         assert!(c.next_packet(Side::Controller).is_err());
         let mut c = Codec::default();
         c.push(&[0, 3, b'Z']);
-        assert!(c.next_packet(Side::Controller).unwrap_err().to_string().contains("0x5a"));
+        assert!(c
+            .next_packet(Side::Controller)
+            .unwrap_err()
+            .to_string()
+            .contains("0x5a"));
         assert!(Packet::decode(b'M', &[10, b'a'], Side::Controller).is_err());
     }
 }

@@ -16,8 +16,7 @@
 //!
 //! Faults (see [`Faults`]) are switched on by tests and each fires once.
 
-use rats_engine::oct::Volume;
-use crate::chain::{m_to_mm, ur_pose_to_affine_mm, affine_mm_to_ur_pose, Chain};
+use crate::chain::{affine_mm_to_ur_pose, m_to_mm, ur_pose_to_affine_mm, Chain};
 use crate::kinematics;
 use crate::laser_proto::{Reply, Request};
 use crate::lumedica_proto::{Command, Event, LineBuffer};
@@ -25,6 +24,7 @@ use crate::rtde::{self, Codec, Packet, Recipe, RobotState, Side};
 use crate::urscript::Script;
 use glam::{DAffine3, DQuat, DVec3};
 use rats_engine::heightfield::Heightfield;
+use rats_engine::oct::Volume;
 use rats_engine::planner::PlannedShot;
 use rats_engine::plant::Plant;
 use rats_engine::rig::RigConfig;
@@ -229,7 +229,8 @@ impl World {
                     self.safety_status = rtde::SAFETY_PROTECTIVE_STOP;
                     return;
                 }
-                let (dp_m, dr) = kinematics::pose_distance(&crate::chain::mm_to_m(&self.pose), &crate::chain::mm_to_m(&to));
+                let (dp_m, dr) =
+                    kinematics::pose_distance(&crate::chain::mm_to_m(&self.pose), &crate::chain::mm_to_m(&to));
                 // Trapezoid-ish duration; orientation moves at 1 rad/s.
                 let dur = (dp_m / v + v / a).max(dr) * self.time_scale;
                 if self.laser_emitting() {
@@ -416,7 +417,10 @@ pub struct SimRig {
     shutdown: Arc<AtomicBool>,
 }
 
-fn spawn_listener(shutdown: Arc<AtomicBool>, handler: impl Fn(TcpStream) + Send + Sync + 'static) -> std::io::Result<SocketAddr> {
+fn spawn_listener(
+    shutdown: Arc<AtomicBool>,
+    handler: impl Fn(TcpStream) + Send + Sync + 'static,
+) -> std::io::Result<SocketAddr> {
     let l = TcpListener::bind("127.0.0.1:0")?;
     l.set_nonblocking(true)?;
     let addr = l.local_addr()?;
@@ -459,9 +463,7 @@ impl SimRig {
             let (w, sd) = (world.clone(), shutdown.clone());
             let (o, dir) = (rig.oct.clone(), save_dir.clone());
             let sp = rig.calibration.oct_spacing;
-            std::thread::spawn(move || {
-                lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], sp, dir)
-            });
+            std::thread::spawn(move || lumedica_device(master, &w, &sd, [o.a_scans, o.b_scans, o.depth_px], sp, dir));
         }
         Ok(SimRig {
             world,
@@ -531,9 +533,17 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<World>>, shutdown: &AtomicBool) 
                     let types: Vec<String> = names
                         .iter()
                         .zip(RobotState::types())
-                        .map(|(n, t)| if rtde::OUTPUTS.contains(&n.as_str()) { t } else { "NOT_FOUND".into() })
+                        .map(|(n, t)| {
+                            if rtde::OUTPUTS.contains(&n.as_str()) {
+                                t
+                            } else {
+                                "NOT_FOUND".into()
+                            }
+                        })
                         .collect();
-                    let ok = names.iter().map(String::as_str).eq(rtde::OUTPUTS) && frequency_hz > 0.0 && frequency_hz <= 500.0;
+                    let ok = names.iter().map(String::as_str).eq(rtde::OUTPUTS)
+                        && frequency_hz > 0.0
+                        && frequency_hz <= 500.0;
                     if ok {
                         recipe_id = 1;
                         period = Duration::from_secs_f64(1.0 / frequency_hz);
@@ -647,7 +657,11 @@ fn pi_session(mut s: TcpStream, w: &Arc<Mutex<World>>) {
             let _ = s.read(&mut chunk);
             return;
         }
-        let bytes = if garbage { b"\x00\x17ok?{".to_vec() } else { reply.encode() };
+        let bytes = if garbage {
+            b"\x00\x17ok?{".to_vec()
+        } else {
+            reply.encode()
+        };
         if s.write_all(&bytes).is_err() {
             return;
         }
@@ -702,7 +716,8 @@ fn lumedica_device(
                     if let Some(v) = captured.take() {
                         let dir = save_dir.join(&sample);
                         // Like the vendor software: images only (no spacing sidecar).
-                        if v.save_bscans(&dir, &sample).is_ok() && std::fs::remove_file(dir.join("volume.toml")).is_ok() {
+                        if v.save_bscans(&dir, &sample).is_ok() && std::fs::remove_file(dir.join("volume.toml")).is_ok()
+                        {
                             let _ = port.write_all(Event::SaveComplete.encode());
                         }
                     }

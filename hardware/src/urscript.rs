@@ -105,7 +105,9 @@ impl Script {
                     v: kw(&tail, "v=")?,
                 })
             }
-            "stopl" | "stopj" => Ok(Script::Stopl(nums(args)?.first().copied().ok_or_else(|| bad("no argument"))?)),
+            "stopl" | "stopj" => Ok(Script::Stopl(
+                nums(args)?.first().copied().ok_or_else(|| bad("no argument"))?,
+            )),
             _ => Err(bad("unsupported command")),
         }
     }

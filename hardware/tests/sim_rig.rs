@@ -1,6 +1,7 @@
 //! End-to-end tests of the executor against the simulated devices, through real
 //! sockets and a pty: the happy path, every fault path, resume and dry run.
 
+use rats_engine::rig::RigConfig;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_hardware::closed_loop::{connect_sim, execute_plan, resume_info, start_sim};
@@ -8,7 +9,6 @@ use rats_hardware::executor::Options;
 use rats_hardware::log::read_log;
 use rats_hardware::plan::{Plan, PlanShot};
 use rats_hardware::sim::{Faults, SimRig};
-use rats_engine::rig::RigConfig;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -71,7 +71,13 @@ fn opts() -> Options {
     }
 }
 
-fn run(s: &mut Setup, p: &Plan, log: &Path, o: Options, fired: &BTreeSet<usize>) -> rats_hardware::Result<rats_hardware::closed_loop::ExecReport> {
+fn run(
+    s: &mut Setup,
+    p: &Plan,
+    log: &Path,
+    o: Options,
+    fired: &BTreeSet<usize>,
+) -> rats_hardware::Result<rats_hardware::closed_loop::ExecReport> {
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
     execute_plan(p, "plan.json", dev, &s.rig, log, o, fired, None, None)
 }
@@ -83,13 +89,20 @@ fn assert_safe_end(s: &Setup, log: &Path, want_error: &str, err: &rats_hardware:
     assert!(msg.contains(want_error), "error {msg:?} should mention {want_error:?}");
     std::thread::sleep(Duration::from_millis(30));
     let mut w = s.sim.world();
-    assert!(!w.laser_emitting(), "the simulated Pi says the laser is on after: {msg}");
+    assert!(
+        !w.laser_emitting(),
+        "the simulated Pi says the laser is on after: {msg}"
+    );
     assert!(!w.arm_moving(), "the arm still moves after: {msg}");
     assert_eq!(w.interlock_violations, 0);
     drop(w);
     let c = read_log(log).unwrap();
     assert!(c.finished && c.damaged.is_none(), "log not complete");
-    assert!(c.errors.iter().any(|e| e.contains(want_error)), "log errors {:?}", c.errors);
+    assert!(
+        c.errors.iter().any(|e| e.contains(want_error)),
+        "log errors {:?}",
+        c.errors
+    );
 }
 
 /// Resumes from `log` with the faults cleared; every planned shot ends up fired exactly
@@ -105,11 +118,19 @@ fn resume_completes_without_repeats(s: &mut Setup, log: &Path, n: usize) {
     assert_eq!(r.skipped, fired.len());
     assert_eq!(r.fired, n - fired.len());
     let w = s.sim.world();
-    assert_eq!(w.emissions.len(), n, "total emissions over both sessions (before resume: {before})");
+    assert_eq!(
+        w.emissions.len(),
+        n,
+        "total emissions over both sessions (before resume: {before})"
+    );
     // No aim repeated: each emission hit a different planned point.
     let mut seen = BTreeSet::new();
     for e in &w.emissions {
-        assert!(seen.insert(((e.hit_mm[0] * 10.0).round() as i64, (e.hit_mm[1] * 10.0).round() as i64)), "repeated shot at {:?}", e.hit_mm);
+        assert!(
+            seen.insert(((e.hit_mm[0] * 10.0).round() as i64, (e.hit_mm[1] * 10.0).round() as i64)),
+            "repeated shot at {:?}",
+            e.hit_mm
+        );
     }
     let c = read_log(&log2).unwrap();
     let all: BTreeSet<usize> = c.fired.clone();
@@ -137,7 +158,10 @@ fn plan_runs_through_the_sockets_and_cuts_where_the_beam_meets_the_tissue() {
         let v = rats_engine::lti::beam_direction(sh.tilt_x_rad as f32, sh.tilt_y_rad as f32);
         let t = (e.hit_mm[2] - sh.z_mm) / v[2] as f64;
         let (x, y) = (sh.x_mm + t * v[0] as f64, sh.y_mm + t * v[1] as f64);
-        assert!((e.hit_mm[0] - x).abs() < 0.06 && (e.hit_mm[1] - y).abs() < 0.06, "{e:?} vs {sh:?}");
+        assert!(
+            (e.hit_mm[0] - x).abs() < 0.06 && (e.hit_mm[1] - y).abs() < 0.06,
+            "{e:?} vs {sh:?}"
+        );
         assert!((e.exposure_fraction - 1.0).abs() < 1e-12);
         assert!(!e.arm_moved);
     }
@@ -200,12 +224,34 @@ fn oct_capture_timeout_is_an_error_and_resume_fires_nothing_again() {
     let p = plan(4);
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
     let grid = *s.scene.grid();
-    let e = execute_plan(&p, "plan.json", dev, &s.rig, &log, opts(), &BTreeSet::new(), None, Some(&grid)).unwrap_err();
+    let e = execute_plan(
+        &p,
+        "plan.json",
+        dev,
+        &s.rig,
+        &log,
+        opts(),
+        &BTreeSet::new(),
+        None,
+        Some(&grid),
+    )
+    .unwrap_err();
     assert_safe_end(&s, &log, "CaptureComplete", &e);
     let (p2, fired) = resume_info(&log).unwrap();
     assert_eq!(fired.len(), 4);
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
-    let r = execute_plan(&p2, "plan.json", dev, &s.rig, &s.dir.path().join("r.mcap"), opts(), &fired, None, Some(&grid)).unwrap();
+    let r = execute_plan(
+        &p2,
+        "plan.json",
+        dev,
+        &s.rig,
+        &s.dir.path().join("r.mcap"),
+        opts(),
+        &fired,
+        None,
+        Some(&grid),
+    )
+    .unwrap();
     assert_eq!((r.fired, r.skipped), (0, 4));
     assert_eq!(s.sim.world().emissions.len(), 4);
     // The rescan through B-scans sees the cut: the surface is below the initial one.
@@ -215,7 +261,12 @@ fn oct_capture_timeout_is_an_error_and_resume_fires_nothing_again() {
     assert!(lo < -0.5, "deepest scanned point {lo}");
     // Away from the steep crater walls (where the 0.07 mm repositioning error dominates)
     // the scan is the truth plus 0.02 mm speckle: the median error is well below 0.05 mm.
-    let mut d: Vec<f64> = scan.z_mm.iter().zip(&truth.z_mm).map(|(a, b)| ((a - b) as f64).abs()).collect();
+    let mut d: Vec<f64> = scan
+        .z_mm
+        .iter()
+        .zip(&truth.z_mm)
+        .map(|(a, b)| ((a - b) as f64).abs())
+        .collect();
     d.sort_by(f64::total_cmp);
     assert!(d[d.len() / 2] < 0.03, "median |scan - truth| {} mm", d[d.len() / 2]);
 }
@@ -258,7 +309,10 @@ fn ctrl_c_mid_shot_stops_the_laser_and_the_shot_is_not_repeated() {
     let watcher = std::thread::spawn(move || loop {
         let (on, n) = {
             let w = world.lock().unwrap();
-            (w.laser_emitting(), w.laser_requests.iter().filter(|a| *a == "set_pwm").count())
+            (
+                w.laser_emitting(),
+                w.laser_requests.iter().filter(|a| *a == "set_pwm").count(),
+            )
         };
         if on && n == 3 {
             cancel.store(true, Ordering::SeqCst); // what the Ctrl-C handler does
@@ -303,7 +357,10 @@ fn watchdog_stops_the_laser_when_the_executor_stalls() {
     });
     let e = run(&mut s, &plan(3), &log, o, &BTreeSet::new()).unwrap_err();
     let on_for = watcher.join().unwrap();
-    assert!(on_for < Duration::from_millis(1000), "the watchdog acted after {on_for:?}, during the 1.5 s stall");
+    assert!(
+        on_for < Duration::from_millis(1000),
+        "the watchdog acted after {on_for:?}, during the 1.5 s stall"
+    );
     assert_safe_end(&s, &log, "watchdog", &e);
     resume_completes_without_repeats(&mut s, &log, 3);
 }
@@ -316,10 +373,17 @@ fn out_of_reach_shot_is_refused_before_anything_moves() {
     p.shots[3].x_mm = 900.0; // outside the workspace box
     let log = log_path(&s);
     let e = run(&mut s, &p, &log, opts(), &BTreeSet::new()).unwrap_err();
-    assert!(e.to_string().contains("shot 3") && e.to_string().contains("workspace"), "{e}");
+    assert!(
+        e.to_string().contains("shot 3") && e.to_string().contains("workspace"),
+        "{e}"
+    );
     let w = s.sim.world();
     assert_eq!(w.moves, 0, "nothing moved");
-    assert!(!w.laser_requests.iter().any(|a| a == "start" || a == "set_pwm"), "{:?}", w.laser_requests);
+    assert!(
+        !w.laser_requests.iter().any(|a| a == "start" || a == "set_pwm"),
+        "{:?}",
+        w.laser_requests
+    );
     assert!(w.emissions.is_empty());
     drop(w);
     assert!(read_log(&log).unwrap().finished);
@@ -336,7 +400,10 @@ fn dry_run_moves_nothing_and_fires_nothing() {
     let r = run(&mut s, &plan(6), &log, o, &BTreeSet::new()).unwrap();
     assert_eq!(r.fired, 0);
     let w = s.sim.world();
-    assert_eq!((w.moves, w.stops, w.laser_requests.len(), w.emissions.len()), (0, 0, 0, 0));
+    assert_eq!(
+        (w.moves, w.stops, w.laser_requests.len(), w.emissions.len()),
+        (0, 0, 0, 0)
+    );
     drop(w);
     let c = read_log(&log).unwrap();
     assert!(c.fired.is_empty() && c.counts["/shot"] == 6);
@@ -364,7 +431,19 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
     let (mut sim, rig) = start_sim(&sc, &scene, 2, false, SCALE, &dir.path().join("oct")).unwrap();
     let dev = connect_sim(&mut sim, &rig).unwrap();
     let log = dir.path().join("loop.mcap");
-    let r = rats_hardware::closed_loop::run_closed_loop_session(&sc, &scene, Mode::Feedback, 2, false, &CpuEvaluator, dev, &rig, &log, opts()).unwrap();
+    let r = rats_hardware::closed_loop::run_closed_loop_session(
+        &sc,
+        &scene,
+        Mode::Feedback,
+        2,
+        false,
+        &CpuEvaluator,
+        dev,
+        &rig,
+        &log,
+        opts(),
+    )
+    .unwrap();
     let truth = rats_engine::metrics::compute(&scene, &sim.world().plant.surface.z_mm);
     let m = &direct.metrics;
     assert!(r.shots > 0 && r.rescans > 0);

@@ -320,7 +320,7 @@ pub fn cmd_run_rig(
     let r = r.with_context(|| format!("session log: {}", log.display()))?;
     let m = match &truth {
         Some(t) => rats_engine::metrics::compute(&scene, &t.z_mm),
-        None => r.predicted.clone(),
+        None => r.predicted,
     };
     Ok(json!({
         "scenario": sc.file.name, "mode": mode.to_string(), "seed": seed, "ideal": ideal,

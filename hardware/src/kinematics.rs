@@ -243,8 +243,9 @@ mod tests {
             for r in 0..6 {
                 if r != c {
                     let f = a[r][c] / a[c][c];
-                    for k in 0..6 {
-                        a[r][k] -= f * a[c][k];
+                    let pivot = a[c];
+                    for (x, p) in a[r].iter_mut().zip(pivot) {
+                        *x -= f * p;
                     }
                     b[r] -= f * b[c];
                 }

@@ -489,7 +489,7 @@ mod tests {
     fn data_package_unpacks_into_a_robot_state() {
         let s = RobotState {
             timestamp_s: 12.5,
-            tcp_pose: [0.1, -0.2, 0.3, 3.14, 0.0, 0.01],
+            tcp_pose: [0.1, -0.2, 0.3, 3.0, 0.0, 0.01],
             q: [0.0, -1.5, 1.5, -1.5, -1.57, 0.0],
             robot_mode: 7,
             safety_status: 1,

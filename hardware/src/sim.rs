@@ -306,7 +306,7 @@ impl World {
                 Reply::ok()
             }
             Request::SetPwm { duty_cycle, frequency } => {
-                if !(0.0..=100.0).contains(&duty_cycle) || !(frequency > 0.0) {
+                if !(0.0..=100.0).contains(&duty_cycle) || frequency.is_nan() || frequency <= 0.0 {
                     return Reply {
                         status: "error".into(),
                         message: Some(format!("duty {duty_cycle} / frequency {frequency} out of range")),

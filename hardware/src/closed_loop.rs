@@ -196,6 +196,9 @@ pub fn execute_plan(
                 (Some(g), false) => Some(ex.scan(g)?),
                 _ => None,
             };
+            let fired = ex.fired;
+            ex.log()
+                .write("/metrics", &json!({"fired": fired, "skipped": skipped}))?;
             Ok(scan)
         });
         let fired = ex.fired;
@@ -357,7 +360,9 @@ pub fn run_closed_loop_session(
         let mut ex = Executor::new(dev, rig, &mut log, opts);
         guarded(&mut ex, |ex| {
             ex.begin()?;
-            closed_loop(sc, scene, mode, seed, ideal, evaluator, ex)
+            let r = closed_loop(sc, scene, mode, seed, ideal, evaluator, ex)?;
+            ex.log().write("/metrics", &json!({"source": "planner belief (last scan + predictions)", "metrics": r.predicted, "shots": r.shots}))?;
+            Ok(r)
         })
     };
     let outcome = match &result {

@@ -156,9 +156,10 @@ impl<'a> Executor<'a> {
         Duration::from_secs_f64((s * self.opts.time_scale).max(0.0))
     }
 
-    /// A timeout, scaled but never below 0.5 s (the OS must get a chance to schedule).
+    /// A timeout, scaled but never below 2 s: a time-scaled simulated device still needs
+    /// real time to compute (rendering a C-scan) and the OS time to schedule it.
     fn timeout(&self, s: f64) -> Duration {
-        Duration::from_secs_f64((s * self.opts.time_scale).max(0.5))
+        Duration::from_secs_f64((s * self.opts.time_scale).max(2.0f64.min(s)))
     }
 
     fn check_cancel(&self) -> Result<()> {

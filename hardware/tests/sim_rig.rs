@@ -174,6 +174,27 @@ fn plan_runs_through_the_sockets_and_cuts_where_the_beam_meets_the_tissue() {
 }
 
 #[test]
+fn a_calibration_error_shows_where_the_laser_really_cuts() {
+    let mut s = setup(Faults::default());
+    // The true laser focus sits 0.5 mm further along OCT x than rig.toml says.
+    let mut truth = s.rig.clone();
+    let mut t = truth.calibration.oct_from_laser;
+    t.translation_mm[0] += 0.5;
+    truth.calibration.oct_from_laser = t;
+    s.sim.world().chain = rats_hardware::chain::Chain::new(&truth);
+    let p = plan(4);
+    let log = log_path(&s);
+    run(&mut s, &p, &log, opts(), &BTreeSet::new()).unwrap();
+    let w = s.sim.world();
+    for (e, sh) in w.emissions.iter().zip(&p.shots).filter(|(_, sh)| sh.tilt_x_rad == 0.0) {
+        assert!(
+            (e.hit_mm[0] - sh.x_mm - 0.5).abs() < 0.06 && (e.hit_mm[1] - sh.y_mm).abs() < 0.06,
+            "{e:?} vs {sh:?}"
+        );
+    }
+}
+
+#[test]
 fn disconnect_mid_move_stops_everything_and_resumes() {
     let mut s = setup(Faults {
         rtde_disconnect_at_move: Some(3),

@@ -280,6 +280,11 @@ pub struct OctConfig {
     pub b_scans: usize,
     /// Axial pixels per A-scan (the simulated scanner's).
     pub depth_px: usize,
+    /// Surface extraction: lateral box-filter half-width (A-scans), as
+    /// `rats_engine::oct::ExtractParams::lateral_smooth`.
+    pub extract_lateral_smooth: usize,
+    /// Surface extraction: lateral median half-width (A-scans).
+    pub extract_median_radius: usize,
 }
 
 impl Default for OctConfig {
@@ -293,6 +298,8 @@ impl Default for OctConfig {
             a_scans: 512,
             b_scans: 256,
             depth_px: 512,
+            extract_lateral_smooth: 1,
+            extract_median_radius: 2,
         }
     }
 }

@@ -8,7 +8,7 @@
 use crate::error::{HwError, Result};
 use glam::{DAffine3, DVec3};
 use rats_engine::heightfield::{Grid, Heightfield};
-use rats_engine::oct::{extract_surface, LoadOptions, ScannerParams, SimScanner, Volume};
+use rats_engine::oct::{extract_surface_with, ExtractParams, LoadOptions, ScannerParams, SimScanner, Volume};
 use rats_engine::rig::OctSpacing;
 use std::path::Path;
 
@@ -76,9 +76,14 @@ pub fn load(dir: &Path, spacing: OctSpacing) -> Result<Volume> {
 /// then each tissue cell centre goes to the OCT frame through `oct_from_tissue`, the OCT
 /// surface is sampled there and the point comes back to tissue z. Cells outside the
 /// scanned field are errors (a scan with holes must not be planned on silently).
-pub fn surface_in_tissue(vol: &Volume, oct_from_tissue: &DAffine3, grid: &Grid) -> Result<Heightfield> {
+pub fn surface_in_tissue(
+    vol: &Volume,
+    oct_from_tissue: &DAffine3,
+    grid: &Grid,
+    p: &ExtractParams,
+) -> Result<Heightfield> {
     let og = oct_grid(vol.nx, vol.ny, &vol.spacing);
-    let oct_surface = extract_surface(vol, &og)?;
+    let oct_surface = extract_surface_with(vol, &og, p, "OCT scan")?.surface;
     let tissue_from_oct = oct_from_tissue.inverse();
     let [x0, y0, x1, y1] = og.bounds_mm();
     let mut hf = Heightfield::flat(*grid, 0.0);
@@ -129,7 +134,7 @@ mod tests {
         let back = load(&dir, sp).unwrap();
         assert_eq!((back.nx, back.ny, back.nz), (nx, ny, nz));
         let g = Grid::centered(20, 14, 0.1, [1.0, -0.5]);
-        let hf = surface_in_tissue(&back, &oct_from_tissue, &g).unwrap();
+        let hf = surface_in_tissue(&back, &oct_from_tissue, &g, &ExtractParams::default()).unwrap();
         let rms = (hf
             .z_mm
             .iter()
@@ -143,10 +148,12 @@ mod tests {
             .sqrt();
         assert!(rms < 0.03, "rms {rms}");
         let far = Grid::centered(20, 14, 0.1, [9.0, 0.0]);
-        assert!(surface_in_tissue(&back, &oct_from_tissue, &far)
-            .unwrap_err()
-            .to_string()
-            .contains("outside the scanned field"));
+        assert!(
+            surface_in_tissue(&back, &oct_from_tissue, &far, &ExtractParams::default())
+                .unwrap_err()
+                .to_string()
+                .contains("outside the scanned field")
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

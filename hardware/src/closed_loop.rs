@@ -45,6 +45,11 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path) -> RigConfig {
     r.oct.a_scans = grid.nx;
     r.oct.b_scans = grid.ny;
     r.oct.depth_px = 320;
+    // A-scans 7× coarser than the real scanner's 14 µm: the default 3-A-scan lateral box
+    // filter would smear each well wall over 0.3 mm and read the wall cells high
+    // (measured: +4.9 mm³ of phantom material on a clean 6 × 6 × 2 mm well, +0.0 with these).
+    r.oct.extract_lateral_smooth = 0;
+    r.oct.extract_median_radius = 1;
     r.oct.save_dir = save_dir.display().to_string();
     r.robot.host = "127.0.0.1".into();
     r.laser.host = "127.0.0.1".into();
@@ -52,7 +57,7 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path) -> RigConfig {
     r.robot.tilt_max_deg = 15.0;
     r.robot.rtde_frequency_hz = 500.0;
     r.laser.reply_timeout_s = 0.5;
-    r.laser.watchdog_margin_s = 0.3;
+    r.laser.watchdog_margin_s = 1.0;
     r.laser.window_cleaning_pause_s = 1.0;
     r
 }

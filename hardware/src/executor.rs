@@ -443,7 +443,12 @@ impl<'a> Executor<'a> {
         // Where the OCT really was: the settled flange pose through the calibration.
         let base_from_oct = ur_pose_to_affine_mm(&settled.tcp_pose) * self.rig.calibration.ee_from_oct.to_affine();
         let oct_from_tissue = base_from_oct.inverse() * self.chain.base_from_tissue;
-        let hf = crate::bscan::surface_in_tissue(&vol, &oct_from_tissue, grid)?;
+        let ep = rats_engine::oct::ExtractParams {
+            lateral_smooth: o.extract_lateral_smooth,
+            median_radius: o.extract_median_radius,
+            ..Default::default()
+        };
+        let hf = crate::bscan::surface_in_tissue(&vol, &oct_from_tissue, grid, &ep)?;
         hf.check_finite(&format!("OCT scan {name}"))?;
         self.log.write(
             "/scan",

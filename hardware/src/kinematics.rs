@@ -197,6 +197,7 @@ mod tests {
             }
         }
         assert_eq!(found_original, n, "the generating joints must be one of the branches");
+        eprintln!("FK∘IK over {n} random poses: worst position error {worst:.3e} m");
         assert!(worst < 1e-9, "worst {worst}");
     }
 

@@ -393,7 +393,7 @@ impl LumedicaClient {
             .stop_bits(serialport::StopBits::One)
             .timeout(Duration::from_millis(50))
             .open()
-            .map_err(|e| HwError::io(OCT, path, std::io::Error::other(e.to_string())))?;
+            .map_err(|e| HwError::io(OCT, path, std::io::Error::other(e.description)))?;
         Ok(Self::from_port(port))
     }
 

@@ -5,14 +5,14 @@
 #[derive(Debug, thiserror::Error)]
 pub enum HwError {
     /// The connection failed or dropped.
-    #[error("{device}: connection to {addr} failed: {source}")]
+    #[error("{device}: connection to {addr} failed: {cause}")]
     Transport {
         /// Which device.
         device: &'static str,
         /// Address or port name.
         addr: String,
-        /// The I/O error.
-        source: std::io::Error,
+        /// The I/O error (shown in the message, so not a separate error source).
+        cause: std::io::Error,
     },
     /// The device sent bytes that do not follow its protocol.
     #[error("{device}: protocol error: {message}")]
@@ -76,11 +76,11 @@ pub type Result<T, E = HwError> = std::result::Result<T, E>;
 
 impl HwError {
     /// A transport error for `device` at `addr`.
-    pub fn io(device: &'static str, addr: impl Into<String>, source: std::io::Error) -> Self {
+    pub fn io(device: &'static str, addr: impl Into<String>, cause: std::io::Error) -> Self {
         HwError::Transport {
             device,
             addr: addr.into(),
-            source,
+            cause,
         }
     }
 }

@@ -1,0 +1,159 @@
+//! B-scans through the engine's OCT module (`rats_engine::oct`): the simulated scanner
+//! renders a volume in the OCT frame, the vendor-style B-scan folder is written and read
+//! back, and the extracted surface is carried from the OCT frame into the tissue frame.
+//!
+//! OCT frame (`rats_engine::rig`): A-scan `ix` of B-scan `iy` at
+//! `x = (ix − (nx−1)/2)·dx`, `y = (iy − (ny−1)/2)·dy`, depth pixel 0 at `z = 0`, z up.
+
+use crate::error::{HwError, Result};
+use glam::{DAffine3, DVec3};
+use rats_engine::heightfield::{Grid, Heightfield};
+use rats_engine::oct::{extract_surface_with, ExtractParams, LoadOptions, ScannerParams, SimScanner, Volume};
+use rats_engine::rig::OctSpacing;
+use std::path::Path;
+
+/// The lateral grid of a volume's A-scans in the OCT frame (spacing: the finer of the
+/// two lateral spacings, covering the field).
+pub fn oct_grid(nx: usize, ny: usize, spacing: &OctSpacing) -> Grid {
+    let s = spacing.x_mm.min(spacing.y_mm);
+    let w = (nx as f64 - 1.0) * spacing.x_mm;
+    let h = (ny as f64 - 1.0) * spacing.y_mm;
+    Grid::centered(
+        (w / s).round() as usize + 1,
+        (h / s).round() as usize + 1,
+        s,
+        [0.0, 0.0],
+    )
+}
+
+/// Renders a C-scan of a surface given in the OCT frame (`surface_z(x, y)`, mm) with the
+/// engine's simulated scanner (depth attenuation, speckle), seeded.
+pub fn render(
+    nx: usize,
+    ny: usize,
+    nz: usize,
+    spacing: OctSpacing,
+    surface_z: &dyn Fn(f64, f64) -> f64,
+    seed: u64,
+) -> Volume {
+    let grid = oct_grid(nx, ny, &spacing);
+    let hf = Heightfield::from_fn(grid, |x, y| surface_z(x, y) as f32);
+    let params = ScannerParams {
+        nx,
+        ny,
+        nz,
+        spacing,
+        center_mm: [0.0, 0.0],
+        z_top_mm: 0.0,
+        ..ScannerParams::default()
+    };
+    SimScanner::new(params).scan(&hf, &[], seed)
+}
+
+/// Loads a saved B-scan folder with the rig's spacing and the OCT frame's origin (what
+/// the vendor software leaves: images only, no sidecar).
+pub fn load(dir: &Path, spacing: OctSpacing) -> Result<Volume> {
+    let v = Volume::load_with(
+        dir,
+        &LoadOptions {
+            spacing: Some(spacing),
+            origin_mm: None,
+        },
+    )?;
+    let want = Volume::centered_origin(v.nx, v.ny, &spacing);
+    if v.origin_mm != want {
+        return Err(HwError::InvalidFile {
+            path: dir.display().to_string(),
+            field: "origin_mm".into(),
+            value: format!("{:?}", v.origin_mm),
+            reason: format!("a sidecar moved the volume off the OCT frame's origin {want:?}"),
+        });
+    }
+    Ok(v)
+}
+
+/// The surface of `vol` (OCT frame) on the tissue grid: extracted on the A-scan grid,
+/// then each tissue cell centre goes to the OCT frame through `oct_from_tissue`, the OCT
+/// surface is sampled there and the point comes back to tissue z. Cells outside the
+/// scanned field are errors (a scan with holes must not be planned on silently).
+pub fn surface_in_tissue(
+    vol: &Volume,
+    oct_from_tissue: &DAffine3,
+    grid: &Grid,
+    p: &ExtractParams,
+) -> Result<Heightfield> {
+    let og = oct_grid(vol.nx, vol.ny, &vol.spacing);
+    let oct_surface = extract_surface_with(vol, &og, p, "OCT scan")?.surface;
+    let tissue_from_oct = oct_from_tissue.inverse();
+    let [x0, y0, x1, y1] = og.bounds_mm();
+    let mut hf = Heightfield::flat(*grid, 0.0);
+    for iy in 0..grid.ny {
+        for ix in 0..grid.nx {
+            let p = oct_from_tissue.transform_point3(DVec3::new(grid.x_mm(ix), grid.y_mm(iy), 0.0));
+            let tol = 1e-6 + 0.01 * og.spacing_mm;
+            if p.x < x0 - tol || p.x > x1 + tol || p.y < y0 - tol || p.y > y1 + tol {
+                return Err(HwError::Device {
+                    device: "OCT (Lumedica)",
+                    message: format!(
+                        "tissue cell ({ix}, {iy}) at ({:.3}, {:.3}) mm lies outside the scanned field [{x0:.3}, {y0:.3}, {x1:.3}, {y1:.3}] mm (OCT frame)",
+                        grid.x_mm(ix),
+                        grid.y_mm(iy)
+                    ),
+                });
+            }
+            let zs = oct_surface.sample(p.x, p.y) as f64;
+            hf.z_mm[grid.index(ix, iy)] = tissue_from_oct.transform_point3(DVec3::new(p.x, p.y, zs)).z as f32;
+        }
+    }
+    Ok(hf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn render_save_load_extract_recovers_the_surface_in_the_tissue_frame() {
+        let sp = OctSpacing {
+            x_mm: 0.1,
+            y_mm: 0.1,
+            z_mm: 0.01459,
+        };
+        let (nx, ny, nz) = (31, 21, 200);
+        // Tissue frame: the OCT's field centre over (1, -0.5), the surface 1 mm down.
+        let oct_from_tissue = DAffine3::from_translation(DVec3::new(-1.0, 0.5, -1.0));
+        let truth = |x: f64, y: f64| 0.2 * (x * 1.3).sin() - 0.1 * y;
+        let f = |x: f64, y: f64| {
+            let t = oct_from_tissue.inverse().transform_point3(DVec3::new(x, y, 0.0));
+            truth(t.x, t.y) - 1.0
+        };
+        let v = render(nx, ny, nz, sp, &f, 7);
+        let dir = std::env::temp_dir().join(format!("rats-bscan-{}", std::process::id()));
+        v.save_bscans(&dir, "scan").unwrap();
+        std::fs::remove_file(dir.join("volume.toml")).unwrap();
+        let back = load(&dir, sp).unwrap();
+        assert_eq!((back.nx, back.ny, back.nz), (nx, ny, nz));
+        let g = Grid::centered(20, 14, 0.1, [1.0, -0.5]);
+        let hf = surface_in_tissue(&back, &oct_from_tissue, &g, &ExtractParams::default()).unwrap();
+        let rms = (hf
+            .z_mm
+            .iter()
+            .enumerate()
+            .map(|(i, z)| {
+                let (x, y) = (g.x_mm(i % g.nx), g.y_mm(i / g.nx));
+                (*z as f64 - truth(x, y)).powi(2)
+            })
+            .sum::<f64>()
+            / g.len() as f64)
+            .sqrt();
+        assert!(rms < 0.03, "rms {rms}");
+        let far = Grid::centered(20, 14, 0.1, [9.0, 0.0]);
+        assert!(
+            surface_in_tissue(&back, &oct_from_tissue, &far, &ExtractParams::default())
+                .unwrap_err()
+                .to_string()
+                .contains("outside the scanned field")
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -107,6 +107,19 @@ var<workgroup> part_hi: array<f32, 256>;
 var<workgroup> draws_wg: array<u32, 64>;
 var<workgroup> slots_wg: array<u32, 64>;
 
+// Exclusive prefix sum of part[0..WG] in place, by one invocation; returns the total.
+// The chunked workgroup scans (node weights, aim sums, accepted children) end with it.
+// CPU twins: the sequential integer prefix sums in tree.rs (integers: same result).
+fn scan_part() -> u32 {
+    var run = 0u;
+    for (var k = 0u; k < WG; k = k + 1u) {
+        let v = part[k];
+        part[k] = run;
+        run = run + v;
+    }
+    return run;
+}
+
 // ---- random numbers. CPU twin: tree::hash_u32, tree::Rng.
 fn hash_u32(x: u32) -> u32 {
     let s0 = x * 747796405u + 2891336453u;
@@ -189,13 +202,7 @@ fn draw_parents(@builtin(local_invocation_index) t: u32) {
     part[t] = acc;
     workgroupBarrier();
     if (t == 0u) {
-        var run = 0u;
-        for (var k = 0u; k < WG; k = k + 1u) {
-            let v = part[k];
-            part[k] = run;
-            run = run + v;
-        }
-        wg_count = run;
+        wg_count = scan_part();
     }
     workgroupBarrier();
     var run = part[t];
@@ -316,12 +323,7 @@ fn aim_prefix(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     part[t] = acc;
     workgroupBarrier();
     if (t == 0u) {
-        var run = 0u;
-        for (var k = 0u; k < WG; k = k + 1u) {
-            let v = part[k];
-            part[k] = run;
-            run = run + v;
-        }
+        scan_part();
     }
     workgroupBarrier();
     var run = part[t];
@@ -521,13 +523,7 @@ fn accept(@builtin(local_invocation_index) t: u32) {
     part_c[t] = rej;
     workgroupBarrier();
     if (t == 0u) {
-        var run = 0u;
-        for (var k = 0u; k < WG; k = k + 1u) {
-            let v = part[k];
-            part[k] = run;
-            run = run + v;
-        }
-        wg_total = run;
+        wg_total = scan_part();
     }
     workgroupBarrier();
     var rank = part[t];

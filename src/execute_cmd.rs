@@ -250,17 +250,7 @@ pub fn write_plan(path: &Path, scenario: &str, seed: u64, grid: &Grid, shots: &[
         Some(scenario.to_string()),
         Some(seed),
         Some(b),
-        shots
-            .iter()
-            .map(|s| PlanShot {
-                x_mm: s.x_mm as f64,
-                y_mm: s.y_mm as f64,
-                z_mm: s.z_mm as f64,
-                tilt_x_rad: s.tilt_x_rad as f64,
-                tilt_y_rad: s.tilt_y_rad as f64,
-                duty_pct: s.duty_pct(),
-            })
-            .collect(),
+        shots.iter().map(PlanShot::from).collect(),
     );
     p.validate(&path.display().to_string())?;
     p.save(path)?;

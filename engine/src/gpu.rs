@@ -141,6 +141,14 @@ pub struct GpuContext {
     error: Arc<Mutex<Option<String>>>,
 }
 
+/// Workgroups (x, y) for `n` invocations of a 64-wide kernel that computes its index as
+/// `gid.x + gid.y * num_workgroups.x * 64` (x is capped at the 65 535 limit).
+fn dispatch_grid(n: u32) -> (u32, u32) {
+    let groups = n.div_ceil(64).max(1);
+    let gx = groups.min(65_535);
+    (gx, groups.div_ceil(gx))
+}
+
 fn storage(device: &wgpu::Device, label: &str, bytes: u64, extra: wgpu::BufferUsages) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
@@ -279,6 +287,26 @@ impl GpuContext {
         }
     }
 
+    /// Maps `slice` for reading and waits for it: the one place a readback blocks, fails on
+    /// a device error (lost device, out of memory, validation) instead of returning data.
+    fn map_read(&self, slice: &wgpu::BufferSlice) -> Result<(), GpuError> {
+        let fail = |message: String| GpuError::Dispatch {
+            adapter: self.info.name.clone(),
+            message,
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| fail(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| fail(e.to_string()))?
+            .map_err(|e| fail(e.to_string()))?;
+        self.check()
+    }
+
     fn ensure(&mut self, p: &Problem, n_parents: usize, n_cands: usize) {
         let n = p.target.len();
         let same_statics = |b: &Buffers| b.statics.0 == p.target && b.statics.1 == p.constraint && b.statics.2 == p.roi;
@@ -411,9 +439,7 @@ impl GpuContext {
             layout: &layout,
             entries: &entries,
         });
-        let groups = (cands.len() as u32).div_ceil(64);
-        let gx = groups.min(65_535);
-        let gy = groups.div_ceil(gx);
+        let (gx, gy) = dispatch_grid(cands.len() as u32);
         let bytes = (cands.len() * std::mem::size_of::<GpuEval>()) as u64;
         let mut enc = self
             .device
@@ -430,21 +456,11 @@ impl GpuContext {
         enc.copy_buffer_to_buffer(&b.evals, 0, &b.readback, 0, bytes);
         self.queue.submit([enc.finish()]);
         let slice = b.readback.slice(..bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
+        self.map_read(&slice)?;
         let fail = |message: String| GpuError::Dispatch {
             adapter: self.info.name.clone(),
             message,
         };
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| fail(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| fail(e.to_string()))?
-            .map_err(|e| fail(e.to_string()))?;
-        self.check()?;
         let out = {
             let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
             let evals: &[GpuEval] = bytemuck::cast_slice(&view);
@@ -768,16 +784,11 @@ impl GpuContext {
         enc.copy_buffer_to_buffer(&b.storage[tb::NODES], 0, &rb, 0, bytes);
         self.queue.submit([enc.finish()]);
         let slice = rb.slice(..);
-        slice.map_async(wgpu::MapMode::Read, |_| {});
-        let fail = |message: String| GpuError::Dispatch {
+        self.map_read(&slice)?;
+        let view = slice.get_mapped_range().map_err(|e| GpuError::Dispatch {
             adapter: self.info.name.clone(),
-            message,
-        };
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| fail(e.to_string()))?;
-        self.check()?;
-        let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
+            message: e.to_string(),
+        })?;
         Ok(bytemuck::cast_slice(&view).to_vec())
     }
 
@@ -844,9 +855,7 @@ impl GpuContext {
         q.write_buffer(&s[tb::PROBES], 0, bytemuck::cast_slice(&inp.probes));
         q.write_buffer(&s[tb::NODES], 0, bytemuck::cast_slice(init_nodes));
         q.write_buffer(&s[tb::STATE], 0, bytemuck::bytes_of(&init_state));
-        let groups = (n_cands as u32).div_ceil(64);
-        let gx = groups.min(65_535);
-        let gy = groups.div_ceil(gx);
+        let (gx, gy) = dispatch_grid(n_cands as u32);
         let cell_groups = p.n_cells.div_ceil(64);
         // Enough rounds for a tree whose candidates all become nodes, then more chunks of
         // the same size while the tree is not done.
@@ -894,17 +903,7 @@ impl GpuContext {
             q.submit([enc.finish()]);
             rounds += chunk;
             let slice = b.readback.slice(..);
-            let (tx, rx) = std::sync::mpsc::channel();
-            slice.map_async(wgpu::MapMode::Read, move |r| {
-                let _ = tx.send(r);
-            });
-            self.device
-                .poll(wgpu::PollType::wait_indefinitely())
-                .map_err(|e| fail(e.to_string()))?;
-            rx.recv()
-                .map_err(|e| fail(e.to_string()))?
-                .map_err(|e| fail(e.to_string()))?;
-            self.check()?;
+            self.map_read(&slice)?;
             let (state, path_nodes) = {
                 let view = slice.get_mapped_range().map_err(|e| fail(e.to_string()))?;
                 let state: TreeState = *bytemuck::from_bytes(&view[..48]);

@@ -315,14 +315,7 @@ pub fn closed_loop(
         }
         let k = horizon.min(plan.shots.len()).min(f.run.max_shots - shots);
         for shot in &plan.shots[..k] {
-            let ps = PlanShot {
-                x_mm: shot.x_mm as f64,
-                y_mm: shot.y_mm as f64,
-                z_mm: shot.z_mm as f64,
-                tilt_x_rad: shot.tilt_x_rad as f64,
-                tilt_y_rad: shot.tilt_y_rad as f64,
-                duty_pct: shot.duty_pct(),
-            };
+            let ps = PlanShot::from(shot);
             let t = ex.prepare(&[(shots, ps)], &format!("plan {replans}"))?;
             ex.execute_shot(shots, &ps, &t[0])?;
             let (lo, hi) = belief.min_max();

@@ -46,6 +46,20 @@ pub struct PlanShot {
     pub duty_pct: f64,
 }
 
+impl From<&rats_engine::planner::PlannedShot> for PlanShot {
+    /// A planned shot as the executor takes it (f64, duty from Table I).
+    fn from(s: &rats_engine::planner::PlannedShot) -> Self {
+        PlanShot {
+            x_mm: s.x_mm as f64,
+            y_mm: s.y_mm as f64,
+            z_mm: s.z_mm as f64,
+            tilt_x_rad: s.tilt_x_rad as f64,
+            tilt_y_rad: s.tilt_y_rad as f64,
+            duty_pct: s.duty_pct(),
+        }
+    }
+}
+
 /// A plan file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -269,15 +269,15 @@ pub fn run<W: World>(
     // surface and the segmented constraint (both in the first scan's frame, moved into the
     // estimated truth frame at every replan); else the scene's.
     let from_scan = first.oct.is_some();
+    let segment_params = |k: u64| SegmentParams {
+        margin_mm: f.constraint.margin_mm,
+        lateral_allowance_mm: plant_params.reposition_mm[0] + 3.0 * plant_params.reposition_mm[1],
+        seed: derive_seed(opts.seed, "oct-segment", k),
+        ..Default::default()
+    };
     let (plan_z0, raw_target, outline, base_constraint, seg_allowance, source) = match &first.oct {
         Some(o) => {
-            let p = SegmentParams {
-                margin_mm: f.constraint.margin_mm,
-                lateral_allowance_mm: plant_params.reposition_mm[0] + 3.0 * plant_params.reposition_mm[1],
-                seed: derive_seed(opts.seed, "oct-segment", 0),
-                ..Default::default()
-            };
-            let (c, allowance) = o.constraint(&grid, &p)?;
+            let (c, allowance) = o.constraint(&grid, &segment_params(0))?;
             let (t, outline) = scenario.objective_on(&first.surface, scenario.geometry_seed(opts.seed));
             (first.surface.clone(), t, outline, c, allowance, "segmented first scan")
         }
@@ -302,15 +302,31 @@ pub fn run<W: World>(
     // objective and constraint (OCT) moved by the first scan's estimated position, the
     // constraint (or its worst case against the plant) raised by the current scan's own
     // error (the true surface may lie that much below the belief).
-    let plan_scene_for = |cal: &SelfCal, belief: &Heightfield, below: &[f32]| {
-        let d0 = if from_scan && learn {
-            cal.scan_position(0)
-        } else {
-            [0.0; 2]
+    // Later OCT scans are segmented too (`scan.resegment`): where a structure is seen in
+    // two scans its constraint is the lower of their upper bounds (a flank hidden under
+    // thick tissue in the first scan shows once the tissue above it is cut); where only one
+    // scan sees it, that one.
+    let mut later_constraints: Vec<(usize, Vec<f32>, f64)> = Vec::new();
+    let plan_scene_for = |cal: &SelfCal, later: &[(usize, Vec<f32>, f64)], belief: &Heightfield, below: &[f32]| {
+        let pos = |k: usize| {
+            if from_scan && learn {
+                cal.scan_position(k)
+            } else {
+                [0.0; 2]
+            }
         };
+        let d0 = pos(0);
         let z0 = selfcal::to_truth_frame(&plan_z0, d0);
         let target = selfcal::shift_values(&grid, &raw_target, d0);
-        let base = selfcal::constraint_to_truth_frame(&grid, &base_constraint, d0);
+        let mut base = selfcal::constraint_to_truth_frame(&grid, &base_constraint, d0);
+        let mut a = seg_allowance as f32;
+        for (k, ck, ak) in later {
+            let ck = selfcal::constraint_to_truth_frame(&grid, ck, pos(*k));
+            for (b, c) in base.iter_mut().zip(&ck) {
+                *b = if b.is_finite() && c.is_finite() { b.min(*c) } else { b.max(*c) };
+            }
+            a = a.max(*ak as f32);
+        }
         let mut c = if allowance {
             worst_case_constraint(&grid, &base, &belief.z_mm, &plant_params, &laser)
         } else {
@@ -318,7 +334,6 @@ pub fn run<W: World>(
         };
         // The segmentation's allowance for its own error and the scan's error below the
         // belief are independent: they add in quadrature.
-        let a = seg_allowance as f32;
         for (c, b) in c.iter_mut().zip(below) {
             if c.is_finite() {
                 *c += (a * a + b * b).sqrt() - a;
@@ -341,7 +356,7 @@ pub fn run<W: World>(
         belief.z_mm.iter().zip(low).map(|(z, l)| (z - l).max(0.0)).collect()
     };
     let mut below = below_of(&belief, &low);
-    let mut plan_scene = plan_scene_for(&cal, &belief, &below);
+    let mut plan_scene = plan_scene_for(&cal, &later_constraints, &belief, &below);
     let mut since_scan = 0usize;
     let mut commanded_since_scan: Vec<Shot> = Vec::new();
     let mut shots: Vec<Shot> = Vec::new();
@@ -371,6 +386,11 @@ pub fn run<W: World>(
             if learn {
                 cal.update(&raw_prev, &scan.surface, &commanded_since_scan, &laser, noise_mm);
             }
+            if let (Some(o), true) = (&scan.oct, f.scan.resegment) {
+                let k = rescans + 1;
+                let (c, a) = o.constraint(&grid, &segment_params(k as u64))?;
+                later_constraints.push((k, c, a));
+            }
             commanded_since_scan.clear();
             (raw_prev, raw_below) = (scan.surface, scan.below_mm);
             let (b, scan_below) = belief_of(&cal, &raw_prev, &raw_below);
@@ -381,7 +401,7 @@ pub fn run<W: World>(
             below = below_of(&belief, &low);
             since_scan = 0;
             rescans += 1;
-            plan_scene = plan_scene_for(&cal, &belief, &below);
+            plan_scene = plan_scene_for(&cal, &later_constraints, &belief, &below);
         }
         let est = if learn {
             cal.estimate()

@@ -151,6 +151,8 @@ pub struct ScanSpec {
     pub depth_mm: f64,
     /// Speckle looks of the simulated scanner (1 = fully developed speckle) (`oct`).
     pub speckle_looks: f64,
+    /// Segment every rescan's volume too, not only the first (`oct`).
+    pub resegment: bool,
     /// Surface extraction's lateral box-filter half-width (A-scans) (`oct`).
     pub extract_lateral_smooth: usize,
     /// Surface extraction's lateral median half-width (A-scans) (`oct`).
@@ -168,6 +170,7 @@ impl Default for ScanSpec {
             // filter reads cells beside a wall 0.17 mm high on average, none 0.05 mm.
             extract_lateral_smooth: 0,
             extract_median_radius: 1,
+            resegment: true,
         }
     }
 }

@@ -115,9 +115,19 @@ pub fn shot_noise_rel(laser: &Laser) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Lateral spreads below this (mm) are dropped from robust evaluation: a micrometre is a
+/// hundredth of a grid cell and far below the crater model's own error, while any spread
+/// at all makes every candidate cost `robust_samples` evaluations.
+pub const NEGLIGIBLE_LATERAL_SD_MM: f64 = 1e-3;
+/// Relative energy (and shape) spreads below this are dropped, for the same reason.
+pub const NEGLIGIBLE_REL_SD: f64 = 1e-3;
+
 /// The perturbation spread of robust evaluation under the rig model `plant` and the
-/// estimates `est`. An ideal plant gives the nominal model (no spread).
+/// estimates `est`. An ideal plant gives the nominal model (no spread), also after the
+/// loop has fitted its estimates (whose sds are then only the fit's rounding, well under
+/// [`NEGLIGIBLE_LATERAL_SD_MM`] and [`NEGLIGIBLE_REL_SD`]).
 pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robustness {
+    let keep = |v: f64, floor: f64| if v < floor { 0.0 } else { v };
     let jitter = plant.pointing_jitter_mm;
     let (ring, ring_sd, offset_sd) = match est.offset_sd_mm {
         None => (plant.pointing_mm[0], plant.pointing_mm[1], 0.0),
@@ -138,12 +148,12 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
         (0.0, 0.0, 0.0)
     };
     Robustness {
-        lateral_sd_mm: lateral as f32,
+        lateral_sd_mm: keep(lateral, NEGLIGIBLE_LATERAL_SD_MM) as f32,
         ring_mm: if has_offset { ring as f32 } else { 0.0 },
         ring_sd_mm: if has_offset { ring_sd as f32 } else { 0.0 },
-        energy_sd_rel: energy as f32,
-        a_sd_rel: a as f32,
-        sigma_sd_rel: s as f32,
+        energy_sd_rel: keep(energy, NEGLIGIBLE_REL_SD) as f32,
+        a_sd_rel: keep(a, NEGLIGIBLE_REL_SD) as f32,
+        sigma_sd_rel: keep(s, NEGLIGIBLE_REL_SD) as f32,
         p_sd: p as f32,
         ..Robustness::nominal()
     }
@@ -164,6 +174,21 @@ mod tests {
     fn an_ideal_plant_gives_the_nominal_model_and_the_default_one_a_spread() {
         let ideal = PlantParams::ideal();
         assert!(robustness(&ideal, &laser(), &RigEstimate::prior(&ideal)).is_nominal());
+        // After a fit on an ideal plant the estimates carry only the fit's rounding (seen
+        // on subsurface_sphere --ideal: offset sd 2.4e-4 mm, energy scale sd 1.1e-4).
+        let fitted = RigEstimate {
+            offset_sd_mm: Some(2.4e-4),
+            energy_scale_sd: 1.1e-4,
+            frame_sd_mm: 3e-4,
+            ..RigEstimate::prior(&ideal)
+        };
+        assert!(robustness(&ideal, &laser(), &fitted).is_nominal());
+        // A real uncertainty is kept, even on an otherwise ideal rig model.
+        let unsure = RigEstimate {
+            energy_scale_sd: 0.02,
+            ..fitted
+        };
+        assert_eq!(robustness(&ideal, &laser(), &unsure).energy_sd_rel, 0.02);
         let p = PlantParams::default();
         let r = robustness(&p, &laser(), &RigEstimate::prior(&p));
         assert!(!r.is_nominal());

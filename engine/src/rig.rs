@@ -173,8 +173,23 @@ pub struct RobotConfig {
     pub script_port: u16,
     /// Dashboard server port.
     pub dashboard_port: u16,
-    /// Maximum beam tilt from vertical the executor accepts (degrees).
+    /// Maximum beam tilt from vertical the executor accepts (degrees): the total angle
+    /// between the beam and the tissue's vertical (SPEC §2), at most 10.
     pub tilt_max_deg: f64,
+    /// The tool offset set on the controller (flange → TCP), as the controller reports
+    /// it in RTDE `tcp_offset`: `[x, y, z (m), rx, ry, rz (rotation vector, rad)]`.
+    /// `movel` targets and `actual_TCP_pose` are this TCP; the executor converts, and
+    /// refuses to start when the controller reports another offset.
+    pub tcp_offset: [f64; 6],
+    /// FK of `actual_q` (nominal UR5e DH) and `actual_TCP_pose` must agree within this
+    /// (mm; the angle within a fifth of it, in degrees): the nominal DH and a real arm's
+    /// calibrated kinematics differ by a few mm at most.
+    pub fk_tolerance_mm: f64,
+    /// Points of the tool in the flange frame (mm) that must stay inside the workspace
+    /// box, besides the flange and the OCT frame's origin (the tool's tip).
+    pub tool_points_mm: Vec<[f64; 3]>,
+    /// IK solutions closer than this to a wrist or elbow singularity are refused (deg).
+    pub singularity_margin_deg: f64,
     /// Workspace box in the base frame the tool flange must stay inside: min corner (mm).
     pub workspace_min_mm: [f64; 3],
     /// Workspace box in the base frame: max corner (mm).
@@ -205,7 +220,11 @@ impl Default for RobotConfig {
             rtde_port: 30004,
             script_port: 30002,
             dashboard_port: 29999,
-            tilt_max_deg: 30.0,
+            tilt_max_deg: 10.0,
+            tcp_offset: [0.0; 6],
+            fk_tolerance_mm: 5.0,
+            tool_points_mm: Vec::new(),
+            singularity_margin_deg: 5.0,
             workspace_min_mm: [-600.0, -600.0, 0.0],
             workspace_max_mm: [600.0, 600.0, 700.0],
             settle_tolerance_mm: 0.05,
@@ -246,6 +265,8 @@ pub struct LaserConfig {
     /// Height of the focal plane in the tissue frame (mm): the arm keeps this working
     /// distance, the beam axis passes through each shot's aim point.
     pub focal_plane_z_mm: f64,
+    /// The highest duty cycle a shot may ask for (%); the laser daemon has its own.
+    pub duty_max_pct: f64,
 }
 
 impl Default for LaserConfig {
@@ -261,6 +282,7 @@ impl Default for LaserConfig {
             exposure_s: 1.5,
             watchdog_margin_s: 1.0,
             focal_plane_z_mm: 0.0,
+            duty_max_pct: 100.0,
         }
     }
 }
@@ -424,8 +446,63 @@ impl RigConfig {
             ));
         }
         let t = self.robot.tilt_max_deg;
-        if !(t.is_finite() && (0.0..=90.0).contains(&t)) {
-            return Err(bad("robot.tilt_max_deg", t.to_string(), "must be in [0, 90] degrees"));
+        if !(t.is_finite() && (0.0..=10.0).contains(&t)) {
+            return Err(bad(
+                "robot.tilt_max_deg",
+                t.to_string(),
+                "must be in [0, 10] degrees (SPEC §2: the total tilt limit keeps the tool clear)",
+            ));
+        }
+        // Upper limits: values past them are typing errors, not a rig (a settle
+        // tolerance of metres, an exposure of minutes, the arm at full speed over tissue).
+        for (f, v, max, why) in [
+            ("laser.exposure_s", self.laser.exposure_s, 10.0, "s"),
+            ("laser.watchdog_margin_s", self.laser.watchdog_margin_s, 2.0, "s"),
+            ("laser.arm_delay_s", self.laser.arm_delay_s, 2.0, "s"),
+            ("laser.reply_timeout_s", self.laser.reply_timeout_s, 10.0, "s"),
+            ("laser.pwm_frequency_hz", self.laser.pwm_frequency_hz, 290.0, "Hz (the Pi refuses more)"),
+            ("laser.duty_max_pct", self.laser.duty_max_pct, 100.0, "%"),
+            ("robot.settle_tolerance_mm", self.robot.settle_tolerance_mm, 0.5, "mm"),
+            ("robot.settle_tolerance_deg", self.robot.settle_tolerance_deg, 1.0, "degrees"),
+            ("robot.speed_m_s", self.robot.speed_m_s, 0.25, "m/s"),
+            ("robot.accel_m_s2", self.robot.accel_m_s2, 1.5, "m/s²"),
+            ("robot.state_timeout_s", self.robot.state_timeout_s, 2.0, "s"),
+            ("robot.move_timeout_s", self.robot.move_timeout_s, 120.0, "s"),
+            ("robot.fk_tolerance_mm", self.robot.fk_tolerance_mm, 20.0, "mm"),
+            ("robot.singularity_margin_deg", self.robot.singularity_margin_deg, 30.0, "degrees"),
+        ] {
+            if !(v.is_finite() && v <= max) {
+                return Err(bad(f, v.to_string(), &format!("must be at most {max} {why}")));
+            }
+        }
+        for (f, v) in [
+            ("laser.duty_max_pct", self.laser.duty_max_pct),
+            ("robot.fk_tolerance_mm", self.robot.fk_tolerance_mm),
+            ("robot.singularity_margin_deg", self.robot.singularity_margin_deg),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(f, v.to_string(), "must be a positive finite number"));
+            }
+        }
+        if let Some(v) = self
+            .robot
+            .tcp_offset
+            .iter()
+            .chain(self.robot.tool_points_mm.iter().flatten())
+            .find(|v| !v.is_finite())
+        {
+            return Err(bad(
+                "robot.tcp_offset",
+                v.to_string(),
+                "tcp_offset and tool_points_mm must be finite",
+            ));
+        }
+        if self.robot.tool_points_mm.len() > 64 {
+            return Err(bad(
+                "robot.tool_points_mm",
+                self.robot.tool_points_mm.len().to_string(),
+                "at most 64 points",
+            ));
         }
         let (lo, hi) = (self.robot.workspace_min_mm, self.robot.workspace_max_mm);
         for k in 0..3 {
@@ -568,5 +645,29 @@ mod tests {
         assert!(e.to_string().contains("calibration.ee_from_oct"), "{e}");
         let e = RigConfig::from_toml("[robot]\ntilt_max_deg = 120\n", "r.toml").unwrap_err();
         assert!(e.to_string().contains("robot.tilt_max_deg"), "{e}");
+    }
+
+    /// The paper's 10° limit is the total tilt; 30° was the default before.
+    #[test]
+    fn the_tilt_limit_is_at_most_10_degrees_and_10_by_default() {
+        assert_eq!(RigConfig::default().robot.tilt_max_deg, 10.0);
+        let e = RigConfig::from_toml("[robot]\ntilt_max_deg = 15\n", "r.toml").unwrap_err();
+        assert!(e.to_string().contains("robot.tilt_max_deg") && e.to_string().contains("10"), "{e}");
+    }
+
+    /// Values that were only checked to be positive now have ceilings.
+    #[test]
+    fn exposure_margins_speeds_and_tolerances_have_upper_limits() {
+        for (text, field) in [
+            ("[laser]\nexposure_s = 60\n", "laser.exposure_s"),
+            ("[laser]\nwatchdog_margin_s = 30\n", "laser.watchdog_margin_s"),
+            ("[robot]\nspeed_m_s = 1.0\n", "robot.speed_m_s"),
+            ("[robot]\nsettle_tolerance_mm = 5\n", "robot.settle_tolerance_mm"),
+            ("[laser]\npwm_frequency_hz = 1000\n", "laser.pwm_frequency_hz"),
+            ("[laser]\nduty_max_pct = 120\n", "laser.duty_max_pct"),
+        ] {
+            let e = RigConfig::from_toml(text, "r.toml").unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("at most"), "{text}: {e}");
+        }
     }
 }

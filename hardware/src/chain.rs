@@ -54,6 +54,8 @@ pub struct Chain {
     pub ee_from_laser: DAffine3,
     /// Rotation of the laser frame in the tissue frame at the scan pose.
     tissue_from_laser_rot: DMat3,
+    /// `ee_from_tcp` (mm): the tool offset rig.toml declares (`robot.tcp_offset`).
+    pub ee_from_tcp: DAffine3,
 }
 
 /// A checked tool target.
@@ -61,7 +63,8 @@ pub struct Chain {
 pub struct Target {
     /// `base_from_ee` (mm).
     pub base_from_ee: DAffine3,
-    /// The same as a UR pose (m, rotation vector).
+    /// The TCP pose `movel` is sent, `base_from_ee · ee_from_tcp`, as a UR pose (m,
+    /// rotation vector).
     pub ur_pose: [f64; 6],
     /// The IK branch nearest the previous target (rad).
     pub q: [f64; 6],
@@ -85,7 +88,24 @@ impl Chain {
             base_from_tissue,
             ee_from_laser,
             tissue_from_laser_rot: tissue_from_laser.matrix3,
+            ee_from_tcp: ur_pose_to_affine_mm(&rig.robot.tcp_offset),
         }
+    }
+
+    /// The flange pose (mm) of a robot state: `actual_TCP_pose · tcp_offset⁻¹`, with the
+    /// controller's own reported offset.
+    pub fn flange(&self, s: &crate::rtde::RobotState) -> DAffine3 {
+        ur_pose_to_affine_mm(&s.tcp_pose) * ur_pose_to_affine_mm(&s.tcp_offset).inverse()
+    }
+
+    /// How far the beam of flange pose `a` is from that of `b` where it matters, at the
+    /// focal point: the focal points' distance (mm) and the beams' angle (rad). A 0.1°
+    /// flange rotation moves a focal point 150 mm away by 0.26 mm.
+    pub fn aim_error(&self, a: &DAffine3, b: &DAffine3) -> (f64, f64) {
+        let (fa, fb) = (*a * self.ee_from_laser, *b * self.ee_from_laser);
+        let d = (fa.translation - fb.translation).length();
+        let c = fa.matrix3.z_axis.normalize().dot(fb.matrix3.z_axis.normalize()).clamp(-1.0, 1.0);
+        (d, c.acos())
     }
 
     /// `base_from_ee` (mm) that puts the focal point at `aim_mm` (tissue frame) with the
@@ -149,7 +169,7 @@ impl Chain {
         })?;
         Ok(Target {
             base_from_ee: *base_from_ee,
-            ur_pose: affine_mm_to_ur_pose(base_from_ee),
+            ur_pose: affine_mm_to_ur_pose(&(*base_from_ee * self.ee_from_tcp)),
             q,
             tilt_rad: tilt,
         })
@@ -182,7 +202,7 @@ mod tests {
     #[test]
     fn a_shot_pose_puts_the_focal_point_on_the_aim_along_the_beam() {
         let c = Chain::new(&rig());
-        for (aim, tx, ty) in [([0.0, 0.0, 0.0], 0.0, 0.0), ([1.5, -2.0, -0.7], 0.1, -0.15)] {
+        for (aim, tx, ty) in [([0.0, 0.0, 0.0], 0.0, 0.0), ([1.5, -2.0, -0.7], 0.1, -0.12)] {
             let ee = c.ee_for_shot(aim, tx, ty);
             let (o, d) = c.beam_in_tissue(&ee);
             assert!((o - DVec3::from_array(aim)).length() < 1e-9, "{o:?}");

@@ -115,12 +115,12 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
         rig.laser.port,
         Duration::from_secs_f64(rig.laser.reply_timeout_s),
     )?;
-    let stopper = pi.clone();
+    let stopper = pi.stopper();
     Ok(Devices {
         arm: Box::new(arm),
         laser: Box::new(pi),
         oct,
-        laser_stop: std::sync::Arc::new(move || stopper.emergency_stop()),
+        laser_stop: std::sync::Arc::new(stopper),
     })
 }
 

@@ -26,6 +26,11 @@ pub trait Arm: Send {
 pub trait Laser: Send {
     /// Sends one request and returns the checked reply.
     fn request(&mut self, r: &Request) -> Result<Reply>;
+    /// The laser daemon's limits, when the last `status` reply came from the daemon;
+    /// `None` for a Pi that knows only the SPEC's four actions (degraded mode).
+    fn daemon(&self) -> Option<crate::laser_proto::DaemonInfo> {
+        None
+    }
 }
 
 /// The OCT scanner.
@@ -305,12 +310,25 @@ impl Arm for UrClient {
 
 // ---------------------------------------------------------------- laser Pi
 
-/// The laser Pi client: one TCP connection per request (so a hung connection never
-/// blocks the next `stop`), a timeout on connect, write and reply.
-#[derive(Clone)]
+/// The laser Pi client.
+///
+/// Two modes, told apart by the Pi's `status` reply ([`Reply::daemon_info`]):
+/// - **daemon** (this project's `rats-laserd`): one connection held for the session; the
+///   executor sends keepalives on it through every exposure, so the daemon's deadman ends
+///   the emission if this process dies, hangs or loses the network.
+/// - **degraded** (a Pi that knows only the four SPEC actions): one connection per
+///   request, as the reference client does; only this process's watchdog guards the
+///   exposure.
+///
+/// Every reply is awaited within `timeout` as a whole (a Pi that trickles bytes times out
+/// as one that is silent does). After any error on the held connection it is dropped (a
+/// late reply must never answer the next request); dropping it while the laser is on is
+/// itself a stop for the daemon.
 pub struct PiLaser {
     addr: SocketAddr,
     timeout: Duration,
+    conn: Option<TcpStream>,
+    daemon: Option<crate::laser_proto::DaemonInfo>,
 }
 
 const PI: &str = "laser (Pi)";
@@ -321,61 +339,138 @@ impl PiLaser {
         Ok(PiLaser {
             addr: resolve(PI, host, port)?,
             timeout,
+            conn: None,
+            daemon: None,
         })
     }
 
-    /// `stop` on a fresh connection (used by error paths and the watchdog).
-    pub fn emergency_stop(&self) -> Result<()> {
-        let mut c = self.clone();
-        c.request(&Request::Stop).map(|_| ())
+    /// A function that stops the laser on fresh connections and confirms with `status`
+    /// that it is off (error paths and the watchdog; independent of this client's
+    /// connection).
+    pub fn stopper(&self) -> impl Fn() -> Result<()> + Send + Sync + 'static {
+        let (addr, timeout) = (self.addr, self.timeout);
+        move || {
+            one_shot(addr, timeout, &Request::Stop)?;
+            let st = one_shot(addr, timeout, &Request::Status)?;
+            if st.emitting() {
+                return Err(HwError::Device {
+                    device: PI,
+                    message: format!("still emitting after `stop`: {st:?}"),
+                });
+            }
+            Ok(())
+        }
     }
+
+    fn connect(addr: SocketAddr, timeout: Duration) -> Result<TcpStream> {
+        let a = addr.to_string();
+        let s = TcpStream::connect_timeout(&addr, timeout).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_write_timeout(Some(timeout)).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_nodelay(true).ok();
+        Ok(s)
+    }
+}
+
+fn one_shot(addr: SocketAddr, timeout: Duration, r: &Request) -> Result<Reply> {
+    let bytes = r.encode()?;
+    let mut s = PiLaser::connect(addr, timeout)?;
+    exchange(&mut s, &addr.to_string(), timeout, r, &bytes)
+}
+
+/// Sends one request on `s` and reads its reply within `timeout`.
+fn exchange(s: &mut TcpStream, a: &str, timeout: Duration, r: &Request, bytes: &[u8]) -> Result<Reply> {
+    s.write_all(bytes).map_err(|e| HwError::io(PI, a, e))?;
+    let t0 = Instant::now();
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; MAX_REPLY];
+    loop {
+        // A complete JSON value ends the reply.
+        if !buf.is_empty() && serde_json::from_slice::<serde_json::Value>(&buf).is_ok() {
+            break;
+        }
+        if buf.len() >= MAX_REPLY {
+            break;
+        }
+        // The timeout holds for the whole reply: a Pi that trickles bytes (each read
+        // succeeding) times out as one that is silent does.
+        // Past it, the same errors as a read that times out: incomplete (bytes came)
+        // or a timeout (none did).
+        let left = timeout.saturating_sub(t0.elapsed());
+        if left.is_zero() {
+            return Err(incomplete_or_timeout(r, &buf, t0));
+        }
+        s.set_read_timeout(Some(left)).map_err(|e| HwError::io(PI, a, e))?;
+        match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
+            Ok(0) => break,
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                return Err(incomplete_or_timeout(r, &buf, t0))
+            }
+            Err(e) => return Err(HwError::io(PI, a, e)),
+        }
+    }
+    if buf.is_empty() {
+        return Err(HwError::Protocol {
+            device: PI,
+            message: format!("connection closed with no reply to `{}`", r.action()),
+        });
+    }
+    Reply::decode(&buf, r)
 }
 
 impl Laser for PiLaser {
     fn request(&mut self, r: &Request) -> Result<Reply> {
+        let bytes = r.encode()?;
         let a = self.addr.to_string();
-        let mut s = TcpStream::connect_timeout(&self.addr, self.timeout).map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_read_timeout(Some(self.timeout))
-            .map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_write_timeout(Some(self.timeout))
-            .map_err(|e| HwError::io(PI, &a, e))?;
-        s.write_all(&r.encode()).map_err(|e| HwError::io(PI, &a, e))?;
-        let t0 = Instant::now();
-        let mut buf = Vec::new();
-        let mut chunk = [0u8; MAX_REPLY];
-        loop {
-            // A complete JSON value ends the reply.
-            if !buf.is_empty() && serde_json::from_slice::<serde_json::Value>(&buf).is_ok() {
-                break;
-            }
-            if buf.len() >= MAX_REPLY {
-                break;
-            }
-            // The timeout holds for the whole reply: a Pi that trickles bytes (each read
-            // succeeding) times out as one that is silent does.
-            // Past it, the same errors as a read that times out: incomplete (bytes came)
-            // or a timeout (none did).
-            let left = self.timeout.saturating_sub(t0.elapsed());
-            if left.is_zero() {
-                return Err(incomplete_or_timeout(r, &buf, t0));
-            }
-            s.set_read_timeout(Some(left)).map_err(|e| HwError::io(PI, &a, e))?;
-            match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
-                Ok(0) => break,
-                Ok(n) => buf.extend_from_slice(&chunk[..n]),
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                    return Err(incomplete_or_timeout(r, &buf, t0))
+        let reply = if self.daemon.is_none() {
+            one_shot(self.addr, self.timeout, r)
+        } else {
+            // Start, stop and status may go again on a fresh connection when the held
+            // one was closed while idle; set_pwm and keepalive never (a keepalive on
+            // another connection would not be the owner's).
+            let retry = matches!(r, Request::Start { .. } | Request::Stop | Request::Status);
+            let mut out = None;
+            for attempt in 0..2 {
+                if self.conn.is_none() {
+                    match PiLaser::connect(self.addr, self.timeout) {
+                        Ok(c) => self.conn = Some(c),
+                        Err(e) => {
+                            out = Some(Err(e));
+                            break;
+                        }
+                    }
                 }
-                Err(e) => return Err(HwError::io(PI, &a, e)),
+                let c = self.conn.as_mut().expect("connected above");
+                match exchange(c, &a, self.timeout, r, &bytes) {
+                    Ok(rep) => {
+                        out = Some(Ok(rep));
+                        break;
+                    }
+                    Err(e) => {
+                        self.conn = None;
+                        let transport = matches!(e, HwError::Transport { .. })
+                            || matches!(&e, HwError::Protocol { message, .. } if message.contains("connection closed"));
+                        out = Some(Err(e));
+                        if !(retry && transport && attempt == 0) {
+                            break;
+                        }
+                    }
+                }
             }
+            out.expect("one attempt at least")
+        };
+        if let (Ok(rep), Request::Status) = (&reply, r) {
+            let info = rep.daemon_info();
+            if info.is_none() {
+                self.conn = None;
+            }
+            self.daemon = info;
         }
-        if buf.is_empty() {
-            return Err(HwError::Protocol {
-                device: PI,
-                message: format!("connection closed with no reply to `{}`", r.action()),
-            });
-        }
-        Reply::decode(&buf, r)
+        reply
+    }
+
+    fn daemon(&self) -> Option<crate::laser_proto::DaemonInfo> {
+        self.daemon.clone()
     }
 }
 

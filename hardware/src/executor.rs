@@ -41,6 +41,8 @@ use std::time::{Duration, Instant};
 pub const POLL: Duration = Duration::from_millis(2);
 /// Consecutive in-tolerance, unchanged samples that count as settled.
 pub const SETTLE_SAMPLES: usize = 3;
+/// How soon after a `movel` the controller must show it runs it.
+pub const SCRIPT_START_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// A function that stops the laser on its own connection (error paths, watchdog).
 pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
@@ -239,6 +241,28 @@ impl<'a> Executor<'a> {
                     message: format!("still emitting after `stop` at session start: {st:?}"),
                 });
             }
+            let daemon = self.dev.laser.daemon();
+            self.log.write(
+                "/event",
+                &json!({"kind": "laser_mode", "mode": if daemon.is_some() { "daemon" } else { "degraded" }, "daemon": daemon}),
+            )?;
+            if let Some(d) = &daemon {
+                let need = Self::max_on_s(self.scaled(self.rig.laser.exposure_s));
+                if need > d.max_on_s {
+                    return Err(HwError::Refused(format!(
+                        "laser.exposure_s = {} s needs an on-time limit of {need:.3} s; the laser daemon allows at most {} s",
+                        self.rig.laser.exposure_s, d.max_on_s
+                    )));
+                }
+                if self.rig.laser.duty_max_pct > d.duty_max_pct {
+                    self.log.write("/event", &json!({"kind": "note", "message": format!("the daemon's duty ceiling {} % is below rig.toml laser.duty_max_pct {} %", d.duty_max_pct, self.rig.laser.duty_max_pct)}))?;
+                }
+            } else {
+                eprintln!(
+                    "warning: laser (Pi) at {}:{} is not the rats laser daemon: degraded mode, only this process's watchdog guards the exposure",
+                    self.rig.laser.host, self.rig.laser.port
+                );
+            }
         }
         Ok(())
     }
@@ -266,7 +290,12 @@ impl<'a> Executor<'a> {
         Ok(out)
     }
 
-    /// Moves to `target` and waits until settled.
+    /// Moves to `target` and waits until settled: the **focal point** within
+    /// `robot.settle_tolerance_mm` of the target's and the beam within
+    /// `robot.settle_tolerance_deg`, unchanged over [`SETTLE_SAMPLES`] samples. The
+    /// controller must show it runs the move (`runtime_state` playing, or the arm already
+    /// there) within [`SCRIPT_START_TIMEOUT`]: a script it rejected is an error at once,
+    /// not a move timeout.
     fn move_and_settle(&mut self, target: &Target, label: &str) -> Result<RobotState> {
         let r = self.rig.robot.clone();
         let (speed, accel) = (r.speed_m_s, r.accel_m_s2);
@@ -276,37 +305,50 @@ impl<'a> Executor<'a> {
         let deadline = self.timeout(self.rig.robot.move_timeout_s);
         let t0 = Instant::now();
         let mut good = 0usize;
+        let mut started = false;
         let mut last: Option<RobotState> = None;
         loop {
             self.kick();
             self.check_cancel()?;
             let s = self.state()?;
             if last.is_none_or(|l| l.timestamp_s != s.timestamp_s) {
-                let (dp_mm, da) = kinematics::pose_distance(&ur_pose_to_affine_mm(&s.tcp_pose), &target.base_from_ee);
-                let still = last.is_some_and(|l| {
-                    kinematics::pose_distance(&ur_pose_to_affine_mm(&l.tcp_pose), &ur_pose_to_affine_mm(&s.tcp_pose)).0
-                        < 1e-3
-                });
-                if dp_mm <= r.settle_tolerance_mm && da.to_degrees() <= r.settle_tolerance_deg && still {
+                let flange = self.chain.flange(&s);
+                let (dp_mm, da) = self.chain.aim_error(&flange, &target.base_from_ee);
+                let still = last.is_some_and(|l| self.chain.aim_error(&self.chain.flange(&l), &flange).0 < 1e-3);
+                let at = dp_mm <= r.settle_tolerance_mm && da.to_degrees() <= r.settle_tolerance_deg;
+                started |= s.runtime_state == crate::rtde::RUNTIME_PLAYING || at;
+                if at && still {
                     good += 1;
                 } else {
                     good = 0;
                 }
                 last = Some(s);
                 if good >= SETTLE_SAMPLES {
+                    self.check_kinematics(&s, label)?;
                     self.q_prev = s.q;
                     self.log.write(
                         "/pose",
-                        &json!({"label": format!("{label} settled"), "state": state_json(&s), "error_mm": dp_mm}),
+                        &json!({"label": format!("{label} settled"), "state": state_json(&s), "focal_error_mm": dp_mm, "beam_error_deg": da.to_degrees()}),
                     )?;
                     return Ok(s);
+                }
+                if !started && t0.elapsed() > SCRIPT_START_TIMEOUT {
+                    return Err(HwError::Device {
+                        device: "robot (URScript)",
+                        message: format!(
+                            "{label}: the controller did not start `{}` within {:.1} s (runtime_state = {}, arm still at the start): it rejected the script (not in remote control, a program running, or stopped)",
+                            line.trim(),
+                            SCRIPT_START_TIMEOUT.as_secs_f64(),
+                            s.runtime_state
+                        ),
+                    });
                 }
             }
             if t0.elapsed() > deadline {
                 return Err(HwError::Timeout {
                     device: "robot (RTDE)",
                     what: format!(
-                        "{label}: the arm to settle within {} mm / {}°",
+                        "{label}: the focal point to settle within {} mm / {}° of the target",
                         r.settle_tolerance_mm, r.settle_tolerance_deg
                     ),
                     after_s: t0.elapsed().as_secs_f64(),
@@ -316,26 +358,64 @@ impl<'a> Executor<'a> {
         }
     }
 
-    fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<()> {
-        let s = self.state()?;
-        let d = kinematics::pose_distance(
-            &ur_pose_to_affine_mm(&s.tcp_pose),
-            &ur_pose_to_affine_mm(&settled.tcp_pose),
-        )
-        .0;
-        if d > self.rig.robot.settle_tolerance_mm {
+    /// The controller's tool offset must be the one rig.toml declares, and FK of
+    /// `actual_q` (nominal UR5e DH) must agree with `actual_TCP_pose` within
+    /// `robot.fk_tolerance_mm`: otherwise targets and poses are read in the wrong frame.
+    fn check_kinematics(&self, s: &RobotState, what: &str) -> Result<()> {
+        let offset = ur_pose_to_affine_mm(&s.tcp_offset);
+        let (dp, da) = kinematics::pose_distance(&offset, &self.chain.ee_from_tcp);
+        if dp > 0.01 || da > 1e-4 {
             return Err(HwError::Device {
                 device: "robot (RTDE)",
-                message: format!("{what}: the arm moved {d:.3} mm while the laser was armed"),
+                message: format!(
+                    "{what}: the controller's tcp_offset {:?} differs from rig.toml robot.tcp_offset {:?} ({dp:.3} mm, {:.4}°): set the same TCP on the pendant and in rig.toml",
+                    s.tcp_offset, self.rig.robot.tcp_offset, da.to_degrees()
+                ),
+            });
+        }
+        let fk = crate::chain::m_to_mm(&kinematics::forward(&s.q)) * offset;
+        let (dp, da) = kinematics::pose_distance(&fk, &ur_pose_to_affine_mm(&s.tcp_pose));
+        if dp > self.rig.robot.fk_tolerance_mm || da.to_degrees() > self.rig.robot.fk_tolerance_mm / 5.0 {
+            return Err(HwError::Device {
+                device: "robot (RTDE)",
+                message: format!(
+                    "{what}: FK(actual_q {:?}) · tcp_offset is {dp:.3} mm / {:.3}° from actual_TCP_pose {:?} (robot.fk_tolerance_mm = {}): the controller's kinematics or TCP are not what this rig assumes",
+                    s.q, da.to_degrees(), s.tcp_pose, self.rig.robot.fk_tolerance_mm
+                ),
             });
         }
         Ok(())
+    }
+
+    /// The arm has not moved since `settled`: the focal point within the settle tolerance
+    /// and the beam within the angular one (a rotation about the flange moves the focal
+    /// point though the flange stays put).
+    fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<()> {
+        let s = self.state()?;
+        let (d, a) = self.chain.aim_error(&self.chain.flange(&s), &self.chain.flange(settled));
+        if d > self.rig.robot.settle_tolerance_mm || a.to_degrees() > self.rig.robot.settle_tolerance_deg {
+            return Err(HwError::Device {
+                device: "robot (RTDE)",
+                message: format!(
+                    "{what}: the arm moved while the laser was armed: the focal point by {d:.3} mm, the beam by {:.4}°",
+                    a.to_degrees()
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The on-time limit sent to the daemon with `set_pwm`: the exposure plus 10 % and
+    /// 50 ms (the client's own `stop` normally ends the emission first).
+    pub fn max_on_s(exposure: Duration) -> f64 {
+        exposure.as_secs_f64() * 1.1 + 0.05
     }
 
     /// One shot: move → settle → fire → confirm → log.
     pub fn execute_shot(&mut self, index: usize, shot: &Shot, target: &Target) -> Result<()> {
         self.check_cancel()?;
         let label = format!("shot {index}");
+        check_shot(shot, &self.rig, &format!("{label}"))?;
         if self.opts.dry_run {
             return self.log.write(
                 "/shot",
@@ -344,27 +424,37 @@ impl<'a> Executor<'a> {
         }
         let settled = self.move_and_settle(target, &label)?;
         self.assert_still(&settled, &label)?;
-        // Logged and flushed before the laser opens: a resume never repeats this shot.
+        // Logged and synced to disk before the laser opens: a resume never repeats this
+        // shot, even after a power cut.
         self.log.write(
             "/shot",
             &json!({"index": index, "phase": "fire", "shot": shot, "state": state_json(&settled)}),
         )?;
-        self.log.flush()?;
+        self.log.sync()?;
         let l = self.rig.laser.clone();
+        let daemon = self.dev.laser.daemon();
         self.laser_on.store(true, Ordering::SeqCst);
         self.tripped.store(false, Ordering::SeqCst);
         self.kick();
         self.laser_request(Request::Start { duty_cycle: 0.0 })?;
         self.wait(self.scaled(l.arm_delay_s))?;
         self.assert_still(&settled, &label)?;
+        let exposure = self.scaled(l.exposure_s);
         self.laser_request(Request::SetPwm {
             duty_cycle: shot.duty_pct,
             frequency: l.pwm_frequency_hz,
+            max_on_s: daemon.as_ref().map(|_| Self::max_on_s(exposure)),
         })?;
-        let exposure = self.scaled(l.exposure_s);
         let t0 = Instant::now();
+        // Keepalives on the held connection, four per deadman interval: the daemon ends
+        // the emission if this process stops sending them.
+        let every = daemon
+            .as_ref()
+            .map(|d| Duration::from_secs_f64(d.deadman_s / 4.0).max(Duration::from_millis(5)));
+        let mut last_keepalive = Instant::now();
+        let mut keepalives = 0usize;
         if let Some(stall) = self.opts.stall_during_exposure.take() {
-            std::thread::sleep(stall); // no check-in: the watchdog must act
+            std::thread::sleep(stall); // no check-in, no keepalive: the watchdogs must act
         }
         while t0.elapsed() < exposure {
             self.kick();
@@ -373,8 +463,26 @@ impl<'a> Executor<'a> {
                 break;
             }
             self.assert_still(&settled, &label)?;
+            if let Some(every) = every {
+                if last_keepalive.elapsed() >= every {
+                    last_keepalive = Instant::now();
+                    keepalives += 1;
+                    let r = self.dev.laser.request(&Request::Keepalive)?;
+                    if !r.emitting() {
+                        return Err(HwError::Device {
+                            device: "laser (Pi daemon)",
+                            message: format!(
+                                "{label}: the daemon switched the laser off {:.3} s into the exposure: {}",
+                                t0.elapsed().as_secs_f64(),
+                                r.off_reason.as_deref().unwrap_or("(no reason given)")
+                            ),
+                        });
+                    }
+                }
+            }
             std::thread::sleep(POLL.min(exposure.saturating_sub(t0.elapsed())));
         }
+        let on_s = t0.elapsed().as_secs_f64();
         self.laser_request(Request::Stop)?;
         self.laser_on.store(false, Ordering::SeqCst);
         let st = self.laser_request(Request::Status)?;
@@ -390,10 +498,16 @@ impl<'a> Executor<'a> {
                 self.rig.laser.watchdog_margin_s
             )));
         }
+        if let Some(reason) = st.off_reason.as_deref().filter(|_| daemon.is_some()) {
+            return Err(HwError::Device {
+                device: "laser (Pi daemon)",
+                message: format!("{label}: the daemon switched the laser off on its own: {reason}"),
+            });
+        }
         let after = self.state()?;
         self.fired += 1;
-        self.log.write("/shot", &json!({"index": index, "phase": "done", "state": state_json(&after), "exposure_s": t0.elapsed().as_secs_f64()}))?;
-        self.log.flush()?;
+        self.log.write("/shot", &json!({"index": index, "phase": "done", "state": state_json(&after), "exposure_s": on_s, "keepalives": keepalives}))?;
+        self.log.sync()?;
         self.shots_since_clean += 1;
         let n = self.rig.laser.window_cleaning_every as usize;
         if n > 0 && self.shots_since_clean >= n {
@@ -458,19 +572,30 @@ impl<'a> Executor<'a> {
         Ok(scan)
     }
 
-    /// Stops the laser first (on its own connection, retried), then the arm; logs both.
-    pub fn safe_stop(&mut self, why: &str) {
+    /// Stops the laser first (on fresh connections, confirmed by `status`, three tries),
+    /// then the arm; logs both. When every laser stop failed, the laser may still be on:
+    /// the watchdog keeps retrying (`laser_on` stays set) and the error says so — the
+    /// session must not end as an ordinary error.
+    pub fn safe_stop(&mut self, why: &str) -> Result<()> {
         let mut laser = Err(HwError::Interrupted("not tried".into()));
+        let mut tries = 0;
         if !self.opts.dry_run {
             for _ in 0..3 {
+                tries += 1;
                 laser = (self.dev.laser_stop)();
                 if laser.is_ok() {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
+            if laser.is_ok() {
+                self.laser_on.store(false, Ordering::SeqCst);
+            } else {
+                // Not known to be off: keep the watchdog retrying.
+                self.laser_on.store(true, Ordering::SeqCst);
+                self.kick_stale();
+            }
         }
-        self.laser_on.store(false, Ordering::SeqCst);
         let arm = if self.opts.dry_run {
             Ok(String::new())
         } else {
@@ -479,9 +604,39 @@ impl<'a> Executor<'a> {
         let _ = self.log.write(
             "/event",
             &json!({"kind": "stop", "why": why, "laser_stop": laser.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string()),
+                    "laser_stop_tries": tries,
                     "arm_stop": arm.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string())}),
         );
-        let _ = self.log.flush();
+        let _ = self.log.sync();
+        match laser {
+            Ok(()) => Ok(()),
+            Err(_) if self.opts.dry_run => Ok(()),
+            Err(e) => {
+                let msg = format!(
+                    "LASER STATE UNKNOWN: `stop` failed {tries} times ({e}) after: {why}{}",
+                    if self.dev.laser.daemon().is_some() {
+                        "; the laser daemon's deadman switches it off once this process lets go of its connection"
+                    } else {
+                        "; degraded mode (no laser daemon): switch the laser off at the Pi"
+                    }
+                );
+                let _ = self.log.write("/event", &json!({"kind": "laser_stop_failed", "message": msg}));
+                let _ = self.log.sync();
+                Err(HwError::Device {
+                    device: "laser (Pi)",
+                    message: msg,
+                })
+            }
+        }
+    }
+
+    /// Makes the heartbeat stale at once, so the watchdog retries the stop now.
+    fn kick_stale(&self) {
+        if let Ok(mut t) = self.heartbeat.lock() {
+            *t = Instant::now()
+                .checked_sub(Duration::from_secs(3600))
+                .unwrap_or_else(Instant::now);
+        }
     }
 
     /// Logs an event.
@@ -509,8 +664,24 @@ impl Drop for Executor<'_> {
 pub fn guarded<T>(ex: &mut Executor, body: impl FnOnce(&mut Executor) -> Result<T>) -> Result<T> {
     let r = body(ex);
     if let Err(e) = &r {
-        ex.safe_stop(&e.to_string());
+        let stop = ex.safe_stop(&e.to_string());
         let _ = ex.event(json!({"kind": "error", "message": e.to_string()}));
+        // A failed laser stop outranks the error that led to it.
+        stop?;
     }
     r
+}
+
+/// Checks one shot as a plan file's are checked ([`crate::plan::check_shot`]) and
+/// against the rig's duty ceiling (`laser.duty_max_pct`): the closed loop's shots do not
+/// come from a plan file.
+pub fn check_shot(shot: &Shot, rig: &RigConfig, what: &str) -> Result<()> {
+    crate::plan::check_shot(shot, what)?;
+    if shot.duty_pct > rig.laser.duty_max_pct {
+        return Err(HwError::Refused(format!(
+            "{what}: duty_pct {} exceeds rig.toml laser.duty_max_pct = {}",
+            shot.duty_pct, rig.laser.duty_max_pct
+        )));
+    }
+    Ok(())
 }

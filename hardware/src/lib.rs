@@ -3,6 +3,8 @@
 //!
 //! - Protocols are pure (bytes in, messages out): [`rtde`], [`urscript`], [`laser_proto`],
 //!   [`lumedica_proto`].
+//! - [`laserd`]: the laser daemon that runs on the Pi (binary `rats-laserd`) and keeps the
+//!   laser off on its own: deadman, on-time and duty limits, off at start, exit and signal.
 //! - Devices behind traits ([`devices::Arm`], [`devices::Laser`], [`devices::OctScanner`]),
 //!   with real-transport clients in [`devices`] and simulated devices in [`sim`].
 //! - [`kinematics`]: UR5e FK and analytical IK; [`chain`]: shot → flange pose through
@@ -21,6 +23,7 @@ pub mod error;
 pub mod executor;
 pub mod kinematics;
 pub mod laser_proto;
+pub mod laserd;
 pub mod log;
 pub mod lumedica_proto;
 pub mod mcap_read;

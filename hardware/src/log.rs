@@ -28,6 +28,9 @@ pub struct SessionLog {
     channels: BTreeMap<&'static str, u16>,
     seq: u32,
     path: PathBuf,
+    /// The same file, for `fdatasync` (the writer owns the other handle).
+    file: File,
+    syncs: u64,
 }
 
 fn log_err(path: &Path, e: impl std::fmt::Display) -> HwError {
@@ -51,6 +54,7 @@ impl SessionLog {
             std::fs::create_dir_all(d).map_err(|e| log_err(path, e))?;
         }
         let f = File::create(path).map_err(|e| log_err(path, e))?;
+        let file = f.try_clone().map_err(|e| log_err(path, e))?;
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
@@ -82,7 +86,23 @@ impl SessionLog {
             channels,
             seq: 0,
             path: path.to_path_buf(),
+            file,
+            syncs: 0,
         })
+    }
+
+    /// [`SessionLog::flush`], then `fdatasync`: what was written survives a power cut,
+    /// not only a crash of this process.
+    pub fn sync(&mut self) -> Result<()> {
+        self.flush()?;
+        self.file.sync_data().map_err(|e| log_err(&self.path, e))?;
+        self.syncs += 1;
+        Ok(())
+    }
+
+    /// How many times the log was synced to disk.
+    pub fn syncs(&self) -> u64 {
+        self.syncs
     }
 
     /// The file.

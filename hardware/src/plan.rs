@@ -17,17 +17,18 @@
 //! tilts of SPEC §2 and the duty cycle of Table I. `scenario` and `seed` (optional) name
 //! the scene a simulated rig builds; `bounds_mm` (optional, `[xmin, ymin, xmax, ymax]`)
 //! is the lateral field the shots must stay inside. Every shot is checked when the file
-//! is read, before anything moves: finite numbers, `duty_pct` in [0, 100], each tilt
-//! within ±[`TILT_LIMIT_RAD`] (SPEC's 10° limit, the planner's ±0.1754 rad grid),
-//! `|z_mm|` ≤ 50 and x, y inside `bounds_mm`.
+//! is read, before anything moves: finite numbers, `duty_pct` in [0, 100], the total
+//! tilt `acos(cos tx · cos ty)` ([`Shot::tilt_rad`]) within
+//! [`rats_engine::shot::TILT_MAX_RAD`] (SPEC §2's 10°, not 10° per axis), `|z_mm|` ≤ 50
+//! and x, y inside `bounds_mm` ([`check_shot`], which the executor also applies to the
+//! closed loop's shots).
 
 use crate::error::{HwError, Result};
 use rats_engine::shot::Shot;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// The largest tilt per axis a plan may hold (rad): the planner's ±0.1754 rad grid.
-pub const TILT_LIMIT_RAD: f64 = 0.1754;
+use rats_engine::shot::TILT_MAX_RAD;
 
 /// Most shots a plan may hold: 100 000, the most a run may fire (`run.max_shots`). A plan
 /// is executed shot by shot at seconds a shot; more is a mistaken or hostile file.
@@ -37,6 +38,62 @@ pub const MAX_PLAN_SHOTS: usize = 100_000;
 /// JSON), so [`MAX_PLAN_SHOTS`] shots are ~15 MB; a larger file is refused before it is
 /// read (a JSON array of 10^8 shots would be gigabytes).
 pub const MAX_PLAN_BYTES: u64 = 64 << 20;
+
+/// The first field of a shot that no plan may hold: `(field, value, reason)`.
+fn shot_fault(s: &Shot) -> std::result::Result<(), (&'static str, String, String)> {
+    for (name, v) in [
+        ("x_mm", s.x_mm),
+        ("y_mm", s.y_mm),
+        ("z_mm", s.z_mm),
+        ("tilt_x_rad", s.tilt_x_rad),
+        ("tilt_y_rad", s.tilt_y_rad),
+        ("duty_pct", s.duty_pct),
+    ] {
+        if !v.is_finite() {
+            return Err((name, v.to_string(), "must be a finite number".into()));
+        }
+    }
+    if !(0.0..=100.0).contains(&s.duty_pct) {
+        return Err(("duty_pct", s.duty_pct.to_string(), "must be in [0, 100]".into()));
+    }
+    let t = s.tilt_rad();
+    if t > TILT_MAX_RAD + 1e-9 {
+        return Err((
+            "tilt_x_rad",
+            format!("{} (tilt_y_rad {})", s.tilt_x_rad, s.tilt_y_rad),
+            format!(
+                "the total tilt acos(cos tx · cos ty) = {:.3}° exceeds the 10° limit (SPEC §2: the angle between the beam and the vertical, not per axis)",
+                t.to_degrees()
+            ),
+        ));
+    }
+    if s.z_mm.abs() > 50.0 {
+        return Err((
+            "z_mm",
+            s.z_mm.to_string(),
+            "must be within ±50 mm of the tissue frame origin".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks one shot as [`Plan::validate`] checks each (finite, duty in [0, 100], total
+/// tilt ≤ 10°, |z| ≤ 50 mm); `what` names it in the error.
+pub fn check_shot(s: &Shot, what: &str) -> Result<()> {
+    shot_fault(s).map_err(|(field, value, reason)| HwError::Refused(format!("{what}: {field} = {value}: {reason}")))
+}
+
+/// What constraint a plan was planned against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Planned {
+    /// The nominal constraint: the plant's errors are not allowed for. Executing such a
+    /// plan open-loop needs `rats execute --open-loop`.
+    Nominal,
+    /// The worst-case constraint against the plant (`[constraint] plant_allowance`,
+    /// `rats_engine::allowance::worst_case_constraint`), as the closed loop plans.
+    PlantAllowance,
+}
 
 /// A plan file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -57,6 +114,10 @@ pub struct Plan {
     /// Lateral bounds `[xmin, ymin, xmax, ymax]` (mm) the shots must lie in.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bounds_mm: Option<[f64; 4]>,
+    /// The constraint the plan was made against; absent (a hand-written or older file)
+    /// counts as [`Planned::Nominal`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planned_against: Option<Planned>,
     /// The shots, in execution order.
     pub shots: Vec<Shot>,
 }
@@ -71,6 +132,7 @@ impl Plan {
             scenario,
             seed,
             bounds_mm,
+            planned_against: None,
             shots,
         }
     }
@@ -151,36 +213,8 @@ impl Plan {
         }
         for (i, s) in self.shots.iter().enumerate() {
             let f = |name: &str| format!("shots[{i}].{name}");
-            for (name, v) in [
-                ("x_mm", s.x_mm),
-                ("y_mm", s.y_mm),
-                ("z_mm", s.z_mm),
-                ("tilt_x_rad", s.tilt_x_rad),
-                ("tilt_y_rad", s.tilt_y_rad),
-                ("duty_pct", s.duty_pct),
-            ] {
-                if !v.is_finite() {
-                    return Err(bad(f(name), v.to_string(), "must be a finite number"));
-                }
-            }
-            if !(0.0..=100.0).contains(&s.duty_pct) {
-                return Err(bad(f("duty_pct"), s.duty_pct.to_string(), "must be in [0, 100]"));
-            }
-            for (name, v) in [("tilt_x_rad", s.tilt_x_rad), ("tilt_y_rad", s.tilt_y_rad)] {
-                if v.abs() > TILT_LIMIT_RAD + 1e-6 {
-                    return Err(bad(
-                        f(name),
-                        v.to_string(),
-                        "must be within ±0.1754 rad (the 10° tilt limit)",
-                    ));
-                }
-            }
-            if s.z_mm.abs() > 50.0 {
-                return Err(bad(
-                    f("z_mm"),
-                    s.z_mm.to_string(),
-                    "must be within ±50 mm of the tissue frame origin",
-                ));
+            if let Err((name, value, reason)) = shot_fault(s) {
+                return Err(bad(f(name), value, &reason));
             }
             if let Some(b) = self.bounds_mm {
                 if s.x_mm < b[0] || s.x_mm > b[2] {
@@ -200,6 +234,11 @@ impl Plan {
             }
         }
         Ok(())
+    }
+
+    /// Whether the plan was made against the plant allowance (see [`Planned`]).
+    pub fn robust(&self) -> bool {
+        self.planned_against == Some(Planned::PlantAllowance)
     }
 
     /// A stable fingerprint of the shots (FNV-1a of the JSON), to tie a resumed log to its plan.
@@ -245,6 +284,11 @@ mod tests {
             (
                 text.replacen("\"tilt_x_rad\":0.1", "\"tilt_x_rad\":0.5", 1),
                 "shots[0].tilt_x_rad",
+            ),
+            // 0.15 rad on each axis is within 10° per axis but 12.1° in total.
+            (
+                text.replacen("\"tilt_x_rad\":0.1,\"tilt_y_rad\":0.0", "\"tilt_x_rad\":0.15,\"tilt_y_rad\":0.15", 1),
+                "total tilt",
             ),
             (text.replacen("\"x_mm\":0.5", "\"x_mm\":7.5", 1), "shots[0].x_mm"),
             (text.replace("\"version\":1", "\"version\":2"), "version"),

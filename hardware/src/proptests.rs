@@ -233,9 +233,10 @@ fn request() -> impl Strategy<Value = Request> {
     let finite = -1e6..1e6f64;
     prop_oneof![
         finite.clone().prop_map(|duty_cycle| Request::Start { duty_cycle }),
-        (finite.clone(), finite).prop_map(|(duty_cycle, frequency)| Request::SetPwm { duty_cycle, frequency }),
+        (finite.clone(), finite).prop_map(|(duty_cycle, frequency)| Request::pwm(duty_cycle, frequency)),
         Just(Request::Stop),
         Just(Request::Status),
+        Just(Request::Keepalive),
     ]
 }
 
@@ -253,6 +254,7 @@ fn reply() -> impl Strategy<Value = Reply> {
             running,
             duty_cycle,
             frequency,
+            ..Reply::ok()
         })
 }
 
@@ -260,7 +262,7 @@ fn check_reply(bytes: &[u8], req: &Request) -> Result<(), TestCaseError> {
     match Reply::decode(bytes, req) {
         Ok(r) => {
             prop_assert_eq!(r.status.as_str(), "ok");
-            if matches!(req, Request::Status) {
+            if matches!(req, Request::Status | Request::Keepalive) {
                 prop_assert!(r.running.is_some() && r.duty_cycle.is_some_and(f64::is_finite));
             }
         }
@@ -277,11 +279,11 @@ proptest! {
     /// feature) may parse a printed f64 one ulp off.
     #[test]
     fn laser_requests_round_trip(r in request()) {
-        let back = Request::decode(&r.encode()).unwrap();
+        let back = Request::decode(&r.encode().unwrap()).unwrap();
         let nums = |r: &Request| match *r {
             Request::Start { duty_cycle } => vec![duty_cycle],
-            Request::SetPwm { duty_cycle, frequency } => vec![duty_cycle, frequency],
-            Request::Stop | Request::Status => vec![],
+            Request::SetPwm { duty_cycle, frequency, .. } => vec![duty_cycle, frequency],
+            Request::Stop | Request::Status | Request::Keepalive => vec![],
         };
         prop_assert_eq!(back.action(), r.action());
         for (a, b) in nums(&back).iter().zip(nums(&r)) {
@@ -379,7 +381,7 @@ proptest! {
 
 fn plan() -> impl Strategy<Value = Plan> {
     prop::collection::vec(
-        (-4.0..4.0f64, -4.0..4.0f64, -0.17..0.17f64, 0.0..100.0f64).prop_map(|(x, y, t, d)| Shot {
+        (-4.0..4.0f64, -4.0..4.0f64, -0.12..0.12f64, 0.0..100.0f64).prop_map(|(x, y, t, d)| Shot {
             x_mm: x,
             y_mm: y,
             z_mm: 0.0,

@@ -18,13 +18,18 @@ pub const SAFETY_NORMAL: i32 = 1;
 /// Safety status `PROTECTIVE_STOP`.
 pub const SAFETY_PROTECTIVE_STOP: i32 = 3;
 
+/// `runtime_state` PLAYING: the controller is running a program (our script).
+pub const RUNTIME_PLAYING: u32 = 2;
+
 /// The variables this client subscribes to, in recipe order.
-pub const OUTPUTS: [&str; 5] = [
+pub const OUTPUTS: [&str; 7] = [
     "timestamp",
     "actual_TCP_pose",
     "actual_q",
     "robot_mode",
     "safety_status",
+    "tcp_offset",
+    "runtime_state",
 ];
 
 /// One RTDE field value.
@@ -388,19 +393,26 @@ pub struct RobotState {
     pub robot_mode: i32,
     /// `safety_status` (1 = normal, 3 = protective stop).
     pub safety_status: i32,
+    /// `tcp_offset`: the controller's active tool offset, flange → TCP, as a UR pose (m,
+    /// rotation vector). `actual_TCP_pose` and `movel` targets are the TCP, not the flange.
+    pub tcp_offset: [f64; 6],
+    /// `runtime_state` (2 = playing a program).
+    pub runtime_state: u32,
 }
 
 impl RobotState {
     /// Reads the [`OUTPUTS`] recipe's values.
     pub fn from_values(v: &[Value]) -> Result<Self> {
         match v {
-            [Value::Double(t), Value::Vector6(p), Value::Vector6(q), Value::Int32(m), Value::Int32(s)] => {
+            [Value::Double(t), Value::Vector6(p), Value::Vector6(q), Value::Int32(m), Value::Int32(s), Value::Vector6(o), Value::Uint32(r)] => {
                 Ok(RobotState {
                     timestamp_s: *t,
                     tcp_pose: *p,
                     q: *q,
                     robot_mode: *m,
                     safety_status: *s,
+                    tcp_offset: *o,
+                    runtime_state: *r,
                 })
             }
             other => Err(protocol(format!(
@@ -417,12 +429,14 @@ impl RobotState {
             Value::Vector6(self.q),
             Value::Int32(self.robot_mode),
             Value::Int32(self.safety_status),
+            Value::Vector6(self.tcp_offset),
+            Value::Uint32(self.runtime_state),
         ]
     }
 
     /// The types of [`OUTPUTS`].
     pub fn types() -> Vec<String> {
-        ["DOUBLE", "VECTOR6D", "VECTOR6D", "INT32", "INT32"]
+        ["DOUBLE", "VECTOR6D", "VECTOR6D", "INT32", "INT32", "VECTOR6D", "UINT32"]
             .map(String::from)
             .to_vec()
     }
@@ -493,13 +507,15 @@ mod tests {
             q: [0.0, -1.5, 1.5, -1.5, -1.57, 0.0],
             robot_mode: 7,
             safety_status: 1,
+            tcp_offset: [0.0, 0.0, 0.15, 0.0, 0.0, 0.0],
+            runtime_state: 1,
         };
         let r = Recipe {
             id: 1,
             types: RobotState::types(),
         };
         let payload = Recipe::pack(&s.to_values());
-        assert_eq!(payload.len(), 8 + 48 + 48 + 4 + 4);
+        assert_eq!(payload.len(), 8 + 48 + 48 + 4 + 4 + 48 + 4);
         assert_eq!(RobotState::from_values(&r.unpack(&payload).unwrap()).unwrap(), s);
         let e = r.unpack(&payload[..20]).unwrap_err().to_string();
         assert!(e.contains("too short"), "{e}");

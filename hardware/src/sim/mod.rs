@@ -22,12 +22,11 @@
 
 use crate::chain::{affine_mm_to_ur_pose, m_to_mm, ur_pose_to_affine_mm, Chain};
 use crate::kinematics;
-use crate::laser_proto::{Reply, Request};
 use crate::rtde::{self, RobotState};
 use crate::urscript::Script;
 mod servers;
 
-pub use servers::{SessionStats, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
+pub use servers::{SessionStats, SimOutput, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
 
 use glam::{DAffine3, DVec3};
 use rats_engine::heightfield::Heightfield;
@@ -60,6 +59,8 @@ pub struct Faults {
     pub rtde_garbage_at_move: Option<usize>,
     /// Answer the N-th capture with a line of garbage instead of `CaptureComplete`.
     pub oct_garbage_at: Option<usize>,
+    /// Apply, but never answer, this many `stop` requests (every stop attempt fails).
+    pub laser_stop_silent: usize,
 }
 
 /// One laser emission as the simulated world saw it.
@@ -101,13 +102,21 @@ pub struct SimState {
     motion: Option<Motion>,
     /// RTDE `safety_status`.
     pub safety_status: i32,
+    /// The controller's tool offset (flange → TCP, UR pose): `actual_TCP_pose` reports
+    /// the TCP and `movel` moves it, as a real controller does.
+    pub tcp_offset: [f64; 6],
+    /// Whether the controller is in remote control (the dashboard's `is in remote
+    /// control`): in local mode it ignores scripts, as an e-Series does.
+    pub remote_control: bool,
+    /// Rotate the flange by this much (deg, about its x axis, focal point moving) at the
+    /// end of every move: an arm that settles within 0.1° but off at the focal point.
+    pub settle_rotation_deg: f64,
     /// `movel` commands received.
     pub moves: usize,
     /// `stopl` commands received.
     pub stops: usize,
     /// Every laser request received, in order (action names).
     pub laser_requests: Vec<String>,
-    armed: bool,
     duty: f64,
     freq: f64,
     on: Option<(Instant, DAffine3)>,
@@ -138,10 +147,12 @@ impl SimState {
             faults: Faults::default(),
             motion: None,
             safety_status: rtde::SAFETY_NORMAL,
+            tcp_offset: [0.0; 6],
+            remote_control: true,
+            settle_rotation_deg: 0.0,
             moves: 0,
             stops: 0,
             laser_requests: Vec::new(),
-            armed: false,
             duty: 0.0,
             freq: 0.0,
             on: None,
@@ -196,9 +207,10 @@ impl SimState {
         self.pose
     }
 
-    /// Whether the laser is emitting now (the Pi's own state).
+    /// Whether the laser is emitting now: the PWM output itself, as the laser daemon
+    /// last drove it.
     pub fn laser_emitting(&self) -> bool {
-        self.armed && self.duty > 0.0
+        self.duty > 0.0
     }
 
     /// Clears a protective stop (the operator's unlock on the teach pendant).
@@ -208,7 +220,7 @@ impl SimState {
 
     fn robot_state(&mut self) -> RobotState {
         self.update();
-        let mut tcp = affine_mm_to_ur_pose(&self.pose);
+        let mut tcp = affine_mm_to_ur_pose(&(self.pose * ur_pose_to_affine_mm(&self.tcp_offset)));
         if let Some(n) = self.faults.nan_pose_at_move {
             if self.moves >= n {
                 self.nan_until = Some(Instant::now() + Duration::from_millis(50));
@@ -225,18 +237,27 @@ impl SimState {
             q: self.q,
             robot_mode: rtde::ROBOT_MODE_RUNNING,
             safety_status: self.safety_status,
+            tcp_offset: self.tcp_offset,
+            runtime_state: if self.motion.is_some() { 2 } else { 1 },
         }
     }
 
     fn script(&mut self, s: Script) {
         self.update();
+        if !self.remote_control {
+            return; // local mode: the controller refuses scripts from the network
+        }
         match s {
             Script::Movel { pose, a, v } => {
                 self.moves += 1;
                 if self.safety_status != rtde::SAFETY_NORMAL || !(v > 0.0 && a > 0.0) {
                     return; // a stopped controller ignores motion
                 }
-                let to = ur_pose_to_affine_mm(&pose);
+                // The target is the TCP; the flange goes to target · tcp_offset⁻¹.
+                let mut to = ur_pose_to_affine_mm(&pose) * ur_pose_to_affine_mm(&self.tcp_offset).inverse();
+                if self.settle_rotation_deg != 0.0 {
+                    to = to * DAffine3::from_rotation_x(self.settle_rotation_deg.to_radians());
+                }
                 if kinematics::inverse_nearest(&crate::chain::mm_to_m(&to), &self.q).is_none() {
                     self.safety_status = rtde::SAFETY_PROTECTIVE_STOP;
                     return;
@@ -309,55 +330,24 @@ impl SimState {
         });
     }
 
-    fn laser(&mut self, r: &Request) -> Reply {
-        self.laser_requests.push(r.action().to_string());
-        match *r {
-            Request::Start { duty_cycle } => {
-                self.end_emission();
-                self.armed = true;
-                self.duty = duty_cycle;
-                Reply::ok()
-            }
-            Request::SetPwm { duty_cycle, frequency } => {
-                if !(0.0..=100.0).contains(&duty_cycle) || frequency.is_nan() || frequency <= 0.0 {
-                    return Reply {
-                        status: "error".into(),
-                        message: Some(format!("duty {duty_cycle} / frequency {frequency} out of range")),
-                        ..Reply::ok()
-                    };
-                }
-                if !self.armed {
-                    return Reply {
-                        status: "error".into(),
-                        message: Some("set_pwm before start".into()),
-                        ..Reply::ok()
-                    };
-                }
-                self.end_emission();
-                self.duty = duty_cycle;
-                self.freq = frequency;
-                if duty_cycle > 0.0 {
-                    if self.arm_moving() {
-                        self.interlock_violations += 1;
-                    }
-                    let p = self.arm_pose();
-                    self.on = Some((Instant::now(), p));
-                }
-                Reply::ok()
-            }
-            Request::Stop => {
-                self.end_emission();
-                self.armed = false;
-                self.duty = 0.0;
-                Reply::ok()
-            }
-            Request::Status => Reply {
-                running: Some(self.armed),
-                duty_cycle: Some(self.duty),
-                frequency: Some(self.freq),
-                ..Reply::ok()
-            },
+    /// The PWM output as the laser daemon drives it ([`crate::laserd`] through
+    /// [`SimOutput`]): duty 0 ends an emission, duty > 0 starts one.
+    fn pwm(&mut self, duty_pct: f64, frequency_hz: f64) {
+        if duty_pct > 0.0 && self.duty > 0.0 {
+            // Still emitting: a new duty (the plant integrates each part separately).
+            self.end_emission();
+        } else if duty_pct <= 0.0 {
+            self.end_emission();
         }
+        if duty_pct > 0.0 && self.on.is_none() {
+            if self.arm_moving() {
+                self.interlock_violations += 1;
+            }
+            let p = self.arm_pose();
+            self.on = Some((Instant::now(), p));
+        }
+        self.duty = duty_pct.max(0.0);
+        self.freq = frequency_hz;
     }
 
     /// Renders a volume of the measured surface (the plant's scan: speckle, repositioning)

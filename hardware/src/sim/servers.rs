@@ -3,7 +3,7 @@
 //! clients (random bytes, cut-off packets, trickling writes, too many connections).
 
 use super::SimState;
-use crate::laser_proto::{self, Reply, Request};
+use crate::laser_proto::Request;
 use crate::lumedica_proto::{Command, Event, LineBuffer};
 use crate::rtde::{self, Codec, Packet, Recipe, RobotState, Side};
 use crate::urscript::Script;
@@ -20,9 +20,62 @@ use std::time::{Duration, Instant};
 /// once (a hostile client opening connections in a loop cannot exhaust threads).
 pub const MAX_SESSIONS_PER_DEVICE: usize = 16;
 
-/// How long the simulated Pi waits for a request's last byte after its first: 0.5 s (the
+/// How long the laser daemon waits for a request's last byte after its first: 0.5 s (the
 /// client writes a request in one call; a client that trickles is dropped).
 pub const PI_REQUEST_DEADLINE: Duration = Duration::from_millis(500);
+
+/// The simulated laser's PWM output: the laser daemon ([`crate::laserd`], the code that
+/// runs on the Pi) drives it, and it drives the simulated world's laser.
+pub struct SimOutput(pub Arc<Mutex<SimState>>);
+
+impl crate::laserd::PwmOutput for SimOutput {
+    fn set(&mut self, duty_pct: f64, frequency_hz: f64) -> std::io::Result<()> {
+        lock(&self.0).pwm(duty_pct, frequency_hz);
+        Ok(())
+    }
+    fn off(&mut self) -> std::io::Result<()> {
+        let mut g = lock(&self.0);
+        let f = g.freq;
+        g.pwm(0.0, f);
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        "simulated laser (the simulated rig's world)".into()
+    }
+}
+
+/// The request hook of the simulated rig's daemon: records each request in the world
+/// and injects the laser faults of [`super::Faults`].
+fn laser_hook(w: Arc<Mutex<SimState>>) -> crate::laserd::RequestHook {
+    use crate::laserd::Delivery;
+    Arc::new(move |req: &Request| {
+        let mut g = lock(&w);
+        let action = req.action().to_string();
+        g.laser_requests.push(action.clone());
+        let nth = g.laser_requests.iter().filter(|a| **a == action).count();
+        let hit = |f: &mut Option<(String, usize)>| match f {
+            Some((a, n)) if *a == action && *n == nth => {
+                *f = None;
+                true
+            }
+            _ => false,
+        };
+        if hit(&mut g.faults.laser_silent) {
+            return Delivery::Silent;
+        }
+        if hit(&mut g.faults.laser_garbage) {
+            return Delivery::Garbage;
+        }
+        if hit(&mut g.faults.laser_trickle) {
+            return Delivery::Trickle;
+        }
+        if action == "stop" && g.faults.laser_stop_silent > 0 {
+            g.faults.laser_stop_silent -= 1;
+            return Delivery::Silent;
+        }
+        Delivery::Send
+    })
+}
 
 fn lock(w: &Arc<Mutex<SimState>>) -> MutexGuard<'_, SimState> {
     w.lock().unwrap_or_else(|p| p.into_inner())
@@ -36,8 +89,10 @@ pub struct SimRig {
     pub rtde: SocketAddr,
     /// Script address.
     pub script: SocketAddr,
-    /// Laser Pi address.
+    /// Laser Pi address (the laser daemon).
     pub pi: SocketAddr,
+    /// The laser daemon serving `pi`: the same code as on the Pi, with [`SimOutput`].
+    pub laserd: crate::laserd::Daemon,
     /// The host side of the OCT pty, until a client takes it.
     oct_port: Option<serialport::TTYPort>,
     /// Where the simulated scanner saves B-scans.
@@ -101,6 +156,16 @@ impl SimRig {
     /// Starts the simulated devices over `world`. `oct` gives the scanner's volume size
     /// and spacing; B-scans go under `save_dir`.
     pub fn start(state: SimState, rig: &RigConfig, save_dir: PathBuf) -> std::io::Result<Self> {
+        Self::start_with(state, rig, save_dir, &crate::laserd::Config::default())
+    }
+
+    /// [`SimRig::start`] with the laser daemon's limits.
+    pub fn start_with(
+        state: SimState,
+        rig: &RigConfig,
+        save_dir: PathBuf,
+        laserd_config: &crate::laserd::Config,
+    ) -> std::io::Result<Self> {
         let world = Arc::new(Mutex::new(state));
         let shutdown = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(SessionStats::default());
@@ -112,15 +177,20 @@ impl SimRig {
             let (w, sd) = (world.clone(), shutdown.clone());
             spawn_listener(shutdown.clone(), stats.clone(), move |s| script_session(s, &w, &sd))?
         };
-        let pi = {
-            let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| pi_session(s, &w, &sd))?
-        };
+        let laserd = crate::laserd::Daemon::start(
+            TcpListener::bind("127.0.0.1:0")?,
+            laserd_config.clone(),
+            Box::new(SimOutput(world.clone())),
+            Arc::new(|_: &crate::laserd::Event| {}),
+            Some(laser_hook(world.clone())),
+        )?;
+        let pi = laserd.addr();
         let mut sim = SimRig {
             state: world,
             rtde,
             script,
             pi,
+            laserd,
             oct_port: None,
             save_dir,
             shutdown,
@@ -296,104 +366,6 @@ fn script_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicB
             if let Ok(cmd) = Script::decode(&l) {
                 lock(w).script(cmd);
             }
-        }
-    }
-}
-
-fn pi_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBool) {
-    // Short reads so that the session sees the rig shut down and the request deadline.
-    s.set_read_timeout(Some(Duration::from_millis(20))).ok();
-    s.set_write_timeout(Some(Duration::from_secs(1))).ok();
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; 1024];
-    let mut first_byte: Option<Instant> = None;
-    let idle_since = Instant::now();
-    let refuse = |s: &mut TcpStream, why: &str| {
-        let r = Reply {
-            status: "error".into(),
-            message: Some(why.to_string()),
-            ..Reply::ok()
-        };
-        let _ = s.write_all(&r.encode());
-    };
-    loop {
-        if shutdown.load(Ordering::Relaxed) {
-            return;
-        }
-        match s.read(&mut chunk) {
-            Ok(0) => return,
-            Ok(n) => {
-                first_byte.get_or_insert_with(Instant::now);
-                buf.extend_from_slice(&chunk[..n]);
-            }
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                // An idle connection is dropped after 5 s, a started request after the deadline.
-                let late = match first_byte {
-                    Some(t) => t.elapsed() > PI_REQUEST_DEADLINE,
-                    None => idle_since.elapsed() > Duration::from_secs(5),
-                };
-                if late {
-                    if first_byte.is_some() {
-                        refuse(&mut s, "request incomplete at the deadline");
-                    }
-                    return;
-                }
-                continue;
-            }
-            Err(_) => return,
-        }
-        let req: Request = match serde_json::from_slice(&buf) {
-            Ok(r) => r,
-            // Not yet a whole JSON value: wait for more, within the size limit.
-            Err(e) if e.is_eof() && buf.len() <= laser_proto::MAX_REPLY * 4 => continue,
-            Err(e) => {
-                refuse(&mut s, &format!("bad request: {e}"));
-                return;
-            }
-        };
-        buf.clear();
-        first_byte = None;
-        let (reply, silent, garbage, trickle) = {
-            let mut g = lock(w);
-            let action = req.action().to_string();
-            let nth = g.laser_requests.iter().filter(|a| **a == action).count() + 1;
-            let hit = |f: &mut Option<(String, usize)>| match f {
-                Some((a, n)) if *a == action && *n == nth => {
-                    *f = None;
-                    true
-                }
-                _ => false,
-            };
-            let silent = hit(&mut g.faults.laser_silent);
-            let garbage = hit(&mut g.faults.laser_garbage);
-            let trickle = hit(&mut g.faults.laser_trickle);
-            (g.laser(&req), silent, garbage, trickle)
-        };
-        if silent {
-            // Applied, never answered: hold the connection until the client gives up.
-            while !shutdown.load(Ordering::Relaxed)
-                && matches!(s.read(&mut chunk), Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut))
-            {
-            }
-            return;
-        }
-        let bytes = if garbage {
-            b"\x00\x17ok?{".to_vec()
-        } else {
-            reply.encode()
-        };
-        if trickle {
-            // One byte every 50 ms: each read the client makes succeeds.
-            for b in bytes {
-                if shutdown.load(Ordering::Relaxed) || s.write_all(&[b]).is_err() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            continue;
-        }
-        if s.write_all(&bytes).is_err() {
-            return;
         }
     }
 }

@@ -16,6 +16,7 @@ mod execute_cmd;
 mod fit_cmd;
 mod plan_cmd;
 mod recording;
+mod rig_cmd;
 mod run_cmd;
 mod scan_cmd;
 mod sweep_cmd;
@@ -40,6 +41,11 @@ enum Command {
     Plan(plan_cmd::PlanArgs),
     /// Execute a plan file on a rig, shot by shot, with a session log (MCAP).
     Execute(execute_cmd::ExecuteArgs),
+    /// A simulated rig that real clients can talk to: `rats rig serve --sim`.
+    Rig {
+        #[command(subcommand)]
+        action: rig_cmd::RigAction,
+    },
     /// Session logs: `rats log summary FILE.mcap`.
     Log {
         #[command(subcommand)]
@@ -83,6 +89,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run(a) => run_cmd::cmd_run(a),
         Command::Plan(a) => plan_cmd::cmd_plan(a),
         Command::Execute(a) => execute_cmd::cmd_execute(a),
+        Command::Rig { action } => rig_cmd::cmd_rig(action),
         Command::Log { action } => execute_cmd::cmd_log(action),
         Command::Sweep(a) => sweep_cmd::cmd_sweep(a),
         Command::Report { dir } => run_cmd::cmd_report(&dir),

@@ -460,16 +460,31 @@ impl RigConfig {
             ("laser.watchdog_margin_s", self.laser.watchdog_margin_s, 2.0, "s"),
             ("laser.arm_delay_s", self.laser.arm_delay_s, 2.0, "s"),
             ("laser.reply_timeout_s", self.laser.reply_timeout_s, 10.0, "s"),
-            ("laser.pwm_frequency_hz", self.laser.pwm_frequency_hz, 290.0, "Hz (the Pi refuses more)"),
+            (
+                "laser.pwm_frequency_hz",
+                self.laser.pwm_frequency_hz,
+                290.0,
+                "Hz (the Pi refuses more)",
+            ),
             ("laser.duty_max_pct", self.laser.duty_max_pct, 100.0, "%"),
             ("robot.settle_tolerance_mm", self.robot.settle_tolerance_mm, 0.5, "mm"),
-            ("robot.settle_tolerance_deg", self.robot.settle_tolerance_deg, 1.0, "degrees"),
+            (
+                "robot.settle_tolerance_deg",
+                self.robot.settle_tolerance_deg,
+                1.0,
+                "degrees",
+            ),
             ("robot.speed_m_s", self.robot.speed_m_s, 0.25, "m/s"),
             ("robot.accel_m_s2", self.robot.accel_m_s2, 1.5, "m/s²"),
             ("robot.state_timeout_s", self.robot.state_timeout_s, 2.0, "s"),
             ("robot.move_timeout_s", self.robot.move_timeout_s, 120.0, "s"),
             ("robot.fk_tolerance_mm", self.robot.fk_tolerance_mm, 20.0, "mm"),
-            ("robot.singularity_margin_deg", self.robot.singularity_margin_deg, 30.0, "degrees"),
+            (
+                "robot.singularity_margin_deg",
+                self.robot.singularity_margin_deg,
+                30.0,
+                "degrees",
+            ),
         ] {
             if !(v.is_finite() && v <= max) {
                 return Err(bad(f, v.to_string(), &format!("must be at most {max} {why}")));
@@ -652,7 +667,10 @@ mod tests {
     fn the_tilt_limit_is_at_most_10_degrees_and_10_by_default() {
         assert_eq!(RigConfig::default().robot.tilt_max_deg, 10.0);
         let e = RigConfig::from_toml("[robot]\ntilt_max_deg = 15\n", "r.toml").unwrap_err();
-        assert!(e.to_string().contains("robot.tilt_max_deg") && e.to_string().contains("10"), "{e}");
+        assert!(
+            e.to_string().contains("robot.tilt_max_deg") && e.to_string().contains("10"),
+            "{e}"
+        );
     }
 
     /// Values that were only checked to be positive now have ceilings.

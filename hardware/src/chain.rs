@@ -104,7 +104,12 @@ impl Chain {
     pub fn aim_error(&self, a: &DAffine3, b: &DAffine3) -> (f64, f64) {
         let (fa, fb) = (*a * self.ee_from_laser, *b * self.ee_from_laser);
         let d = (fa.translation - fb.translation).length();
-        let c = fa.matrix3.z_axis.normalize().dot(fb.matrix3.z_axis.normalize()).clamp(-1.0, 1.0);
+        let c = fa
+            .matrix3
+            .z_axis
+            .normalize()
+            .dot(fb.matrix3.z_axis.normalize())
+            .clamp(-1.0, 1.0);
         (d, c.acos())
     }
 

@@ -8,7 +8,7 @@ use crate::error::{HwError, Result};
 use crate::executor::{guarded, Devices, Executor, Options};
 use crate::log::{read_log, SessionLog};
 use crate::plan::Plan;
-use crate::sim::{SimRig, SimState};
+use crate::sim::{SimPorts, SimRig, SimState};
 use glam::{DAffine3, DVec3};
 use rats_engine::closed_loop::{self, Progress, RunOptions, RunResult};
 use rats_engine::heightfield::{Grid, Heightfield};
@@ -57,8 +57,8 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, ascans_per_cell: usize) -> R
     r.oct.save_dir = save_dir.display().to_string();
     r.robot.host = "127.0.0.1".into();
     r.laser.host = "127.0.0.1".into();
-    // Two 10° axes combine to at most 14.1° from vertical.
-    r.robot.tilt_max_deg = 15.0;
+    // SPEC §2: the total tilt (both axes together) is at most 10°.
+    r.robot.tilt_max_deg = 10.0;
     r.robot.rtde_frequency_hz = 500.0;
     r.laser.reply_timeout_s = 0.5;
     r.laser.watchdog_margin_s = 1.0;
@@ -76,7 +76,25 @@ pub fn start_sim(
     time_scale: f64,
     save_dir: &Path,
 ) -> Result<(SimRig, RigConfig)> {
-    let mut rig = sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell);
+    start_sim_with(sc, scene, seed, ideal, time_scale, save_dir, None, SimPorts::default())
+}
+
+/// [`start_sim`] on the loopback `ports`, with the rig settings of `base` (a rig.toml)
+/// where given: its calibration, laser and robot settings; host and ports are replaced
+/// by the simulated devices'. The returned rig.toml names the devices as the lab's are
+/// named (`rats rig serve --sim` prints it).
+#[allow(clippy::too_many_arguments)]
+pub fn start_sim_with(
+    sc: &Scenario,
+    scene: &Scene,
+    seed: u64,
+    ideal: bool,
+    time_scale: f64,
+    save_dir: &Path,
+    base: Option<RigConfig>,
+    ports: SimPorts,
+) -> Result<(SimRig, RigConfig)> {
+    let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell));
     let opts = RunOptions {
         mode: sc.file.run.mode,
         ideal,
@@ -92,10 +110,19 @@ pub fn start_sim(
     rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
     let mut state = SimState::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
     state.structures = sc.structures(&scene.z0)?;
-    let sim =
-        SimRig::start(state, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    let sim = SimRig::start_with(
+        state,
+        &rig,
+        save_dir.to_path_buf(),
+        &crate::laserd::Config::default(),
+        ports,
+    )
+    .map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    rig.robot.host = "127.0.0.1".into();
+    rig.laser.host = "127.0.0.1".into();
     rig.robot.rtde_port = sim.rtde.port();
     rig.robot.script_port = sim.script.port();
+    rig.robot.dashboard_port = sim.dashboard.port();
     rig.laser.port = sim.pi.port();
     rig.oct.serial_port = "(simulated pty)".into();
     Ok((sim, rig))
@@ -109,7 +136,8 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
         r.script_port,
         r.rtde_frequency_hz,
         Duration::from_secs_f64(r.state_timeout_s),
-    )?;
+    )?
+    .with_dashboard(&r.host, r.dashboard_port)?;
     let pi = PiLaser::new(
         &rig.laser.host,
         rig.laser.port,

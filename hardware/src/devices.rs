@@ -20,6 +20,12 @@ pub trait Arm: Send {
     fn move_linear(&mut self, pose: [f64; 6], speed_m_s: f64, accel_m_s2: f64) -> Result<String>;
     /// Decelerates to a stop.
     fn stop(&mut self) -> Result<String>;
+    /// Whether the controller will run the scripts this client sends (the dashboard's
+    /// remote control, safety status, robot mode, no program playing); `Ok` for an arm
+    /// without a dashboard.
+    fn preflight(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// The laser's controller.
@@ -67,6 +73,7 @@ pub struct UrClient {
     state_timeout: Duration,
     io_timeout: Duration,
     stop_flag: Arc<std::sync::atomic::AtomicBool>,
+    dashboard: Option<crate::dashboard::DashboardClient>,
 }
 
 const UR: &str = "robot (RTDE)";
@@ -202,6 +209,7 @@ impl UrClient {
             state_timeout,
             io_timeout,
             stop_flag,
+            dashboard: None,
         };
         // Wait for the first state.
         let t0 = Instant::now();
@@ -228,6 +236,14 @@ impl UrClient {
             std::thread::sleep(Duration::from_millis(2));
         }
         Ok(client)
+    }
+
+    /// Also connects to the dashboard server at `host:port`, which [`Arm::preflight`]
+    /// then asks whether the controller will run scripts.
+    pub fn with_dashboard(mut self, host: &str, port: u16) -> Result<Self> {
+        let addr = resolve("robot (dashboard)", host, port)?;
+        self.dashboard = Some(crate::dashboard::DashboardClient::connect(addr, self.io_timeout)?);
+        Ok(self)
     }
 
     fn send_script(&mut self, s: &Script) -> Result<String> {
@@ -264,6 +280,16 @@ impl Drop for UrClient {
 }
 
 impl Arm for UrClient {
+    fn preflight(&mut self) -> Result<()> {
+        let Some(d) = self.dashboard.as_mut() else {
+            return Ok(());
+        };
+        d.status()?.ready().map_err(|message| HwError::Device {
+            device: "robot (dashboard)",
+            message,
+        })
+    }
+
     fn state(&mut self) -> Result<RobotState> {
         let g = self.shared.lock().expect("state lock");
         if let Some(e) = &g.error {

@@ -230,6 +230,9 @@ impl<'a> Executor<'a> {
     pub fn begin(&mut self) -> Result<()> {
         let s = self.state()?;
         self.q_prev = s.q;
+        // A controller in local control (or stopped, or playing a program) ignores our
+        // scripts: say so now, not as a move timeout.
+        self.dev.arm.preflight()?;
         self.log
             .write("/pose", &json!({"label": "session start", "state": state_json(&s)}))?;
         if !self.opts.dry_run {
@@ -392,7 +395,9 @@ impl<'a> Executor<'a> {
     /// point though the flange stays put).
     fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<()> {
         let s = self.state()?;
-        let (d, a) = self.chain.aim_error(&self.chain.flange(&s), &self.chain.flange(settled));
+        let (d, a) = self
+            .chain
+            .aim_error(&self.chain.flange(&s), &self.chain.flange(settled));
         if d > self.rig.robot.settle_tolerance_mm || a.to_degrees() > self.rig.robot.settle_tolerance_deg {
             return Err(HwError::Device {
                 device: "robot (RTDE)",
@@ -620,7 +625,9 @@ impl<'a> Executor<'a> {
                         "; degraded mode (no laser daemon): switch the laser off at the Pi"
                     }
                 );
-                let _ = self.log.write("/event", &json!({"kind": "laser_stop_failed", "message": msg}));
+                let _ = self
+                    .log
+                    .write("/event", &json!({"kind": "laser_stop_failed", "message": msg}));
                 let _ = self.log.sync();
                 Err(HwError::Device {
                     device: "laser (Pi)",

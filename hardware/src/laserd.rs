@@ -261,7 +261,10 @@ impl Inner {
             Ok(()) => st.off_pending = false,
             Err(e) => {
                 st.off_pending = true;
-                self.event("output_error", format!("switching the output off failed: {e} (retrying)"));
+                self.event(
+                    "output_error",
+                    format!("switching the output off failed: {e} (retrying)"),
+                );
             }
         }
         if let Some(r) = reason {
@@ -416,9 +419,7 @@ impl Inner {
                     now.duration_since(*t).as_secs_f64(),
                     self.cfg.deadman_s
                 )),
-                None if !self.cfg.allow_one_shot_clients => {
-                    Some(format!("owner connection {} closed", e.owner))
-                }
+                None if !self.cfg.allow_one_shot_clients => Some(format!("owner connection {} closed", e.owner)),
                 _ => None,
             }
         };
@@ -559,7 +560,8 @@ impl Daemon {
         }
         {
             let mut st = self.inner.lock();
-            self.inner.off(&mut st, "shutdown", Some(format!("daemon shut down: {why}")));
+            self.inner
+                .off(&mut st, "shutdown", Some(format!("daemon shut down: {why}")));
         }
         for t in self.threads.drain(..) {
             let _ = t.join();
@@ -721,7 +723,10 @@ mod tests {
         let mut s = raw(d.addr());
         assert_eq!(ask(&mut s, r#"{"action":"start","duty_cycle":0}"#)["status"], "ok");
         assert_eq!(
-            ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#)["status"],
+            ask(
+                &mut s,
+                r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#
+            )["status"],
             "ok"
         );
         let t_on = Instant::now();
@@ -741,7 +746,11 @@ mod tests {
         );
         let st = ask(&mut s, r#"{"action":"status"}"#);
         assert!(st["off_reason"].as_str().unwrap().contains("deadman"), "{st}");
-        assert!(ev.lock().unwrap().iter().any(|e| e.kind == "off" && e.detail.contains("deadman")));
+        assert!(ev
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|e| e.kind == "off" && e.detail.contains("deadman")));
     }
 
     #[test]
@@ -762,19 +771,31 @@ mod tests {
         let mut s = raw(d.addr());
         ask(&mut s, r#"{"action":"start","duty_cycle":0}"#);
         let t0 = Instant::now();
-        ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.3}"#);
+        ask(
+            &mut s,
+            r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.3}"#,
+        );
         while duty(&out) > 0.0 {
             assert!(t0.elapsed() < Duration::from_secs(1));
             // Re-sending does not extend it (and counts as a keepalive).
-            ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.3}"#);
+            ask(
+                &mut s,
+                r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.3}"#,
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         let on = t0.elapsed();
-        assert!(on >= Duration::from_millis(300) && on < Duration::from_millis(360), "{on:?}");
+        assert!(
+            on >= Duration::from_millis(300) && on < Duration::from_millis(360),
+            "{on:?}"
+        );
         // Without max_on_s the daemon's own cap applies; above it, refused.
         let r = ask(&mut s, r#"{"action":"start","duty_cycle":0}"#);
         assert_eq!(r["status"], "ok", "{r}");
-        let r = ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":5}"#);
+        let r = ask(
+            &mut s,
+            r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":5}"#,
+        );
         assert!(r["message"].as_str().unwrap().contains("longest emission"), "{r}");
         assert_eq!(duty(&out), 0.0);
     }
@@ -790,9 +811,15 @@ mod tests {
         assert!(r["message"].as_str().unwrap().contains("before start"), "{r}");
         ask(&mut s, r#"{"action":"start","duty_cycle":0}"#);
         for (req, want) in [
-            (r#"{"action":"set_pwm","duty_cycle":61,"frequency":100}"#, "duty ceiling"),
+            (
+                r#"{"action":"set_pwm","duty_cycle":61,"frequency":100}"#,
+                "duty ceiling",
+            ),
             (r#"{"action":"set_pwm","duty_cycle":40,"frequency":300}"#, "290"),
-            (r#"{"action":"set_pwm","duty_cycle":null,"frequency":100}"#, "bad request"),
+            (
+                r#"{"action":"set_pwm","duty_cycle":null,"frequency":100}"#,
+                "bad request",
+            ),
         ] {
             let r = ask(&mut s, req);
             assert!(r["message"].as_str().unwrap().contains(want), "{req}: {r}");

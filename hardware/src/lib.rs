@@ -18,6 +18,7 @@
 pub mod bscan;
 pub mod chain;
 pub mod closed_loop;
+pub mod dashboard;
 pub mod devices;
 pub mod error;
 pub mod executor;

@@ -287,7 +287,11 @@ mod tests {
             ),
             // 0.15 rad on each axis is within 10° per axis but 12.1° in total.
             (
-                text.replacen("\"tilt_x_rad\":0.1,\"tilt_y_rad\":0.0", "\"tilt_x_rad\":0.15,\"tilt_y_rad\":0.15", 1),
+                text.replacen(
+                    "\"tilt_x_rad\":0.1,\"tilt_y_rad\":0.0",
+                    "\"tilt_x_rad\":0.15,\"tilt_y_rad\":0.15",
+                    1,
+                ),
                 "total tilt",
             ),
             (text.replacen("\"x_mm\":0.5", "\"x_mm\":7.5", 1), "shots[0].x_mm"),

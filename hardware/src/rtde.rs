@@ -57,6 +57,7 @@ pub fn type_size(name: &str) -> Option<usize> {
         "VECTOR6D" => 48,
         "VECTOR3D" => 24,
         "INT32" | "UINT32" => 4,
+        "VECTOR6INT32" | "VECTOR6UINT32" => 24,
         "UINT64" => 8,
         "UINT8" | "BOOL" => 1,
         _ => return None,

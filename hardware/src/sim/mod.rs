@@ -24,9 +24,10 @@ use crate::chain::{affine_mm_to_ur_pose, m_to_mm, ur_pose_to_affine_mm, Chain};
 use crate::kinematics;
 use crate::rtde::{self, RobotState};
 use crate::urscript::Script;
+mod rtde_vars;
 mod servers;
 
-pub use servers::{SessionStats, SimOutput, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
+pub use servers::{SessionStats, SimOutput, SimPorts, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
 
 use glam::{DAffine3, DVec3};
 use rats_engine::heightfield::Heightfield;

@@ -2,10 +2,10 @@
 //! RTDE and script ports, the laser's Pi, the Lumedica on a pty. Each survives hostile
 //! clients (random bytes, cut-off packets, trickling writes, too many connections).
 
-use super::SimState;
+use super::{rtde_vars, SimState};
 use crate::laser_proto::Request;
 use crate::lumedica_proto::{Command, Event, LineBuffer};
-use crate::rtde::{self, Codec, Packet, Recipe, RobotState, Side};
+use crate::rtde::{self, Codec, Packet, Side};
 use crate::urscript::Script;
 use rats_engine::oct::Volume;
 use rats_engine::rig::RigConfig;
@@ -23,6 +23,29 @@ pub const MAX_SESSIONS_PER_DEVICE: usize = 16;
 /// How long the laser daemon waits for a request's last byte after its first: 0.5 s (the
 /// client writes a request in one call; a client that trickles is dropped).
 pub const PI_REQUEST_DEADLINE: Duration = Duration::from_millis(500);
+
+/// Loopback ports of the simulated devices; 0 picks a free one.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SimPorts {
+    /// RTDE (a controller: 30004).
+    pub rtde: u16,
+    /// URScript (30002).
+    pub script: u16,
+    /// Dashboard (29999).
+    pub dashboard: u16,
+    /// The laser daemon (8000).
+    pub laser: u16,
+}
+
+impl SimPorts {
+    /// The ports of the lab: RTDE 30004, script 30002, dashboard 29999, laser 8000.
+    pub const LAB: SimPorts = SimPorts {
+        rtde: 30004,
+        script: 30002,
+        dashboard: 29999,
+        laser: 8000,
+    };
+}
 
 /// The simulated laser's PWM output: the laser daemon ([`crate::laserd`], the code that
 /// runs on the Pi) drives it, and it drives the simulated world's laser.
@@ -89,6 +112,8 @@ pub struct SimRig {
     pub rtde: SocketAddr,
     /// Script address.
     pub script: SocketAddr,
+    /// Dashboard server address.
+    pub dashboard: SocketAddr,
     /// Laser Pi address (the laser daemon).
     pub pi: SocketAddr,
     /// The laser daemon serving `pi`: the same code as on the Pi, with [`SimOutput`].
@@ -119,11 +144,12 @@ fn counted(stats: &SessionStats, f: impl FnOnce()) {
 }
 
 fn spawn_listener(
+    port: u16,
     shutdown: Arc<AtomicBool>,
     stats: Arc<SessionStats>,
     handler: impl Fn(TcpStream) + Send + Sync + 'static,
 ) -> std::io::Result<SocketAddr> {
-    let l = TcpListener::bind("127.0.0.1:0")?;
+    let l = TcpListener::bind(("127.0.0.1", port))?;
     l.set_nonblocking(true)?;
     let addr = l.local_addr()?;
     let handler = Arc::new(handler);
@@ -156,29 +182,46 @@ impl SimRig {
     /// Starts the simulated devices over `world`. `oct` gives the scanner's volume size
     /// and spacing; B-scans go under `save_dir`.
     pub fn start(state: SimState, rig: &RigConfig, save_dir: PathBuf) -> std::io::Result<Self> {
-        Self::start_with(state, rig, save_dir, &crate::laserd::Config::default())
+        Self::start_with(
+            state,
+            rig,
+            save_dir,
+            &crate::laserd::Config::default(),
+            SimPorts::default(),
+        )
     }
 
-    /// [`SimRig::start`] with the laser daemon's limits.
+    /// [`SimRig::start`] with the laser daemon's limits, on the loopback ports `ports`.
     pub fn start_with(
         state: SimState,
         rig: &RigConfig,
         save_dir: PathBuf,
         laserd_config: &crate::laserd::Config,
+        ports: SimPorts,
     ) -> std::io::Result<Self> {
         let world = Arc::new(Mutex::new(state));
         let shutdown = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(SessionStats::default());
         let rtde = {
             let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| rtde_session(s, &w, &sd))?
+            spawn_listener(ports.rtde, shutdown.clone(), stats.clone(), move |s| {
+                rtde_session(s, &w, &sd)
+            })?
         };
         let script = {
             let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| script_session(s, &w, &sd))?
+            spawn_listener(ports.script, shutdown.clone(), stats.clone(), move |s| {
+                script_session(s, &w, &sd)
+            })?
+        };
+        let dashboard = {
+            let (w, sd) = (world.clone(), shutdown.clone());
+            spawn_listener(ports.dashboard, shutdown.clone(), stats.clone(), move |s| {
+                dashboard_session(s, &w, &sd)
+            })?
         };
         let laserd = crate::laserd::Daemon::start(
-            TcpListener::bind("127.0.0.1:0")?,
+            TcpListener::bind(("127.0.0.1", ports.laser))?,
             laserd_config.clone(),
             Box::new(SimOutput(world.clone())),
             Arc::new(|_: &crate::laserd::Event| {}),
@@ -189,6 +232,7 @@ impl SimRig {
             state: world,
             rtde,
             script,
+            dashboard,
             pi,
             laserd,
             oct_port: None,
@@ -240,6 +284,7 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
     let mut streaming = false;
     let mut period = Duration::from_millis(8);
     let mut recipe_id = 0u8;
+    let mut recipe: Vec<String> = Vec::new();
     let mut next = Instant::now();
     while !shutdown.load(Ordering::Relaxed) {
         match s.read(&mut buf) {
@@ -258,22 +303,18 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
                 Packet::RequestProtocolVersion(v) => Packet::ProtocolVersionReply(v == 2),
                 Packet::GetControllerVersion => Packet::ControllerVersion([5, 11, 0, 0]),
                 Packet::SetupOutputs { frequency_hz, names } => {
+                    // Each name's type, or NOT_FOUND, as a controller answers.
                     let types: Vec<String> = names
                         .iter()
-                        .zip(RobotState::types())
-                        .map(|(n, t)| {
-                            if rtde::OUTPUTS.contains(&n.as_str()) {
-                                t
-                            } else {
-                                "NOT_FOUND".into()
-                            }
-                        })
+                        .map(|n| rtde_vars::output_type(n).unwrap_or("NOT_FOUND").to_string())
                         .collect();
-                    let ok = names.iter().map(String::as_str).eq(rtde::OUTPUTS)
+                    let ok = !names.is_empty()
+                        && types.iter().all(|t| t != "NOT_FOUND")
                         && frequency_hz > 0.0
                         && frequency_hz <= 500.0;
                     if ok {
                         recipe_id = 1;
+                        recipe = names.clone();
                         // A client may ask for any positive rate; the period is capped at
                         // a minute (1/f of a tiny f does not fit a Duration).
                         period = Duration::try_from_secs_f64(1.0 / frequency_hz)
@@ -342,7 +383,11 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
             }
             let pkt = Packet::Data {
                 recipe: recipe_id,
-                payload: Recipe::pack(&state.to_values()),
+                payload: {
+                    let mut p = Vec::new();
+                    recipe.iter().for_each(|n| rtde_vars::pack_output(&mut p, n, &state));
+                    p
+                },
             };
             if s.write_all(&pkt.encode()).is_err() {
                 return;
@@ -365,6 +410,63 @@ fn script_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicB
         while let Ok(Some(l)) = lines.next_line() {
             if let Ok(cmd) = Script::decode(&l) {
                 lock(w).script(cmd);
+            }
+        }
+    }
+}
+
+/// The dashboard server (SPEC §10, port 29999) as an e-Series answers: a greeting, then
+/// one reply line per request line.
+fn dashboard_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBool) {
+    s.set_read_timeout(Some(Duration::from_millis(20))).ok();
+    if s.write_all(format!("{}\n", crate::dashboard::GREETING).as_bytes())
+        .is_err()
+    {
+        return;
+    }
+    let mut lines = LineBuffer::default();
+    let mut buf = [0u8; 1024];
+    while !shutdown.load(Ordering::Relaxed) {
+        match s.read(&mut buf) {
+            Ok(0) => return,
+            Ok(n) => lines.push(&buf[..n]),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(_) => return,
+        }
+        while let Ok(Some(l)) = lines.next_line() {
+            let reply = {
+                let mut g = lock(w);
+                g.update();
+                let safety = match g.safety_status {
+                    rtde::SAFETY_NORMAL => "NORMAL",
+                    rtde::SAFETY_PROTECTIVE_STOP => "PROTECTIVE_STOP",
+                    _ => "FAULT",
+                };
+                let moving = g.arm_moving();
+                match l.trim() {
+                    "is in remote control" => g.remote_control.to_string(),
+                    "robotmode" => "Robotmode: RUNNING".into(),
+                    "safetystatus" => format!("Safetystatus: {safety}"),
+                    "safetymode" => format!("Safetymode: {safety}"),
+                    "programState" => if moving {
+                        "PLAYING <unnamed>"
+                    } else {
+                        "STOPPED <unnamed>"
+                    }
+                    .into(),
+                    "running" => format!("Program running: {moving}"),
+                    "PolyscopeVersion" => "URSoftware 5.11.0.108249 (Mar 15 2022)".into(),
+                    "get robot model" => "UR5".into(),
+                    "stop" => "Stopped".into(),
+                    "quit" => {
+                        let _ = s.write_all(b"Disconnected\n");
+                        return;
+                    }
+                    other => format!("could not understand: '{other}'"),
+                }
+            };
+            if s.write_all(format!("{reply}\n").as_bytes()).is_err() {
+                return;
             }
         }
     }

@@ -198,6 +198,72 @@ pub fn resume_info(log_path: &Path) -> Result<(Plan, BTreeSet<usize>)> {
     Ok((plan, c.fired))
 }
 
+/// The settings of a rig.toml that a resumed session must share with the session it
+/// resumes: all but where the devices are reached (hosts, ports, the OCT's serial port
+/// and save folder).
+fn resume_relevant(rig: &serde_json::Value) -> serde_json::Value {
+    let mut v = rig.clone();
+    for (table, keys) in [
+        ("robot", &["host", "rtde_port", "script_port", "dashboard_port"][..]),
+        ("laser", &["host", "port"][..]),
+        ("oct", &["serial_port", "save_dir"][..]),
+    ] {
+        if let Some(t) = v.get_mut(table).and_then(|t| t.as_object_mut()) {
+            keys.iter().for_each(|k| {
+                t.remove(*k);
+            });
+        }
+    }
+    v
+}
+
+/// A resume must run on the rig it started on: the calibration, the TCP, the laser's
+/// settings of `rig` must equal those in the log's first `/session` start record. The
+/// error names every field that differs.
+pub fn check_resume_rig(log_path: &Path, rig: &RigConfig) -> Result<()> {
+    let c = read_log(log_path)?;
+    let bad = |message: String| HwError::Log {
+        path: log_path.display().to_string(),
+        message,
+    };
+    let logged = c
+        .sessions
+        .iter()
+        .find(|s| s["kind"] == "start")
+        .map(|s| s["rig"].clone())
+        .filter(|r| r.is_object())
+        .ok_or_else(|| bad("no /session start record with the rig's settings: cannot check the rig matches".into()))?;
+    let now = serde_json::to_value(rig).expect("plain data");
+    let (a, b) = (resume_relevant(&logged), resume_relevant(&now));
+    let mut diffs = Vec::new();
+    if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
+        for (table, va) in a {
+            match (va.as_object(), b.get(table).and_then(|v| v.as_object())) {
+                (Some(ta), Some(tb)) => {
+                    for (k, x) in ta {
+                        if tb.get(k) != Some(x) {
+                            diffs.push(format!(
+                                "{table}.{k}: logged {x}, now {}",
+                                tb.get(k).unwrap_or(&serde_json::Value::Null)
+                            ));
+                        }
+                    }
+                }
+                _ if b.get(table) != Some(va) => diffs.push(format!("{table}: logged {va}, now {:?}", b.get(table))),
+                _ => {}
+            }
+        }
+    }
+    if diffs.is_empty() {
+        Ok(())
+    } else {
+        Err(bad(format!(
+            "the rig differs from the one the session started on ({}): resume on the same rig.toml",
+            diffs.join("; ")
+        )))
+    }
+}
+
 /// Executes `plan` (skipping `already_fired`) and logs the session into `log_path`.
 /// On any error the laser is stopped first, then the arm; the log is finished either way.
 #[allow(clippy::too_many_arguments)]
@@ -212,6 +278,17 @@ pub fn execute_plan(
     resumed_from: Option<&Path>,
     final_scan_grid: Option<&Grid>,
 ) -> Result<ExecReport> {
+    if let Some(src) = resumed_from {
+        // Creating the new log would truncate the one being resumed.
+        let same = src == log_path || matches!((src.canonicalize(), log_path.canonicalize()), (Ok(a), Ok(b)) if a == b);
+        if same {
+            return Err(HwError::Refused(format!(
+                "--log {} is the log being resumed: writing it would destroy the record of what was fired; give another --log",
+                log_path.display()
+            )));
+        }
+        check_resume_rig(src, rig)?;
+    }
     let mut log = SessionLog::create(log_path)?;
     log.write(
         "/session",

@@ -167,7 +167,7 @@ impl<'a> Executor<'a> {
 
     fn check_cancel(&self) -> Result<()> {
         if self.opts.cancel.load(Ordering::SeqCst) {
-            return Err(HwError::Interrupted("Ctrl-C (operator stop)".into()));
+            return Err(HwError::Interrupted("Ctrl-C, SIGTERM or SIGHUP (operator stop)".into()));
         }
         Ok(())
     }
@@ -233,6 +233,9 @@ impl<'a> Executor<'a> {
         // A controller in local control (or stopped, or playing a program) ignores our
         // scripts: say so now, not as a move timeout.
         self.dev.arm.preflight()?;
+        // The controller's TCP and kinematics must be the ones this rig assumes before
+        // the first target is sent.
+        self.check_kinematics(&s, "session start")?;
         self.log
             .write("/pose", &json!({"label": "session start", "state": state_json(&s)}))?;
         if !self.opts.dry_run {

@@ -186,6 +186,14 @@ pub struct LogContents {
     pub damaged_at: Option<u64>,
 }
 
+impl LogContents {
+    /// Shots whose `fire` record is in the log (or in a session it resumed) but whose
+    /// `done` record is not: the laser may have opened. A resume never repeats them.
+    pub fn unconfirmed(&self) -> Vec<usize> {
+        self.fired.difference(&self.done).copied().collect()
+    }
+}
+
 /// Reads a session log (a cut-off or damaged one up to its first damaged record; see
 /// [`crate::mcap_read`]). An error only when nothing of it is a session log: not MCAP, or
 /// not even its Header record can be read.
@@ -282,6 +290,12 @@ pub fn summary(path: &Path) -> Result<String> {
         c.fired.len(),
         c.done.len()
     );
+    let unconfirmed = c.unconfirmed();
+    if !unconfirmed.is_empty() {
+        s += &format!(
+            "  fired but never confirmed done (the laser may have opened; inspect the tissue there): shots {unconfirmed:?}\n"
+        );
+    }
     for sess in &c.sessions {
         if sess["kind"] == "end" {
             s += &format!("  outcome: {}\n", sess["outcome"].as_str().unwrap_or("?"));

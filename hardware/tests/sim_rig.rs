@@ -774,3 +774,168 @@ mod hostile {
         assert_eq!(s.sim.state().interlock_violations, 0);
     }
 }
+
+// ------------------------------------------------------------- issue 12: rig safety
+
+/// Every `stop` is applied but never answered: the executor cannot know the laser is
+/// off. Before the fix `safe_stop` gave up silently and the session ended with the
+/// ordinary error (the RTDE drop); now the error says the laser state is unknown and
+/// the log records the failed stop.
+#[test]
+fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
+    let mut s = setup(Faults {
+        rtde_disconnect_at_move: Some(2),
+        laser_stop_silent: 1000,
+        ..Faults::default()
+    });
+    let log = s.dir.path().join("s.mcap");
+    let err = run(&mut s, &plan(3), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("LASER STATE UNKNOWN") && msg.contains("3 times"), "{msg}");
+    let c = read_log(&log).unwrap();
+    assert!(c.finished, "the log is finished even so");
+    assert!(
+        c.events.iter().any(|e| e["kind"] == "laser_stop_failed"),
+        "{:?}",
+        c.events
+    );
+    let w = s.sim.state();
+    // The executor's three tries, then the watchdog's retries while laser_on stayed set.
+    let stops = w.laser_requests.iter().filter(|a| *a == "stop").count();
+    assert!(stops >= 3, "{stops} stop requests");
+    assert!(
+        !w.laser_emitting(),
+        "the stops were applied (only their replies were lost)"
+    );
+}
+
+/// The controller's TCP is 150 mm below the flange. With the same `robot.tcp_offset` in
+/// rig.toml every shot lands on its aim; with none the session is refused before any
+/// move (before the fix the offset was assumed zero: targets and poses were read as the
+/// flange's).
+#[test]
+fn the_controllers_tool_offset_is_used_and_a_mismatch_refused_before_moving() {
+    let tcp = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0];
+    let mut s = setup(Faults::default());
+    s.sim.state().tcp_offset = tcp;
+    s.rig.robot.tcp_offset = tcp;
+    let log = s.dir.path().join("ok.mcap");
+    let p = plan(3);
+    run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap();
+    {
+        let w = s.sim.state();
+        assert_eq!(w.emissions.len(), 3);
+        for (e, shot) in w.emissions.iter().zip(&p.shots) {
+            let d = ((e.hit_mm[0] - shot.x_mm).powi(2) + (e.hit_mm[1] - shot.y_mm).powi(2)).sqrt();
+            assert!(d < 0.1, "hit {:?} for aim ({}, {})", e.hit_mm, shot.x_mm, shot.y_mm);
+        }
+    }
+    s.rig.robot.tcp_offset = [0.0; 6];
+    let moves = s.sim.state().moves;
+    let log = s.dir.path().join("bad.mcap");
+    let err = run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("tcp_offset"), "{err}");
+    assert_eq!(s.sim.state().moves, moves, "no move was sent");
+    assert_safe_end(&s, &log, "tcp_offset", &err);
+}
+
+/// The arm settles 0.08° off (inside the 0.1° angular tolerance, the flange exactly on
+/// target): at the 150 mm working distance the focal point is 0.2 mm off, four times the
+/// 0.05 mm settle tolerance. Before the fix the flange was checked and the shot fired.
+#[test]
+fn aim_is_checked_at_the_focal_point_not_the_flange() {
+    let mut s = setup(Faults::default());
+    s.sim.state().settle_rotation_deg = 0.08;
+    let log = s.dir.path().join("s.mcap");
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("focal point"), "{err}");
+    assert_eq!(s.sim.state().emissions.len(), 0, "nothing fired off target");
+    assert_safe_end(&s, &log, "focal point", &err);
+}
+
+/// A controller in local control ignores scripts from the network. Before the
+/// dashboard client this showed up as a move timeout; now the session is refused at
+/// start, naming the cause, before any move.
+#[test]
+fn a_controller_in_local_control_is_refused_at_session_start() {
+    let mut s = setup(Faults::default());
+    s.sim.state().remote_control = false;
+    let log = s.dir.path().join("s.mcap");
+    let t0 = std::time::Instant::now();
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("remote control"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+    assert_eq!(s.sim.state().moves, 0);
+    assert_safe_end(&s, &log, "remote control", &err);
+}
+
+/// Resuming into the log being resumed would truncate the record of what was fired;
+/// resuming on another rig (here another TCP) would aim every remaining shot wrong.
+/// Both are refused and the source log is left as it was.
+#[test]
+fn resume_refuses_the_same_file_and_another_rig() {
+    let mut s = setup(Faults {
+        rtde_disconnect_at_move: Some(3),
+        ..Faults::default()
+    });
+    let log = s.dir.path().join("s.mcap");
+    let p = plan(4);
+    run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    s.sim.state().faults = Faults::default();
+    let before = std::fs::read(&log).unwrap();
+    let (p2, fired) = resume_info(&log).unwrap();
+    assert!(!fired.is_empty());
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let err = execute_plan(&p2, "r", dev, &s.rig, &log, opts(), &fired, Some(&log), None).unwrap_err();
+    assert!(err.to_string().contains("is the log being resumed"), "{err}");
+    assert_eq!(std::fs::read(&log).unwrap(), before, "the source log is untouched");
+    let mut other = s.rig.clone();
+    other.robot.tcp_offset = [0.0, 0.0, 0.01, 0.0, 0.0, 0.0];
+    let dev = connect_sim(&mut s.sim, &other).unwrap();
+    let log2 = s.dir.path().join("r.mcap");
+    let err = execute_plan(&p2, "r", dev, &other, &log2, opts(), &fired, Some(&log), None).unwrap_err();
+    assert!(err.to_string().contains("robot.tcp_offset"), "{err}");
+    // The same rig resumes.
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let r = execute_plan(&p2, "r", dev, &s.rig, &log2, opts(), &fired, Some(&log), None).unwrap();
+    assert_eq!(r.fired + r.skipped, 4);
+}
+
+/// A shot the closed loop makes (not from a plan file) is checked as a plan's are: NaN
+/// duty, a duty over rig.toml's ceiling, a combined tilt over 10°.
+#[test]
+fn closed_loop_shots_are_checked_like_plan_shots() {
+    use rats_hardware::executor::check_shot;
+    let mut rig = RigConfig::default();
+    rig.laser.duty_max_pct = 60.0;
+    let ok = Shot {
+        x_mm: 0.0,
+        y_mm: 0.0,
+        z_mm: 0.0,
+        tilt_x_rad: 0.1,
+        tilt_y_rad: 0.1,
+        duty_pct: 50.0,
+    };
+    check_shot(&ok, &rig, "s").unwrap();
+    for (shot, want) in [
+        (
+            Shot {
+                duty_pct: f64::NAN,
+                ..ok
+            },
+            "duty_pct",
+        ),
+        (Shot { duty_pct: 61.0, ..ok }, "duty_max_pct"),
+        (
+            Shot {
+                tilt_x_rad: 0.15,
+                tilt_y_rad: 0.15,
+                ..ok
+            },
+            "total tilt",
+        ),
+    ] {
+        let e = check_shot(&shot, &rig, "closed loop shot 7").unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains("shot 7"), "{e}");
+    }
+}

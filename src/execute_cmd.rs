@@ -70,6 +70,10 @@ pub struct ExecuteArgs {
     /// Simulated rig: plant equals the model.
     #[arg(long)]
     ideal: bool,
+    /// Execute a plan made against the nominal constraint (no allowance for the plant:
+    /// a hand-written plan, or `[constraint] plant_allowance = false`) open loop anyway.
+    #[arg(long)]
+    open_loop: bool,
 }
 
 /// `rats log` actions.
@@ -135,6 +139,12 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
         (None, Some(p)) => (Plan::load(p)?, p.display().to_string(), BTreeSet::new()),
         (None, None) => bail!("rats execute: give a PLAN.json (or --resume FILE.mcap)"),
     };
+    if !plan.robust() && !a.open_loop && !a.dry_run {
+        bail!(
+            "{source}: the plan was made against the nominal constraint (planned_against: {}), with no allowance for the plant's errors, and `rats execute` runs it open loop, with no rescan: plan it with `[constraint] plant_allowance = true` (`rats plan --out`), run the closed loop (`rats run --rig`), or pass --open-loop to execute it as it is",
+            plan.planned_against.map(|p| format!("{p:?}")).unwrap_or_else(|| "absent".into())
+        );
+    }
     let base = a
         .resume
         .clone()
@@ -246,9 +256,14 @@ pub fn cmd_log(a: LogAction) -> Result<()> {
 }
 
 /// `rats plan --out`: writes the executable plan file.
-pub fn write_plan(path: &Path, scenario: &str, seed: u64, grid: &Grid, shots: &[Shot]) -> Result<()> {
+pub fn write_plan(path: &Path, scenario: &str, seed: u64, grid: &Grid, shots: &[Shot], robust: bool) -> Result<()> {
     let b = grid.bounds_mm();
-    let p = Plan::new(Some(scenario.to_string()), Some(seed), Some(b), shots.to_vec());
+    let mut p = Plan::new(Some(scenario.to_string()), Some(seed), Some(b), shots.to_vec());
+    p.planned_against = Some(if robust {
+        rats_hardware::plan::Planned::PlantAllowance
+    } else {
+        rats_hardware::plan::Planned::Nominal
+    });
     p.validate(&path.display().to_string())?;
     p.save(path)?;
     eprintln!("plan: {} shots written to {}", p.shots.len(), path.display());

@@ -39,10 +39,29 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let scene = sc.build_scene(a.seed)?;
     let laser = sc.laser();
     let evaluator = backend.evaluator();
-    let planner = Planner::new(&scene, &laser, &sc.file.planner, evaluator);
+    // A plan file is executed open loop, with no rescan to correct it: with
+    // `[constraint] plant_allowance` it is planned against the constraint made safe for
+    // the plant's worst case, as the closed loop plans; the file says which.
+    let robust = a.out.is_some() && sc.file.constraint.plant_allowance;
+    let mut plan_scene = scene.clone();
+    if robust {
+        let opts = rats_engine::closed_loop::RunOptions {
+            mode: sc.file.run.mode,
+            ideal: false,
+            seed: a.seed,
+        };
+        plan_scene.constraint = rats_engine::allowance::worst_case_constraint(
+            scene.grid(),
+            &scene.constraint,
+            &scene.z0.z_mm,
+            &opts.plant_params(&sc),
+            &laser,
+        );
+    }
+    let planner = Planner::new(&plan_scene, &laser, &sc.file.planner, evaluator);
     let plan = planner.plan_tree(&scene.z0, sc.file.planner.nodes, a.seed);
     if let Some(p) = &a.out {
-        execute_cmd::write_plan(p, name, a.seed, scene.grid(), &plan.shots)?;
+        execute_cmd::write_plan(p, name, a.seed, scene.grid(), &plan.shots, robust)?;
     }
     let mut z = scene.z0.clone();
     let g = kernels::GridInfo::from(scene.grid());

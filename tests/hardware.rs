@@ -127,6 +127,7 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
             "sim",
             "--time-scale",
             "0.3",
+            "--open-loop",
             "--log",
             log.to_str().unwrap(),
         ])
@@ -173,6 +174,7 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
         log.to_str().unwrap(),
         "--rig",
         "sim",
+        "--open-loop",
         "--log",
         log2.to_str().unwrap(),
     ]);
@@ -182,4 +184,29 @@ fn sigint_mid_session_stops_the_laser_finishes_the_log_and_resume_fires_the_rest
         "{}",
         text(&o.stderr)
     );
+}
+
+/// `rats plan --out` plans against the plant's worst case and says so in the file; a
+/// plan made against the nominal constraint (here hand-written, no `planned_against`)
+/// is not executed open loop unless `--open-loop` says to. Before, any plan ran open
+/// loop against the nominal constraint.
+#[test]
+fn a_nominal_plan_is_not_executed_open_loop_unless_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let plan = make_plan(dir.path());
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&plan).unwrap()).unwrap();
+    assert_eq!(v["planned_against"], "plant_allowance", "{v}");
+    let mut nominal = v.clone();
+    nominal.as_object_mut().unwrap().remove("planned_against");
+    let p2 = dir.path().join("nominal.json");
+    std::fs::write(&p2, nominal.to_string()).unwrap();
+    let log = dir.path().join("n.mcap");
+    let args = ["execute", p2.to_str().unwrap(), "--rig", "sim", "--log", log.to_str().unwrap()];
+    let o = rats(&args);
+    assert_eq!(o.status.code(), Some(2));
+    let e = text(&o.stderr);
+    assert!(e.contains("nominal constraint") && e.contains("--open-loop"), "{e}");
+    assert!(!log.exists(), "nothing started");
+    let o = rats(&[&args[..], &["--open-loop"]].concat());
+    assert!(o.status.success(), "{}", text(&o.stderr));
 }

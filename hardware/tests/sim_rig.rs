@@ -91,12 +91,15 @@ fn run(
 fn assert_safe_end(s: &Setup, log: &Path, want_error: &str, err: &rats_hardware::HwError) {
     let msg = err.to_string();
     assert!(msg.contains(want_error), "error {msg:?} should mention {want_error:?}");
+    // The laser is off when the session returns its error (its stop was confirmed by
+    // `status`): 0 ms after the return, as the laser daemon drove the output.
+    assert!(
+        !s.sim.state().laser_emitting(),
+        "the laser daemon's output is on when the session returned: {msg}"
+    );
+    // The arm decelerates on `stopl`: still within 30 ms.
     std::thread::sleep(Duration::from_millis(30));
     let mut w = s.sim.state();
-    assert!(
-        !w.laser_emitting(),
-        "the simulated Pi says the laser is on after: {msg}"
-    );
     assert!(!w.arm_moving(), "the arm still moves after: {msg}");
     assert_eq!(w.interlock_violations, 0);
     drop(w);
@@ -937,5 +940,117 @@ fn closed_loop_shots_are_checked_like_plan_shots() {
     ] {
         let e = check_shot(&shot, &rig, "closed loop shot 7").unwrap_err().to_string();
         assert!(e.contains(want) && e.contains("shot 7"), "{e}");
+    }
+}
+
+// ------------------------------------------------------------- the rats-laserd binary
+
+mod laserd_binary {
+    use std::io::{BufRead, BufReader, Read, Write};
+    use std::net::TcpStream;
+    use std::process::{Child, Command, Stdio};
+    use std::sync::mpsc::Receiver;
+    use std::time::{Duration, Instant};
+
+    fn spawn(extra: &[&str]) -> (Child, Receiver<serde_json::Value>, u16) {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_rats-laserd"))
+            .args(["--output", "sim", "--listen", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let out = c.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in BufReader::new(out).lines().map_while(Result::ok) {
+                let _ = tx.send(serde_json::from_str::<serde_json::Value>(&l).unwrap());
+            }
+        });
+        let first = rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert_eq!(first["event"], "start", "{first}");
+        let d = first["detail"].as_str().unwrap();
+        assert!(d.contains("output off"), "{d}");
+        let port = d.split("serving 127.0.0.1:").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+        (c, rx, port)
+    }
+
+    fn ask(s: &mut TcpStream, req: &str) -> serde_json::Value {
+        s.write_all(req.as_bytes()).unwrap();
+        let mut b = vec![0u8; 1024];
+        let n = s.read(&mut b).unwrap();
+        serde_json::from_slice(&b[..n]).unwrap()
+    }
+
+    fn switch_on(port: u16) -> TcpStream {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        assert_eq!(ask(&mut s, r#"{"action":"start","duty_cycle":0}"#)["status"], "ok");
+        assert_eq!(
+            ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#)["status"],
+            "ok"
+        );
+        s
+    }
+
+    fn next_event(rx: &Receiver<serde_json::Value>, kind: &str) -> serde_json::Value {
+        let t0 = Instant::now();
+        loop {
+            let e = rx
+                .recv_timeout(Duration::from_secs(5).saturating_sub(t0.elapsed()))
+                .unwrap_or_else(|_| panic!("no {kind} event"));
+            if e["event"] == kind {
+                return e;
+            }
+        }
+    }
+
+    /// SIGINT, SIGTERM, SIGHUP and SIGQUIT while emitting: the daemon switches the
+    /// output off, says so, and exits 0.
+    #[test]
+    fn every_catchable_signal_switches_the_output_off_and_exits() {
+        for sig in ["INT", "TERM", "HUP", "QUIT"] {
+            let (mut c, rx, port) = spawn(&[]);
+            let _s = switch_on(port);
+            assert_eq!(next_event(&rx, "on")["event"], "on");
+            assert!(Command::new("kill")
+                .args([&format!("-{sig}"), &c.id().to_string()])
+                .status()
+                .unwrap()
+                .success());
+            let e = next_event(&rx, "shutdown");
+            let d = e["detail"].as_str().unwrap();
+            assert!(d.contains("daemon shut down: signal") && d.contains("had been on"), "SIG{sig}: {d}");
+            assert_eq!(c.wait().unwrap().code(), Some(0), "SIG{sig}");
+        }
+    }
+
+    /// The owner goes silent (the connection stays open: a hung PC): the deadman ends
+    /// the emission after its interval, measured by the daemon itself.
+    #[test]
+    fn the_binarys_deadman_ends_a_silent_owners_emission() {
+        let (mut c, rx, port) = spawn(&["--deadman-s", "0.1"]);
+        let _s = switch_on(port);
+        next_event(&rx, "on");
+        let e = next_event(&rx, "off");
+        let d = e["detail"].as_str().unwrap();
+        assert!(d.contains("deadman"), "{d}");
+        let on_s: f64 = d.split("on for ").nth(1).unwrap().trim_end_matches(" s").parse().unwrap();
+        assert!((0.1..0.2).contains(&on_s), "{d}");
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+
+    /// `--output gpio` where there is no Pi PWM (or no `gpio` feature) is an error that
+    /// names the output, not a daemon that serves a laser it cannot switch.
+    #[test]
+    fn a_gpio_output_that_cannot_be_opened_is_an_error() {
+        let o = Command::new(env!("CARGO_BIN_EXE_rats-laserd"))
+            .args(["--output", "gpio", "--listen", "127.0.0.1:0"])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("PWM channel 0"), "{e}");
     }
 }

@@ -100,7 +100,7 @@ fn open_output(a: &Args) -> Result<Box<dyn PwmOutput>, String> {
             .map_err(|e| format!("hardware PWM channel {}: {e}", a.pwm_channel)),
         #[cfg(not(all(feature = "gpio", target_os = "linux")))]
         Output::Gpio => Err(format!(
-            "--output gpio (channel {}): this build has no GPIO backend; build with `cargo build -p rats-hardware --features gpio` on the Pi (Linux)",
+            "--output gpio (PWM channel {}): this build has no GPIO backend; build with `cargo build -p rats-hardware --features gpio` on the Pi (Linux)",
             a.pwm_channel
         )),
     }

@@ -201,7 +201,14 @@ fn a_nominal_plan_is_not_executed_open_loop_unless_asked() {
     let p2 = dir.path().join("nominal.json");
     std::fs::write(&p2, nominal.to_string()).unwrap();
     let log = dir.path().join("n.mcap");
-    let args = ["execute", p2.to_str().unwrap(), "--rig", "sim", "--log", log.to_str().unwrap()];
+    let args = [
+        "execute",
+        p2.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--log",
+        log.to_str().unwrap(),
+    ];
     let o = rats(&args);
     assert_eq!(o.status.code(), Some(2));
     let e = text(&o.stderr);

@@ -186,7 +186,14 @@ fn kill_9_of_rats_execute_mid_exposure_the_laser_daemon_switches_the_laser_off()
     // Resume: exactly the two other shots.
     let log2 = dir.path().join("r.mcap");
     let o = Command::new(rats_bin())
-        .args(["execute", "--resume", log.to_str().unwrap(), "--rig", "lab", "--open-loop"])
+        .args([
+            "execute",
+            "--resume",
+            log.to_str().unwrap(),
+            "--rig",
+            "lab",
+            "--open-loop",
+        ])
         .arg("--config")
         .arg(&srv.config)
         .arg("--log")

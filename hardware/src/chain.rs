@@ -58,6 +58,10 @@ pub struct Chain {
     pub ee_from_tcp: DAffine3,
 }
 
+/// The most joint motion (any joint, degrees) one move may need: more means another IK
+/// branch, or an arm that is not where the session assumes.
+pub const MAX_JOINT_STEP_DEG: f64 = 30.0;
+
 /// A checked tool target.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Target {
@@ -148,12 +152,26 @@ impl Chain {
                 "{what}: pose is not finite: {base_from_ee:?}"
             )));
         }
+        // The whole tool, not only the flange: the flange, the OCT frame's origin (the
+        // tool's tip), the focal point's mount (the laser frame's origin is the focal
+        // point, in the tissue: not checked) and every `robot.tool_points_mm`.
         let (lo, hi) = (self.rig.robot.workspace_min_mm, self.rig.robot.workspace_max_mm);
-        for k in 0..3 {
-            if t[k] < lo[k] || t[k] > hi[k] {
+        let oct = self.rig.calibration.ee_from_oct.to_affine().translation;
+        let points = [("flange", DVec3::ZERO), ("tool tip (OCT frame origin)", oct)]
+            .into_iter()
+            .chain(
+                self.rig
+                    .robot
+                    .tool_points_mm
+                    .iter()
+                    .map(|p| ("robot.tool_points_mm point", DVec3::from_array(*p))),
+            );
+        for (name, p) in points {
+            let w = base_from_ee.transform_point3(p);
+            if (0..3).any(|k| w[k] < lo[k] || w[k] > hi[k]) {
                 return Err(HwError::Refused(format!(
-                    "{what}: flange at {:.3?} mm is outside the workspace box robot.workspace_min_mm {lo:?} .. workspace_max_mm {hi:?}",
-                    t.to_array()
+                    "{what}: {name} at {:.3?} mm is outside the workspace box robot.workspace_min_mm {lo:?} .. workspace_max_mm {hi:?}",
+                    w.to_array()
                 )));
             }
         }
@@ -172,6 +190,29 @@ impl Chain {
                 t.to_array()
             ))
         })?;
+        // Away from the wrist (q5 = 0, π) and elbow (q3 = 0, π) singularities, where a
+        // small Cartesian step needs large joint motion.
+        let margin = self.rig.robot.singularity_margin_deg.to_radians().sin();
+        for (name, j) in [("wrist (q5)", q[4]), ("elbow (q3)", q[2])] {
+            if j.sin().abs() < margin {
+                return Err(HwError::Refused(format!(
+                    "{what}: the {name} joint at {:.2}° is within robot.singularity_margin_deg = {}° of a singularity",
+                    j.to_degrees(),
+                    self.rig.robot.singularity_margin_deg
+                )));
+            }
+        }
+        // The branch must be the one the arm is on: a `movel` to a target whose nearest
+        // IK solution is far from the current joints would swing the arm (and so would a
+        // first move from wherever the arm was left).
+        let step = kinematics::joint_distance(&q, q_prev);
+        if step > MAX_JOINT_STEP_DEG.to_radians() {
+            return Err(HwError::Refused(format!(
+                "{what}: the nearest IK solution is {:.1}° of joint motion from the arm's joints {:.3?} (at most {MAX_JOINT_STEP_DEG}°): move the arm to robot.scan_joints_deg first",
+                step.to_degrees(),
+                q_prev
+            )));
+        }
         Ok(Target {
             base_from_ee: *base_from_ee,
             ur_pose: affine_mm_to_ur_pose(&(*base_from_ee * self.ee_from_tcp)),
@@ -221,6 +262,26 @@ mod tests {
         }
     }
 
+    /// Near the wrist singularity (q5 → 0) a pose is refused, whatever IK finds.
+    #[test]
+    fn poses_near_a_singularity_are_refused() {
+        let mut r = rig();
+        let c = Chain::new(&r);
+        let mut q = c.scan_q;
+        q[4] = 2f64.to_radians();
+        let ee = crate::chain::m_to_mm(&kinematics::forward(&q));
+        r.robot.workspace_min_mm = [-5000.0; 3];
+        r.robot.workspace_max_mm = [5000.0; 3];
+        r.robot.tilt_max_deg = 180.0; // past the tilt check, to reach the singularity's
+        let c = Chain::new(&r);
+        let e = c.check(&ee, &q, "near").unwrap_err().to_string();
+        assert!(e.contains("singularity") && e.contains("wrist"), "{e}");
+        // 20° from it: accepted.
+        q[4] = 20f64.to_radians();
+        let ee = crate::chain::m_to_mm(&kinematics::forward(&q));
+        c.check(&ee, &q, "clear").unwrap();
+    }
+
     #[test]
     fn bad_poses_are_refused_with_the_reason() {
         let mut r = rig();
@@ -244,6 +305,28 @@ mod tests {
             .check(&c2.ee_for_shot([0.0, 1500.0, 0.0], 0.0, 0.0), &c2.scan_q, "shot 5")
             .unwrap_err();
         assert!(e.to_string().contains("unreachable"), "{e}");
+        // The tool: the flange is inside the box, a point of the tool 150 mm further is
+        // not (the OCT frame put at the flange, so that only the tool point is outside).
+        let mut r3 = rig();
+        r3.calibration.ee_from_oct = Transform::IDENTITY;
+        let ee = Chain::new(&r3).ee_for_shot([0.0; 3], 0.0, 0.0);
+        let tip = ee.transform_point3(DVec3::new(0.0, 0.0, 150.0));
+        let (flange, mid) = (ee.translation, (ee.translation.z + tip.z) / 2.0);
+        assert!((flange.z - tip.z).abs() > 100.0, "the tool points down or up");
+        r3.robot.workspace_min_mm = [-5000.0, -5000.0, if tip.z < flange.z { mid } else { -5000.0 }];
+        r3.robot.workspace_max_mm = [5000.0, 5000.0, if tip.z < flange.z { 5000.0 } else { mid }];
+        let c3 = Chain::new(&r3);
+        c3.check(&ee, &c3.scan_q, "flange only").unwrap();
+        r3.robot.tool_points_mm = vec![[0.0, 0.0, 150.0]];
+        let c3 = Chain::new(&r3);
+        let e = c3.check(&ee, &c3.scan_q, "shot 7").unwrap_err().to_string();
+        assert!(e.contains("tool_points_mm") && e.contains("workspace"), "{e}");
+        // An arm far from the plan's joints (another posture): refused, not swung.
+        let far_q = [1.2, -1.0, 1.0, -1.5, -1.57, 0.0];
+        let e = c
+            .check(&c.ee_for_shot([0.0; 3], 0.0, 0.0), &far_q, "shot 8")
+            .unwrap_err();
+        assert!(e.to_string().contains("joint motion"), "{e}");
         let nan = c.ee_for_shot([f64::NAN, 0.0, 0.0], 0.0, 0.0);
         assert!(c
             .check(&nan, &c.scan_q, "shot 6")

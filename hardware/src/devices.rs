@@ -8,6 +8,7 @@ use crate::rtde::{Codec, Packet, Recipe, RobotState, Side, OUTPUTS, PROTOCOL_VER
 use crate::urscript::Script;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -43,10 +44,11 @@ pub trait Laser: Send {
 pub trait OctScanner: Send {
     /// `SetSampleName NAME` (no reply).
     fn set_sample_name(&mut self, name: &str) -> Result<()>;
-    /// `StartCapture VolumeScan`, then waits for `CaptureComplete`.
-    fn capture(&mut self, timeout: Duration) -> Result<()>;
-    /// `SaveQueueImages`, then waits for `SaveQueueImagesComplete`.
-    fn save(&mut self, timeout: Duration) -> Result<()>;
+    /// `StartCapture VolumeScan`, then waits for `CaptureComplete`; `cancel` is polled
+    /// while waiting.
+    fn capture(&mut self, timeout: Duration, cancel: &AtomicBool) -> Result<()>;
+    /// `SaveQueueImages`, then waits for `SaveQueueImagesComplete`; `cancel` is polled.
+    fn save(&mut self, timeout: Duration, cancel: &AtomicBool) -> Result<()>;
 }
 
 fn resolve(device: &'static str, host: &str, port: u16) -> Result<SocketAddr> {
@@ -554,18 +556,34 @@ impl LumedicaClient {
         }
     }
 
+    /// Sends `c`. Whatever the scanner sent before is discarded first (the port's input
+    /// buffer and any partial line): a late `CaptureComplete` of an earlier capture must
+    /// never answer this command's wait.
     fn send(&mut self, c: &Command) -> Result<()> {
         let b = c.encode()?;
+        self.port.clear(serialport::ClearBuffer::Input).map_err(|e| {
+            HwError::io(
+                OCT,
+                self.port.name().unwrap_or_default(),
+                std::io::Error::other(e.description),
+            )
+        })?;
+        self.lines = LineBuffer::default();
         self.port
             .write_all(&b)
             .and_then(|_| self.port.flush())
             .map_err(|e| HwError::io(OCT, self.port.name().unwrap_or_default(), e))
     }
 
-    fn wait_for(&mut self, want: Event, timeout: Duration) -> Result<()> {
+    fn wait_for(&mut self, want: Event, timeout: Duration, cancel: &AtomicBool) -> Result<()> {
         let t0 = Instant::now();
         let mut b = [0u8; 256];
         loop {
+            if cancel.load(std::sync::atomic::Ordering::SeqCst) {
+                return Err(HwError::Interrupted(format!(
+                    "cancelled while the OCT ran (waiting for {want:?})"
+                )));
+            }
             while let Some(line) = self.lines.next_line()? {
                 if line.trim().is_empty() {
                     continue;
@@ -594,12 +612,12 @@ impl OctScanner for LumedicaClient {
     fn set_sample_name(&mut self, name: &str) -> Result<()> {
         self.send(&Command::SetSampleName(name.into()))
     }
-    fn capture(&mut self, timeout: Duration) -> Result<()> {
+    fn capture(&mut self, timeout: Duration, cancel: &AtomicBool) -> Result<()> {
         self.send(&Command::StartCaptureVolume)?;
-        self.wait_for(Event::CaptureComplete, timeout)
+        self.wait_for(Event::CaptureComplete, timeout, cancel)
     }
-    fn save(&mut self, timeout: Duration) -> Result<()> {
+    fn save(&mut self, timeout: Duration, cancel: &AtomicBool) -> Result<()> {
         self.send(&Command::SaveQueueImages)?;
-        self.wait_for(Event::SaveComplete, timeout)
+        self.wait_for(Event::SaveComplete, timeout, cancel)
     }
 }

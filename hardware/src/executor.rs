@@ -551,12 +551,12 @@ impl<'a> Executor<'a> {
         oct.set_sample_name(&name)?;
         self.log
             .write("/command", &json!({"device": "oct", "line": "StartCapture VolumeScan"}))?;
-        let r = oct.capture(capture_to);
+        let r = oct.capture(capture_to, &self.opts.cancel);
         self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "CaptureComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
         r?;
         self.log
             .write("/command", &json!({"device": "oct", "line": "SaveQueueImages"}))?;
-        let r = oct.save(save_to);
+        let r = oct.save(save_to, &self.opts.cancel);
         self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "SaveQueueImagesComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
         r?;
         let dir = PathBuf::from(&o.save_dir).join(&name);

@@ -760,8 +760,9 @@ mod hostile {
         // The same device, now asked properly, still captures and saves.
         let mut client = LumedicaClient::from_port(Box::new(port));
         client.set_sample_name("after_garbage").unwrap();
-        client.capture(Duration::from_secs(5)).unwrap();
-        client.save(Duration::from_secs(5)).unwrap();
+        let no = std::sync::atomic::AtomicBool::new(false);
+        client.capture(Duration::from_secs(5), &no).unwrap();
+        client.save(Duration::from_secs(5), &no).unwrap();
         let saved = s.sim.save_dir.join("after_garbage");
         assert!(saved.is_dir(), "{saved:?}");
         let escaped = s.sim.save_dir.parent().unwrap().parent().unwrap().join("escaped");
@@ -971,7 +972,15 @@ mod laserd_binary {
         assert_eq!(first["event"], "start", "{first}");
         let d = first["detail"].as_str().unwrap();
         assert!(d.contains("output off"), "{d}");
-        let port = d.split("serving 127.0.0.1:").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+        let port = d
+            .split("serving 127.0.0.1:")
+            .nth(1)
+            .unwrap()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
         (c, rx, port)
     }
 
@@ -987,7 +996,10 @@ mod laserd_binary {
         s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
         assert_eq!(ask(&mut s, r#"{"action":"start","duty_cycle":0}"#)["status"], "ok");
         assert_eq!(
-            ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#)["status"],
+            ask(
+                &mut s,
+                r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#
+            )["status"],
             "ok"
         );
         s
@@ -1020,7 +1032,10 @@ mod laserd_binary {
                 .success());
             let e = next_event(&rx, "shutdown");
             let d = e["detail"].as_str().unwrap();
-            assert!(d.contains("daemon shut down: signal") && d.contains("had been on"), "SIG{sig}: {d}");
+            assert!(
+                d.contains("daemon shut down: signal") && d.contains("had been on"),
+                "SIG{sig}: {d}"
+            );
             assert_eq!(c.wait().unwrap().code(), Some(0), "SIG{sig}");
         }
     }
@@ -1035,7 +1050,13 @@ mod laserd_binary {
         let e = next_event(&rx, "off");
         let d = e["detail"].as_str().unwrap();
         assert!(d.contains("deadman"), "{d}");
-        let on_s: f64 = d.split("on for ").nth(1).unwrap().trim_end_matches(" s").parse().unwrap();
+        let on_s: f64 = d
+            .split("on for ")
+            .nth(1)
+            .unwrap()
+            .trim_end_matches(" s")
+            .parse()
+            .unwrap();
         assert!((0.1..0.2).contains(&on_s), "{d}");
         c.kill().unwrap();
         c.wait().unwrap();
@@ -1053,4 +1074,43 @@ mod laserd_binary {
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(e.contains("PWM channel 0"), "{e}");
     }
+}
+
+// ------------------------------------------------------------- the OCT client (item 10)
+
+/// A `CaptureComplete` left over from an earlier capture (it came late, after that wait
+/// timed out) must not answer the next capture: the input is cleared before each
+/// command. Before, the stale line satisfied the wait at once.
+#[test]
+fn a_late_capture_complete_never_answers_the_next_capture() {
+    use rats_hardware::devices::{LumedicaClient, OctScanner};
+    use std::io::Write;
+    let (mut device, client_end) = serialport::TTYPort::pair().unwrap();
+    let mut client = LumedicaClient::from_port(Box::new(client_end));
+    device.write_all(b"CaptureComplete\n").unwrap();
+    device.flush().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    let no = std::sync::atomic::AtomicBool::new(false);
+    let err = client.capture(Duration::from_millis(300), &no).unwrap_err();
+    assert!(err.to_string().contains("CaptureComplete"), "{err}");
+    assert!(matches!(err, rats_hardware::HwError::Timeout { .. }), "{err}");
+}
+
+/// Cancel (Ctrl-C, SIGTERM) while the OCT captures ends the wait at once, not at the
+/// capture timeout. Before, cancel was not polled during a scan.
+#[test]
+fn cancel_is_polled_while_the_oct_captures() {
+    use rats_hardware::devices::{LumedicaClient, OctScanner};
+    let (_device, client_end) = serialport::TTYPort::pair().unwrap();
+    let mut client = LumedicaClient::from_port(Box::new(client_end));
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let c2 = cancel.clone();
+    std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(100));
+        c2.store(true, Ordering::SeqCst);
+    });
+    let t0 = std::time::Instant::now();
+    let err = client.capture(Duration::from_secs(20), &cancel).unwrap_err();
+    assert!(matches!(err, rats_hardware::HwError::Interrupted(_)), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
 }

@@ -217,3 +217,28 @@ fn a_nominal_plan_is_not_executed_open_loop_unless_asked() {
     let o = rats(&[&args[..], &["--open-loop"]].concat());
     assert!(o.status.success(), "{}", text(&o.stderr));
 }
+
+/// `rats run --rig sim` honours `--out` (the run's files land there, the session log
+/// beside them) and `--json` (stdout is the metrics object and nothing else).
+#[test]
+fn run_through_the_rig_honours_out_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("tiny.toml");
+    std::fs::write(&sc, format!("{TINY}[run]\nmax_shots = 4\nrescan_every = 2\n")).unwrap();
+    let out = dir.path().join("out");
+    let o = rats(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", text(&o.stdout)));
+    assert_eq!(v["rig"], "sim", "{v}");
+    assert!(out.join("metrics.json").is_file() && out.join("session.mcap").is_file());
+}

@@ -1114,3 +1114,83 @@ fn cancel_is_polled_while_the_oct_captures() {
     assert!(matches!(err, rats_hardware::HwError::Interrupted(_)), "{err}");
     assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
 }
+
+// ------------------------------------------------------------- degraded mode (plain Pi)
+
+/// A Pi that knows only SPEC §10's four actions and answers one request per connection,
+/// as the reference code's Pi side does. Returns its address and every request it got,
+/// with the number of requests seen on that request's connection.
+fn plain_pi() -> (
+    std::net::SocketAddr,
+    std::sync::Arc<std::sync::Mutex<Vec<(String, usize)>>>,
+) {
+    use std::io::{Read, Write};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let s2 = seen.clone();
+    std::thread::spawn(move || {
+        let (mut armed, mut duty) = (false, 0.0f64);
+        for c in l.incoming() {
+            let Ok(mut c) = c else { continue };
+            c.set_read_timeout(Some(Duration::from_millis(500))).ok();
+            let mut buf = Vec::new();
+            let mut chunk = [0u8; 1024];
+            let mut n_req = 0;
+            while let Ok(n) = c.read(&mut chunk) {
+                if n == 0 {
+                    break;
+                }
+                buf.extend_from_slice(&chunk[..n]);
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&buf) else {
+                    continue;
+                };
+                n_req += 1;
+                let action = v["action"].as_str().unwrap_or("?").to_string();
+                match action.as_str() {
+                    "start" => (armed, duty) = (true, 0.0),
+                    "set_pwm" => duty = v["duty_cycle"].as_f64().unwrap_or(0.0),
+                    "stop" => (armed, duty) = (false, 0.0),
+                    _ => {}
+                }
+                s2.lock()
+                    .unwrap()
+                    .push((String::from_utf8_lossy(&buf).into_owned(), n_req));
+                let reply = serde_json::json!({"status": "ok", "running": armed, "duty_cycle": duty});
+                let _ = c.write_all(reply.to_string().as_bytes());
+                break; // one request per connection
+            }
+        }
+    });
+    (addr, seen)
+}
+
+/// Degraded mode: against a plain Pi the session still runs, one connection per request,
+/// no keepalive and no `max_on_s` sent (the Pi would not know them), and the log says
+/// that only this process's watchdog guarded the exposures.
+#[test]
+fn a_pi_that_knows_only_the_four_spec_actions_is_driven_in_degraded_mode() {
+    let mut s = setup(Faults::default());
+    let (addr, seen) = plain_pi();
+    s.rig.laser.port = addr.port();
+    let log = log_path(&s);
+    let r = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap();
+    assert_eq!(r.fired, 2);
+    let c = read_log(&log).unwrap();
+    assert!(
+        c.events
+            .iter()
+            .any(|e| e["kind"] == "laser_mode" && e["mode"] == "degraded"),
+        "{:?}",
+        c.events
+    );
+    let seen = seen.lock().unwrap();
+    assert!(seen.iter().all(|(_, n)| *n == 1), "one request per connection");
+    assert!(
+        !seen
+            .iter()
+            .any(|(r, _)| r.contains("keepalive") || r.contains("max_on_s")),
+        "{seen:?}"
+    );
+    assert_eq!(seen.iter().filter(|(r, _)| r.contains("set_pwm")).count(), 2);
+}

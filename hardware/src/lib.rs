@@ -2,7 +2,7 @@
 //! OCT) and simulated twins that speak the same protocols on loopback sockets and a pty.
 //!
 //! - Protocols are pure (bytes in, messages out): [`rtde`], [`urscript`], [`laser_proto`],
-//!   [`lumedica_proto`].
+//!   [`lumedica_proto`]; [`dashboard`]: the UR dashboard's replies and its client.
 //! - [`laserd`]: the laser daemon that runs on the Pi (binary `rats-laserd`) and keeps the
 //!   laser off on its own: deadman, on-time and duty limits, off at start, exit and signal.
 //! - Devices behind traits ([`devices::Arm`], [`devices::Laser`], [`devices::OctScanner`]),

@@ -1194,3 +1194,26 @@ fn a_pi_that_knows_only_the_four_spec_actions_is_driven_in_degraded_mode() {
     );
     assert_eq!(seen.iter().filter(|(r, _)| r.contains("set_pwm")).count(), 2);
 }
+
+/// The dashboard says the controller is ready, but it runs none of our scripts: the
+/// first `movel` not started within 0.5 s (`runtime_state` never PLAYING, the arm not
+/// there) is an error at once, not a move timeout (robot.move_timeout_s = 20 s).
+#[test]
+fn a_script_the_controller_does_not_run_is_an_error_at_once_not_a_move_timeout() {
+    let mut s = setup(Faults {
+        scripts_ignored: true,
+        ..Faults::default()
+    });
+    s.rig.robot.move_timeout_s = 20.0;
+    let o = Options {
+        time_scale: 1.0,
+        ..Options::default()
+    };
+    let log = log_path(&s);
+    let t0 = std::time::Instant::now();
+    let err = run(&mut s, &plan(2), &log, o, &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("did not start"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
+    assert_eq!(s.sim.state().emissions.len(), 0);
+    assert_safe_end(&s, &log, "did not start", &err);
+}

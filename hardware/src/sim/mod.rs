@@ -62,6 +62,9 @@ pub struct Faults {
     pub oct_garbage_at: Option<usize>,
     /// Apply, but never answer, this many `stop` requests (every stop attempt fails).
     pub laser_stop_silent: usize,
+    /// The controller ignores every script although the dashboard reports it ready (a
+    /// script it rejects, as a syntax error or a safety setting makes it do).
+    pub scripts_ignored: bool,
 }
 
 /// One laser emission as the simulated world saw it.
@@ -245,7 +248,7 @@ impl SimState {
 
     fn script(&mut self, s: Script) {
         self.update();
-        if !self.remote_control {
+        if !self.remote_control || self.faults.scripts_ignored {
             return; // local mode: the controller refuses scripts from the network
         }
         match s {

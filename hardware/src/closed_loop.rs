@@ -320,8 +320,9 @@ pub fn execute_plan(
                 _ => None,
             };
             let fired = ex.fired;
+            let syncs = ex.log().syncs();
             ex.log()
-                .write("/metrics", &json!({"fired": fired, "skipped": skipped}))?;
+                .write("/metrics", &json!({"fired": fired, "skipped": skipped, "log_syncs": syncs}))?;
             Ok(scan)
         });
         let fired = ex.fired;

@@ -1217,3 +1217,16 @@ fn a_script_the_controller_does_not_run_is_an_error_at_once_not_a_move_timeout()
     assert_eq!(s.sim.state().emissions.len(), 0);
     assert_safe_end(&s, &log, "did not start", &err);
 }
+
+/// Each shot's `fire` record is synced to disk (`fdatasync`) before the laser opens, and
+/// its `done` record after: two syncs a shot at least. Before, the log was only flushed
+/// to the page cache, which a power cut loses.
+#[test]
+fn every_fire_and_done_record_is_synced_to_disk() {
+    let mut s = setup(Faults::default());
+    let log = log_path(&s);
+    let r = run(&mut s, &plan(3), &log, opts_exec(), &BTreeSet::new()).unwrap();
+    let c = read_log(&log).unwrap();
+    let syncs = c.metrics.as_ref().unwrap()["log_syncs"].as_u64().unwrap();
+    assert!(syncs >= 2 * r.fired as u64, "{syncs} syncs for {} shots", r.fired);
+}

@@ -321,8 +321,10 @@ pub fn execute_plan(
             };
             let fired = ex.fired;
             let syncs = ex.log().syncs();
-            ex.log()
-                .write("/metrics", &json!({"fired": fired, "skipped": skipped, "log_syncs": syncs}))?;
+            ex.log().write(
+                "/metrics",
+                &json!({"fired": fired, "skipped": skipped, "log_syncs": syncs}),
+            )?;
             Ok(scan)
         });
         let fired = ex.fired;

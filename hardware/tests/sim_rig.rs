@@ -1230,3 +1230,26 @@ fn every_fire_and_done_record_is_synced_to_disk() {
     let syncs = c.metrics.as_ref().unwrap()["log_syncs"].as_u64().unwrap();
     assert!(syncs >= 2 * r.fired as u64, "{syncs} syncs for {} shots", r.fired);
 }
+
+/// The flange turns 0.3° about itself once the laser is on (its origin does not move):
+/// the focal point moves ~0.8 mm. The "arm still" check during the exposure compares
+/// the focal point and the beam, so the exposure is cut short; before, it compared the
+/// flange's position only and saw nothing.
+#[test]
+fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
+    let mut s = setup(Faults {
+        rotate_when_on_deg: 0.3,
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("moved while the laser was armed"), "{err}");
+    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
+    let w = s.sim.state();
+    assert_eq!(w.emissions.len(), 1, "only the shot that was on");
+    assert!(
+        w.emissions[0].exposure_fraction < 0.9,
+        "cut short: {}",
+        w.emissions[0].exposure_fraction
+    );
+}

@@ -65,6 +65,9 @@ pub struct Faults {
     /// The controller ignores every script although the dashboard reports it ready (a
     /// script it rejects, as a syntax error or a safety setting makes it do).
     pub scripts_ignored: bool,
+    /// When the laser comes on, rotate the flange about its own x axis by this much
+    /// (deg): the flange stays where it was, the focal point 150 mm away moves.
+    pub rotate_when_on_deg: f64,
 }
 
 /// One laser emission as the simulated world saw it.
@@ -346,6 +349,10 @@ impl SimState {
         if duty_pct > 0.0 && self.on.is_none() {
             if self.arm_moving() {
                 self.interlock_violations += 1;
+            }
+            if self.faults.rotate_when_on_deg != 0.0 {
+                self.pose = self.pose * DAffine3::from_rotation_x(self.faults.rotate_when_on_deg.to_radians());
+                self.faults.rotate_when_on_deg = 0.0;
             }
             let p = self.arm_pose();
             self.on = Some((Instant::now(), p));

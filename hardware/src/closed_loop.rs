@@ -8,7 +8,7 @@ use crate::error::{HwError, Result};
 use crate::executor::{guarded, Devices, Executor, Options};
 use crate::log::{read_log, SessionLog};
 use crate::plan::Plan;
-use crate::sim::{SimRig, SimState};
+use crate::sim::{SimPorts, SimRig, SimState};
 use glam::{DAffine3, DVec3};
 use rats_engine::closed_loop::{self, Progress, RunOptions, RunResult};
 use rats_engine::heightfield::{Grid, Heightfield};
@@ -57,8 +57,8 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, ascans_per_cell: usize) -> R
     r.oct.save_dir = save_dir.display().to_string();
     r.robot.host = "127.0.0.1".into();
     r.laser.host = "127.0.0.1".into();
-    // Two 10° axes combine to at most 14.1° from vertical.
-    r.robot.tilt_max_deg = 15.0;
+    // SPEC §2: the total tilt (both axes together) is at most 10°.
+    r.robot.tilt_max_deg = 10.0;
     r.robot.rtde_frequency_hz = 500.0;
     r.laser.reply_timeout_s = 0.5;
     r.laser.watchdog_margin_s = 1.0;
@@ -76,7 +76,25 @@ pub fn start_sim(
     time_scale: f64,
     save_dir: &Path,
 ) -> Result<(SimRig, RigConfig)> {
-    let mut rig = sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell);
+    start_sim_with(sc, scene, seed, ideal, time_scale, save_dir, None, SimPorts::default())
+}
+
+/// [`start_sim`] on the loopback `ports`, with the rig settings of `base` (a rig.toml)
+/// where given: its calibration, laser and robot settings; host and ports are replaced
+/// by the simulated devices'. The returned rig.toml names the devices as the lab's are
+/// named (`rats rig serve --sim` prints it).
+#[allow(clippy::too_many_arguments)]
+pub fn start_sim_with(
+    sc: &Scenario,
+    scene: &Scene,
+    seed: u64,
+    ideal: bool,
+    time_scale: f64,
+    save_dir: &Path,
+    base: Option<RigConfig>,
+    ports: SimPorts,
+) -> Result<(SimRig, RigConfig)> {
+    let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell));
     let opts = RunOptions {
         mode: sc.file.run.mode,
         ideal,
@@ -92,10 +110,19 @@ pub fn start_sim(
     rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
     let mut state = SimState::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
     state.structures = sc.structures(&scene.z0)?;
-    let sim =
-        SimRig::start(state, &rig, save_dir.to_path_buf()).map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    let sim = SimRig::start_with(
+        state,
+        &rig,
+        save_dir.to_path_buf(),
+        &crate::laserd::Config::default(),
+        ports,
+    )
+    .map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    rig.robot.host = "127.0.0.1".into();
+    rig.laser.host = "127.0.0.1".into();
     rig.robot.rtde_port = sim.rtde.port();
     rig.robot.script_port = sim.script.port();
+    rig.robot.dashboard_port = sim.dashboard.port();
     rig.laser.port = sim.pi.port();
     rig.oct.serial_port = "(simulated pty)".into();
     Ok((sim, rig))
@@ -109,18 +136,19 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
         r.script_port,
         r.rtde_frequency_hz,
         Duration::from_secs_f64(r.state_timeout_s),
-    )?;
+    )?
+    .with_dashboard(&r.host, r.dashboard_port)?;
     let pi = PiLaser::new(
         &rig.laser.host,
         rig.laser.port,
         Duration::from_secs_f64(rig.laser.reply_timeout_s),
     )?;
-    let stopper = pi.clone();
+    let stopper = pi.stopper();
     Ok(Devices {
         arm: Box::new(arm),
         laser: Box::new(pi),
         oct,
-        laser_stop: std::sync::Arc::new(move || stopper.emergency_stop()),
+        laser_stop: std::sync::Arc::new(stopper),
     })
 }
 
@@ -170,6 +198,72 @@ pub fn resume_info(log_path: &Path) -> Result<(Plan, BTreeSet<usize>)> {
     Ok((plan, c.fired))
 }
 
+/// The settings of a rig.toml that a resumed session must share with the session it
+/// resumes: all but where the devices are reached (hosts, ports, the OCT's serial port
+/// and save folder).
+fn resume_relevant(rig: &serde_json::Value) -> serde_json::Value {
+    let mut v = rig.clone();
+    for (table, keys) in [
+        ("robot", &["host", "rtde_port", "script_port", "dashboard_port"][..]),
+        ("laser", &["host", "port"][..]),
+        ("oct", &["serial_port", "save_dir"][..]),
+    ] {
+        if let Some(t) = v.get_mut(table).and_then(|t| t.as_object_mut()) {
+            keys.iter().for_each(|k| {
+                t.remove(*k);
+            });
+        }
+    }
+    v
+}
+
+/// A resume must run on the rig it started on: the calibration, the TCP, the laser's
+/// settings of `rig` must equal those in the log's first `/session` start record. The
+/// error names every field that differs.
+pub fn check_resume_rig(log_path: &Path, rig: &RigConfig) -> Result<()> {
+    let c = read_log(log_path)?;
+    let bad = |message: String| HwError::Log {
+        path: log_path.display().to_string(),
+        message,
+    };
+    let logged = c
+        .sessions
+        .iter()
+        .find(|s| s["kind"] == "start")
+        .map(|s| s["rig"].clone())
+        .filter(|r| r.is_object())
+        .ok_or_else(|| bad("no /session start record with the rig's settings: cannot check the rig matches".into()))?;
+    let now = serde_json::to_value(rig).expect("plain data");
+    let (a, b) = (resume_relevant(&logged), resume_relevant(&now));
+    let mut diffs = Vec::new();
+    if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
+        for (table, va) in a {
+            match (va.as_object(), b.get(table).and_then(|v| v.as_object())) {
+                (Some(ta), Some(tb)) => {
+                    for (k, x) in ta {
+                        if tb.get(k) != Some(x) {
+                            diffs.push(format!(
+                                "{table}.{k}: logged {x}, now {}",
+                                tb.get(k).unwrap_or(&serde_json::Value::Null)
+                            ));
+                        }
+                    }
+                }
+                _ if b.get(table) != Some(va) => diffs.push(format!("{table}: logged {va}, now {:?}", b.get(table))),
+                _ => {}
+            }
+        }
+    }
+    if diffs.is_empty() {
+        Ok(())
+    } else {
+        Err(bad(format!(
+            "the rig differs from the one the session started on ({}): resume on the same rig.toml",
+            diffs.join("; ")
+        )))
+    }
+}
+
 /// Executes `plan` (skipping `already_fired`) and logs the session into `log_path`.
 /// On any error the laser is stopped first, then the arm; the log is finished either way.
 #[allow(clippy::too_many_arguments)]
@@ -184,6 +278,17 @@ pub fn execute_plan(
     resumed_from: Option<&Path>,
     final_scan_grid: Option<&Grid>,
 ) -> Result<ExecReport> {
+    if let Some(src) = resumed_from {
+        // Creating the new log would truncate the one being resumed.
+        let same = src == log_path || matches!((src.canonicalize(), log_path.canonicalize()), (Ok(a), Ok(b)) if a == b);
+        if same {
+            return Err(HwError::Refused(format!(
+                "--log {} is the log being resumed: writing it would destroy the record of what was fired; give another --log",
+                log_path.display()
+            )));
+        }
+        check_resume_rig(src, rig)?;
+    }
     let mut log = SessionLog::create(log_path)?;
     log.write(
         "/session",
@@ -215,8 +320,11 @@ pub fn execute_plan(
                 _ => None,
             };
             let fired = ex.fired;
-            ex.log()
-                .write("/metrics", &json!({"fired": fired, "skipped": skipped}))?;
+            let syncs = ex.log().syncs();
+            ex.log().write(
+                "/metrics",
+                &json!({"fired": fired, "skipped": skipped, "log_syncs": syncs}),
+            )?;
             Ok(scan)
         });
         let fired = ex.fired;

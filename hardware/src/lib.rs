@@ -2,7 +2,9 @@
 //! OCT) and simulated twins that speak the same protocols on loopback sockets and a pty.
 //!
 //! - Protocols are pure (bytes in, messages out): [`rtde`], [`urscript`], [`laser_proto`],
-//!   [`lumedica_proto`].
+//!   [`lumedica_proto`]; [`dashboard`]: the UR dashboard's replies and its client.
+//! - [`laserd`]: the laser daemon that runs on the Pi (binary `rats-laserd`) and keeps the
+//!   laser off on its own: deadman, on-time and duty limits, off at start, exit and signal.
 //! - Devices behind traits ([`devices::Arm`], [`devices::Laser`], [`devices::OctScanner`]),
 //!   with real-transport clients in [`devices`] and simulated devices in [`sim`].
 //! - [`kinematics`]: UR5e FK and analytical IK; [`chain`]: shot → flange pose through
@@ -16,11 +18,13 @@
 pub mod bscan;
 pub mod chain;
 pub mod closed_loop;
+pub mod dashboard;
 pub mod devices;
 pub mod error;
 pub mod executor;
 pub mod kinematics;
 pub mod laser_proto;
+pub mod laserd;
 pub mod log;
 pub mod lumedica_proto;
 pub mod mcap_read;

@@ -28,6 +28,9 @@ pub struct SessionLog {
     channels: BTreeMap<&'static str, u16>,
     seq: u32,
     path: PathBuf,
+    /// The same file, for `fdatasync` (the writer owns the other handle).
+    file: File,
+    syncs: u64,
 }
 
 fn log_err(path: &Path, e: impl std::fmt::Display) -> HwError {
@@ -51,6 +54,7 @@ impl SessionLog {
             std::fs::create_dir_all(d).map_err(|e| log_err(path, e))?;
         }
         let f = File::create(path).map_err(|e| log_err(path, e))?;
+        let file = f.try_clone().map_err(|e| log_err(path, e))?;
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
@@ -82,7 +86,23 @@ impl SessionLog {
             channels,
             seq: 0,
             path: path.to_path_buf(),
+            file,
+            syncs: 0,
         })
+    }
+
+    /// [`SessionLog::flush`], then `fdatasync`: what was written survives a power cut,
+    /// not only a crash of this process.
+    pub fn sync(&mut self) -> Result<()> {
+        self.flush()?;
+        self.file.sync_data().map_err(|e| log_err(&self.path, e))?;
+        self.syncs += 1;
+        Ok(())
+    }
+
+    /// How many times the log was synced to disk.
+    pub fn syncs(&self) -> u64 {
+        self.syncs
     }
 
     /// The file.
@@ -164,6 +184,14 @@ pub struct LogContents {
     pub damaged: Option<String>,
     /// The byte offset where the damage starts.
     pub damaged_at: Option<u64>,
+}
+
+impl LogContents {
+    /// Shots whose `fire` record is in the log (or in a session it resumed) but whose
+    /// `done` record is not: the laser may have opened. A resume never repeats them.
+    pub fn unconfirmed(&self) -> Vec<usize> {
+        self.fired.difference(&self.done).copied().collect()
+    }
 }
 
 /// Reads a session log (a cut-off or damaged one up to its first damaged record; see
@@ -262,6 +290,12 @@ pub fn summary(path: &Path) -> Result<String> {
         c.fired.len(),
         c.done.len()
     );
+    let unconfirmed = c.unconfirmed();
+    if !unconfirmed.is_empty() {
+        s += &format!(
+            "  fired but never confirmed done (the laser may have opened; inspect the tissue there): shots {unconfirmed:?}\n"
+        );
+    }
     for sess in &c.sessions {
         if sess["kind"] == "end" {
             s += &format!("  outcome: {}\n", sess["outcome"].as_str().unwrap_or("?"));

@@ -91,12 +91,15 @@ fn run(
 fn assert_safe_end(s: &Setup, log: &Path, want_error: &str, err: &rats_hardware::HwError) {
     let msg = err.to_string();
     assert!(msg.contains(want_error), "error {msg:?} should mention {want_error:?}");
+    // The laser is off when the session returns its error (its stop was confirmed by
+    // `status`): 0 ms after the return, as the laser daemon drove the output.
+    assert!(
+        !s.sim.state().laser_emitting(),
+        "the laser daemon's output is on when the session returned: {msg}"
+    );
+    // The arm decelerates on `stopl`: still within 30 ms.
     std::thread::sleep(Duration::from_millis(30));
     let mut w = s.sim.state();
-    assert!(
-        !w.laser_emitting(),
-        "the simulated Pi says the laser is on after: {msg}"
-    );
     assert!(!w.arm_moving(), "the arm still moves after: {msg}");
     assert_eq!(w.interlock_violations, 0);
     drop(w);
@@ -757,8 +760,9 @@ mod hostile {
         // The same device, now asked properly, still captures and saves.
         let mut client = LumedicaClient::from_port(Box::new(port));
         client.set_sample_name("after_garbage").unwrap();
-        client.capture(Duration::from_secs(5)).unwrap();
-        client.save(Duration::from_secs(5)).unwrap();
+        let no = std::sync::atomic::AtomicBool::new(false);
+        client.capture(Duration::from_secs(5), &no).unwrap();
+        client.save(Duration::from_secs(5), &no).unwrap();
         let saved = s.sim.save_dir.join("after_garbage");
         assert!(saved.is_dir(), "{saved:?}");
         let escaped = s.sim.save_dir.parent().unwrap().parent().unwrap().join("escaped");
@@ -773,4 +777,479 @@ mod hostile {
         assert_eq!(r.fired, 2);
         assert_eq!(s.sim.state().interlock_violations, 0);
     }
+}
+
+// ------------------------------------------------------------- issue 12: rig safety
+
+/// Every `stop` is applied but never answered: the executor cannot know the laser is
+/// off. Before the fix `safe_stop` gave up silently and the session ended with the
+/// ordinary error (the RTDE drop); now the error says the laser state is unknown and
+/// the log records the failed stop.
+#[test]
+fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
+    let mut s = setup(Faults {
+        rtde_disconnect_at_move: Some(2),
+        laser_stop_silent: 1000,
+        ..Faults::default()
+    });
+    let log = s.dir.path().join("s.mcap");
+    let err = run(&mut s, &plan(3), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("LASER STATE UNKNOWN") && msg.contains("3 times"), "{msg}");
+    let c = read_log(&log).unwrap();
+    assert!(c.finished, "the log is finished even so");
+    assert!(
+        c.events.iter().any(|e| e["kind"] == "laser_stop_failed"),
+        "{:?}",
+        c.events
+    );
+    let w = s.sim.state();
+    // The executor's three tries, then the watchdog's retries while laser_on stayed set.
+    let stops = w.laser_requests.iter().filter(|a| *a == "stop").count();
+    assert!(stops >= 3, "{stops} stop requests");
+    assert!(
+        !w.laser_emitting(),
+        "the stops were applied (only their replies were lost)"
+    );
+}
+
+/// The controller's TCP is 150 mm below the flange. With the same `robot.tcp_offset` in
+/// rig.toml every shot lands on its aim; with none the session is refused before any
+/// move (before the fix the offset was assumed zero: targets and poses were read as the
+/// flange's).
+#[test]
+fn the_controllers_tool_offset_is_used_and_a_mismatch_refused_before_moving() {
+    let tcp = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0];
+    let mut s = setup(Faults::default());
+    s.sim.state().tcp_offset = tcp;
+    s.rig.robot.tcp_offset = tcp;
+    let log = s.dir.path().join("ok.mcap");
+    let p = plan(3);
+    run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap();
+    {
+        let w = s.sim.state();
+        assert_eq!(w.emissions.len(), 3);
+        for (e, shot) in w.emissions.iter().zip(&p.shots) {
+            let d = ((e.hit_mm[0] - shot.x_mm).powi(2) + (e.hit_mm[1] - shot.y_mm).powi(2)).sqrt();
+            assert!(d < 0.1, "hit {:?} for aim ({}, {})", e.hit_mm, shot.x_mm, shot.y_mm);
+        }
+    }
+    s.rig.robot.tcp_offset = [0.0; 6];
+    let moves = s.sim.state().moves;
+    let log = s.dir.path().join("bad.mcap");
+    let err = run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("tcp_offset"), "{err}");
+    assert_eq!(s.sim.state().moves, moves, "no move was sent");
+    assert_safe_end(&s, &log, "tcp_offset", &err);
+}
+
+/// The arm settles 0.08° off (inside the 0.1° angular tolerance, the flange exactly on
+/// target): at the 150 mm working distance the focal point is 0.2 mm off, four times the
+/// 0.05 mm settle tolerance. Before the fix the flange was checked and the shot fired.
+#[test]
+fn aim_is_checked_at_the_focal_point_not_the_flange() {
+    let mut s = setup(Faults::default());
+    s.sim.state().settle_rotation_deg = 0.08;
+    let log = s.dir.path().join("s.mcap");
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("focal point"), "{err}");
+    assert_eq!(s.sim.state().emissions.len(), 0, "nothing fired off target");
+    assert_safe_end(&s, &log, "focal point", &err);
+}
+
+/// A controller in local control ignores scripts from the network. Before the
+/// dashboard client this showed up as a move timeout; now the session is refused at
+/// start, naming the cause, before any move.
+#[test]
+fn a_controller_in_local_control_is_refused_at_session_start() {
+    let mut s = setup(Faults::default());
+    s.sim.state().remote_control = false;
+    let log = s.dir.path().join("s.mcap");
+    let t0 = std::time::Instant::now();
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("remote control"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+    assert_eq!(s.sim.state().moves, 0);
+    assert_safe_end(&s, &log, "remote control", &err);
+}
+
+/// Resuming into the log being resumed would truncate the record of what was fired;
+/// resuming on another rig (here another TCP) would aim every remaining shot wrong.
+/// Both are refused and the source log is left as it was.
+#[test]
+fn resume_refuses_the_same_file_and_another_rig() {
+    let mut s = setup(Faults {
+        rtde_disconnect_at_move: Some(3),
+        ..Faults::default()
+    });
+    let log = s.dir.path().join("s.mcap");
+    let p = plan(4);
+    run(&mut s, &p, &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    s.sim.state().faults = Faults::default();
+    let before = std::fs::read(&log).unwrap();
+    let (p2, fired) = resume_info(&log).unwrap();
+    assert!(!fired.is_empty());
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let err = execute_plan(&p2, "r", dev, &s.rig, &log, opts(), &fired, Some(&log), None).unwrap_err();
+    assert!(err.to_string().contains("is the log being resumed"), "{err}");
+    assert_eq!(std::fs::read(&log).unwrap(), before, "the source log is untouched");
+    let mut other = s.rig.clone();
+    other.robot.tcp_offset = [0.0, 0.0, 0.01, 0.0, 0.0, 0.0];
+    let dev = connect_sim(&mut s.sim, &other).unwrap();
+    let log2 = s.dir.path().join("r.mcap");
+    let err = execute_plan(&p2, "r", dev, &other, &log2, opts(), &fired, Some(&log), None).unwrap_err();
+    assert!(err.to_string().contains("robot.tcp_offset"), "{err}");
+    // The same rig resumes.
+    let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
+    let r = execute_plan(&p2, "r", dev, &s.rig, &log2, opts(), &fired, Some(&log), None).unwrap();
+    assert_eq!(r.fired + r.skipped, 4);
+}
+
+/// A shot the closed loop makes (not from a plan file) is checked as a plan's are: NaN
+/// duty, a duty over rig.toml's ceiling, a combined tilt over 10°.
+#[test]
+fn closed_loop_shots_are_checked_like_plan_shots() {
+    use rats_hardware::executor::check_shot;
+    let mut rig = RigConfig::default();
+    rig.laser.duty_max_pct = 60.0;
+    let ok = Shot {
+        x_mm: 0.0,
+        y_mm: 0.0,
+        z_mm: 0.0,
+        tilt_x_rad: 0.1,
+        tilt_y_rad: 0.1,
+        duty_pct: 50.0,
+    };
+    check_shot(&ok, &rig, "s").unwrap();
+    for (shot, want) in [
+        (
+            Shot {
+                duty_pct: f64::NAN,
+                ..ok
+            },
+            "duty_pct",
+        ),
+        (Shot { duty_pct: 61.0, ..ok }, "duty_max_pct"),
+        (
+            Shot {
+                tilt_x_rad: 0.15,
+                tilt_y_rad: 0.15,
+                ..ok
+            },
+            "total tilt",
+        ),
+    ] {
+        let e = check_shot(&shot, &rig, "closed loop shot 7").unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains("shot 7"), "{e}");
+    }
+}
+
+// ------------------------------------------------------------- the rats-laserd binary
+
+mod laserd_binary {
+    use std::io::{BufRead, BufReader, Read, Write};
+    use std::net::TcpStream;
+    use std::process::{Child, Command, Stdio};
+    use std::sync::mpsc::Receiver;
+    use std::time::{Duration, Instant};
+
+    fn spawn(extra: &[&str]) -> (Child, Receiver<serde_json::Value>, u16) {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_rats-laserd"))
+            .args(["--output", "sim", "--listen", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let out = c.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in BufReader::new(out).lines().map_while(Result::ok) {
+                let _ = tx.send(serde_json::from_str::<serde_json::Value>(&l).unwrap());
+            }
+        });
+        let first = rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert_eq!(first["event"], "start", "{first}");
+        let d = first["detail"].as_str().unwrap();
+        assert!(d.contains("output off"), "{d}");
+        let port = d
+            .split("serving 127.0.0.1:")
+            .nth(1)
+            .unwrap()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
+        (c, rx, port)
+    }
+
+    fn ask(s: &mut TcpStream, req: &str) -> serde_json::Value {
+        s.write_all(req.as_bytes()).unwrap();
+        let mut b = vec![0u8; 1024];
+        let n = s.read(&mut b).unwrap();
+        serde_json::from_slice(&b[..n]).unwrap()
+    }
+
+    fn switch_on(port: u16) -> TcpStream {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        assert_eq!(ask(&mut s, r#"{"action":"start","duty_cycle":0}"#)["status"], "ok");
+        assert_eq!(
+            ask(
+                &mut s,
+                r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":1.5}"#
+            )["status"],
+            "ok"
+        );
+        s
+    }
+
+    fn next_event(rx: &Receiver<serde_json::Value>, kind: &str) -> serde_json::Value {
+        let t0 = Instant::now();
+        loop {
+            let e = rx
+                .recv_timeout(Duration::from_secs(5).saturating_sub(t0.elapsed()))
+                .unwrap_or_else(|_| panic!("no {kind} event"));
+            if e["event"] == kind {
+                return e;
+            }
+        }
+    }
+
+    /// SIGINT, SIGTERM, SIGHUP and SIGQUIT while emitting: the daemon switches the
+    /// output off, says so, and exits 0.
+    #[test]
+    fn every_catchable_signal_switches_the_output_off_and_exits() {
+        for sig in ["INT", "TERM", "HUP", "QUIT"] {
+            let (mut c, rx, port) = spawn(&[]);
+            let _s = switch_on(port);
+            assert_eq!(next_event(&rx, "on")["event"], "on");
+            assert!(Command::new("kill")
+                .args([&format!("-{sig}"), &c.id().to_string()])
+                .status()
+                .unwrap()
+                .success());
+            let e = next_event(&rx, "shutdown");
+            let d = e["detail"].as_str().unwrap();
+            assert!(
+                d.contains("daemon shut down: signal") && d.contains("had been on"),
+                "SIG{sig}: {d}"
+            );
+            assert_eq!(c.wait().unwrap().code(), Some(0), "SIG{sig}");
+        }
+    }
+
+    /// The owner goes silent (the connection stays open: a hung PC): the deadman ends
+    /// the emission after its interval, measured by the daemon itself.
+    #[test]
+    fn the_binarys_deadman_ends_a_silent_owners_emission() {
+        let (mut c, rx, port) = spawn(&["--deadman-s", "0.1"]);
+        let _s = switch_on(port);
+        next_event(&rx, "on");
+        let e = next_event(&rx, "off");
+        let d = e["detail"].as_str().unwrap();
+        assert!(d.contains("deadman"), "{d}");
+        let on_s: f64 = d
+            .split("on for ")
+            .nth(1)
+            .unwrap()
+            .trim_end_matches(" s")
+            .parse()
+            .unwrap();
+        assert!((0.1..0.2).contains(&on_s), "{d}");
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+
+    /// `--output gpio` where there is no Pi PWM (or no `gpio` feature) is an error that
+    /// names the output, not a daemon that serves a laser it cannot switch.
+    #[test]
+    fn a_gpio_output_that_cannot_be_opened_is_an_error() {
+        let o = Command::new(env!("CARGO_BIN_EXE_rats-laserd"))
+            .args(["--output", "gpio", "--listen", "127.0.0.1:0"])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("PWM channel 0"), "{e}");
+    }
+}
+
+// ------------------------------------------------------------- the OCT client (item 10)
+
+/// A `CaptureComplete` left over from an earlier capture (it came late, after that wait
+/// timed out) must not answer the next capture: the input is cleared before each
+/// command. Before, the stale line satisfied the wait at once.
+#[test]
+fn a_late_capture_complete_never_answers_the_next_capture() {
+    use rats_hardware::devices::{LumedicaClient, OctScanner};
+    use std::io::Write;
+    let (mut device, client_end) = serialport::TTYPort::pair().unwrap();
+    let mut client = LumedicaClient::from_port(Box::new(client_end));
+    device.write_all(b"CaptureComplete\n").unwrap();
+    device.flush().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    let no = std::sync::atomic::AtomicBool::new(false);
+    let err = client.capture(Duration::from_millis(300), &no).unwrap_err();
+    assert!(err.to_string().contains("CaptureComplete"), "{err}");
+    assert!(matches!(err, rats_hardware::HwError::Timeout { .. }), "{err}");
+}
+
+/// Cancel (Ctrl-C, SIGTERM) while the OCT captures ends the wait at once, not at the
+/// capture timeout. Before, cancel was not polled during a scan.
+#[test]
+fn cancel_is_polled_while_the_oct_captures() {
+    use rats_hardware::devices::{LumedicaClient, OctScanner};
+    let (_device, client_end) = serialport::TTYPort::pair().unwrap();
+    let mut client = LumedicaClient::from_port(Box::new(client_end));
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let c2 = cancel.clone();
+    std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(100));
+        c2.store(true, Ordering::SeqCst);
+    });
+    let t0 = std::time::Instant::now();
+    let err = client.capture(Duration::from_secs(20), &cancel).unwrap_err();
+    assert!(matches!(err, rats_hardware::HwError::Interrupted(_)), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+}
+
+// ------------------------------------------------------------- degraded mode (plain Pi)
+
+/// A Pi that knows only SPEC §10's four actions and answers one request per connection,
+/// as the reference code's Pi side does. Returns its address and every request it got,
+/// with the number of requests seen on that request's connection.
+fn plain_pi() -> (
+    std::net::SocketAddr,
+    std::sync::Arc<std::sync::Mutex<Vec<(String, usize)>>>,
+) {
+    use std::io::{Read, Write};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let s2 = seen.clone();
+    std::thread::spawn(move || {
+        let (mut armed, mut duty) = (false, 0.0f64);
+        for c in l.incoming() {
+            let Ok(mut c) = c else { continue };
+            c.set_read_timeout(Some(Duration::from_millis(500))).ok();
+            let mut buf = Vec::new();
+            let mut chunk = [0u8; 1024];
+            let mut n_req = 0;
+            while let Ok(n) = c.read(&mut chunk) {
+                if n == 0 {
+                    break;
+                }
+                buf.extend_from_slice(&chunk[..n]);
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&buf) else {
+                    continue;
+                };
+                n_req += 1;
+                let action = v["action"].as_str().unwrap_or("?").to_string();
+                match action.as_str() {
+                    "start" => (armed, duty) = (true, 0.0),
+                    "set_pwm" => duty = v["duty_cycle"].as_f64().unwrap_or(0.0),
+                    "stop" => (armed, duty) = (false, 0.0),
+                    _ => {}
+                }
+                s2.lock()
+                    .unwrap()
+                    .push((String::from_utf8_lossy(&buf).into_owned(), n_req));
+                let reply = serde_json::json!({"status": "ok", "running": armed, "duty_cycle": duty});
+                let _ = c.write_all(reply.to_string().as_bytes());
+                break; // one request per connection
+            }
+        }
+    });
+    (addr, seen)
+}
+
+/// Degraded mode: against a plain Pi the session still runs, one connection per request,
+/// no keepalive and no `max_on_s` sent (the Pi would not know them), and the log says
+/// that only this process's watchdog guarded the exposures.
+#[test]
+fn a_pi_that_knows_only_the_four_spec_actions_is_driven_in_degraded_mode() {
+    let mut s = setup(Faults::default());
+    let (addr, seen) = plain_pi();
+    s.rig.laser.port = addr.port();
+    let log = log_path(&s);
+    let r = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap();
+    assert_eq!(r.fired, 2);
+    let c = read_log(&log).unwrap();
+    assert!(
+        c.events
+            .iter()
+            .any(|e| e["kind"] == "laser_mode" && e["mode"] == "degraded"),
+        "{:?}",
+        c.events
+    );
+    let seen = seen.lock().unwrap();
+    assert!(seen.iter().all(|(_, n)| *n == 1), "one request per connection");
+    assert!(
+        !seen
+            .iter()
+            .any(|(r, _)| r.contains("keepalive") || r.contains("max_on_s")),
+        "{seen:?}"
+    );
+    assert_eq!(seen.iter().filter(|(r, _)| r.contains("set_pwm")).count(), 2);
+}
+
+/// The dashboard says the controller is ready, but it runs none of our scripts: the
+/// first `movel` not started within 0.5 s (`runtime_state` never PLAYING, the arm not
+/// there) is an error at once, not a move timeout (robot.move_timeout_s = 20 s).
+#[test]
+fn a_script_the_controller_does_not_run_is_an_error_at_once_not_a_move_timeout() {
+    let mut s = setup(Faults {
+        scripts_ignored: true,
+        ..Faults::default()
+    });
+    s.rig.robot.move_timeout_s = 20.0;
+    let o = Options {
+        time_scale: 1.0,
+        ..Options::default()
+    };
+    let log = log_path(&s);
+    let t0 = std::time::Instant::now();
+    let err = run(&mut s, &plan(2), &log, o, &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("did not start"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
+    assert_eq!(s.sim.state().emissions.len(), 0);
+    assert_safe_end(&s, &log, "did not start", &err);
+}
+
+/// Each shot's `fire` record is synced to disk (`fdatasync`) before the laser opens, and
+/// its `done` record after: two syncs a shot at least. Before, the log was only flushed
+/// to the page cache, which a power cut loses.
+#[test]
+fn every_fire_and_done_record_is_synced_to_disk() {
+    let mut s = setup(Faults::default());
+    let log = log_path(&s);
+    let r = run(&mut s, &plan(3), &log, opts_exec(), &BTreeSet::new()).unwrap();
+    let c = read_log(&log).unwrap();
+    let syncs = c.metrics.as_ref().unwrap()["log_syncs"].as_u64().unwrap();
+    assert!(syncs >= 2 * r.fired as u64, "{syncs} syncs for {} shots", r.fired);
+}
+
+/// The flange turns 0.3° about itself once the laser is on (its origin does not move):
+/// the focal point moves ~0.8 mm. The "arm still" check during the exposure compares
+/// the focal point and the beam, so the exposure is cut short; before, it compared the
+/// flange's position only and saw nothing.
+#[test]
+fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
+    let mut s = setup(Faults {
+        rotate_when_on_deg: 0.3,
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("moved while the laser was armed"), "{err}");
+    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
+    let w = s.sim.state();
+    assert_eq!(w.emissions.len(), 1, "only the shot that was on");
+    assert!(
+        w.emissions[0].exposure_fraction < 0.9,
+        "cut short: {}",
+        w.emissions[0].exposure_fraction
+    );
 }

@@ -2,10 +2,10 @@
 //! RTDE and script ports, the laser's Pi, the Lumedica on a pty. Each survives hostile
 //! clients (random bytes, cut-off packets, trickling writes, too many connections).
 
-use super::SimState;
-use crate::laser_proto::{self, Reply, Request};
+use super::{rtde_vars, SimState};
+use crate::laser_proto::Request;
 use crate::lumedica_proto::{Command, Event, LineBuffer};
-use crate::rtde::{self, Codec, Packet, Recipe, RobotState, Side};
+use crate::rtde::{self, Codec, Packet, Side};
 use crate::urscript::Script;
 use rats_engine::oct::Volume;
 use rats_engine::rig::RigConfig;
@@ -20,9 +20,85 @@ use std::time::{Duration, Instant};
 /// once (a hostile client opening connections in a loop cannot exhaust threads).
 pub const MAX_SESSIONS_PER_DEVICE: usize = 16;
 
-/// How long the simulated Pi waits for a request's last byte after its first: 0.5 s (the
+/// How long the laser daemon waits for a request's last byte after its first: 0.5 s (the
 /// client writes a request in one call; a client that trickles is dropped).
 pub const PI_REQUEST_DEADLINE: Duration = Duration::from_millis(500);
+
+/// Loopback ports of the simulated devices; 0 picks a free one.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SimPorts {
+    /// RTDE (a controller: 30004).
+    pub rtde: u16,
+    /// URScript (30002).
+    pub script: u16,
+    /// Dashboard (29999).
+    pub dashboard: u16,
+    /// The laser daemon (8000).
+    pub laser: u16,
+}
+
+impl SimPorts {
+    /// The ports of the lab: RTDE 30004, script 30002, dashboard 29999, laser 8000.
+    pub const LAB: SimPorts = SimPorts {
+        rtde: 30004,
+        script: 30002,
+        dashboard: 29999,
+        laser: 8000,
+    };
+}
+
+/// The simulated laser's PWM output: the laser daemon ([`crate::laserd`], the code that
+/// runs on the Pi) drives it, and it drives the simulated world's laser.
+pub struct SimOutput(pub Arc<Mutex<SimState>>);
+
+impl crate::laserd::PwmOutput for SimOutput {
+    fn set(&mut self, duty_pct: f64, frequency_hz: f64) -> std::io::Result<()> {
+        lock(&self.0).pwm(duty_pct, frequency_hz);
+        Ok(())
+    }
+    fn off(&mut self) -> std::io::Result<()> {
+        let mut g = lock(&self.0);
+        let f = g.freq;
+        g.pwm(0.0, f);
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        "simulated laser (the simulated rig's world)".into()
+    }
+}
+
+/// The request hook of the simulated rig's daemon: records each request in the world
+/// and injects the laser faults of [`super::Faults`].
+fn laser_hook(w: Arc<Mutex<SimState>>) -> crate::laserd::RequestHook {
+    use crate::laserd::Delivery;
+    Arc::new(move |req: &Request| {
+        let mut g = lock(&w);
+        let action = req.action().to_string();
+        g.laser_requests.push(action.clone());
+        let nth = g.laser_requests.iter().filter(|a| **a == action).count();
+        let hit = |f: &mut Option<(String, usize)>| match f {
+            Some((a, n)) if *a == action && *n == nth => {
+                *f = None;
+                true
+            }
+            _ => false,
+        };
+        if hit(&mut g.faults.laser_silent) {
+            return Delivery::Silent;
+        }
+        if hit(&mut g.faults.laser_garbage) {
+            return Delivery::Garbage;
+        }
+        if hit(&mut g.faults.laser_trickle) {
+            return Delivery::Trickle;
+        }
+        if action == "stop" && g.faults.laser_stop_silent > 0 {
+            g.faults.laser_stop_silent -= 1;
+            return Delivery::Silent;
+        }
+        Delivery::Send
+    })
+}
 
 fn lock(w: &Arc<Mutex<SimState>>) -> MutexGuard<'_, SimState> {
     w.lock().unwrap_or_else(|p| p.into_inner())
@@ -36,8 +112,12 @@ pub struct SimRig {
     pub rtde: SocketAddr,
     /// Script address.
     pub script: SocketAddr,
-    /// Laser Pi address.
+    /// Dashboard server address.
+    pub dashboard: SocketAddr,
+    /// Laser Pi address (the laser daemon).
     pub pi: SocketAddr,
+    /// The laser daemon serving `pi`: the same code as on the Pi, with [`SimOutput`].
+    pub laserd: crate::laserd::Daemon,
     /// The host side of the OCT pty, until a client takes it.
     oct_port: Option<serialport::TTYPort>,
     /// Where the simulated scanner saves B-scans.
@@ -64,11 +144,12 @@ fn counted(stats: &SessionStats, f: impl FnOnce()) {
 }
 
 fn spawn_listener(
+    port: u16,
     shutdown: Arc<AtomicBool>,
     stats: Arc<SessionStats>,
     handler: impl Fn(TcpStream) + Send + Sync + 'static,
 ) -> std::io::Result<SocketAddr> {
-    let l = TcpListener::bind("127.0.0.1:0")?;
+    let l = TcpListener::bind(("127.0.0.1", port))?;
     l.set_nonblocking(true)?;
     let addr = l.local_addr()?;
     let handler = Arc::new(handler);
@@ -101,26 +182,59 @@ impl SimRig {
     /// Starts the simulated devices over `world`. `oct` gives the scanner's volume size
     /// and spacing; B-scans go under `save_dir`.
     pub fn start(state: SimState, rig: &RigConfig, save_dir: PathBuf) -> std::io::Result<Self> {
+        Self::start_with(
+            state,
+            rig,
+            save_dir,
+            &crate::laserd::Config::default(),
+            SimPorts::default(),
+        )
+    }
+
+    /// [`SimRig::start`] with the laser daemon's limits, on the loopback ports `ports`.
+    pub fn start_with(
+        state: SimState,
+        rig: &RigConfig,
+        save_dir: PathBuf,
+        laserd_config: &crate::laserd::Config,
+        ports: SimPorts,
+    ) -> std::io::Result<Self> {
         let world = Arc::new(Mutex::new(state));
         let shutdown = Arc::new(AtomicBool::new(false));
         let stats = Arc::new(SessionStats::default());
         let rtde = {
             let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| rtde_session(s, &w, &sd))?
+            spawn_listener(ports.rtde, shutdown.clone(), stats.clone(), move |s| {
+                rtde_session(s, &w, &sd)
+            })?
         };
         let script = {
             let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| script_session(s, &w, &sd))?
+            spawn_listener(ports.script, shutdown.clone(), stats.clone(), move |s| {
+                script_session(s, &w, &sd)
+            })?
         };
-        let pi = {
+        let dashboard = {
             let (w, sd) = (world.clone(), shutdown.clone());
-            spawn_listener(shutdown.clone(), stats.clone(), move |s| pi_session(s, &w, &sd))?
+            spawn_listener(ports.dashboard, shutdown.clone(), stats.clone(), move |s| {
+                dashboard_session(s, &w, &sd)
+            })?
         };
+        let laserd = crate::laserd::Daemon::start(
+            TcpListener::bind(("127.0.0.1", ports.laser))?,
+            laserd_config.clone(),
+            Box::new(SimOutput(world.clone())),
+            Arc::new(|_: &crate::laserd::Event| {}),
+            Some(laser_hook(world.clone())),
+        )?;
+        let pi = laserd.addr();
         let mut sim = SimRig {
             state: world,
             rtde,
             script,
+            dashboard,
             pi,
+            laserd,
             oct_port: None,
             save_dir,
             shutdown,
@@ -170,6 +284,7 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
     let mut streaming = false;
     let mut period = Duration::from_millis(8);
     let mut recipe_id = 0u8;
+    let mut recipe: Vec<String> = Vec::new();
     let mut next = Instant::now();
     while !shutdown.load(Ordering::Relaxed) {
         match s.read(&mut buf) {
@@ -188,22 +303,18 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
                 Packet::RequestProtocolVersion(v) => Packet::ProtocolVersionReply(v == 2),
                 Packet::GetControllerVersion => Packet::ControllerVersion([5, 11, 0, 0]),
                 Packet::SetupOutputs { frequency_hz, names } => {
+                    // Each name's type, or NOT_FOUND, as a controller answers.
                     let types: Vec<String> = names
                         .iter()
-                        .zip(RobotState::types())
-                        .map(|(n, t)| {
-                            if rtde::OUTPUTS.contains(&n.as_str()) {
-                                t
-                            } else {
-                                "NOT_FOUND".into()
-                            }
-                        })
+                        .map(|n| rtde_vars::output_type(n).unwrap_or("NOT_FOUND").to_string())
                         .collect();
-                    let ok = names.iter().map(String::as_str).eq(rtde::OUTPUTS)
+                    let ok = !names.is_empty()
+                        && types.iter().all(|t| t != "NOT_FOUND")
                         && frequency_hz > 0.0
                         && frequency_hz <= 500.0;
                     if ok {
                         recipe_id = 1;
+                        recipe = names.clone();
                         // A client may ask for any positive rate; the period is capped at
                         // a minute (1/f of a tiny f does not fit a Duration).
                         period = Duration::try_from_secs_f64(1.0 / frequency_hz)
@@ -272,7 +383,11 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
             }
             let pkt = Packet::Data {
                 recipe: recipe_id,
-                payload: Recipe::pack(&state.to_values()),
+                payload: {
+                    let mut p = Vec::new();
+                    recipe.iter().for_each(|n| rtde_vars::pack_output(&mut p, n, &state));
+                    p
+                },
             };
             if s.write_all(&pkt.encode()).is_err() {
                 return;
@@ -300,100 +415,59 @@ fn script_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicB
     }
 }
 
-fn pi_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBool) {
-    // Short reads so that the session sees the rig shut down and the request deadline.
+/// The dashboard server (SPEC §10, port 29999) as an e-Series answers: a greeting, then
+/// one reply line per request line.
+fn dashboard_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBool) {
     s.set_read_timeout(Some(Duration::from_millis(20))).ok();
-    s.set_write_timeout(Some(Duration::from_secs(1))).ok();
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; 1024];
-    let mut first_byte: Option<Instant> = None;
-    let idle_since = Instant::now();
-    let refuse = |s: &mut TcpStream, why: &str| {
-        let r = Reply {
-            status: "error".into(),
-            message: Some(why.to_string()),
-            ..Reply::ok()
-        };
-        let _ = s.write_all(&r.encode());
-    };
-    loop {
-        if shutdown.load(Ordering::Relaxed) {
-            return;
-        }
-        match s.read(&mut chunk) {
+    if s.write_all(format!("{}\n", crate::dashboard::GREETING).as_bytes())
+        .is_err()
+    {
+        return;
+    }
+    let mut lines = LineBuffer::default();
+    let mut buf = [0u8; 1024];
+    while !shutdown.load(Ordering::Relaxed) {
+        match s.read(&mut buf) {
             Ok(0) => return,
-            Ok(n) => {
-                first_byte.get_or_insert_with(Instant::now);
-                buf.extend_from_slice(&chunk[..n]);
-            }
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                // An idle connection is dropped after 5 s, a started request after the deadline.
-                let late = match first_byte {
-                    Some(t) => t.elapsed() > PI_REQUEST_DEADLINE,
-                    None => idle_since.elapsed() > Duration::from_secs(5),
-                };
-                if late {
-                    if first_byte.is_some() {
-                        refuse(&mut s, "request incomplete at the deadline");
-                    }
-                    return;
-                }
-                continue;
-            }
+            Ok(n) => lines.push(&buf[..n]),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
             Err(_) => return,
         }
-        let req: Request = match serde_json::from_slice(&buf) {
-            Ok(r) => r,
-            // Not yet a whole JSON value: wait for more, within the size limit.
-            Err(e) if e.is_eof() && buf.len() <= laser_proto::MAX_REPLY * 4 => continue,
-            Err(e) => {
-                refuse(&mut s, &format!("bad request: {e}"));
+        while let Ok(Some(l)) = lines.next_line() {
+            let reply = {
+                let mut g = lock(w);
+                g.update();
+                let safety = match g.safety_status {
+                    rtde::SAFETY_NORMAL => "NORMAL",
+                    rtde::SAFETY_PROTECTIVE_STOP => "PROTECTIVE_STOP",
+                    _ => "FAULT",
+                };
+                let moving = g.arm_moving();
+                match l.trim() {
+                    "is in remote control" => g.remote_control.to_string(),
+                    "robotmode" => "Robotmode: RUNNING".into(),
+                    "safetystatus" => format!("Safetystatus: {safety}"),
+                    "safetymode" => format!("Safetymode: {safety}"),
+                    "programState" => if moving {
+                        "PLAYING <unnamed>"
+                    } else {
+                        "STOPPED <unnamed>"
+                    }
+                    .into(),
+                    "running" => format!("Program running: {moving}"),
+                    "PolyscopeVersion" => "URSoftware 5.11.0.108249 (Mar 15 2022)".into(),
+                    "get robot model" => "UR5".into(),
+                    "stop" => "Stopped".into(),
+                    "quit" => {
+                        let _ = s.write_all(b"Disconnected\n");
+                        return;
+                    }
+                    other => format!("could not understand: '{other}'"),
+                }
+            };
+            if s.write_all(format!("{reply}\n").as_bytes()).is_err() {
                 return;
             }
-        };
-        buf.clear();
-        first_byte = None;
-        let (reply, silent, garbage, trickle) = {
-            let mut g = lock(w);
-            let action = req.action().to_string();
-            let nth = g.laser_requests.iter().filter(|a| **a == action).count() + 1;
-            let hit = |f: &mut Option<(String, usize)>| match f {
-                Some((a, n)) if *a == action && *n == nth => {
-                    *f = None;
-                    true
-                }
-                _ => false,
-            };
-            let silent = hit(&mut g.faults.laser_silent);
-            let garbage = hit(&mut g.faults.laser_garbage);
-            let trickle = hit(&mut g.faults.laser_trickle);
-            (g.laser(&req), silent, garbage, trickle)
-        };
-        if silent {
-            // Applied, never answered: hold the connection until the client gives up.
-            while !shutdown.load(Ordering::Relaxed)
-                && matches!(s.read(&mut chunk), Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut))
-            {
-            }
-            return;
-        }
-        let bytes = if garbage {
-            b"\x00\x17ok?{".to_vec()
-        } else {
-            reply.encode()
-        };
-        if trickle {
-            // One byte every 50 ms: each read the client makes succeeds.
-            for b in bytes {
-                if shutdown.load(Ordering::Relaxed) || s.write_all(&[b]).is_err() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            continue;
-        }
-        if s.write_all(&bytes).is_err() {
-            return;
         }
     }
 }

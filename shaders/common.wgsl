@@ -94,13 +94,45 @@ const Z_NONE: f32 = 3.0e38;
 // kernels::NO_CONSTRAINT_MM.
 const NO_CONSTRAINT_MM: f32 = -3.0e38;
 
+// ---- the crater profile exp(-q^P) as short polynomials on the float's bits (accuracy
+// and the reasons: engine/src/profile.rs). CPU twins: profile::{exp2_poly, log2_poly,
+// profile}, the same operations in the same order.
+const LN2: f32 = 0.6931472;
+const LOG2E: f32 = 1.442695;
+const SQRT_HALF_BITS: i32 = 0x3f3504f3;
+const EXP2_LIMIT: f32 = 125.0;
+
+fn exp2_poly(t_in: f32) -> f32 {
+    let t = clamp(t_in, -EXP2_LIMIT, EXP2_LIMIT);
+    let n = round(t);
+    let g = (t - n) * LN2;
+    let e = 1.0 + g * (1.0 + g * (1.0 / 2.0 + g * (1.0 / 6.0 + g * (1.0 / 24.0
+        + g * (1.0 / 120.0 + g * (1.0 / 720.0 + g * (1.0 / 5040.0)))))));
+    return bitcast<f32>(bitcast<u32>(e) + (bitcast<u32>(i32(n)) << 23u));
+}
+
+fn log2_poly(x: f32) -> f32 {
+    let bits = bitcast<i32>(x);
+    let e = (bits - SQRT_HALF_BITS) >> 23u;
+    let m = bitcast<f32>(bits - (e << 23u));
+    let t = (m - 1.0) / (m + 1.0);
+    let t2 = t * t;
+    let ln_m = 2.0 * t * (1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0)))));
+    return f32(e) + ln_m * LOG2E;
+}
+
+fn profile(q: f32, p: f32, q_flat: f32) -> f32 {
+    let s = exp2_poly(-LOG2E * exp2_poly(p * log2_poly(q)));
+    if (q < q_flat) {
+        return 1.0;
+    }
+    return s;
+}
+
 // CPU twin: kernels::crater_depth.
 fn crater_depth(m: Model, r2: f32, energy_j: f32) -> f32 {
     let q = r2 * m.inv_two_sigma2;
-    var shape = 1.0;
-    if (q >= m.q_flat) {
-        shape = exp(-pow(q, m.p));
-    }
+    let shape = profile(q, m.p, m.q_flat);
     return m.a_mm_per_j * max(energy_j * shape - m.phi_j, 0.0);
 }
 

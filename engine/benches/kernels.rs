@@ -1,11 +1,13 @@
-//! Criterion benches of the CPU kernel twins and one planner tree, on the problem of
-//! `rats bench` ([`rats_engine::bench::BatchBench`]).
+//! Criterion benches of the CPU kernel twins (`evaluate_shot`, `apply_shot`), one tree
+//! round and a whole planner tree, on the problem of `rats bench`
+//! ([`rats_engine::bench::BatchBench`]). Results and ratios: README, "Performance".
 //! `cargo bench -p rats-engine --bench kernels`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use rats_engine::bench::BatchBench;
-use rats_engine::kernels::{evaluate_shot, Robustness};
+use rats_engine::kernels::{apply_shot, evaluate_shot, Robustness};
 use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
+use rats_engine::tree::{grow_tree_cpu_from, initial_state};
 
 fn bench(c: &mut Criterion) {
     let b = BatchBench::new().expect("the embedded square_well builds");
@@ -29,6 +31,22 @@ fn bench(c: &mut Criterion) {
                 0.0,
                 2.0,
             )
+        })
+    });
+    group.finish();
+    let mut group = c.benchmark_group("apply_shot");
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("single", |bch| {
+        let mut z = b.parent.clone();
+        let mut k = 0;
+        bch.iter(|| {
+            k = (k + 1) % all.len();
+            // Every 4096 shots, start again from the bench's parent (a surface cut ever
+            // deeper would drift from the problem measured).
+            if k % 4096 == 0 {
+                z.copy_from_slice(&b.parent);
+            }
+            apply_shot(&b.grid, &b.model, &mut z, &all[k].shot, -4.0, 0.0)
         })
     });
     group.finish();
@@ -69,6 +87,26 @@ fn bench(c: &mut Criterion) {
     }
     let sc = &b.scenario;
     let planner = Planner::new(scene, &sc.laser(), &sc.file.planner, &CpuEvaluator);
+    // One round (512 candidates, 16 parents) of a tree grown to 5 000 nodes: parents drawn,
+    // materialised from the root (a fresh round has no surface cache), sampled, evaluated,
+    // accepted.
+    let inp = planner.tree_inputs(&scene.z0, 10_000, 7);
+    let (half, half_nodes) = {
+        let root = vec![inp.root_node];
+        let (mut out, mut nodes) = grow_tree_cpu_from(&inp, root, initial_state(&inp.root_node), 1);
+        while (out.state.n_nodes as usize) < 5_000 && out.state.done == 0 {
+            (out, nodes) = grow_tree_cpu_from(&inp, nodes, out.state, 1);
+        }
+        (out.state, nodes)
+    };
+    let mut group = c.benchmark_group("tree_round");
+    group.throughput(Throughput::Elements(
+        inp.params.parents as u64 * inp.params.per_draw as u64,
+    ));
+    group.bench_function("square_well_at_5k_nodes", |bch| {
+        bch.iter(|| grow_tree_cpu_from(&inp, half_nodes.clone(), half, 1))
+    });
+    group.finish();
     let mut group = c.benchmark_group("tree");
     group.sample_size(20);
     group.throughput(Throughput::Elements(10_000));

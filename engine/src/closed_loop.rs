@@ -323,7 +323,11 @@ pub fn run<W: World>(
         for (k, ck, ak) in later {
             let ck = selfcal::constraint_to_truth_frame(&grid, ck, pos(*k));
             for (b, c) in base.iter_mut().zip(&ck) {
-                *b = if b.is_finite() && c.is_finite() { b.min(*c) } else { b.max(*c) };
+                *b = if b.is_finite() && c.is_finite() {
+                    b.min(*c)
+                } else {
+                    b.max(*c)
+                };
             }
             a = a.max(*ak as f32);
         }

@@ -16,6 +16,7 @@
 use crate::hash_rng::{hash_u32, Rng};
 use crate::heightfield::Grid;
 use crate::lti::{Laser, LtiParams};
+use crate::profile::profile;
 use crate::shot::Shot;
 
 /// "No cell changed" value of [`Eval::z_min_mm`]. WGSL twin: `Z_NONE` in `common.wgsl`.
@@ -354,12 +355,33 @@ impl Eval {
     }
 }
 
-/// Depth removed along the beam at squared beam-radial distance `r2` (mm²).
+/// Depth removed along the beam at squared beam-radial distance `r2` (mm²). The profile
+/// `exp(-q^P)` is [`crate::profile::profile`]'s polynomial form (within 5e-7 of the exact
+/// formula: the depth within `A · E · 5e-7`).
 #[inline(always)]
 pub fn crater_depth(m: &Model, r2: f32, energy_j: f32) -> f32 {
     let q = r2 * m.inv_two_sigma2;
-    let shape = if q < m.q_flat { 1.0 } else { (-q.powf(m.p)).exp() };
+    let shape = profile(q, m.p, m.q_flat);
     m.a_mm_per_j * (energy_j * shape - m.phi_j).max(0.0)
+}
+
+/// `x.floor()` without a libm call (the x86-64 baseline has no rounding instruction, and
+/// `floorf` showed in the kernels' profiles). Floats of magnitude ≥ 2^23 are integers.
+#[inline(always)]
+pub fn floor_f32(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    let f = if t > x { t - 1.0 } else { t };
+    if x.abs() < 8_388_608.0 {
+        f
+    } else {
+        x
+    }
+}
+
+/// `x.ceil()` without a libm call (see [`floor_f32`]).
+#[inline(always)]
+pub fn ceil_f32(x: f32) -> f32 {
+    -floor_f32(-x)
 }
 
 /// One cell's cost term `(u + lambda o)^2` for height `z` and target `t`.
@@ -424,8 +446,8 @@ impl Footprint {
         let radius = s.r_max2.sqrt() / -vz + 1e-3 * g.spacing_mm;
         let y_lo = a[1].min(b[1]) - radius;
         let y_hi = a[1].max(b[1]) + radius;
-        let fy0 = ((y_lo - g.origin_y_mm) / g.spacing_mm).ceil().max(0.0);
-        let fy1 = ((y_hi - g.origin_y_mm) / g.spacing_mm).floor().min((g.ny - 1) as f32);
+        let fy0 = ceil_f32((y_lo - g.origin_y_mm) / g.spacing_mm).max(0.0);
+        let fy1 = floor_f32((y_hi - g.origin_y_mm) / g.spacing_mm).min((g.ny - 1) as f32);
         if fy1 < fy0 {
             return None;
         }
@@ -462,10 +484,8 @@ impl Footprint {
         };
         let w = (self.radius * self.radius - dy * dy).max(0.0).sqrt();
         let (xa, xb) = (self.s0[0] + l0 * self.d[0], self.s0[0] + l1 * self.d[0]);
-        let fx0 = ((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).ceil().max(0.0);
-        let fx1 = ((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm)
-            .floor()
-            .min((g.nx - 1) as f32);
+        let fx0 = ceil_f32((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).max(0.0);
+        let fx1 = floor_f32((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm).min((g.nx - 1) as f32);
         if fx1 < fx0 {
             return None;
         }
@@ -474,7 +494,8 @@ impl Footprint {
 }
 
 /// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
-/// lies outside the crater.
+/// lies outside the crater. Branch-free (the crater math runs and is then selected), so
+/// that the row loops of [`evaluate_shot`] and [`apply_shot`] vectorise.
 #[inline(always)]
 pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
     let wx = x - s.aim[0];
@@ -482,10 +503,22 @@ pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32
     let wz = z - s.aim[2];
     let along = wx * s.dir[0] + wy * s.dir[1] + wz * s.dir[2];
     let r2 = (wx * wx + wy * wy + wz * wz - along * along).max(0.0);
+    let cut = z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs();
     if r2 >= s.r_max2 {
-        return z;
+        z
+    } else {
+        cut
     }
-    z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs()
+}
+
+/// Cells of a footprint row handled together: the crater math runs over them in a loop
+/// the compiler vectorises, then the cost change is summed over them in cell order.
+const ROW_CHUNK: usize = 32;
+
+/// x (mm) of column `ix`, as the shader computes it.
+#[inline(always)]
+fn column_x(g: &GridInfo, ix: i32) -> f32 {
+    g.origin_x_mm + ix as f32 * g.spacing_mm
 }
 
 /// Kernel `evaluate_shot`: the cost change, feasibility and lowest new height of one
@@ -493,7 +526,9 @@ pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32
 ///
 /// `target`, `constraint` and `roi` are full-grid fields (`constraint` is
 /// [`NO_CONSTRAINT_MM`] or `-inf` where no structure lies; `roi` is 1 inside the region of
-/// interest, 0 outside).
+/// interest, 0 outside). The cost change is summed in f32 in cell order (rows, then
+/// columns), as the shader sums it; an unchanged cell adds exactly `+0`, so summing every
+/// footprint cell equals summing the changed ones.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_shot(
     g: &GridInfo,
@@ -517,25 +552,36 @@ pub fn evaluate_shot(
         return out;
     };
     let nx = g.nx as usize;
+    let mut crossed = false;
+    let mut terms = [0f32; ROW_CHUNK];
+    let mut lows = [Z_NONE; ROW_CHUNK];
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
-        let row = iy as usize * nx;
-        for ix in ix0..=ix1 {
-            let i = row + ix as usize;
-            let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
-            let z = parent[i];
-            let z_new = cell_after_shot(m, s, x, y, z);
-            if z_new < z {
-                if z_new < constraint[i] {
-                    out.feasible = 0;
-                }
-                out.z_min_mm = out.z_min_mm.min(z_new);
-                let t = target[i];
-                out.delta_sum_sq += cost_delta(z_new, z, t, lambda) * roi[i];
+        let mut ix = ix0 as usize;
+        while ix <= ix1 as usize {
+            let n = (ix1 as usize + 1 - ix).min(ROW_CHUNK);
+            let i0 = iy as usize * nx + ix;
+            let (zs, ts) = (&parent[i0..i0 + n], &target[i0..i0 + n]);
+            let (cs, ws) = (&constraint[i0..i0 + n], &roi[i0..i0 + n]);
+            // Vectorised: every cell's new height, cost term and lowest-height candidate.
+            for j in 0..n {
+                let z = zs[j];
+                let z_new = cell_after_shot(m, s, column_x(g, (ix + j) as i32), y, z);
+                let changed = z_new < z;
+                crossed |= changed & (z_new < cs[j]);
+                lows[j] = if changed { z_new } else { Z_NONE };
+                terms[j] = cost_delta(z_new, z, ts[j], lambda) * ws[j];
             }
+            // In cell order, as the shader sums.
+            for j in 0..n {
+                out.delta_sum_sq += terms[j];
+                out.z_min_mm = out.z_min_mm.min(lows[j]);
+            }
+            ix += n;
         }
     }
+    out.feasible = (!crossed) as u32;
     out
 }
 
@@ -581,7 +627,8 @@ pub fn combine_samples(evals: &[Eval]) -> Eval {
 /// Kernel `apply_shot`: cuts shot `s` into `z` in place (the same cell math as
 /// [`evaluate_shot`], so a child surface rebuilt by applying its path equals, bit for bit,
 /// the surface its evaluation saw). Returns the lowest new height ([`Z_NONE`] if none
-/// changed).
+/// changed). A cell outside the crater is written back unchanged (its new height is its
+/// height, bit for bit), which keeps the row loop branch-free.
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
     let mut z_min = Z_NONE;
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
@@ -591,15 +638,12 @@ pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: 
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
-        let row = iy as usize * nx;
-        for ix in ix0..=ix1 {
-            let i = row + ix as usize;
-            let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
-            let z_new = cell_after_shot(m, s, x, y, z[i]);
-            if z_new < z[i] {
-                z[i] = z_new;
-                z_min = z_min.min(z_new);
-            }
+        let (i0, i1) = (iy as usize * nx + ix0 as usize, iy as usize * nx + ix1 as usize);
+        for (j, zc) in z[i0..=i1].iter_mut().enumerate() {
+            let z_new = cell_after_shot(m, s, column_x(g, ix0 as i32 + j as i32), y, *zc);
+            let low = if z_new < *zc { z_new } else { Z_NONE };
+            z_min = if low < z_min { low } else { z_min };
+            *zc = z_new;
         }
     }
     z_min

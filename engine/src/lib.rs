@@ -56,6 +56,7 @@ pub mod outputs;
 pub mod planner;
 pub mod plant;
 pub mod plant_world;
+pub mod profile;
 #[cfg(test)]
 mod proptests;
 pub mod report;

@@ -1,13 +1,18 @@
 //! Growing a whole tree with the CPU twins, and building a tree's inputs from the
 //! planner's problem.
 
+use super::cache::SurfaceCache;
 use super::{
     accept, aim_prefix, best_node, draw_parents, initial_state, materialize, path_to, sample_shot, Node, TreeInputs,
     TreeOutput, TreeParams, TreeState, MAX_DEPTH,
 };
 use crate::heightfield::Grid;
 use crate::kernels::{self, Candidate, Eval, GridInfo, KernelShot, Model};
+use bytemuck::Zeroable;
 use rayon::prelude::*;
+
+/// Candidates one rayon task samples and evaluates.
+const CANDIDATES_PER_TASK: usize = 8;
 
 /// Grows a whole tree with the CPU twins (rayon over slots and candidates).
 pub fn grow_tree_cpu(inp: &TreeInputs) -> TreeOutput {
@@ -34,56 +39,74 @@ pub fn grow_tree_cpu_from(
     let n_cells = p.n_cells as usize;
     let nm = p.n_material as usize;
     let n_cands = np * p.per_draw as usize;
+    let ns_k = p.samples.max(1) as usize;
     nodes.reserve(p.nodes_max as usize - nodes.len());
     let mut ran = 0usize;
+    // Every buffer is allocated once per tree, none per round or candidate.
     let mut wsum = vec![0u32; p.nodes_max as usize];
     let mut slots = vec![0u32; 2 * np];
     let mut slot_lo = vec![0f32; np];
     let mut paths = vec![0u32; np * MAX_DEPTH];
     let mut surfaces = vec![0f32; np * n_cells];
     let mut aim_cum = vec![0u32; np * nm.max(1)];
+    let mut cands = vec![Candidate::zeroed(); n_cands];
+    let mut evals = vec![Eval::zeroed(); n_cands * ns_k];
+    let mut starts = vec![None; np];
+    let mut cache = SurfaceCache::new(n_cells, np, p.nodes_max as usize);
     while st.done == 0 && ran < max_rounds {
         ran += 1;
         draw_parents(p, &nodes, &mut st, &mut wsum, &mut slots, &mut slot_lo, &mut paths);
         let ns = st.n_slots as usize;
+        for (s, start) in starts[..ns].iter_mut().enumerate() {
+            *start = cache.nearest(&nodes, &slots, &paths, s);
+            if let Some((e, _)) = *start {
+                cache.touch(e, st.rounds);
+            }
+        }
         surfaces[..ns * n_cells]
             .par_chunks_mut(n_cells)
             .zip(aim_cum[..ns * nm.max(1)].par_chunks_mut(nm.max(1)))
             .enumerate()
             .for_each(|(s, (surf, cum))| {
-                materialize(inp, &nodes, &slots, &paths, s, surf);
+                let from = starts[s].map(|(e, k)| (cache.surface(e), k));
+                materialize(inp, &nodes, &slots, &paths, s, from, surf);
                 if nm > 0 {
                     aim_prefix(inp, surf, cum);
                 }
             });
-        let cands: Vec<Candidate> = (0..n_cands)
-            .into_par_iter()
-            .with_min_len(8)
-            .map(|k| sample_shot(inp, &st, &slots, &surfaces, &aim_cum, k))
-            .collect();
-        let ns_k = p.samples.max(1) as usize;
-        let evals: Vec<Eval> = (0..cands.len() * ns_k)
-            .into_par_iter()
-            .with_min_len(8)
-            .map(|t| {
-                let c = &cands[t / ns_k];
-                let surf = &surfaces[c.slot as usize * n_cells..(c.slot as usize + 1) * n_cells];
-                kernels::evaluate_sample(
-                    &p.grid,
-                    &p.model,
-                    &inp.robust,
-                    surf,
-                    &inp.target,
-                    &inp.constraint,
-                    &inp.roi,
-                    c,
-                    (t % ns_k) as u32,
-                    slot_lo[c.slot as usize],
-                    p.z_hi,
-                    p.lambda,
-                )
-            })
-            .collect();
+        for s in 0..ns {
+            cache.insert(slots[s], &surfaces[s * n_cells..(s + 1) * n_cells], st.rounds);
+        }
+        // Sampling and evaluation fused: one task samples a few candidates and evaluates
+        // each under its perturbation samples.
+        let st_round = st;
+        cands
+            .par_chunks_mut(CANDIDATES_PER_TASK)
+            .zip(evals.par_chunks_mut(CANDIDATES_PER_TASK * ns_k))
+            .enumerate()
+            .for_each(|(b, (cs, es))| {
+                for (j, (c, e)) in cs.iter_mut().zip(es.chunks_mut(ns_k)).enumerate() {
+                    *c = sample_shot(inp, &st_round, &slots, &surfaces, &aim_cum, b * CANDIDATES_PER_TASK + j);
+                    let slot = c.slot as usize;
+                    let surf = &surfaces[slot * n_cells..(slot + 1) * n_cells];
+                    for (k, ev) in e.iter_mut().enumerate() {
+                        *ev = kernels::evaluate_sample(
+                            &p.grid,
+                            &p.model,
+                            &inp.robust,
+                            surf,
+                            &inp.target,
+                            &inp.constraint,
+                            &inp.roi,
+                            c,
+                            k as u32,
+                            slot_lo[slot],
+                            p.z_hi,
+                            p.lambda,
+                        );
+                    }
+                }
+            });
         accept(p, &mut st, &mut nodes, &slots, &cands, &evals);
     }
     best_node(&nodes, &mut st);

@@ -5,7 +5,7 @@
 use super::{Node, TreeInputs, TreeParams, TreeState, MAX_DEPTH};
 use crate::hash_rng::stream_key;
 use crate::hash_rng::Rng;
-use crate::kernels::{self, combine_samples, Candidate, Eval, KernelShot, NO_DEPTH_CAP_MM};
+use crate::kernels::{self, combine_samples, floor_f32, Candidate, Eval, KernelShot, NO_DEPTH_CAP_MM};
 
 // ---------------------------------------------------------------------------------------
 // Kernel 1: draw_parents.
@@ -29,7 +29,7 @@ pub fn node_weight(p: &TreeParams, n: &Node, c_max: f32, inv_range: f32) -> u32 
     } else {
         x.powf(p.weight_power)
     };
-    ((w * p.weight_scale).floor() as u32).max(1)
+    (floor_f32(w * p.weight_scale) as u32).max(1)
 }
 
 /// Kernel `draw_parents` (one workgroup): weights and their prefix sum, the round's draws,
@@ -127,11 +127,25 @@ pub fn draw_parents(
 /// this twin applies each shot over its footprint with `apply_shot`, which changes exactly
 /// the same cells to exactly the same heights (`kernels::exactness` checks footprints
 /// against the full grid).
-pub fn materialize(inp: &TreeInputs, nodes: &[Node], slots: &[u32], paths: &[u32], s: usize, out: &mut [f32]) {
+///
+/// `from` = `(surface, k)`: the surface of the path's node at depth `k`, already built (the
+/// CPU tree's surface cache); only the shots below it are applied. Applying the same shots
+/// in the same order to the same heights gives the same bits, so the result is the one
+/// built from the root.
+pub fn materialize(
+    inp: &TreeInputs,
+    nodes: &[Node],
+    slots: &[u32],
+    paths: &[u32],
+    s: usize,
+    from: Option<(&[f32], usize)>,
+    out: &mut [f32],
+) {
     let p = &inp.params;
-    out.copy_from_slice(&inp.root);
+    let (base, k0) = from.unwrap_or((&inp.root, 0));
+    out.copy_from_slice(base);
     let depth = nodes[slots[s] as usize].depth as usize;
-    for k in 0..depth {
+    for k in k0..depth {
         let node = &nodes[paths[s * MAX_DEPTH + k] as usize];
         let parent_lo = nodes[node.parent as usize].z_lo;
         kernels::apply_shot(&p.grid, &p.model, out, &node.shot, parent_lo, p.z_hi);
@@ -144,7 +158,7 @@ pub fn materialize(inp: &TreeInputs, nodes: &[Node], slots: &[u32], paths: &[u32
 /// Material of one cell in integer units. WGSL twin: `material_units`.
 #[inline(always)]
 pub fn material_units(p: &TreeParams, z: f32, t: f32) -> u32 {
-    ((z - t).max(0.0) * p.aim_scale).floor() as u32
+    floor_f32((z - t).max(0.0) * p.aim_scale) as u32
 }
 
 /// Kernel `aim_prefix`: the inclusive prefix sum of material units over the material cells
@@ -168,8 +182,8 @@ pub fn bilin_at(p: &TreeParams, x: f32, y: f32) -> (usize, f32, f32) {
     let g = &p.grid;
     let fx = ((x - g.origin_x_mm) * p.inv_spacing).clamp(0.0, (g.nx - 1) as f32);
     let fy = ((y - g.origin_y_mm) * p.inv_spacing).clamp(0.0, (g.ny - 1) as f32);
-    let ix = (fx.floor() as u32).min(g.nx - 2);
-    let iy = (fy.floor() as u32).min(g.ny - 2);
+    let ix = (floor_f32(fx) as u32).min(g.nx - 2);
+    let iy = (floor_f32(fy) as u32).min(g.ny - 2);
     ((iy * g.nx + ix) as usize, fx - ix as f32, fy - iy as f32)
 }
 
@@ -274,7 +288,7 @@ pub fn sample_shot(
                 break;
             }
         }
-        let q = ((e.clamp(e_lo, e_hi) - inp.energies[0][0]) * p.inv_energy_step + 0.5).floor();
+        let q = floor_f32((e.clamp(e_lo, e_hi) - inp.energies[0][0]) * p.inv_energy_step + 0.5);
         (q as usize).min(ne - 1)
     };
     let [energy, r_max2] = inp.energies[idx];

@@ -31,6 +31,7 @@
 //! ranking boundary can send the trees apart. The planner-parity tests therefore compare
 //! plans where they agree and metrics within a stated tolerance where they need not.
 
+mod cache;
 mod grow;
 mod kernels;
 

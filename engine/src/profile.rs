@@ -1,0 +1,120 @@
+//! The super-Gaussian crater profile `exp(-q^P)` (SPEC §2, `q = r² / 2σ²`) in a form the
+//! compiler can vectorise: `2^(-log2(e) · 2^(P · log2 q))`, with `log2` and `2^x` written
+//! as short f32 polynomials on the float's bits instead of calls into libm (`powf` and
+//! `expf` are opaque calls that keep the kernels' cell loops scalar). WGSL twins:
+//! `profile`, `exp2_poly` and `log2_poly` in `shaders/common.wgsl`, the same operations in
+//! the same order (a device compiler may still fuse multiply–adds).
+//!
+//! Why not a lookup table: robust evaluation draws P and σ per perturbation sample
+//! ([`crate::kernels::perturb`]), so a table over `q` for one P would serve only the
+//! nominal sample; the polynomials serve every sample with no memory traffic.
+//!
+//! Accuracy: `log2_poly` is `2 atanh((m−1)/(m+1))` on the mantissa `m` in `[√½, √2)`,
+//! series to `t⁹/9` (truncation below 3e-9); `exp2_poly` is `e^g`'s Taylor series to
+//! degree 7 on `g = (t − round t) ln 2` in `[−0.35, 0.35]` (truncation below 6e-9). Over
+//! `q` in `[0, 4]` and P in `[1, 50]` the profile is within **5e-7 absolute** of the f64
+//! formula (`profile_is_within_its_stated_tolerance_of_the_f64_formula`), about four f32
+//! ulps of 1: a crater depth moves by at most `A · E · 5e-7` ≈ 2e-6 mm.
+
+/// ln 2.
+pub const LN2: f32 = std::f32::consts::LN_2;
+/// log2(e).
+pub const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// 1.5 · 2^23: adding and subtracting it rounds an f32 of magnitude below 2^22 to the
+/// nearest integer (ties to even, as WGSL's `round`), and the sum's low mantissa bits hold
+/// that integer.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// Bits of √½: mantissas are reduced to `[√½, √2)`.
+pub const SQRT_HALF_BITS: i32 = 0x3f35_04f3;
+/// `|t|` limit of [`exp2_poly`]: `2^±125` stays a normal f32 whatever the mantissa.
+pub const EXP2_LIMIT: f32 = 125.0;
+
+/// `2^t` for `t` clamped to `[-125, 125]`. WGSL twin: `exp2_poly`.
+#[inline(always)]
+pub fn exp2_poly(t: f32) -> f32 {
+    let t = t.clamp(-EXP2_LIMIT, EXP2_LIMIT);
+    let big = t + ROUND_MAGIC;
+    let n = big - ROUND_MAGIC;
+    let g = (t - n) * LN2;
+    let e = 1.0
+        + g * (1.0
+            + g * (1.0 / 2.0
+                + g * (1.0 / 6.0 + g * (1.0 / 24.0 + g * (1.0 / 120.0 + g * (1.0 / 720.0 + g * (1.0 / 5040.0)))))));
+    let ni = big.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
+    f32::from_bits(e.to_bits().wrapping_add(ni << 23))
+}
+
+/// `log2 x` for a positive normal `x` (`0` gives −127, denormals something finite below
+/// −126: callers clamp or select). WGSL twin: `log2_poly`.
+#[inline(always)]
+pub fn log2_poly(x: f32) -> f32 {
+    let bits = x.to_bits() as i32;
+    let e = bits.wrapping_sub(SQRT_HALF_BITS) >> 23;
+    let m = f32::from_bits(bits.wrapping_sub(e << 23) as u32);
+    let t = (m - 1.0) / (m + 1.0);
+    let t2 = t * t;
+    let ln_m = 2.0 * t * (1.0 + t2 * (1.0 / 3.0 + t2 * (1.0 / 5.0 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0)))));
+    e as f32 + ln_m * LOG2E
+}
+
+/// The profile `exp(-q^p)`: exactly 1 below `q_flat` (where `q^p < 2^-26` and the f32
+/// formula rounds to 1), else the polynomial form. WGSL twin: `profile`.
+#[inline(always)]
+pub fn profile(q: f32, p: f32, q_flat: f32) -> f32 {
+    let s = exp2_poly(-LOG2E * exp2_poly(p * log2_poly(q)));
+    if q < q_flat {
+        1.0
+    } else {
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn profile_is_within_its_stated_tolerance_of_the_f64_formula() {
+        let mut worst = 0.0f64;
+        for pi in 0..=98 {
+            let p = 1.0 + 0.5 * pi as f32;
+            let q_flat = (-26.0 / p).exp2();
+            for qi in 0..=40_000 {
+                let q = qi as f32 * 1e-4;
+                let want = if q < q_flat {
+                    1.0
+                } else {
+                    (-(q as f64).powf(p as f64)).exp()
+                };
+                let got = profile(q, p, q_flat) as f64;
+                worst = worst.max((got - want).abs());
+            }
+        }
+        assert!(worst <= 5e-7, "worst {worst:e}");
+        // Not trivially exact either: the f32 form differs from the f64 one somewhere.
+        assert!(worst > 0.0);
+    }
+
+    #[test]
+    fn exp2_and_log2_polynomials_match_libm_closely() {
+        for k in -2000..=2000 {
+            let t = k as f32 * 0.0617;
+            let rel = (exp2_poly(t) as f64 / (t as f64).exp2() - 1.0).abs();
+            assert!(rel <= 4e-7, "exp2({t}): {rel:e}");
+        }
+        // Integers are exact powers of two.
+        assert_eq!(exp2_poly(-3.0), 0.125);
+        assert_eq!(exp2_poly(10.0), 1024.0);
+        // Clamped, never inf or denormal.
+        assert_eq!(exp2_poly(400.0), exp2_poly(125.0));
+        assert!(exp2_poly(-400.0).is_normal());
+        for k in 1..=5000 {
+            let x = k as f32 * 0.0013 + 1e-6;
+            let err = (log2_poly(x) as f64 - (x as f64).log2()).abs();
+            assert!(err <= 3e-7 * (x as f64).log2().abs().max(1.0), "log2({x}): {err:e}");
+        }
+        assert_eq!(log2_poly(1.0), 0.0);
+        assert_eq!(log2_poly(0.25), -2.0);
+        assert_eq!(log2_poly(0.0), -127.0);
+    }
+}

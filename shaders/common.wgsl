@@ -95,7 +95,7 @@ const Z_NONE: f32 = 3.0e38;
 const NO_CONSTRAINT_MM: f32 = -3.0e38;
 
 // ---- the crater profile exp(-q^P) as short polynomials on the float's bits (accuracy
-// and the reasons: engine/src/profile.rs). CPU twins: profile::{exp2_poly, log2_poly,
+// and the reasons: engine/src/kernel_math.rs). CPU twins: kernel_math::{exp2_poly, log2_poly,
 // profile}, the same operations in the same order.
 const LN2: f32 = 0.6931472;
 const LOG2E: f32 = 1.442695;

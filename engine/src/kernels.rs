@@ -15,8 +15,9 @@
 
 use crate::hash_rng::{hash_u32, Rng};
 use crate::heightfield::Grid;
+pub use crate::kernel_math::{ceil_f32, floor_f32};
+use crate::kernel_math::{profile, window, LANES};
 use crate::lti::{Laser, LtiParams};
-use crate::profile::profile;
 use crate::shot::Shot;
 
 /// "No cell changed" value of [`Eval::z_min_mm`]. WGSL twin: `Z_NONE` in `common.wgsl`.
@@ -356,32 +357,13 @@ impl Eval {
 }
 
 /// Depth removed along the beam at squared beam-radial distance `r2` (mm²). The profile
-/// `exp(-q^P)` is [`crate::profile::profile`]'s polynomial form (within 5e-7 of the exact
+/// `exp(-q^P)` is [`crate::kernel_math::profile`]'s polynomial form (within 5e-7 of the exact
 /// formula: the depth within `A · E · 5e-7`).
 #[inline(always)]
 pub fn crater_depth(m: &Model, r2: f32, energy_j: f32) -> f32 {
     let q = r2 * m.inv_two_sigma2;
     let shape = profile(q, m.p, m.q_flat);
     m.a_mm_per_j * (energy_j * shape - m.phi_j).max(0.0)
-}
-
-/// `x.floor()` without a libm call (the x86-64 baseline has no rounding instruction, and
-/// `floorf` showed in the kernels' profiles). Floats of magnitude ≥ 2^23 are integers.
-#[inline(always)]
-pub fn floor_f32(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    let f = if t > x { t - 1.0 } else { t };
-    if x.abs() < 8_388_608.0 {
-        f
-    } else {
-        x
-    }
-}
-
-/// `x.ceil()` without a libm call (see [`floor_f32`]).
-#[inline(always)]
-pub fn ceil_f32(x: f32) -> f32 {
-    -floor_f32(-x)
 }
 
 /// One cell's cost term `(u + lambda o)^2` for height `z` and target `t`.
@@ -493,32 +475,68 @@ impl Footprint {
     }
 }
 
-/// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
-/// lies outside the crater. Branch-free (the crater math runs and is then selected), so
-/// that the row loops of [`evaluate_shot`] and [`apply_shot`] vectorise.
+/// Squared distance (mm²) of the surface point `(x, y, z)` from shot `s`'s beam axis.
 #[inline(always)]
-pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
+fn radial2(s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
     let wx = x - s.aim[0];
     let wy = y - s.aim[1];
     let wz = z - s.aim[2];
     let along = wx * s.dir[0] + wy * s.dir[1] + wz * s.dir[2];
-    let r2 = (wx * wx + wy * wy + wz * wz - along * along).max(0.0);
-    let cut = z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs();
-    if r2 >= s.r_max2 {
-        z
-    } else {
-        cut
-    }
+    (wx * wx + wy * wy + wz * wz - along * along).max(0.0)
 }
 
-/// Cells of a footprint row handled together: the crater math runs over them in a loop
-/// the compiler vectorises, then the cost change is summed over them in cell order.
-const ROW_CHUNK: usize = 32;
+/// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
+/// lies outside the crater.
+#[inline(always)]
+pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
+    let r2 = radial2(s, x, y, z);
+    if r2 >= s.r_max2 {
+        return z;
+    }
+    z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs()
+}
 
 /// x (mm) of column `ix`, as the shader computes it.
 #[inline(always)]
 fn column_x(g: &GridInfo, ix: i32) -> f32 {
     g.origin_x_mm + ix as f32 * g.spacing_mm
+}
+
+/// [`cell_after_shot`] over one window of a footprint row (columns `ix..ix + LANES`, the
+/// first `n` live): the new heights, the others' heights unchanged; `None` when no live
+/// cell lies inside the crater (the window is skipped: nothing changes there). Where every
+/// cell inside the crater is in its flat core (`q < q_flat`) the depth is the same for all
+/// and the profile is not evaluated — the same bits as `cell_after_shot` either way.
+#[inline(always)]
+fn window_after_shot(
+    g: &GridInfo,
+    m: &Model,
+    s: &KernelShot,
+    ix: usize,
+    y: f32,
+    zs: &[f32; LANES],
+    n: usize,
+) -> Option<[f32; LANES]> {
+    let r2: [f32; LANES] = std::array::from_fn(|j| radial2(s, column_x(g, (ix + j) as i32), y, zs[j]));
+    let inside: [bool; LANES] = std::array::from_fn(|j| (j < n) & (r2[j] < s.r_max2));
+    if !inside.iter().any(|&b| b) {
+        return None;
+    }
+    let flat = (0..LANES).all(|j| !inside[j] | (r2[j] * m.inv_two_sigma2 < m.q_flat));
+    let vz = s.dir[2].abs();
+    let mut out = *zs;
+    if flat {
+        let d = m.a_mm_per_j * (s.energy_j * 1.0 - m.phi_j).max(0.0) * vz;
+        for j in 0..LANES {
+            out[j] = if inside[j] { zs[j] - d } else { zs[j] };
+        }
+    } else {
+        for j in 0..LANES {
+            let cut = zs[j] - crater_depth(m, r2[j], s.energy_j) * vz;
+            out[j] = if inside[j] { cut } else { zs[j] };
+        }
+    }
+    Some(out)
 }
 
 /// Kernel `evaluate_shot`: the cost change, feasibility and lowest new height of one
@@ -552,35 +570,40 @@ pub fn evaluate_shot(
         return out;
     };
     let nx = g.nx as usize;
-    let mut crossed = false;
-    let mut terms = [0f32; ROW_CHUNK];
-    let mut lows = [Z_NONE; ROW_CHUNK];
+    let mut crossed = [false; LANES];
+    let mut low = [Z_NONE; LANES];
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
         let mut ix = ix0 as usize;
         while ix <= ix1 as usize {
-            let n = (ix1 as usize + 1 - ix).min(ROW_CHUNK);
+            let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
-            let (zs, ts) = (&parent[i0..i0 + n], &target[i0..i0 + n]);
-            let (cs, ws) = (&constraint[i0..i0 + n], &roi[i0..i0 + n]);
-            // Vectorised: every cell's new height, cost term and lowest-height candidate.
-            for j in 0..n {
-                let z = zs[j];
-                let z_new = cell_after_shot(m, s, column_x(g, (ix + j) as i32), y, z);
-                let changed = z_new < z;
-                crossed |= changed & (z_new < cs[j]);
-                lows[j] = if changed { z_new } else { Z_NONE };
-                terms[j] = cost_delta(z_new, z, ts[j], lambda) * ws[j];
+            let zs = window(parent, i0, 0.0);
+            let Some(z_new) = window_after_shot(g, m, s, ix, y, &zs, n) else {
+                ix += LANES;
+                continue;
+            };
+            let ts = window(target, i0, 0.0);
+            let cs = window(constraint, i0, NO_CONSTRAINT_MM);
+            let ws = window(roi, i0, 0.0);
+            let mut terms = [0f32; LANES];
+            for j in 0..LANES {
+                let changed = z_new[j] < zs[j];
+                crossed[j] |= changed & (z_new[j] < cs[j]);
+                let l = if changed { z_new[j] } else { Z_NONE };
+                low[j] = if l < low[j] { l } else { low[j] };
+                terms[j] = cost_delta(z_new[j], zs[j], ts[j], lambda) * ws[j];
             }
-            // In cell order, as the shader sums.
-            for j in 0..n {
-                out.delta_sum_sq += terms[j];
-                out.z_min_mm = out.z_min_mm.min(lows[j]);
+            // In cell order, as the shader sums (a skipped window's cells add +0 there).
+            for &t in &terms[..n.min(LANES)] {
+                out.delta_sum_sq += t;
             }
-            ix += n;
+            ix += LANES;
         }
     }
+    out.z_min_mm = low.iter().fold(Z_NONE, |a, &b| a.min(b));
+    let crossed = crossed.iter().any(|&c| c);
     out.feasible = (!crossed) as u32;
     out
 }
@@ -630,23 +653,35 @@ pub fn combine_samples(evals: &[Eval]) -> Eval {
 /// changed). A cell outside the crater is written back unchanged (its new height is its
 /// height, bit for bit), which keeps the row loop branch-free.
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
-    let mut z_min = Z_NONE;
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
-        return z_min;
+        return Z_NONE;
     };
+    let mut low = [Z_NONE; LANES];
     let nx = g.nx as usize;
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
-        let (i0, i1) = (iy as usize * nx + ix0 as usize, iy as usize * nx + ix1 as usize);
-        for (j, zc) in z[i0..=i1].iter_mut().enumerate() {
-            let z_new = cell_after_shot(m, s, column_x(g, ix0 as i32 + j as i32), y, *zc);
-            let low = if z_new < *zc { z_new } else { Z_NONE };
-            z_min = if low < z_min { low } else { z_min };
-            *zc = z_new;
+        let mut ix = ix0 as usize;
+        while ix <= ix1 as usize {
+            let n = ix1 as usize + 1 - ix;
+            let i0 = iy as usize * nx + ix;
+            let zs = window(z, i0, 0.0);
+            let Some(cut) = window_after_shot(g, m, s, ix, y, &zs, n) else {
+                ix += LANES;
+                continue;
+            };
+            for j in 0..LANES {
+                let l = if cut[j] < zs[j] { cut[j] } else { Z_NONE };
+                low[j] = if l < low[j] { l } else { low[j] };
+            }
+            match z.get_mut(i0..i0 + LANES) {
+                Some(w) => w.copy_from_slice(&cut),
+                None => z[i0..i0 + n].copy_from_slice(&cut[..n]),
+            }
+            ix += LANES;
         }
     }
-    z_min
+    low.iter().fold(Z_NONE, |a, &b| a.min(b))
 }
 
 /// Kernel `sum_cost`: the full-grid sum of squares `Σ_roi (u + lambda o)^2` in f64.

@@ -47,6 +47,7 @@ pub mod gpu;
 pub mod hash_rng;
 pub mod heightfield;
 pub mod input;
+pub mod kernel_math;
 pub mod kernels;
 pub mod lti;
 pub mod metrics;
@@ -56,7 +57,6 @@ pub mod outputs;
 pub mod planner;
 pub mod plant;
 pub mod plant_world;
-pub mod profile;
 #[cfg(test)]
 mod proptests;
 pub mod report;

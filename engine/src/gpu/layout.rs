@@ -355,9 +355,9 @@ mod tests {
         assert_eq!(value("Z_NONE"), crate::kernels::Z_NONE);
         assert_eq!(value("NO_CONSTRAINT_MM"), crate::kernels::NO_CONSTRAINT_MM);
         assert_eq!(value("NO_DEPTH_CAP_MM"), crate::kernels::NO_DEPTH_CAP_MM);
-        assert_eq!(value("LN2"), crate::profile::LN2);
-        assert_eq!(value("LOG2E"), crate::profile::LOG2E);
-        assert_eq!(value("EXP2_LIMIT"), crate::profile::EXP2_LIMIT);
+        assert_eq!(value("LN2"), crate::kernel_math::LN2);
+        assert_eq!(value("LOG2E"), crate::kernel_math::LOG2E);
+        assert_eq!(value("EXP2_LIMIT"), crate::kernel_math::EXP2_LIMIT);
         let int = |name: &str| -> usize {
             let line = src
                 .lines()

@@ -20,7 +20,9 @@
 //! readback.
 //!
 //! Precision: WGSL has no f64; both backends accumulate costs in f32 and differ only in the
-//! last bits of `exp`, `pow`, `sqrt` and in fused multiply–adds the device may form. Costs
+//! last bits of `sqrt`, of the perturbation samples' `log`/`pow` and in fused multiply–adds
+//! the device may form (the crater profile is the same f32 polynomial on both:
+//! [`crate::kernel_math`]). Costs
 //! agree within 1e-4 relative (measured ≤ 3e-7 on lavapipe); see [`crate::tree`] for what
 //! that means for whole trees, and the parity tests in `gpu/tests.rs`.
 

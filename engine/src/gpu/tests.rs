@@ -263,8 +263,8 @@ mod kernels {
 mod planner_parity {
     //! Planner parity. Each round's kernels agree across backends when they start from the
     //! same tree (tested round by round below). Whole trees agree node for node until the
-    //! first near-tie: node costs carry the device's last-bit differences in `exp`, `pow`
-    //! and `sqrt`, so a parent draw whose integer weight lands on the other side of a
+    //! first near-tie: node costs carry the device's last-bit differences in `sqrt`, in
+    //! multiply–adds it fuses and in the samples' `log`/`pow`, so a parent draw whose integer weight lands on the other side of a
     //! quantisation step, or a crater that grazes the constraint, can send the two trees
     //! apart; after that they are two samples of the same search. So the contract is: the
     //! same plan where no near-tie occurs (as on these unconstrained seeds), and otherwise

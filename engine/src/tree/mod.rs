@@ -26,8 +26,10 @@
 //! Random numbers come from a counter-based hash keyed by `(seed, round, stream)` ([`crate::hash_rng::Rng`]),
 //! so each invocation draws the same numbers on either backend and in any order. Node costs
 //! accumulate in f32 on both backends; weights and aim sums are integers. What can still
-//! differ between backends is the last bit of the device's `exp`/`pow`/`sqrt` (and fused
-//! multiply–adds the device compiler may form): a cost that lands on a quantisation or
+//! differ between backends is the last bit of the device's `sqrt`, of the `log`/`pow` a
+//! perturbation sample's crater radius takes, and the fused multiply–adds the device
+//! compiler may form (the crater profile is the same polynomial on both,
+//! [`crate::kernel_math`]): a cost that lands on a quantisation or
 //! ranking boundary can send the trees apart. The planner-parity tests therefore compare
 //! plans where they agree and metrics within a stated tolerance where they need not.
 

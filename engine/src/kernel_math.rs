@@ -1,3 +1,7 @@
+//! The f32 math of the kernels' cell loops, written without libm calls (opaque calls keep
+//! a loop scalar; x86-64's baseline has no rounding instruction, so even `floor` is one):
+//! the crater profile, `floor`/`ceil`, and the fixed-width windows the row loops work on.
+//!
 //! The super-Gaussian crater profile `exp(-q^P)` (SPEC §2, `q = r² / 2σ²`) in a form the
 //! compiler can vectorise: `2^(-log2(e) · 2^(P · log2 q))`, with `log2` and `2^x` written
 //! as short f32 polynomials on the float's bits instead of calls into libm (`powf` and
@@ -66,6 +70,40 @@ pub fn profile(q: f32, p: f32, q_flat: f32) -> f32 {
         1.0
     } else {
         s
+    }
+}
+
+/// `x.floor()` without a libm call (the x86-64 baseline has no rounding instruction, and
+/// `floorf` showed in the kernels' profiles). Floats of magnitude ≥ 2^23 are integers.
+#[inline(always)]
+pub fn floor_f32(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    let f = if t > x { t - 1.0 } else { t };
+    if x.abs() < 8_388_608.0 {
+        f
+    } else {
+        x
+    }
+}
+
+/// `x.ceil()` without a libm call (see [`floor_f32`]).
+#[inline(always)]
+pub fn ceil_f32(x: f32) -> f32 {
+    -floor_f32(-x)
+}
+
+/// Cells of a footprint row handled together: the crater math runs over a fixed-width
+/// window of cells (a loop the compiler vectorises without a scalar remainder), then the
+/// cost change is summed over the window's live cells in cell order.
+pub(crate) const LANES: usize = 4;
+
+/// `f[i0..i0 + LANES]`, or where that runs past the end of `f`, the cells that exist and
+/// `fill` after them (the lanes past a row's end are masked by the caller).
+#[inline(always)]
+pub(crate) fn window(f: &[f32], i0: usize, fill: f32) -> [f32; LANES] {
+    match f.get(i0..i0 + LANES) {
+        Some(w) => w.try_into().unwrap_or([fill; LANES]),
+        None => std::array::from_fn(|j| f.get(i0 + j).copied().unwrap_or(fill)),
     }
 }
 

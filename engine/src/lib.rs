@@ -47,6 +47,7 @@ pub mod gpu;
 pub mod hash_rng;
 pub mod heightfield;
 pub mod input;
+pub mod kernel_math;
 pub mod kernels;
 pub mod lti;
 pub mod metrics;

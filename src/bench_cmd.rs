@@ -1,7 +1,7 @@
 //! `rats bench`: planner throughput on the embedded square_well — repeated whole trees and
 //! raw `evaluate_shot` batches ([`rats_engine::bench`] builds both problems).
 
-use crate::backend::{Backend, BackendArg};
+use crate::backend::{self, BackendArg};
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
 use rats_engine::bench::{median, peak_rss_mib, BatchBench};
@@ -37,7 +37,7 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
     if a.nodes < 2 {
         bail!("--nodes {}: a tree needs at least 2 nodes", a.nodes);
     }
-    let backend = Backend::open(a.backend)?;
+    let backend = backend::open(a.backend)?;
     let evaluator = backend.evaluator();
     let bb = BatchBench::new()?;
     let (sc, scene) = (&bb.scenario, &bb.scene);

@@ -1,13 +1,12 @@
 //! `rats plan`: one tree from the initial surface, its shots and predicted metrics, and
 //! (with `--out`) the executable plan file for `rats execute`.
 
-use crate::backend::{Backend, BackendArg};
+use crate::backend::{self, BackendArg};
 use crate::execute_cmd;
 use anyhow::Result;
 use clap::Args;
-use rats_engine::kernels::{self, KernelShot};
 use rats_engine::metrics;
-use rats_engine::planner::Planner;
+use rats_engine::planner::{self, Planner};
 use rats_engine::scenario::Scenario;
 use serde_json::json;
 use std::path::PathBuf;
@@ -35,7 +34,7 @@ pub struct PlanArgs {
 pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let name = a.scenario.as_deref().unwrap_or("square_well");
     let sc = Scenario::resolve(name)?;
-    let backend = Backend::open(a.backend)?;
+    let backend = backend::open(a.backend)?;
     let scene = sc.build_scene(a.seed)?;
     let laser = sc.laser();
     let evaluator = backend.evaluator();
@@ -44,13 +43,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     if let Some(p) = &a.out {
         execute_cmd::write_plan(p, name, a.seed, scene.grid(), &plan.shots)?;
     }
-    let mut z = scene.z0.clone();
-    let g = kernels::GridInfo::from(scene.grid());
-    let model = kernels::Model::from(&laser.lti);
-    for s in &plan.shots {
-        let (lo, hi) = z.min_max();
-        kernels::apply_shot(&g, &model, &mut z.z_mm, &KernelShot::of(s, &laser)?, lo, hi);
-    }
+    let z = planner::predict_surface(&scene.z0, &laser, &plan.shots)?;
     let pm = metrics::compute(&scene, &z.z_mm);
     let energies: Vec<f64> = plan.shots.iter().map(|s| laser.energy_j(s)).collect::<Result<_, _>>()?;
     if a.json {

@@ -11,6 +11,10 @@
 //!
 //! On a real rig (no truth) the surface entities show the planner's belief.
 //!
+//! The recording carries a blueprint ([`LAYOUT`]), so the viewer opens on the 3-D scene
+//! (surfaces, beams, craters) beside the depth image and the time series of IoU /
+//! predicted IoU and of the removed volume, instead of its default guess.
+//!
 //! Without the `rerun` feature, [`sink`] refuses `--rerun` with a message that says how
 //! to build it, and [`Recording`] cannot be constructed.
 
@@ -25,6 +29,114 @@ use rats_engine::heightfield::Heightfield;
 use rats_engine::scene::Scene;
 use rats_engine::Laser;
 use std::path::PathBuf;
+
+/// The entity paths the recording logs (tissue frame, mm).
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+pub mod path {
+    /// The tissue frame's root (view coordinates: right-handed, z up).
+    pub const TISSUE: &str = "tissue";
+    /// The initial surface (mesh, static).
+    pub const INITIAL: &str = "tissue/initial";
+    /// The objective (mesh, static).
+    pub const OBJECTIVE: &str = "tissue/objective";
+    /// The constraint (mesh, static; only where there is one).
+    pub const CONSTRAINT: &str = "tissue/constraint";
+    /// The surface at the start of every plan (mesh).
+    pub const SURFACE: &str = "tissue/surface";
+    /// The surface's depth after every shot (depth image, mm below z = 0).
+    pub const DEPTH: &str = "tissue/depth";
+    /// Each shot's beam (arrow).
+    pub const BEAM: &str = "shots/beam";
+    /// Each shot's nominal crater outline (line strip).
+    pub const CRATER: &str = "shots/crater";
+    /// Measured IoU (scalar).
+    pub const IOU: &str = "metrics/iou";
+    /// The planner's predicted IoU (scalar).
+    pub const PREDICTED_IOU: &str = "metrics/predicted_iou";
+    /// Removed volume, mm³ (scalar).
+    pub const REMOVED_VOLUME: &str = "metrics/removed_volume_mm3";
+}
+
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+/// The kind of a view of the layout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ViewKind {
+    /// A 3-D scene.
+    Spatial3D,
+    /// A 2-D image view.
+    Spatial2D,
+    /// Scalars against the `shot` timeline.
+    TimeSeries,
+}
+
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+/// One view of the layout: what it shows and how much room it gets in its column.
+#[derive(Clone, Copy, Debug)]
+pub struct ViewSpec {
+    /// The view's kind.
+    pub kind: ViewKind,
+    /// Its title.
+    pub name: &'static str,
+    /// Entity path queries (`+ path/**` includes, `- path` excludes).
+    pub contents: &'static [&'static str],
+    /// Left (`0`) or right (`1`) column.
+    pub column: usize,
+}
+
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+/// The layout the recording sends: the 3-D scene on the left (two thirds of the width),
+/// on the right the depth image above the IoU and removed-volume time series.
+pub const LAYOUT: [ViewSpec; 4] = [
+    ViewSpec {
+        kind: ViewKind::Spatial3D,
+        name: "Tissue, beams and craters (mm)",
+        contents: &["+ /tissue/**", "+ /shots/**", "- /tissue/depth"],
+        column: 0,
+    },
+    ViewSpec {
+        kind: ViewKind::Spatial2D,
+        name: "Depth below z = 0 (mm)",
+        contents: &["+ /tissue/depth"],
+        column: 1,
+    },
+    ViewSpec {
+        kind: ViewKind::TimeSeries,
+        name: "IoU and predicted IoU",
+        contents: &["+ /metrics/iou", "+ /metrics/predicted_iou"],
+        column: 1,
+    },
+    ViewSpec {
+        kind: ViewKind::TimeSeries,
+        name: "Removed volume (mm³)",
+        contents: &["+ /metrics/removed_volume_mm3"],
+        column: 1,
+    },
+];
+
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+/// Shares of the width of the layout's two columns.
+pub const COLUMN_SHARES: [f32; 2] = [2.0, 1.0];
+
+/// The rerun blueprint of [`LAYOUT`].
+#[cfg(feature = "rerun")]
+fn blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{
+        Blueprint, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView, Vertical,
+    };
+    let view = |v: &ViewSpec| -> ContainerLike {
+        let q = v.contents.iter().copied();
+        match v.kind {
+            ViewKind::Spatial3D => Spatial3DView::new(v.name).with_contents(q).into(),
+            ViewKind::Spatial2D => Spatial2DView::new(v.name).with_contents(q).into(),
+            ViewKind::TimeSeries => TimeSeriesView::new(v.name).with_contents(q).into(),
+        }
+    };
+    let column = |c: usize| -> Vec<ContainerLike> { LAYOUT.iter().filter(|v| v.column == c).map(view).collect() };
+    let right = Vertical::new(column(1));
+    let mut cols = column(0);
+    cols.push(right.into());
+    Blueprint::new(Horizontal::new(cols).with_column_shares(COLUMN_SHARES.to_vec())).with_auto_views(false)
+}
 
 /// Where the recording goes.
 #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
@@ -110,25 +222,19 @@ impl Recording {
     /// Opens the recording and logs the static scene.
     pub fn open(sink: Sink, name: &str, scene: &Scene, laser: Laser) -> Result<Self> {
         let _ = name;
-        let builder = rerun::RecordingStreamBuilder::new("rats");
+        let builder = rerun::RecordingStreamBuilder::new("rats").with_blueprint(blueprint());
         let rec = match sink {
             Sink::File(p) => builder.save(&p).with_context(|| format!("--rerun {}", p.display()))?,
             Sink::Connect(addr) => builder
                 .connect_grpc_opts(addr.clone())
                 .with_context(|| format!("--rerun-connect {addr}"))?,
         };
-        rec.log_static("tissue", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
-        rec.log_static(
-            "tissue/initial",
-            &mesh(&scene.z0, &scene.z0.z_mm, [200, 200, 190], false),
-        )?;
-        rec.log_static(
-            "tissue/objective",
-            &mesh(&scene.z0, &scene.target, [60, 160, 60], false),
-        )?;
+        rec.log_static(path::TISSUE, &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
+        rec.log_static(path::INITIAL, &mesh(&scene.z0, &scene.z0.z_mm, [200, 200, 190], false))?;
+        rec.log_static(path::OBJECTIVE, &mesh(&scene.z0, &scene.target, [60, 160, 60], false))?;
         if scene.constraint.iter().any(|c| c.is_finite()) {
             rec.log_static(
-                "tissue/constraint",
+                path::CONSTRAINT,
                 &mesh(&scene.z0, &scene.constraint, [220, 40, 40], true),
             )?;
         }
@@ -142,14 +248,14 @@ impl Recording {
         let surface = p.truth.unwrap_or(p.belief);
         let g = surface.grid;
         if p.first_of_plan {
-            rec.log("tissue/surface", &mesh(surface, &surface.z_mm, [230, 170, 120], false))?;
+            rec.log(path::SURFACE, &mesh(surface, &surface.z_mm, [230, 170, 120], false))?;
         }
         let depth_mm: Vec<f32> = surface.z_mm.iter().map(|z| -z).collect();
         let bytes: Vec<u8> = depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect();
         let depth =
             rerun::DepthImage::from_data_type_and_bytes(bytes, [g.nx as u32, g.ny as u32], rerun::ChannelDatatype::F32)
                 .with_meter(1.0);
-        rec.log("tissue/depth", &depth)?;
+        rec.log(path::DEPTH, &depth)?;
         let s = p.shot;
         let v = s.beam_direction().map(|c| c as f32);
         let (x, y) = match p.delivery {
@@ -160,7 +266,7 @@ impl Recording {
         let len = 3.0f32;
         let origin = [aim[0] - len * v[0], aim[1] - len * v[1], aim[2] - len * v[2]];
         rec.log(
-            "shots/beam",
+            path::BEAM,
             &rerun::Arrows3D::from_vectors([[len * v[0], len * v[1], len * v[2]]])
                 .with_origins([origin])
                 .with_colors([rerun::Color::from_rgb(255, 40, 40)]),
@@ -173,18 +279,15 @@ impl Recording {
             })
             .collect();
         rec.log(
-            "shots/crater",
+            path::CRATER,
             &rerun::LineStrips3D::new([ring]).with_colors([rerun::Color::from_rgb(255, 200, 0)]),
         )?;
         if let Some(iou) = p.history.iou {
-            rec.log("metrics/iou", &rerun::Scalars::single(iou))?;
+            rec.log(path::IOU, &rerun::Scalars::single(iou))?;
         }
-        rec.log(
-            "metrics/predicted_iou",
-            &rerun::Scalars::single(p.history.predicted_iou),
-        )?;
+        rec.log(path::PREDICTED_IOU, &rerun::Scalars::single(p.history.predicted_iou))?;
         if let Some(v) = p.history.removed_volume_mm3 {
-            rec.log("metrics/removed_volume_mm3", &rerun::Scalars::single(v))?;
+            rec.log(path::REMOVED_VOLUME, &rerun::Scalars::single(v))?;
         }
         Ok(())
     }
@@ -193,5 +296,66 @@ impl Recording {
     pub fn finish(self) -> Result<()> {
         self.rec.flush_blocking().context("flushing the rerun recording")?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Whether a view's queries show `entity` (the last matching rule wins, as in rerun).
+    fn shows(v: &ViewSpec, entity: &str) -> bool {
+        let mut shown = false;
+        for q in v.contents {
+            let (include, pat) = match q.split_once(' ') {
+                Some(("-", p)) => (false, p),
+                Some(("+", p)) => (true, p),
+                _ => panic!("query {q}: `+ path` or `- path`"),
+            };
+            let e = format!("/{entity}");
+            let hit = match pat.strip_suffix("/**") {
+                Some(root) => e == root || e.starts_with(&format!("{root}/")),
+                None => e == pat,
+            };
+            if hit {
+                shown = include;
+            }
+        }
+        shown
+    }
+
+    #[test]
+    fn the_layout_shows_each_logged_entity_where_it_belongs() {
+        let views = |e: &str| -> Vec<ViewKind> { LAYOUT.iter().filter(|v| shows(v, e)).map(|v| v.kind).collect() };
+        for e in [
+            path::INITIAL,
+            path::OBJECTIVE,
+            path::CONSTRAINT,
+            path::SURFACE,
+            path::BEAM,
+            path::CRATER,
+        ] {
+            assert_eq!(views(e), [ViewKind::Spatial3D], "{e}");
+        }
+        assert_eq!(
+            views(path::DEPTH),
+            [ViewKind::Spatial2D],
+            "the depth image only in the 2-D view"
+        );
+        for e in [path::IOU, path::PREDICTED_IOU, path::REMOVED_VOLUME] {
+            assert_eq!(views(e), [ViewKind::TimeSeries], "{e}");
+        }
+        let series: Vec<&ViewSpec> = LAYOUT.iter().filter(|v| v.kind == ViewKind::TimeSeries).collect();
+        assert!(
+            shows(series[0], path::IOU) && shows(series[0], path::PREDICTED_IOU),
+            "IoU and its prediction share a plot"
+        );
+        assert!(!shows(series[0], path::REMOVED_VOLUME), "mm³ is not on the IoU axis");
+        assert_eq!(
+            LAYOUT.iter().filter(|v| v.column == 0).count(),
+            1,
+            "the 3-D scene has the left column"
+        );
+        assert!(LAYOUT.iter().all(|v| v.column < COLUMN_SHARES.len()));
     }
 }

@@ -1,7 +1,7 @@
 //! `rats run`: a whole closed-loop resection — against the simulated plant, or with
 //! `--rig sim|lab` through a rig's devices — and `rats report DIR`.
 
-use crate::backend::{Backend, BackendArg};
+use crate::backend::{self, BackendArg};
 use crate::execute_cmd::{self, RigKind};
 use crate::recording::{self, Recording};
 use anyhow::{bail, Context, Result};
@@ -99,7 +99,7 @@ pub fn cmd_run(a: RunArgs) -> Result<()> {
         bail!("--ideal: the lab rig's plant is the real tissue; --ideal applies to simulations only");
     }
     let sink = recording::sink(a.rerun, a.rerun_connect)?;
-    let backend = Backend::open(a.backend)?;
+    let backend = backend::open(a.backend)?;
     let scene = sc.build_scene(a.seed)?;
     let opts = RunOptions {
         mode,

@@ -1,12 +1,12 @@
 //! `rats sweep SWEEP.toml --out DIR` (run a sweep, or one shard of it) and
 //! `rats sweep summarize DIR`.
 
-use crate::backend::{Backend, BackendArg};
+use crate::backend::{self, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use rats_engine::report;
 use rats_engine::sweep::{self, Sweep};
+use rats_engine::{report, sweep_plot};
 use std::path::{Path, PathBuf};
 
 /// `rats sweep` arguments.
@@ -34,7 +34,8 @@ pub struct SweepArgs {
 #[derive(Subcommand)]
 enum SweepAction {
     /// Merge every run under DIR into results.csv, summary.csv (mean ± sd per
-    /// configuration) and summary.png.
+    /// configuration), summary.png (each metric against the swept field, one series per
+    /// mode) and summary_plot.json (what summary.png shows).
     Summarize {
         /// The sweep's output folder.
         dir: PathBuf,
@@ -51,7 +52,7 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
         .context("rats sweep: give a SWEEP.toml (or `rats sweep summarize DIR`)")?;
     let out = a.out.context("rats sweep: --out DIR is required")?;
     let (i, n) = a.shard.as_deref().map(parse_shard).transpose()?.unwrap_or((0, 1));
-    let backend = Backend::open(a.backend)?;
+    let backend = backend::open(a.backend)?;
     let sweep = Sweep::from_path(&file)?;
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     sweep.write_design(&out)?;
@@ -107,7 +108,9 @@ fn summarize(dir: &Path) -> Result<()> {
         bail!("{}: no finished runs under runs/", dir.display());
     }
     let png = dir.join("summary.png");
-    report::draw_sweep_summary(&rows, &png)?;
+    let spec = sweep_plot::plot_spec(&rows, &sweep_plot::design_columns(dir, &rows)?);
+    sweep_plot::write_json(dir, &spec)?;
+    report::draw_sweep_summary(&spec, &png)?;
     for r in &rows {
         let f = |k: &str| r.get(k).cloned().unwrap_or_default();
         let labels: Vec<String> = r
@@ -128,6 +131,11 @@ fn summarize(dir: &Path) -> Result<()> {
             f("undercut_pct_sd")
         );
     }
-    println!("{} and {}", dir.join("summary.csv").display(), png.display());
+    println!(
+        "{}, {} and {}",
+        dir.join("summary.csv").display(),
+        dir.join("summary_plot.json").display(),
+        png.display()
+    );
     Ok(())
 }

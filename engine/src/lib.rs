@@ -38,6 +38,7 @@
 #![warn(missing_docs)]
 
 pub mod allowance;
+pub mod backend;
 pub mod bench;
 pub mod calib;
 pub mod closed_loop;
@@ -66,6 +67,7 @@ pub mod scene;
 pub mod selfcal;
 pub mod shot;
 pub mod sweep;
+pub mod sweep_plot;
 pub mod tree;
 pub mod uncertainty;
 pub mod world;

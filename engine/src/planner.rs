@@ -330,6 +330,19 @@ pub struct Plan {
     pub wall_s: f64,
 }
 
+/// The model's prediction of `shots` fired in order on `surface` with `laser`: the
+/// surface after the last one (what `rats plan` reports as the plan's predicted metrics).
+pub fn predict_surface(surface: &Heightfield, laser: &Laser, shots: &[Shot]) -> crate::Result<Heightfield> {
+    let mut z = surface.clone();
+    let g = GridInfo::from(&surface.grid);
+    let model = Model::from(&laser.lti);
+    for s in shots {
+        let (lo, hi) = z.min_max();
+        kernels::apply_shot(&g, &model, &mut z.z_mm, &kernels::KernelShot::of(s, laser)?, lo, hi);
+    }
+    Ok(z)
+}
+
 /// Plans one tree from `surface` under `scene`.
 pub struct Planner<'a> {
     scene: &'a Scene,

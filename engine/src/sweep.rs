@@ -21,11 +21,11 @@ use crate::closed_loop::{self, RunOptions};
 use crate::error::{EngineError, Result};
 use crate::planner::Evaluator;
 use crate::rng::rng_for;
-use crate::scenario::{Mode, Scenario};
+use crate::scenario::{Mode, Scenario, ScenarioSource};
 use rand::Rng as _;
 use serde::Deserialize;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Most configurations (design points × modes) a sweep may have: 10 000. Each is built
 /// and validated (its scene included) before any run starts, so the count must be bounded
@@ -102,19 +102,6 @@ pub struct Sweep {
     pub columns: Vec<String>,
 }
 
-fn set_field(doc: &mut toml::Table, dotted: &str, value: toml::Value) -> std::result::Result<(), String> {
-    let parts: Vec<&str> = dotted.split('.').collect();
-    let mut table = doc;
-    for p in &parts[..parts.len() - 1] {
-        let entry = table
-            .entry(p.to_string())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        table = entry.as_table_mut().ok_or_else(|| format!("`{p}` is not a table"))?;
-    }
-    table.insert(parts[parts.len() - 1].to_string(), value);
-    Ok(())
-}
-
 impl Sweep {
     /// Reads and validates a sweep file: every configuration's scenario is built and
     /// checked before any run starts.
@@ -134,19 +121,10 @@ impl Sweep {
         let f: SweepFile = toml::from_str(&text).map_err(|e| parse(e.to_string().trim_end().into()))?;
         let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let scenario_path = base_dir.join(&f.scenario);
-        let (base_text, base_src, scen_dir) = if scenario_path.exists() {
-            let t = crate::input::read_text(&scenario_path, crate::input::MAX_CONFIG_BYTES, "a scenario file")?;
-            (
-                t,
-                scenario_path.display().to_string(),
-                scenario_path.parent().map(Path::to_path_buf).unwrap_or_default(),
-            )
-        } else if let Some((_, t)) = crate::scenario::BUILTIN.iter().find(|(n, _)| *n == f.scenario) {
-            (
-                t.to_string(),
-                format!("<embedded {}>", f.scenario),
-                PathBuf::from("scenarios"),
-            )
+        let base = if scenario_path.exists() {
+            ScenarioSource::read(&scenario_path)?
+        } else if let Some(b) = ScenarioSource::builtin(&f.scenario) {
+            b
         } else {
             return Err(invalid(
                 "scenario",
@@ -154,7 +132,12 @@ impl Sweep {
                 "no such file (relative to the sweep file) and not a built-in scenario".into(),
             ));
         };
-        let base_doc: toml::Table = toml::from_str(&base_text).map_err(|e| parse(format!("{base_src}: {e}")))?;
+        // Errors of a configuration name the sweep file, then the scenario and overrides.
+        let base = ScenarioSource {
+            source: format!("{src} (scenario {})", base.source),
+            ..base
+        };
+        toml::from_str::<toml::Table>(&base.text).map_err(|e| parse(format!("{}: {e}", base.source)))?;
         // The design's size, counted before anything is expanded.
         let n_seeds = match &f.seeds {
             Seeds::List(v) => v.len() as u64,
@@ -254,21 +237,7 @@ impl Sweep {
         };
         let mut configs = Vec::new();
         for p in &points {
-            let mut doc = base_doc.clone();
-            for (field, v) in p {
-                set_field(&mut doc, field, v.clone()).map_err(|why| invalid(field, v.to_string(), why))?;
-            }
-            let text = toml::to_string(&doc).map_err(|e| parse(e.to_string()))?;
-            let label = p
-                .iter()
-                .map(|(k, v)| format!("{k} = {v}"))
-                .collect::<Vec<_>>()
-                .join(", ");
-            let scenario = Scenario::from_toml(
-                &text,
-                &format!("{src} (scenario {base_src} with {label})"),
-                scen_dir.clone(),
-            )?;
+            let scenario = base.build(p)?;
             scenario.build_scene(seeds[0])?;
             for m in &modes {
                 let mode = m.unwrap_or(scenario.file.run.mode);
@@ -524,6 +493,7 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     fn write(dir: &Path, text: &str) -> PathBuf {
         let p = dir.join("sweep.toml");

@@ -301,6 +301,7 @@ pub fn run_closed_loop_session(
     )?;
     let result = {
         let mut ex = Executor::new(dev, rig, &mut log, exec);
+        ex.set_crater_model(sc.laser());
         guarded(&mut ex, |ex| {
             ex.begin()?;
             let mut world = RigWorld { ex, truth };

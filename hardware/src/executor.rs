@@ -22,12 +22,14 @@
 use crate::chain::{ur_pose_to_affine_mm, Chain, Target};
 use crate::devices::{Arm, Laser, OctScanner};
 use crate::error::{HwError, Result};
+use crate::foxglove;
 use crate::kinematics;
 use crate::laser_proto::Request;
-use crate::log::SessionLog;
+use crate::log::{now_ns, SessionLog};
 use crate::rtde::{RobotState, ROBOT_MODE_RUNNING, SAFETY_NORMAL};
 use glam::{DAffine3, DVec3};
 use rats_engine::heightfield::Grid;
+use rats_engine::lti::{Laser as LaserModel, LtiParams};
 use rats_engine::rig::RigConfig;
 use rats_engine::shot::Shot;
 use rats_engine::world::Scan;
@@ -99,6 +101,8 @@ pub struct Executor<'a> {
     /// Shots fired in this session.
     pub fired: usize,
     scans: usize,
+    /// The crater model of the shot markers in the log (`/shot_markers`).
+    crater_model: LaserModel,
 }
 
 fn state_json(s: &RobotState) -> Value {
@@ -144,7 +148,28 @@ impl<'a> Executor<'a> {
             shots_since_clean: 0,
             fired: 0,
             scans: 0,
+            crater_model: LaserModel {
+                lti: LtiParams::default(),
+                exposure_s: rig.laser.exposure_s,
+            },
         }
+    }
+
+    /// The crater model the log's shot markers are drawn with (by default Table I's with
+    /// the rig's exposure); the closed loop sets its scenario's.
+    pub fn set_crater_model(&mut self, laser: LaserModel) {
+        self.crater_model = laser;
+    }
+
+    /// Logs the flange pose of a robot state for Foxglove: `base → flange` on `/tf` and
+    /// the pose on `/flange_pose`.
+    fn log_flange(&mut self, s: &RobotState) -> Result<()> {
+        let t = now_ns();
+        let base_from_ee = ur_pose_to_affine_mm(&s.tcp_pose);
+        self.log
+            .write_at("/tf", t, &foxglove::frame_transform(t, "base", "flange", &base_from_ee))?;
+        self.log
+            .write_at("/flange_pose", t, &foxglove::pose_in_frame(t, "base", &base_from_ee))
     }
 
     fn kick(&self) {
@@ -230,6 +255,18 @@ impl<'a> Executor<'a> {
         self.q_prev = s.q;
         self.log
             .write("/pose", &json!({"label": "session start", "state": state_json(&s)}))?;
+        // The calibration's fixed frames, then where the flange is.
+        let t = now_ns();
+        let fixed = [
+            ("base", "tissue", self.chain.base_from_tissue),
+            ("flange", "oct", self.rig.calibration.ee_from_oct.to_affine()),
+            ("flange", "laser", self.chain.ee_from_laser),
+        ];
+        for (parent, child, a) in fixed {
+            self.log
+                .write_at("/tf", t, &foxglove::frame_transform(t, parent, child, &a))?;
+        }
+        self.log_flange(&s)?;
         if !self.opts.dry_run {
             self.laser_request(Request::Stop)?;
             let st = self.laser_request(Request::Status)?;
@@ -299,6 +336,7 @@ impl<'a> Executor<'a> {
                         "/pose",
                         &json!({"label": format!("{label} settled"), "state": state_json(&s), "error_mm": dp_mm}),
                     )?;
+                    self.log_flange(&s)?;
                     return Ok(s);
                 }
             }
@@ -348,6 +386,14 @@ impl<'a> Executor<'a> {
         self.log.write(
             "/shot",
             &json!({"index": index, "phase": "fire", "shot": shot, "state": state_json(&settled)}),
+        )?;
+        let t = now_ns();
+        let energy_j = self.crater_model.energy_j(shot).unwrap_or(0.0);
+        let radius_mm = self.crater_model.lti.radius_mm(energy_j);
+        self.log.write_at(
+            "/shot_markers",
+            t,
+            &foxglove::shot_scene_update(t, "tissue", index, shot, energy_j, radius_mm),
         )?;
         self.log.flush()?;
         let l = self.rig.laser.clone();
@@ -454,6 +500,9 @@ impl<'a> Executor<'a> {
             "/scan",
             &json!({"name": name, "dir": dir.display().to_string(), "grid": grid, "volume": dims, "z_mm": scan.surface.z_mm}),
         )?;
+        let t = now_ns();
+        self.log
+            .write_at("/scan_grid", t, &foxglove::grid(t, "tissue", &scan.surface))?;
         self.log.flush()?;
         Ok(scan)
     }

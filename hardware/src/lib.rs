@@ -10,7 +10,8 @@
 //! - [`executor`]: shot by shot, move → settle → fire → confirm → log, with the interlocks;
 //!   [`closed_loop`]: scan → plan → cut → rescan through the devices.
 //! - [`plan`]: the executable plan file; [`log`]: the MCAP session log, written with the
-//!   `mcap` crate and read back by [`mcap_read`], a reader that survives damaged files.
+//!   `mcap` crate and read back by [`mcap_read`], a reader that survives damaged files;
+//!   [`foxglove`]: the log's Foxglove channels (schemas and messages).
 #![warn(missing_docs)]
 
 pub mod bscan;
@@ -19,6 +20,7 @@ pub mod closed_loop;
 pub mod devices;
 pub mod error;
 pub mod executor;
+pub mod foxglove;
 pub mod kinematics;
 pub mod laser_proto;
 pub mod log;

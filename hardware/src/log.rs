@@ -7,6 +7,10 @@
 //! `/shot` (per shot: `fire` logged — and flushed to disk — *before* the laser opens,
 //! then `done`), `/metrics`, `/event` (window cleaning, watchdog, errors, stops).
 //!
+//! Beside them, channels Foxglove draws (see [`crate::foxglove`]): `/tf`, `/flange_pose`,
+//! `/scan_grid`, `/shot_markers` and `/log` (every `/event` record again, as a
+//! `foxglove.Log`).
+//!
 //! The chunk is flushed after every shot record, so a log cut off by a crash still
 //! holds every shot that was fired; [`read_log`] reads up to the first damaged record.
 
@@ -37,7 +41,8 @@ fn log_err(path: &Path, e: impl std::fmt::Display) -> HwError {
     }
 }
 
-fn now_ns() -> u64 {
+/// Nanoseconds since the Unix epoch: the log time of a record written now.
+pub fn now_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
@@ -77,6 +82,16 @@ impl SessionLog {
                 .map_err(|e| log_err(path, e))?;
             channels.insert(t, cid);
         }
+        for (t, name) in crate::foxglove::CHANNELS {
+            let schema = crate::foxglove::schema(name).ok_or_else(|| log_err(path, format!("no schema {name}")))?;
+            let sid = w
+                .add_schema(name, "jsonschema", schema.to_string().as_bytes())
+                .map_err(|e| log_err(path, e))?;
+            let cid = w
+                .add_channel(sid, t, "json", &BTreeMap::new())
+                .map_err(|e| log_err(path, e))?;
+            channels.insert(t, cid);
+        }
         Ok(SessionLog {
             writer: Some(w),
             channels,
@@ -90,8 +105,19 @@ impl SessionLog {
         &self.path
     }
 
-    /// Writes one message on `topic`.
+    /// Writes one message on `topic` now; an `/event` record goes out on `/log` too.
     pub fn write(&mut self, topic: &str, msg: &Value) -> Result<()> {
+        let t = now_ns();
+        self.write_at(topic, t, msg)?;
+        if topic == "/event" {
+            self.write_at("/log", t, &crate::foxglove::log_of_event(t, msg))?;
+        }
+        Ok(())
+    }
+
+    /// Writes one message on `topic` with log time `t` (ns since the epoch): the time a
+    /// Foxglove message carries in its `timestamp`.
+    pub fn write_at(&mut self, topic: &str, t: u64, msg: &Value) -> Result<()> {
         let id = *self
             .channels
             .get(topic)
@@ -101,7 +127,6 @@ impl SessionLog {
             .as_mut()
             .ok_or_else(|| log_err(&self.path, "log already finished"))?;
         self.seq += 1;
-        let t = now_ns();
         w.write_to_known_channel(
             &mcap::records::MessageHeader {
                 channel_id: id,

@@ -53,25 +53,18 @@ impl Scenario {
     /// The scenario a user named: a TOML file if `arg` is a path that exists, else one of
     /// the [`BUILTIN`] scenarios by name. The one place "file or built-in" is decided.
     pub fn resolve(arg: &str) -> Result<Self> {
-        let path = Path::new(arg);
-        if path.exists() {
-            return Self::from_path(path);
-        }
-        match Self::builtin(arg) {
-            Some(s) => s,
-            None => Err(EngineError::UnknownScenario {
-                name: arg.into(),
-                builtins: BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
-            }),
-        }
+        Self::resolve_with(arg, &[])
+    }
+
+    /// [`Scenario::resolve`] with dotted-field overrides applied before validation
+    /// (`("planner.nodes", 4000)`): see [`ScenarioSource::build`].
+    pub fn resolve_with(arg: &str, overrides: &[Override]) -> Result<Self> {
+        ScenarioSource::resolve(arg)?.build(overrides)
     }
 
     /// One of the [`BUILTIN`] scenarios by name.
     pub fn builtin(name: &str) -> Option<Result<Self>> {
-        BUILTIN
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(n, text)| Self::from_toml(text, &format!("<embedded {n}>"), PathBuf::from("scenarios")))
+        ScenarioSource::builtin(name).map(|s| s.build(&[]))
     }
 
     /// Parses and validates TOML text; `source` names it in errors.
@@ -291,6 +284,132 @@ impl Scenario {
             }
         }
     }
+}
+
+/// One dotted-field override of a scenario: the field's path (`planner.nodes`,
+/// `plant.debris_loss_per_shot`) and the TOML value it takes.
+pub type Override = (String, toml::Value);
+
+/// A scenario's TOML text before it is parsed: where it came from and the folder its
+/// relative paths resolve against. Sweeps and the Python package build many scenarios
+/// from one source with different [`Override`]s.
+#[derive(Clone, Debug)]
+pub struct ScenarioSource {
+    /// The TOML text.
+    pub text: String,
+    /// Where it came from (path, or `<embedded NAME>`), for messages.
+    pub source: String,
+    /// Folder that relative paths in the file resolve against.
+    pub base_dir: PathBuf,
+}
+
+impl ScenarioSource {
+    /// A scenario file.
+    pub fn read(path: &Path) -> Result<Self> {
+        Ok(ScenarioSource {
+            text: crate::input::read_text(path, crate::input::MAX_CONFIG_BYTES, "a scenario file")?,
+            source: path.display().to_string(),
+            base_dir: path.parent().map(Path::to_path_buf).unwrap_or_default(),
+        })
+    }
+
+    /// One of the [`BUILTIN`] scenarios by name.
+    pub fn builtin(name: &str) -> Option<Self> {
+        BUILTIN
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(n, text)| ScenarioSource {
+                text: text.to_string(),
+                source: format!("<embedded {n}>"),
+                base_dir: PathBuf::from("scenarios"),
+            })
+    }
+
+    /// A file if `arg` is a path that exists, else a built-in by name.
+    pub fn resolve(arg: &str) -> Result<Self> {
+        let path = Path::new(arg);
+        if path.exists() {
+            return Self::read(path);
+        }
+        Self::builtin(arg).ok_or_else(|| EngineError::UnknownScenario {
+            name: arg.into(),
+            builtins: BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// Parses the text with `overrides` set (each dotted path replaces or adds that
+    /// field), then validates. Errors name the source, the overrides, the field and the
+    /// value: an override the schema refuses (unknown field, wrong type) is reported as
+    /// [`EngineError::InvalidField`] of that override.
+    pub fn build(&self, overrides: &[Override]) -> Result<Scenario> {
+        if overrides.is_empty() {
+            return Scenario::from_toml(&self.text, &self.source, self.base_dir.clone());
+        }
+        let label = overrides
+            .iter()
+            .map(|(k, v)| format!("{k} = {v}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let source = format!("{} with {label}", self.source);
+        let parse = |text: &str, overrides: &[Override]| -> Result<Scenario> {
+            let mut doc: toml::Table = toml::from_str(text).map_err(|e| EngineError::ParseScenario {
+                path: self.source.clone(),
+                message: e.to_string().trim_end().to_string(),
+            })?;
+            for (field, v) in overrides {
+                set_field(&mut doc, field, v.clone()).map_err(|reason| EngineError::InvalidField {
+                    path: source.clone(),
+                    field: field.clone(),
+                    value: v.to_string(),
+                    reason,
+                })?;
+            }
+            let text = toml::to_string(&doc).map_err(|e| EngineError::ParseScenario {
+                path: source.clone(),
+                message: e.to_string(),
+            })?;
+            Scenario::from_toml(&text, &source, self.base_dir.clone())
+        };
+        match parse(&self.text, overrides) {
+            // The schema refused the overridden document: name the override it refused.
+            Err(EngineError::ParseScenario { path, message }) if path == source => {
+                let culprit = overrides.iter().find(|o| {
+                    matches!(
+                        parse(&self.text, std::slice::from_ref(*o)),
+                        Err(EngineError::ParseScenario { .. })
+                    )
+                });
+                Err(match culprit {
+                    Some((field, v)) => EngineError::InvalidField {
+                        path,
+                        field: field.clone(),
+                        value: v.to_string(),
+                        reason: message,
+                    },
+                    None => EngineError::ParseScenario { path, message },
+                })
+            }
+            r => r,
+        }
+    }
+}
+
+/// Sets the field at dotted path `dotted` of a TOML document, creating tables on the way;
+/// the error says which part of the path is not a table.
+pub fn set_field(doc: &mut toml::Table, dotted: &str, value: toml::Value) -> std::result::Result<(), String> {
+    let parts: Vec<&str> = dotted.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err("a field path is names joined by dots, e.g. planner.nodes".into());
+    }
+    let mut table = doc;
+    for p in &parts[..parts.len() - 1] {
+        let entry = table
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry.as_table_mut().ok_or_else(|| format!("`{p}` is not a table"))?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
 }
 
 /// A small, quick scenario for tests: a 3 × 2.5 × 1.5 mm well on a 6 × 6 mm uneven patch,

@@ -123,9 +123,9 @@ fn find_cycle(g: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
 
 #[test]
 fn no_crate_has_an_import_cycle_between_its_modules() {
-    for krate in ["engine/src", "hardware/src"] {
+    for (krate, at_least) in [("engine/src", 6), ("hardware/src", 6), ("python/src", 2)] {
         let g = imports(&workspace().join(krate));
-        assert!(g.len() > 5, "{krate}: found only {} modules", g.len());
+        assert!(g.len() >= at_least, "{krate}: found only {} modules", g.len());
         if let Some(c) = find_cycle(&g) {
             panic!("{krate}: import cycle {}", c.join(" -> "));
         }
@@ -147,7 +147,7 @@ fn the_cycle_check_finds_a_cycle() {
 fn no_source_file_is_over_700_lines_outside_its_tests_and_main_is_thin() {
     let ws = workspace();
     let mut files = Vec::new();
-    for d in ["engine/src", "hardware/src", "src"] {
+    for d in ["engine/src", "hardware/src", "python/src", "src"] {
         rust_files(&ws.join(d), &mut files);
     }
     for f in &files {

@@ -78,7 +78,7 @@ fn summarize_dir(out: &Path, plot: bool) -> Result<Value, Failure> {
 /// `out`, as `rats sweep` does; finished runs are skipped. With `summarize`, the folder is
 /// then summarised as `rats sweep summarize` does.
 #[pyfunction(name = "sweep")]
-#[pyo3(signature = (path, out, *, jobs=2, shard=None, runs=None, backend="cpu", summarize=true))]
+#[pyo3(signature = (path, out, *, jobs=2, shard=None, runs=None, backend="auto", summarize=true))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn run_sweep<'py>(
     py: Python<'py>,

@@ -115,3 +115,12 @@ def test_bad_arguments_raise_value_errors(tiny):
         rats.run(tiny, mode="open_loop")
     with pytest.raises(ValueError, match="auto, cpu or gpu"):
         rats.run(tiny, backend="cuda")
+
+
+def test_plan_and_the_cli_plan_the_same_tree(tiny, rats_bin):
+    py = rats.plan(tiny, seed=4, backend="cpu")
+    cli = json.loads(run_cli(rats_bin, "plan", tiny, "--seed", 4, "--backend", "cpu", "--json").stdout)
+    for k in ["scenario", "seed", "backend", "nodes", "evaluations", "root_cost_mm", "best_cost_mm", "predicted"]:
+        assert py[k] == cli[k], k
+    cols = rats.SHOT_COLUMNS
+    np.testing.assert_array_equal(py["shots"], np.array([[s[c] for c in cols] for s in cli["shots"]]))

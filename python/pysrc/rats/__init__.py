@@ -245,7 +245,7 @@ def sweep(
     jobs: int = 2,
     shard: Optional[Tuple[int, int]] = None,
     runs: Optional[Sequence[int]] = None,
-    backend: str = "cpu",
+    backend: str = "auto",
     summarize: bool = True,
 ) -> Dict[str, Any]:
     """Runs a sweep file into the folder ``out``, as ``rats sweep PATH --out OUT`` does:

@@ -83,7 +83,7 @@ def sweep(
     jobs: int = 2,
     shard: Optional[Tuple[int, int]] = None,
     runs: Optional[List[int]] = None,
-    backend: str = "cpu",
+    backend: str = "auto",
     summarize: bool = True,
 ) -> Dict[str, Any]: ...
 def summarize_sweep(out: str, plot: bool = True) -> Dict[str, Any]: ...

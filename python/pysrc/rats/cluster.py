@@ -47,7 +47,7 @@ def sweep_on_dask(
     out: PathLike,
     *,
     per_task: int = 1,
-    backend: str = "cpu",
+    backend: str = "auto",
     plot: bool = True,
     runs: Optional[Sequence[int]] = None,
 ) -> Dict[str, Any]:

@@ -250,8 +250,13 @@ fn sigterm_and_sighup_end_the_session_with_the_laser_off_and_the_log_closed() {
     }
 }
 
+/// The interpreter the Python checks run with: `$PYTHON` (CI's venv), else `python3`.
+fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
 fn ur_rtde_installed() -> bool {
-    Command::new("python3")
+    Command::new(python())
         .args(["-c", "import rtde_receive"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -266,12 +271,17 @@ fn ur_rtde_installed() -> bool {
 #[test]
 fn ur_rtde_reads_actual_q_and_tcp_pose_of_the_simulated_arm() {
     if !ur_rtde_installed() {
+        assert!(
+            std::env::var("RATS_REQUIRE_PY_DEPS").as_deref() != Ok("1"),
+            "RATS_REQUIRE_PY_DEPS=1 but {} cannot import rtde_receive (pip install ur_rtde)",
+            python()
+        );
         eprintln!("SKIPPED ur_rtde_reads_actual_q_and_tcp_pose_of_the_simulated_arm: python3 cannot import rtde_receive (pip install ur_rtde)");
         return;
     }
     let srv = Served::start(&[]);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/ur_rtde_read.py");
-    let o = Command::new("python3").arg(&script).arg("127.0.0.1").output().unwrap();
+    let o = Command::new(python()).arg(&script).arg("127.0.0.1").output().unwrap();
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();

@@ -28,13 +28,10 @@ use crate::laser_proto::Request;
 use crate::log::{now_ns, SessionLog};
 use crate::rtde::{RobotState, ROBOT_MODE_RUNNING, SAFETY_NORMAL};
 use glam::{DAffine3, DVec3};
-use rats_engine::heightfield::Grid;
 use rats_engine::lti::{Laser as LaserModel, LtiParams};
 use rats_engine::rig::RigConfig;
 use rats_engine::shot::Shot;
-use rats_engine::world::Scan;
 use serde_json::{json, Value};
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -48,6 +45,8 @@ pub const SCRIPT_START_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// A function that stops the laser on its own connection (error paths, watchdog).
 pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
+
+mod scan;
 
 /// The connected devices.
 pub struct Devices {
@@ -573,60 +572,6 @@ impl<'a> Executor<'a> {
             self.wait(self.scaled(l.window_cleaning_pause_s))?;
         }
         Ok(())
-    }
-
-    /// Moves to the scan pose, captures, saves, loads the B-scans and extracts the surface
-    /// onto `grid` (tissue frame); the volume comes with it for segmentation.
-    pub fn scan(&mut self, grid: &Grid) -> Result<Scan> {
-        self.check_cancel()?;
-        self.scans += 1;
-        let name = format!("scan_{:04}", self.scans);
-        let q = self.q_prev;
-        let target = self.chain.check(&self.chain.base_from_ee_scan, &q, "scan pose")?;
-        let settled = self.move_and_settle(&target, &name)?;
-        let o = self.rig.oct.clone();
-        let (capture_to, save_to) = (self.timeout(o.capture_timeout_s), self.timeout(o.save_timeout_s));
-        let oct = self.dev.oct.as_mut().ok_or_else(|| HwError::Device {
-            device: "OCT (Lumedica)",
-            message: "no OCT scanner connected".into(),
-        })?;
-        self.log.write(
-            "/command",
-            &json!({"device": "oct", "line": format!("SetSampleName {name}")}),
-        )?;
-        oct.set_sample_name(&name)?;
-        self.log
-            .write("/command", &json!({"device": "oct", "line": "StartCapture VolumeScan"}))?;
-        let r = oct.capture(capture_to, &self.opts.cancel);
-        self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "CaptureComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
-        r?;
-        self.log
-            .write("/command", &json!({"device": "oct", "line": "SaveQueueImages"}))?;
-        let r = oct.save(save_to, &self.opts.cancel);
-        self.log.write("/reply", &json!({"device": "oct", "line": r.as_ref().map(|_| "SaveQueueImagesComplete".to_string()).unwrap_or_else(|e| e.to_string())}))?;
-        r?;
-        let dir = PathBuf::from(&o.save_dir).join(&name);
-        let vol = crate::bscan::load(&dir, self.rig.calibration.oct_spacing)?;
-        // Where the OCT really was: the settled flange pose through the calibration.
-        let base_from_oct = ur_pose_to_affine_mm(&settled.tcp_pose) * self.rig.calibration.ee_from_oct.to_affine();
-        let oct_from_tissue = base_from_oct.inverse() * self.chain.base_from_tissue;
-        let ep = rats_engine::oct::ExtractParams {
-            lateral_smooth: o.extract_lateral_smooth,
-            median_radius: o.extract_median_radius,
-            ..Default::default()
-        };
-        let dims = [vol.nx, vol.ny, vol.nz];
-        let scan = crate::bscan::scan_in_tissue(vol, &oct_from_tissue, grid, &ep)?;
-        scan.surface.check_finite(&format!("OCT scan {name}"))?;
-        self.log.write(
-            "/scan",
-            &json!({"name": name, "dir": dir.display().to_string(), "grid": grid, "volume": dims, "z_mm": scan.surface.z_mm}),
-        )?;
-        let t = now_ns();
-        self.log
-            .write_at("/scan_grid", t, &foxglove::grid(t, "tissue", &scan.surface))?;
-        self.log.flush()?;
-        Ok(scan)
     }
 
     /// Stops the laser first (on fresh connections, confirmed by `status`, three tries),

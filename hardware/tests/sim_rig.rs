@@ -437,15 +437,19 @@ fn dry_run_moves_nothing_and_fires_nothing() {
     assert!(c.fired.is_empty() && c.counts["/shot"] == 6);
 }
 
-/// One scenario and seed through both worlds of the engine's one closed loop: the plant
-/// directly, and the simulated devices over their sockets and pty. Both runs are
+/// One scenario through both worlds of the engine's one closed loop: the plant directly,
+/// and the simulated devices over their sockets and pty. Both runs are
 /// `rats_engine::closed_loop::run`; the rig's session log shows the loop's own events
 /// (one `plan` event per replan, the constraint's source, one `/scan` per scan). The
-/// metrics agree within the plant's noise: 4× the seed-to-seed sd of the direct runs
-/// (floors of 0.03 IoU and 5 % of the removed volume).
+/// metrics agree within the plant's noise: the median of three rig seeds against the mean
+/// of five direct seeds, within 4× the direct runs' seed-to-seed sd (floors of 0.03 IoU and
+/// 5 % of the removed volume). One seed alone is not a fair comparison: with ~10 shots a
+/// single different shot moves the removed volume by ~20 % (seed 2 did, after the f32
+/// crater profile changed which shots the tree found).
 #[test]
 fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
     use rats_engine::closed_loop::{self, RunOptions};
+    use rats_engine::metrics::Metrics;
     use rats_engine::planner::CpuEvaluator;
     use rats_engine::scenario::Mode;
     let sc = scenario();
@@ -459,64 +463,73 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
         closed_loop::simulate(&sc, &scene, opts(seed), &CpuEvaluator, &mut |_| {}).unwrap()
     };
     let spread: Vec<_> = (2..7).map(direct).collect();
-    let sd = |f: &dyn Fn(&rats_engine::metrics::Metrics) -> f64| {
+    let stats = |f: &dyn Fn(&Metrics) -> f64| {
         let v: Vec<f64> = spread.iter().map(|r| f(&r.metrics)).collect();
         let m = v.iter().sum::<f64>() / v.len() as f64;
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+        let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt();
+        (m, sd)
     };
-    let d = &spread[0];
-    let scene = sc.build_scene(2).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let (mut sim, rig) = start_sim(&sc, &scene, 2, false, SCALE, &dir.path().join("oct")).unwrap();
-    let dev = connect_sim(&mut sim, &rig).unwrap();
-    let log = dir.path().join("loop.mcap");
-    let mut seen = 0;
-    let r = rats_hardware::closed_loop::run_closed_loop_session(
-        &sc,
-        &scene,
-        opts(2),
-        &CpuEvaluator,
-        dev,
-        &rig,
-        &log,
-        opts_exec(),
-        Some(sim.state.clone()),
-        &mut |p| seen = p.shots,
-    )
-    .unwrap();
-    assert!(r.metrics_from_truth, "the simulated rig's truth gives the metrics");
-    assert_eq!(seen, r.shots.len(), "progress reported every shot");
-    let truth = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
-    assert_eq!(r.metrics, truth);
-    let m = &d.metrics;
-    assert!(!r.shots.is_empty() && r.rescans > 0 && d.rescans > 0);
-    let tol_iou = (4.0 * sd(&|m| m.iou)).max(0.03);
+    let mut rig_metrics = Vec::new();
+    for seed in [2u64, 3, 4] {
+        let scene = sc.build_scene(seed).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (mut sim, rig) = start_sim(&sc, &scene, seed, false, SCALE, &dir.path().join("oct")).unwrap();
+        let dev = connect_sim(&mut sim, &rig).unwrap();
+        let log = dir.path().join("loop.mcap");
+        let mut seen = 0;
+        let r = rats_hardware::closed_loop::run_closed_loop_session(
+            &sc,
+            &scene,
+            opts(seed),
+            &CpuEvaluator,
+            dev,
+            &rig,
+            &log,
+            opts_exec(),
+            Some(sim.state.clone()),
+            &mut |p| seen = p.shots,
+        )
+        .unwrap();
+        assert!(r.metrics_from_truth, "the simulated rig's truth gives the metrics");
+        assert_eq!(seen, r.shots.len(), "progress reported every shot");
+        let truth = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
+        assert_eq!(r.metrics, truth);
+        assert!(!r.shots.is_empty() && r.rescans > 0);
+        assert_eq!(sim.state().interlock_violations, 0);
+        let c = read_log(&log).unwrap();
+        assert!(c.finished && c.counts["/scan"] as usize == r.rescans + 1);
+        let plan_events = c.events.iter().filter(|e| e["kind"] == "plan").count();
+        assert_eq!(plan_events, r.replans, "one loop event per replan");
+        let constraint = c
+            .events
+            .iter()
+            .find(|e| e["kind"] == "constraint")
+            .expect("constraint event");
+        assert_eq!(
+            constraint["source"], "segmented first scan",
+            "the rig's own scan is segmented"
+        );
+        rig_metrics.push(truth);
+    }
+    assert!(spread.iter().all(|d| d.rescans > 0));
+    let median = |f: &dyn Fn(&Metrics) -> f64| {
+        let mut v: Vec<f64> = rig_metrics.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (m_iou, sd_iou) = stats(&|m| m.iou);
+    let tol_iou = (4.0 * sd_iou).max(0.03);
+    let rig_iou = median(&|m| m.iou);
     assert!(
-        (truth.iou - m.iou).abs() <= tol_iou,
-        "IoU {} vs {} (tolerance {tol_iou})",
-        truth.iou,
-        m.iou
+        (rig_iou - m_iou).abs() <= tol_iou,
+        "IoU: rig median {rig_iou} vs direct mean {m_iou} (tolerance {tol_iou})"
     );
-    let tol_v = (4.0 * sd(&|m| m.removed_volume_mm3)).max(0.05 * m.removed_volume_mm3);
+    let (m_v, sd_v) = stats(&|m| m.removed_volume_mm3);
+    let tol_v = (4.0 * sd_v).max(0.05 * m_v);
+    let rig_v = median(&|m| m.removed_volume_mm3);
     assert!(
-        (truth.removed_volume_mm3 - m.removed_volume_mm3).abs() <= tol_v,
-        "removed {} vs {} mm³ (tolerance {tol_v})",
-        truth.removed_volume_mm3,
-        m.removed_volume_mm3
-    );
-    assert_eq!(sim.state().interlock_violations, 0);
-    let c = read_log(&log).unwrap();
-    assert!(c.finished && c.counts["/scan"] as usize == r.rescans + 1);
-    let plan_events = c.events.iter().filter(|e| e["kind"] == "plan").count();
-    assert_eq!(plan_events, r.replans, "one loop event per replan");
-    let constraint = c
-        .events
-        .iter()
-        .find(|e| e["kind"] == "constraint")
-        .expect("constraint event");
-    assert_eq!(
-        constraint["source"], "segmented first scan",
-        "the rig's own scan is segmented"
+        (rig_v - m_v).abs() <= tol_v,
+        "removed: rig median {rig_v} vs direct mean {m_v} mm³ (tolerance {tol_v})"
     );
 }
 

@@ -85,6 +85,13 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
         rows.len(),
         out.join("summary.csv").display()
     );
+    let paired = out.join(sweep::PAIRED_CSV);
+    if paired.exists() {
+        println!(
+            "feedback − feedforward per design point, paired by seed, with 95 % t-intervals: {}",
+            paired.display()
+        );
+    }
     Ok(())
 }
 

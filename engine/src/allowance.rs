@@ -5,7 +5,7 @@
 use crate::heightfield::Grid;
 use crate::lti::Laser;
 use crate::oct;
-use crate::plant::PlantParams;
+use crate::plant::{CraterFamily, PlantParams};
 
 /// The constraint the planner must respect so that the plant, not only the nominal model,
 /// stays above `constraint` (SPEC §3's plant against SPEC §5's "never allowed"), from the
@@ -18,6 +18,13 @@ use crate::plant::PlantParams;
 ///   `δ = 3 √((sd_A/A)² + max_duty (sd_E/(E − φ))²)`. Cutting nominally down to `c'` from
 ///   the scanned `z` keeps a `(1+δ)`-deep cut above `c` when `c' = c + δ/(1+δ)·(z − c)`;
 ///   recomputed from every new scan, the allowance shrinks as the surface nears `c`.
+/// - **The plant's own crater and effects** (`plant::PlantParams`): a `tapered` crater
+///   reaches `R_hi (1 + 3 sd_R)(1 + 3 sd_e)` at most, which may exceed the model's radius
+///   at `e_max`: the excess is added to the lateral bound, and its `A` spread replaces the
+///   model's in `δ` (an `A` above the model's adds its excess share); a tilted beam moves
+///   the ablated surface by up to `tan(10°)` times the tissue above the constraint (the
+///   largest such height on the grid); heat build-up deepens a crater by up to
+///   `PlantParams::heat_bound` and drift scales the energy by up to `drift_max_pct`: both add to `δ`.
 /// - **Scan**: not here — the loop raises every planning constraint by the scan's own
 ///   error (`world::Scan::below_mm`).
 ///
@@ -34,11 +41,36 @@ pub fn worst_case_constraint(
         plant.pointing_mm[1].powi(2) + plant.pointing_jitter_mm.powi(2) + plant.reposition_mm[1].powi(2),
         0.0,
     );
-    if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
-        let e = lti.e_max_j.max(lti.phi_j * 1.0001);
-        let reach = lti.sigma_mm * std::f64::consts::SQRT_2 * (e / lti.phi_j).ln().powf(0.5 / lti.p.max(1.0));
-        var_lat += (plant.shape_sd[1] / lti.sigma_mm * reach).powi(2);
-        var_depth += (plant.shape_sd[0] / lti.a_mm_per_j).powi(2);
+    let e = lti.e_max_j.max(lti.phi_j * 1.0001);
+    let model_reach = lti.radius_mm(e);
+    let (mut lat_extra, mut depth_extra) = (0.0, 0.0);
+    match plant.crater {
+        CraterFamily::Model => {
+            if plant.shape_spread && lti.sigma_mm > 0.0 && lti.a_mm_per_j > 0.0 {
+                var_lat += (plant.shape_sd[1] / lti.sigma_mm * model_reach).powi(2);
+                var_depth += (plant.shape_sd[0] / lti.a_mm_per_j).powi(2);
+            }
+        }
+        CraterFamily::Tapered => {
+            let spread = if plant.shape_spread { plant.crater_sd } else { [0.0; 3] };
+            let reach = plant.crater_radius_mm * (1.0 + 3.0 * spread[1]) * (1.0 + 3.0 * plant.crater_ellipticity_sd);
+            lat_extra += (reach - model_reach).max(0.0);
+            var_depth += (spread[0] / lti.a_mm_per_j).powi(2);
+            depth_extra += (plant.crater_a_mm_per_j / lti.a_mm_per_j - 1.0).max(0.0);
+        }
+    }
+    if plant.tilt_shift {
+        let above = constraint
+            .iter()
+            .zip(surface)
+            .filter(|(c, _)| c.is_finite())
+            .map(|(c, z)| (z - c).max(0.0) as f64)
+            .fold(0.0, f64::max);
+        lat_extra += 10f64.to_radians().tan() * above;
+    }
+    depth_extra += plant.heat_bound();
+    if plant.drift_sd_pct_per_min > 0.0 {
+        depth_extra += plant.drift_max_pct / 100.0;
     }
     if plant.energy_noise {
         let worst = crate::lti::TABLE_DUTY_PCT
@@ -50,8 +82,8 @@ pub fn worst_case_constraint(
             .fold(0.0, f64::max);
         var_depth += worst * worst;
     }
-    let r_lat = plant.pointing_mm[0] + plant.reposition_mm[0] + 3.0 * var_lat.sqrt();
-    let delta = 3.0 * var_depth.sqrt();
+    let r_lat = plant.pointing_mm[0] + plant.reposition_mm[0] + 3.0 * var_lat.sqrt() + lat_extra;
+    let delta = 3.0 * var_depth.sqrt() + depth_extra;
     let grown = oct::segment::dilate(grid, constraint, r_lat);
     let share = delta / (1.0 + delta);
     grown

@@ -71,12 +71,13 @@ pub struct RunOptions {
 }
 
 impl RunOptions {
-    /// The plant a run simulates and plans against: the scenario's, or the ideal one.
+    /// The plant a run simulates and plans against: the scenario's (its effective
+    /// settings: `bias = "none"` switches the systematic effects off), or the ideal one.
     pub fn plant_params(&self, sc: &Scenario) -> PlantParams {
         if self.ideal {
             PlantParams::ideal()
         } else {
-            sc.file.plant.clone()
+            sc.file.plant.effective()
         }
     }
 }
@@ -183,7 +184,7 @@ impl RunResult {
     /// The `metrics.json` object, a contract other tools read: `scenario, mode, seed,
     /// ideal, backend, shots, replans, rescans, stop_reason, metrics_from, rmse_mm,
     /// mae_mm, overcut_pct, undercut_pct, iou, objective_volume_mm3, removed_volume_mm3,
-    /// predicted_iou, predicted_constraint_violations, true_constraint_violations,
+    /// collateral_mm3, max_overcut_mm, predicted_iou, predicted_constraint_violations, true_constraint_violations,
     /// evaluations, evaluations_per_s, wall_s, grid`.
     pub fn metrics_json(
         &self,
@@ -213,6 +214,8 @@ impl RunResult {
             "iou": m.iou,
             "objective_volume_mm3": m.objective_volume_mm3,
             "removed_volume_mm3": m.removed_volume_mm3,
+            "collateral_mm3": m.collateral_mm3,
+            "max_overcut_mm": m.max_overcut_mm,
             "predicted_iou": self.predicted.iou,
             "predicted_constraint_violations": self.predicted_violations,
             "true_constraint_violations": if self.metrics_from_truth { serde_json::json!(m.constraint_violations) } else { serde_json::Value::Null },
@@ -265,10 +268,14 @@ pub fn run<W: World>(
     let learn = f.run.self_calibrate;
     let mut cal = SelfCal::new(&plant_params);
     let first = world.scan(&grid)?;
-    // What the planner plans on: from an OCT scan, the objective laid on the scanned
-    // surface and the segmented constraint (both in the first scan's frame, moved into the
-    // estimated truth frame at every replan); else the scene's.
+    // What the planner plans on, never the truth: the objective laid on the first scan's
+    // surface, the ROI drawn around it, and the constraint segmented from that scan (an
+    // OCT volume) or, where the scan is a surface only, the scenario's structures as
+    // declared placed on the scanned surface (a preoperative plan registered to the
+    // scan). All in the first scan's frame, moved into the estimated truth frame at every
+    // replan.
     let from_scan = first.oct.is_some();
+    let gseed = scenario.geometry_seed(opts.seed);
     let segment_params = |k: u64| SegmentParams {
         margin_mm: f.constraint.margin_mm,
         lateral_allowance_mm: plant_params.reposition_mm[0] + 3.0 * plant_params.reposition_mm[1],
@@ -278,18 +285,23 @@ pub fn run<W: World>(
     let (plan_z0, raw_target, outline, base_constraint, seg_allowance, source) = match &first.oct {
         Some(o) => {
             let (c, allowance) = o.constraint(&grid, &segment_params(0))?;
-            let (t, outline) = scenario.objective_on(&first.surface, scenario.geometry_seed(opts.seed));
+            let (t, outline) = scenario.objective_on(&first.surface, gseed);
             (first.surface.clone(), t, outline, c, allowance, "segmented first scan")
         }
-        None => (
-            scene.z0.clone(),
-            scene.target.clone(),
-            scene.outline_mm.clone(),
-            scene.constraint.clone(),
-            0.0,
-            "scene",
-        ),
+        None => {
+            let (t, outline) = scenario.objective_on(&first.surface, gseed);
+            let c = scenario.constraint_on(&first.surface)?;
+            (
+                first.surface.clone(),
+                t,
+                outline,
+                c,
+                0.0,
+                "declared structures on the first scan",
+            )
+        }
     };
+    let raw_roi = scenario.roi_on(&first.surface, &raw_target, &base_constraint);
     world.note(&LoopEvent::Constraint {
         protected_cells: base_constraint.iter().filter(|c| c.is_finite()).count(),
         source,
@@ -309,7 +321,7 @@ pub fn run<W: World>(
     let mut later_constraints: Vec<(usize, Vec<f32>, f64)> = Vec::new();
     let plan_scene_for = |cal: &SelfCal, later: &[(usize, Vec<f32>, f64)], belief: &Heightfield, below: &[f32]| {
         let pos = |k: usize| {
-            if from_scan && learn {
+            if learn {
                 cal.scan_position(k)
             } else {
                 [0.0; 2]
@@ -318,6 +330,7 @@ pub fn run<W: World>(
         let d0 = pos(0);
         let z0 = selfcal::to_truth_frame(&plan_z0, d0);
         let target = selfcal::shift_values(&grid, &raw_target, d0);
+        let roi = selfcal::shift_values(&grid, &raw_roi, d0);
         let mut base = selfcal::constraint_to_truth_frame(&grid, &base_constraint, d0);
         let mut a = seg_allowance as f32;
         for (k, ck, ak) in later {
@@ -343,7 +356,7 @@ pub fn run<W: World>(
                 *c += (a * a + b * b).sqrt() - a;
             }
         }
-        Scene::new(z0, target, c, scene.roi.clone(), outline.clone())
+        Scene::new(z0, target, c, roi, outline.clone())
     };
     // The belief: the latest scan moved into the estimated truth frame.
     let belief_of = |cal: &SelfCal, raw: &Heightfield, below: &[f32]| {
@@ -553,8 +566,23 @@ mod tests {
         let sc = test_scenario("[planner]\nnodes = 1500\n[run]\nstop_uc_pct = 20.0\n");
         let scene = sc.build_scene(2).unwrap();
         let r = quiet_run(&sc, &scene, Mode::Feedforward, true, 2);
-        assert_eq!(r.metrics, r.predicted);
-        assert_eq!(r.final_surface.as_ref(), Some(&r.belief));
+        // The plant cuts with its own code (f64, exact profile), the planner's belief with
+        // the kernels (f32, profile polynomial): equal to rounding, not bit for bit.
+        let truth = r.final_surface.as_ref().expect("a simulation has a truth");
+        let worst = truth
+            .z_mm
+            .iter()
+            .zip(&r.belief.z_mm)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{worst}");
+        for (a, b) in [
+            (r.metrics.iou, r.predicted.iou),
+            (r.metrics.undercut_pct, r.predicted.undercut_pct),
+            (r.metrics.overcut_pct, r.predicted.overcut_pct),
+        ] {
+            assert!((a - b).abs() < 1e-4, "{:?} vs {:?}", r.metrics, r.predicted);
+        }
         // The run ends on the objective or when no shot lowers the cost, never on the shot
         // budget. Which of the two is a matter of the last hundredth of a percent here (this
         // seed stopped at 19.99 % before the kernels' profile polynomial, at 20.08 % after;
@@ -601,7 +629,11 @@ mod tests {
         );
         assert_eq!(r.stop_reason, StopReason::TargetReached);
         // The stop was decided on a scan of the true surface, so it is close to the truth.
-        assert!(r.metrics.undercut_pct < 30.0, "{:?}", r.metrics);
+        // (Bound revisited when the plant got its own craters and the planner lost the true
+        // objective: the objective is now laid on the noisy first scan and the craters'
+        // sloped walls make the scan's registration error count; this seed's truth is
+        // 30.4 % for a believed ≤ 25 %. It was < 30 on the old plant.)
+        assert!(r.metrics.undercut_pct < 32.0, "{:?}", r.metrics);
     }
 
     #[test]
@@ -682,6 +714,50 @@ mod tests {
         assert_eq!(r.final_surface, go().final_surface, "seeded");
     }
 
+    /// The planner cannot see the truth: the loop is handed a "truth" scene whose initial
+    /// surface, objective, constraint and ROI are all wrong, in both scan modes, and plans
+    /// exactly the same shots as with the real one (only the metrics change).
+    #[test]
+    fn the_planner_never_sees_the_true_surface_objective_or_constraint() {
+        for extra in [
+            "[run]\nrescan_every = 3\nmax_shots = 6\n",
+            "[run]\nrescan_every = 3\nmax_shots = 4\n[scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 2.2\n",
+        ] {
+            let sc = test_scenario(&format!(
+                "[[structures]]\nkind = \"sphere\"\ncenter_mm = [1.0, 0.0]\nradius_mm = 0.8\ntop_below_surface_mm = 0.8\n\
+                 [planner]\nnodes = 300\n{extra}"
+            ));
+            let scene = sc.build_scene(7).unwrap();
+            let opts = RunOptions {
+                mode: Mode::Feedback,
+                ideal: false,
+                seed: 7,
+            };
+            let g = *scene.grid();
+            let wrong = Scene {
+                z0: Heightfield::from_fn(g, |x, y| (0.4 + 0.1 * x - 0.05 * y) as f32),
+                target: scene.target.iter().map(|t| t - 0.7).collect(),
+                constraint: vec![-0.3; g.len()],
+                roi: vec![1.0; g.len()],
+                outline_mm: vec![[9.0, 9.0]],
+            };
+            let go = |truth: &Scene| {
+                let mut w = PlantWorld::new(&sc, &scene.z0, &opts.plant_params(&sc), 7).unwrap();
+                run(&mut w, &sc, truth, opts, &CpuEvaluator, &mut |_| {}).unwrap()
+            };
+            let (a, b) = (go(&scene), go(&wrong));
+            assert!(!a.shots.is_empty(), "{extra}");
+            assert_eq!(a.shots, b.shots, "{extra}");
+            assert_eq!(a.plan_scene.target, b.plan_scene.target, "{extra}");
+            assert_eq!(a.plan_scene.constraint, b.plan_scene.constraint, "{extra}");
+            assert_eq!(a.plan_scene.roi, b.plan_scene.roi, "{extra}");
+            assert_ne!(a.metrics, b.metrics, "the metrics do use the truth");
+            // And what it planned on is not the truth either: the scan's surface differs
+            // from the true one (speckle, repositioning).
+            assert_ne!(a.plan_scene.z0, scene.z0, "{extra}");
+        }
+    }
+
     /// A world that counts what the loop asks of it: the loop, not the world, owns the
     /// rescan cadence and the stop rules.
     struct Counting {
@@ -737,6 +813,12 @@ mod tests {
             .filter(|e| matches!(e, LoopEvent::Planned { .. }))
             .count();
         assert_eq!(plans, r.replans);
-        assert!(matches!(w.events[0], LoopEvent::Constraint { source: "scene", .. }));
+        assert!(matches!(
+            w.events[0],
+            LoopEvent::Constraint {
+                source: "declared structures on the first scan",
+                ..
+            }
+        ));
     }
 }

@@ -68,6 +68,7 @@ pub mod scene;
 pub mod selfcal;
 pub mod shot;
 pub mod sweep;
+pub mod sweep_paired;
 pub mod sweep_plot;
 pub mod tree;
 pub mod uncertainty;

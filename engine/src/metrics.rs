@@ -4,6 +4,11 @@
 //! `d = max(0, z0 - z)` and objective depth `g = z0 - t`:
 //! RMSE = sqrt(mean e²); MAE = mean |e|; %OC = 100 Σ max(0, -e) / Σ g;
 //! %UC = 100 Σ max(0, e) / Σ g; IoU = Σ min(d, g) / Σ max(d, g).
+//!
+//! Beyond the ROI (the whole grid, since a tilted or misplaced shot can cut outside it):
+//! `collateral_mm3 = Σ max(0, t - z) · cell area`, the healthy tissue removed below the
+//! objective (where nothing is to be removed `t = z0`, so every cut there counts), and
+//! `max_overcut_mm = max(0, max(t - z))`, the deepest cut below the objective.
 
 use crate::scene::Scene;
 use serde::Serialize;
@@ -27,6 +32,10 @@ pub struct Metrics {
     pub removed_volume_mm3: f64,
     /// Cells anywhere on the grid where the surface lies below the constraint.
     pub constraint_violations: usize,
+    /// Healthy tissue removed below the objective anywhere on the grid (mm³).
+    pub collateral_mm3: f64,
+    /// Deepest cut below the objective anywhere on the grid (mm, ≥ 0).
+    pub max_overcut_mm: f64,
 }
 
 /// Computes the metrics of surface `z` (row-major, the scene's grid).
@@ -53,6 +62,12 @@ pub fn compute(scene: &Scene, z: &[f32]) -> Metrics {
     }
     let nn = n.max(1) as f64;
     let area = scene.grid().cell_area_mm2();
+    let (mut collateral, mut max_over) = (0.0f64, 0.0f64);
+    for (&zi, &ti) in z.iter().zip(&scene.target) {
+        let o = (ti as f64 - zi as f64).max(0.0);
+        collateral += o;
+        max_over = max_over.max(o);
+    }
     let pct = |v: f64| if g_sum > 0.0 { 100.0 * v / g_sum } else { 0.0 };
     Metrics {
         rmse_mm: (se / nn).sqrt(),
@@ -63,6 +78,8 @@ pub fn compute(scene: &Scene, z: &[f32]) -> Metrics {
         objective_volume_mm3: g_sum * area,
         removed_volume_mm3: removed * area,
         constraint_violations: violations(scene, z),
+        collateral_mm3: collateral * area,
+        max_overcut_mm: max_over,
     }
 }
 
@@ -193,6 +210,70 @@ mod tests {
         assert_eq!(m.iou, 0.0);
         assert!((m.undercut_pct - 100.0).abs() < 1e-12);
         assert_eq!(m.overcut_pct, 0.0);
+    }
+
+    #[test]
+    fn collateral_counts_cuts_below_the_objective_outside_the_roi_too() {
+        // Cell 2 lies outside the ROI and outside the objective (t = z0 = 0): a cut of
+        // 0.5 mm there is collateral but no %OC; cell 3 is overcut by 1 mm inside the ROI.
+        let s = scene();
+        let mut z = s.target.clone();
+        z[2] = -0.5;
+        let m = compute(&s, &z);
+        assert_eq!(m.overcut_pct, 0.0);
+        assert!((m.collateral_mm3 - 0.5 * 0.01).abs() < 1e-9 && (m.max_overcut_mm - 0.5).abs() < 1e-9);
+        z[3] = -3.0;
+        let m = compute(&s, &z);
+        assert!((m.collateral_mm3 - 1.5 * 0.01).abs() < 1e-9 && (m.max_overcut_mm - 1.0).abs() < 1e-9);
+        let exact = compute(&s, &s.target.clone());
+        assert_eq!((exact.collateral_mm3, exact.max_overcut_mm), (0.0, 0.0));
+    }
+
+    #[test]
+    fn collateral_is_zero_for_interior_shots_and_positive_when_tilted_shots_pass_the_roi() {
+        use crate::plant::{Plant, PlantParams};
+        use crate::shot::Shot;
+        // A 4 × 4 × 2 mm well, ROI = the well itself (no margin).
+        let g = Grid::centered(80, 80, 0.1, [0.0, 0.0]);
+        let z0 = Heightfield::flat(g, 0.0);
+        let t = crate::scene::rect_well(&z0, [0.0, 0.0], [4.0, 4.0], 2.0);
+        let roi = crate::scene::roi_from_objective(&z0, &t, 0.0);
+        let sc = Scene::new(z0.clone(), t, vec![f32::NEG_INFINITY; g.len()], roi, vec![]);
+        let laser = crate::lti::Laser {
+            lti: crate::LtiParams::default(),
+            exposure_s: 1.5,
+        };
+        let fire = |p: PlantParams, shots: &[Shot]| {
+            let mut plant = Plant::new(z0.clone(), p, laser, 1);
+            for s in shots {
+                plant.fire(s).unwrap();
+            }
+            compute(&sc, &plant.surface.z_mm)
+        };
+        let shot = |x: f64, y: f64, tilt_y: f64| Shot {
+            x_mm: x,
+            y_mm: y,
+            z_mm: 0.0,
+            tilt_x_rad: 0.0,
+            tilt_y_rad: tilt_y,
+            duty_pct: 40.0,
+        };
+        // Three 1.06 mm deep craters of radius 0.69 mm, 2 mm or more apart, well inside.
+        let interior = fire(
+            PlantParams::ideal(),
+            &[shot(-1.0, -1.0, 0.0), shot(1.0, -1.0, 0.0), shot(0.0, 1.0, 0.0)],
+        );
+        assert!(interior.removed_volume_mm3 > 0.5);
+        assert_eq!((interior.collateral_mm3, interior.max_overcut_mm), (0.0, 0.0));
+        // Shots aimed just inside the edge at x = 2 mm, apart in y, tilted 10° outward
+        // (v_x > 0 for a negative tilt about y), with the default plant: each crater, ~1.1
+        // mm deep (less than the well), reaches past the ROI.
+        let edge = fire(
+            PlantParams::default(),
+            &[shot(1.6, -1.2, -0.17), shot(1.6, 0.0, -0.17), shot(1.6, 1.2, -0.17)],
+        );
+        assert!(edge.collateral_mm3 > 0.01 && edge.max_overcut_mm > 0.1, "{edge:?}");
+        assert_eq!(edge.overcut_pct, 0.0, "the ROI-only %OC misses it: {edge:?}");
     }
 
     #[test]

@@ -23,7 +23,6 @@ pub struct PlantWorld {
     /// The simulated tissue and rig.
     pub plant: Plant,
     oct: Option<SimOct>,
-    scans: u64,
 }
 
 /// The simulated OCT of `[scan] source = "oct"`.
@@ -39,7 +38,12 @@ impl PlantWorld {
     /// The world of a run with `seed` on the initial surface `z0`: the plant with
     /// `plant_params`, seeded as every run seeds it, and the scenario's scanner.
     pub fn new(sc: &Scenario, z0: &Heightfield, plant_params: &PlantParams, seed: u64) -> Result<Self> {
-        let plant = Plant::new(z0.clone(), plant_params.clone(), sc.laser(), rng_for(seed, "plant", 0));
+        let plant = Plant::new(
+            z0.clone(),
+            plant_params.clone(),
+            sc.laser(),
+            derive_seed(seed, "plant", 0),
+        );
         let s = &sc.file.scan;
         let oct = if s.source == ScanSource::Oct {
             // The field's top 0.3 mm above the highest initial surface (cuts only go down).
@@ -54,13 +58,13 @@ impl PlantWorld {
                     ..ExtractParams::default()
                 },
                 structures: sc.structures(z0)?,
-                reposition_mm: plant_params.reposition_mm,
+                reposition_mm: plant_params.effective().reposition_mm,
                 seed,
             })
         } else {
             None
         };
-        Ok(PlantWorld { plant, oct, scans: 0 })
+        Ok(PlantWorld { plant, oct })
     }
 }
 
@@ -68,15 +72,14 @@ impl World for PlantWorld {
     type Error = EngineError;
 
     fn scan(&mut self, grid: &Grid) -> Result<Scan> {
-        let k = self.scans;
-        self.scans += 1;
         let Some(o) = &self.oct else {
             // The plant's scan: speckle of sd `speckle_sd_mm` per cell, so 3 sd of margin.
             let below = 3.0 * self.plant.params().speckle_sd_mm as f32;
             return Ok(Scan::surface(self.plant.scan(), below));
         };
         // Repositioning: the probe lands off by a random lateral vector; the volume is
-        // labelled as if it had not.
+        // labelled as if it had not. Keyed by the scan's index, like the plant's own scans.
+        let k = self.plant.next_scan();
         let mut rng = rng_for(o.seed, "oct-reposition", k);
         let [m, sd] = o.reposition_mm;
         let mag = if m > 0.0 || sd > 0.0 {

@@ -106,7 +106,7 @@ impl ReportInput {
         let progress = ProgressCsv::read(&dir.join(outputs::PROGRESS_CSV)).map_err(input)?;
         let title =
             format!(
-            "{} | {} | seed {} | {} shots | IoU {:.1}% (predicted {:.1}%) | %OC {:.1} | %UC {:.1} | RMSE {:.3} mm{}",
+            "{} | {} | seed {} | {} shots | IoU {:.1}% (predicted {:.1}%) | %OC {:.1} | %UC {:.1} | RMSE {:.3} mm | collateral {:.2} mm³, max overcut {:.2} mm{}",
             m["scenario"].as_str().unwrap_or("?"),
             m["mode"].as_str().unwrap_or("?"),
             m["seed"],
@@ -116,6 +116,8 @@ impl ReportInput {
             m["overcut_pct"].as_f64().unwrap_or(f64::NAN),
             m["undercut_pct"].as_f64().unwrap_or(f64::NAN),
             m["rmse_mm"].as_f64().unwrap_or(f64::NAN),
+            m["collateral_mm3"].as_f64().unwrap_or(f64::NAN),
+            m["max_overcut_mm"].as_f64().unwrap_or(f64::NAN),
             if m["metrics_from"] == "belief" { " (from the last scan)" } else { "" },
         );
         let final_surface = if dir.join(outputs::FINAL_SURFACE_NPY).exists() {

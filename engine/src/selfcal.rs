@@ -457,12 +457,18 @@ mod tests {
     fn the_offset_and_energy_scale_are_recovered_from_rescans() {
         let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
         let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(3, "s", 0));
+        // The estimator models an offset and an energy scale; the plant's own crater
+        // family, heat build-up and incidence loss change the cut volume without changing
+        // the energy, and would be read as a scale, so they are off here.
         let params = PlantParams {
             shape_spread: false,
             rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            incidence: false,
             ..PlantParams::default()
         };
-        let mut plant = Plant::new(z0, params.clone(), laser(), rng_for(7, "plant", 0));
+        let mut plant = Plant::new(z0, params.clone(), laser(), 7);
         let truth = plant.pointing_offset_mm();
         let mut cal = SelfCal::new(&params);
         let mut prev = plant.scan();

@@ -385,7 +385,9 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 pub const TIMING_COLUMNS: [&str; 3] = ["wall_s", "evaluations_per_s", "backend"];
 
 /// Collects every `runs/*/metrics.json` under `out` into `results.csv` (one row per run,
-/// in run order) and `summary.csv` (mean ± sd per configuration); returns the summary rows.
+/// in run order), `summary.csv` (mean ± sd per configuration) and, when both modes ran,
+/// [`PAIRED_CSV`] (feedback − feedforward per design point, paired by seed, with a 95 %
+/// t-interval); returns the summary rows.
 pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
     let runs_dir = out.join("runs");
     let rd = std::fs::read_dir(&runs_dir).map_err(|source| EngineError::ReadScenario {
@@ -439,6 +441,8 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
         "shots",
         "predicted_iou",
         "true_constraint_violations",
+        "collateral_mm3",
+        "max_overcut_mm",
     ];
     let mut by_config: BTreeMap<u64, Vec<&serde_json::Value>> = BTreeMap::new();
     for r in &rows {
@@ -487,8 +491,30 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
             source,
         })?;
     }
+    // Feedback − feedforward per design point, paired by seed (common random numbers).
+    let paired = crate::sweep_paired::paired_differences(&rows, &label_cols);
+    if let Some(first) = paired.first() {
+        let keys: Vec<&String> = first.keys().collect();
+        let mut s = keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(",") + "\n";
+        for r in &paired {
+            s += &(keys
+                .iter()
+                .map(|k| r.get(*k).cloned().unwrap_or_default())
+                .collect::<Vec<_>>()
+                .join(",")
+                + "\n");
+        }
+        std::fs::write(out.join(PAIRED_CSV), s).map_err(|source| EngineError::Write {
+            path: out.join(PAIRED_CSV),
+            source,
+        })?;
+    }
     Ok(summary)
 }
+
+/// The paired feedback − feedforward differences `summarize` writes when the sweep ran
+/// both modes (`sweep_paired::paired_differences`).
+pub const PAIRED_CSV: &str = "paired.csv";
 
 #[cfg(test)]
 mod tests {

@@ -37,7 +37,10 @@ impl RigEstimate {
     /// the OCT's repositioning error.
     pub fn prior(plant: &PlantParams) -> Self {
         let [m, sd] = plant.reposition_mm;
-        let energy_effects = plant.energy_noise || plant.debris_loss_per_shot > 0.0 || plant.rayleigh_range_mm > 0.0;
+        let energy_effects = plant.energy_noise
+            || plant.debris_loss_per_shot > 0.0
+            || plant.rayleigh_range_mm > 0.0
+            || plant.drift_sd_pct_per_min > 0.0;
         RigEstimate {
             offset_mm: [0.0; 2],
             offset_sd_mm: None,

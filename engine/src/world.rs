@@ -132,7 +132,8 @@ pub enum LoopEvent {
     Constraint {
         /// Cells with a finite constraint.
         protected_cells: usize,
-        /// Where it came from: `scene` or `segmented first scan`.
+        /// Where it came from: `declared structures on the first scan` or `segmented first
+        /// scan`.
         source: &'static str,
     },
 }

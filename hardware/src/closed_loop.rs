@@ -15,7 +15,6 @@ use rats_engine::heightfield::{Grid, Heightfield};
 use rats_engine::planner::Evaluator;
 use rats_engine::plant::{Delivery, Plant};
 use rats_engine::rig::{RigConfig, Transform};
-use rats_engine::rng::rng_for;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;
@@ -104,7 +103,7 @@ pub fn start_sim_with(
         scene.z0.clone(),
         opts.plant_params(sc),
         sc.laser(),
-        rng_for(seed, "plant", 0),
+        rats_engine::rng::derive_seed(seed, "plant", 0),
     );
     rig.laser.exposure_s = sc.laser().exposure_s;
     rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;

@@ -130,16 +130,7 @@ impl Scenario {
         let (target, outline) = self.objective_on(&z0, gseed);
         let structures = self.structures(&z0)?;
         let constraint = scene::constraint_from_structures(&grid, &structures, f.constraint.margin_mm);
-        let roi = match f.roi.rect_mm {
-            Some(r) => scene::roi_rect(&grid, r),
-            None => {
-                let mut t = target.clone();
-                for ((t, &c), &z) in t.iter_mut().zip(&constraint).zip(&z0.z_mm) {
-                    *t = t.max(c).min(z);
-                }
-                scene::roi_from_objective(&z0, &t, f.roi.margin_mm)
-            }
-        };
+        let roi = self.roi_on(&z0, &target, &constraint);
         let sc = Scene::new(z0, target, constraint, roi, outline);
         let bad = sc.initial_violations();
         if bad > 0 {
@@ -215,11 +206,32 @@ impl Scenario {
             .collect()
     }
 
-    /// The scene the planner sees when it plans from scans: objective laid on the scanned
-    /// initial surface, raised to the given (scan-derived) constraint, the true ROI.
-    pub fn planning_scene(&self, truth: &Scene, seed: u64, scanned_z0: Heightfield, constraint: Vec<f32>) -> Scene {
-        let (target, outline) = self.objective_on(&scanned_z0, self.geometry_seed(seed));
-        Scene::new(scanned_z0, target, constraint, truth.roi.clone(), outline)
+    /// The region of interest over initial surface `z0` with objective `target` and
+    /// constraint `constraint`: `[roi] rect_mm`, or the footprint of the objective (raised
+    /// to the constraint) dilated by `[roi] margin_mm`.
+    pub fn roi_on(&self, z0: &Heightfield, target: &[f32], constraint: &[f32]) -> Vec<f32> {
+        match self.file.roi.rect_mm {
+            Some(r) => scene::roi_rect(&z0.grid, r),
+            None => {
+                let mut t = target.to_vec();
+                for ((t, &c), &z) in t.iter_mut().zip(constraint).zip(&z0.z_mm) {
+                    *t = t.max(c).min(z);
+                }
+                scene::roi_from_objective(z0, &t, self.file.roi.margin_mm)
+            }
+        }
+    }
+
+    /// The constraint of the scenario's structures as the file declares them, placed on the
+    /// surface `z0` (a `top_below_surface_mm` is measured from `z0`): on a scan, the
+    /// preoperative plan registered to what the rig sees, not to the true tissue.
+    pub fn constraint_on(&self, z0: &Heightfield) -> Result<Vec<f32>> {
+        let structures = self.structures(z0)?;
+        Ok(scene::constraint_from_structures(
+            &z0.grid,
+            &structures,
+            self.file.constraint.margin_mm,
+        ))
     }
 
     fn structure(&self, k: usize, s: &StructureSpec, z0: &Heightfield) -> Result<Structure> {

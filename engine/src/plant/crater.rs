@@ -1,0 +1,161 @@
+//! The plant's crater shapes: one shot's crater as a function of the cross-beam offset.
+//!
+//! The default family, [`CraterFamily::Tapered`], is not the planner's super-Gaussian. At
+//! beam energy `E` (threshold `phi`), with `s = (phi/E)^2`:
+//!
+//! ```text
+//! R(E) = R_hi (1 - s)                 radius where the depth reaches 0
+//! w(E) = w_hi + (1 - w_hi) s          share of R taken by the wall
+//! rho  = r_e / R(E)                   r_e: elliptical cross-beam radius, axes 1 ± e
+//! S    = (1 - f rho^2) * T(rho)       f: floor bowing (crater_floor)
+//! T    = 1 on the floor (rho <= 1 - w), (1 + cos(pi (rho - 1 + w) / w)) / 2 on the wall,
+//!        0 beyond rho = 1
+//! d    = S * A * max(0, E_cell - phi) along the beam
+//! ```
+//!
+//! `E_cell` is the energy reaching that surface element (the beam's, less the incidence
+//! loss). The raised cosine rounds both the rim and the foot of the wall; the wall slopes
+//! over `w R`; at low energy (`s → 1`) the crater narrows and turns into a bowl, at high
+//! energy it is a wide flat floor with steep walls. This follows Table II: the fits at 30 %
+//! duty give P ≈ 3 and sigma ≈ 0.40 mm, at 50–90 % P ≈ 9–24 and sigma ≈ 0.49–0.54 mm; the
+//! shipped `R_hi, w_hi, f, A` were chosen so that super-Gaussian fits of these craters
+//! (with `fit::fit_crater`, as the paper fitted its own) land in those ranges; a test in
+//! `super::tests` checks it.
+
+use super::params::CraterFamily;
+use crate::lti::LtiParams;
+
+/// One shot's crater: the family and its (per-shot drawn) parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CraterShape {
+    /// The family.
+    pub family: CraterFamily,
+    /// `tapered`: axis depth per joule above threshold (mm/J).
+    pub a_mm_per_j: f64,
+    /// `tapered`: `R_hi` (mm).
+    pub radius_hi_mm: f64,
+    /// `tapered`: `w_hi`.
+    pub wall: f64,
+    /// `tapered`: floor bowing `f`.
+    pub floor: f64,
+    /// `model`: the super-Gaussian's parameters (phi included, for both families).
+    pub lti: LtiParams,
+    /// Footprint ellipticity `e` (axes `1 + e`, `1 - e`).
+    pub ellipticity: f64,
+    /// Orientation of the `1 + e` axis about the beam (rad).
+    pub ellipse_angle_rad: f64,
+}
+
+impl CraterShape {
+    /// `s = (phi/E)^2`, or `None` below threshold.
+    fn s(&self, e_j: f64) -> Option<f64> {
+        (e_j > self.lti.phi_j).then(|| (self.lti.phi_j / e_j).powi(2))
+    }
+
+    /// The largest cross-beam distance (mm) at which a shot of beam energy `e_j` cuts.
+    pub fn reach_mm(&self, e_j: f64) -> f64 {
+        let Some(s) = self.s(e_j) else { return 0.0 };
+        let r = match self.family {
+            CraterFamily::Tapered => self.radius_hi_mm * (1.0 - s),
+            CraterFamily::Model => self.lti.radius_mm(e_j),
+        };
+        r * (1.0 + self.ellipticity)
+    }
+
+    /// The largest depth (mm) a shot of beam energy `e_j` cuts along the beam.
+    pub fn max_depth_mm(&self, e_j: f64) -> f64 {
+        match self.family {
+            CraterFamily::Tapered => self.a_mm_per_j * (e_j - self.lti.phi_j).max(0.0),
+            CraterFamily::Model => self.lti.center_depth_mm(e_j),
+        }
+    }
+
+    /// Depth along the beam (mm) at cross-beam offset `(a, b)` (mm, in the beam's frame
+    /// before the ellipse's rotation) of a shot of beam energy `e_beam_j`, where the
+    /// surface element receives `e_cell_j`.
+    pub fn depth_mm(&self, a: f64, b: f64, e_beam_j: f64, e_cell_j: f64) -> f64 {
+        let Some(s) = self.s(e_beam_j) else { return 0.0 };
+        let (c, sn) = (self.ellipse_angle_rad.cos(), self.ellipse_angle_rad.sin());
+        let (u, v) = (c * a + sn * b, -sn * a + c * b);
+        let r2 = (u / (1.0 + self.ellipticity)).powi(2) + (v / (1.0 - self.ellipticity)).powi(2);
+        let phi = self.lti.phi_j;
+        match self.family {
+            CraterFamily::Tapered => {
+                let big_r = self.radius_hi_mm * (1.0 - s);
+                let rho = r2.sqrt() / big_r;
+                if rho >= 1.0 {
+                    return 0.0;
+                }
+                let w = self.wall + (1.0 - self.wall) * s;
+                let taper = if rho <= 1.0 - w {
+                    1.0
+                } else {
+                    0.5 * (1.0 + (std::f64::consts::PI * (rho - 1.0 + w) / w).cos())
+                };
+                (1.0 - self.floor * rho * rho) * taper * self.a_mm_per_j * (e_cell_j - phi).max(0.0)
+            }
+            CraterFamily::Model => {
+                let l = &self.lti;
+                let q = r2 / (2.0 * l.sigma_mm * l.sigma_mm);
+                l.a_mm_per_j * (e_cell_j * (-q.powf(l.p)).exp() - phi).max(0.0)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tapered() -> CraterShape {
+        CraterShape {
+            family: CraterFamily::Tapered,
+            a_mm_per_j: 0.34,
+            radius_hi_mm: 0.75,
+            wall: 0.2,
+            floor: 0.1,
+            lti: LtiParams::default(),
+            ellipticity: 0.0,
+            ellipse_angle_rad: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_tapered_crater_has_a_rounded_rim_a_sloped_wall_and_narrows_at_low_energy() {
+        let c = tapered();
+        let e = 10.0;
+        let d = |r: f64| c.depth_mm(r, 0.0, e, e);
+        let axis = d(0.0);
+        assert!((axis - 0.34 * (10.0 - 1.939)).abs() < 1e-12);
+        // Monotone from the axis to the rim, and zero beyond the reach.
+        let rs: Vec<f64> = (0..=100).map(|k| k as f64 * c.reach_mm(e) / 100.0).collect();
+        assert!(rs.windows(2).all(|w| d(w[1]) <= d(w[0]) + 1e-12));
+        assert_eq!(d(c.reach_mm(e) + 1e-9), 0.0);
+        // Rounded rim: the slope vanishes as the wall meets the surface; sloped wall: the
+        // depth halves well inside the rim.
+        let rim = c.reach_mm(e);
+        let slope_at_rim = (d(rim - 1e-3) - d(rim - 2e-3)).abs() / 1e-3;
+        let mid_wall_slope = axis / (0.2 * rim);
+        assert!(slope_at_rim < 0.05 * mid_wall_slope, "{slope_at_rim}");
+        // Low energy: a narrower bowl than the planner's near-cylinder.
+        let lo = 3.5;
+        let model = LtiParams::default();
+        assert!(c.reach_mm(lo) < 0.85 * model.radius_mm(lo), "{}", c.reach_mm(lo));
+        assert!(c.reach_mm(10.0) > model.radius_mm(10.0), "wider at high energy");
+        // A surface element receiving less energy is cut less.
+        assert!(c.depth_mm(0.0, 0.0, e, 0.8 * e) < 0.8 * axis);
+    }
+
+    #[test]
+    fn an_elliptical_footprint_reaches_further_along_its_long_axis() {
+        let c = CraterShape {
+            ellipticity: 0.1,
+            ellipse_angle_rad: std::f64::consts::FRAC_PI_2,
+            ..tapered()
+        };
+        let r = 0.95 * tapered().reach_mm(10.0);
+        // Long axis along y (rotated by 90°).
+        assert!(c.depth_mm(0.0, r, 10.0, 10.0) > 0.0);
+        assert_eq!(c.depth_mm(r, 0.0, 10.0, 10.0), 0.0);
+    }
+}

@@ -1,0 +1,453 @@
+use super::*;
+use crate::heightfield::Grid;
+use crate::kernels::{self, GridInfo, KernelShot, Model};
+use crate::lti::LtiParams;
+
+fn laser() -> Laser {
+    Laser {
+        lti: LtiParams::default(),
+        exposure_s: 1.5,
+    }
+}
+
+fn shot(x: f64) -> Shot {
+    Shot {
+        x_mm: x,
+        y_mm: 0.0,
+        z_mm: 0.0,
+        tilt_x_rad: 0.0,
+        tilt_y_rad: 0.0,
+        duty_pct: 50.0, // 6.75 J
+    }
+}
+
+/// Removed volume (mm³) of `after` below `before`.
+fn removed(before: &Heightfield, after: &Heightfield) -> f64 {
+    let a = before.grid.cell_area_mm2();
+    before
+        .z_mm
+        .iter()
+        .zip(&after.z_mm)
+        .map(|(b, z)| (b - z).max(0.0) as f64 * a)
+        .sum()
+}
+
+#[test]
+fn debris_dims_each_shot_until_the_window_is_cleaned() {
+    let g = Grid::centered(60, 20, 0.1, [0.0, 0.0]);
+    let p = PlantParams {
+        debris_loss_per_shot: 0.03,
+        clean_every: 3,
+        ..PlantParams::ideal()
+    };
+    let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 1);
+    let t: Vec<f64> = (0..7)
+        .map(|k| plant.fire(&shot(-2.5 + 0.8 * k as f64)).unwrap().transmission)
+        .collect();
+    let want = [1.0, 0.97, 0.9409, 1.0, 0.97, 0.9409, 1.0];
+    for (a, b) in t.iter().zip(want) {
+        assert!((a - b).abs() < 1e-12, "{t:?}");
+    }
+}
+
+#[test]
+fn ideal_plant_cuts_what_the_planners_kernel_predicts() {
+    // Tilted shots on an uneven surface: the plant's own cut with every effect off agrees
+    // with kernels::apply_shot (f32, polynomial profile) to within 1e-4 mm.
+    let g = Grid::centered(50, 50, 0.1, [0.0, 0.0]);
+    let z0 = Heightfield::from_fn(g, |x, y| (0.1 * (1.3 * x).sin() * (0.7 * y).cos()) as f32);
+    let mut plant = Plant::new(z0.clone(), PlantParams::ideal(), laser(), 1);
+    let mut model = z0.clone();
+    let lti = LtiParams::default();
+    for (k, (x, tx, ty, duty)) in [
+        (0.0, 0.0, 0.0, 50.0),
+        (0.4, 0.1, -0.05, 70.0),
+        (-0.5, -0.12, 0.08, 35.0),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let s = Shot {
+            x_mm: x,
+            y_mm: 0.2 * k as f64,
+            z_mm: model.sample(x, 0.2 * k as f64) as f64,
+            tilt_x_rad: tx,
+            tilt_y_rad: ty,
+            duty_pct: duty,
+        };
+        let f = plant.fire(&s).unwrap();
+        assert_eq!((f.x_mm, f.heat_gain), (x as f32, 1.0));
+        let ks = KernelShot::of(&s, &laser()).unwrap();
+        let (lo, hi) = model.min_max();
+        kernels::apply_shot(&GridInfo::from(&g), &Model::from(&lti), &mut model.z_mm, &ks, lo, hi);
+    }
+    let worst = plant
+        .surface
+        .z_mm
+        .iter()
+        .zip(&model.z_mm)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "{worst}");
+    assert!(removed(&z0, &plant.surface) > 1.0);
+    assert_eq!(plant.scan(), plant.surface, "an ideal scan is exact");
+}
+
+#[test]
+fn the_default_plant_is_not_the_planner() {
+    // Same shot, default plant without noise: the crater differs from the model's both
+    // ways — less than 0.9 of its volume at low energy (a narrower bowl), more than 1.05 at
+    // high energy (a wider crater).
+    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
+    let quiet = PlantParams {
+        energy_noise: false,
+        shape_spread: false,
+        crater_ellipticity_sd: 0.0,
+        pointing_mm: [0.0, 0.0],
+        pointing_jitter_mm: 0.0,
+        rayleigh_range_mm: 0.0,
+        debris_loss_per_shot: 0.0,
+        heat_gain: 0.0,
+        drift_sd_pct_per_min: 0.0,
+        ..PlantParams::default()
+    };
+    let volume = |p: &PlantParams, duty: f64| {
+        let z0 = Heightfield::flat(g, 0.0);
+        let mut plant = Plant::new(z0.clone(), p.clone(), laser(), 3);
+        plant
+            .fire(&Shot {
+                duty_pct: duty,
+                ..shot(0.0)
+            })
+            .unwrap();
+        removed(&z0, &plant.surface)
+    };
+    let ideal = PlantParams::ideal();
+    let (lo_p, lo_m) = (volume(&quiet, 30.0), volume(&ideal, 30.0));
+    let (hi_p, hi_m) = (volume(&quiet, 90.0), volume(&ideal, 90.0));
+    assert!(lo_p < 0.9 * lo_m, "30 %: plant {lo_p} vs model {lo_m}");
+    assert!(hi_p > 1.05 * hi_m, "90 %: plant {hi_p} vs model {hi_m}");
+}
+
+#[test]
+fn a_tilted_beam_shifts_the_crater_along_its_direction() {
+    // A 10° tilt about y (v_x = -sin 10°) at 90 %: every ablated point moves by d sin(10°)
+    // toward -x. Seen from above, the deep floor's +x edge comes in by the floor's shift
+    // D sin(10°) (the trailing wall becomes a ramp); the floor moved under the -x rim is
+    // hidden beneath the overhang, so the heightfield's -x edge stays near the rim.
+    let g = Grid::centered(80, 60, 0.025, [0.0, 0.0]);
+    let base = PlantParams {
+        crater: CraterFamily::Tapered,
+        ..PlantParams::ideal()
+    };
+    let tilt = 10f64.to_radians();
+    let floor_edges = |p: PlantParams| {
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 1);
+        plant
+            .fire(&Shot {
+                tilt_y_rad: tilt,
+                duty_pct: 90.0,
+                ..shot(0.0)
+            })
+            .unwrap();
+        let d = 0.338 * (10.03 - 1.939);
+        let deep: Vec<f64> = (0..g.len())
+            .filter(|&i| -plant.surface.z_mm[i] as f64 > 0.85 * d * tilt.cos())
+            .map(|i| g.x_mm(i % g.nx))
+            .collect();
+        let lo = deep.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = deep.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (lo, hi, d)
+    };
+    let (lo_off, hi_off, d) = floor_edges(base.clone());
+    let (lo_on, hi_on, _) = floor_edges(PlantParams {
+        tilt_shift: true,
+        ..base
+    });
+    let want = d * tilt.sin();
+    let moved = hi_off - hi_on;
+    assert!(
+        (moved - want).abs() < 0.15 * want + 2.0 * g.spacing_mm,
+        "{moved} vs {want}"
+    );
+    assert!(lo_on <= lo_off && lo_off - lo_on < 0.15, "{lo_on} vs {lo_off}");
+}
+
+#[test]
+fn fluence_falls_with_incidence_on_a_sloped_surface() {
+    let g = Grid::centered(60, 60, 0.05, [0.0, 0.0]);
+    let slope = 30f64.to_radians().tan();
+    let z0 = Heightfield::from_fn(g, |x, _| (slope * x) as f32);
+    let depth_at_axis = |incidence: bool| {
+        let p = PlantParams {
+            incidence,
+            ..PlantParams::ideal()
+        };
+        let mut plant = Plant::new(z0.clone(), p, laser(), 1);
+        plant
+            .fire(&Shot {
+                duty_pct: 70.0,
+                ..shot(0.0)
+            })
+            .unwrap();
+        (z0.sample(0.0, 0.0) - plant.surface.sample(0.0, 0.0)) as f64
+    };
+    let (on, off) = (depth_at_axis(true), depth_at_axis(false));
+    let e = 8.29;
+    let want = (e * 30f64.to_radians().cos() - 1.939) / (e - 1.939);
+    assert!((on / off - want).abs() < 0.03, "{} vs {want}", on / off);
+}
+
+#[test]
+fn heat_builds_up_when_shots_repeat_nearby_and_decays_with_time() {
+    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
+    let p = PlantParams {
+        heat_gain: 0.5,
+        ..PlantParams::ideal()
+    };
+    let second = |wait_s: f64, dx: f64| {
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 1);
+        assert_eq!(plant.fire(&shot(0.0)).unwrap().heat_gain, 1.0, "a cold start");
+        plant.wait(wait_s);
+        plant.fire(&shot(dx)).unwrap().heat_gain
+    };
+    let soon = second(0.0, 0.0);
+    // One shot period (3 s) later, at the same spot: (E/E_max)(s0²/s²)^1.5 with s0 = 0.4 mm,
+    // s² = s0² + 2 · 0.14 · 3.
+    let s0: f64 = 0.16;
+    let h = 6.75 / LtiParams::default().e_max_j * (s0 / (s0 + 2.0 * 0.14 * 3.0)).powf(1.5);
+    assert!((soon - (1.0 + 0.5 * h)).abs() < 1e-12, "{soon}");
+    assert!(soon > 1.01);
+    assert!(second(20.0, 0.0) < 1.0 + 0.3 * (soon - 1.0), "decays with time");
+    assert!(second(0.0, 2.5) < 1.0 + 0.3 * (soon - 1.0), "decays with distance");
+    let off = PlantParams {
+        heat_gain: 0.0,
+        ..p.clone()
+    };
+    let mut plant = Plant::new(Heightfield::flat(g, 0.0), off, laser(), 1);
+    plant.fire(&shot(0.0)).unwrap();
+    assert_eq!(plant.fire(&shot(0.0)).unwrap().heat_gain, 1.0);
+}
+
+#[test]
+fn energy_drift_goes_both_ways_and_stays_bounded() {
+    let g = Grid::centered(20, 20, 0.1, [0.0, 0.0]);
+    let p = PlantParams {
+        drift_sd_pct_per_min: 0.5,
+        drift_max_pct: 5.0,
+        ..PlantParams::ideal()
+    };
+    let factors: Vec<f64> = (0..40)
+        .map(|seed| {
+            let mut plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), seed);
+            plant.wait(600.0);
+            plant.drift_factor()
+        })
+        .collect();
+    assert!(
+        factors.iter().any(|f| *f > 1.01) && factors.iter().any(|f| *f < 0.99),
+        "{factors:?}"
+    );
+    assert!(factors.iter().all(|f| (0.95 - 1e-12..=1.05 + 1e-12).contains(f)));
+    let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 4);
+    plant.wait(60.0);
+    let f = plant.drift_factor();
+    let d = plant.fire(&shot(0.0)).unwrap();
+    assert!(
+        (d.delivered_j - 6.75 * f).abs() < 1e-9,
+        "{} vs {}",
+        d.delivered_j,
+        6.75 * f
+    );
+}
+
+#[test]
+fn bias_none_is_a_zero_mean_control_and_the_rig_bias_is_not() {
+    let g = Grid::centered(80, 20, 0.1, [0.0, 0.0]);
+    let mean_ratio = |p: PlantParams| {
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 9);
+        for k in 0..300 {
+            plant.fire(&shot(-3.5 + (k % 8) as f64)).unwrap();
+        }
+        plant.energy_scale()
+    };
+    let none = PlantParams {
+        bias: Bias::None,
+        ..PlantParams::default()
+    };
+    let e = none.effective();
+    assert_eq!(
+        (
+            e.crater,
+            e.pointing_mm,
+            e.debris_loss_per_shot,
+            e.heat_gain,
+            e.tilt_shift,
+            e.incidence
+        ),
+        (CraterFamily::Model, [0.0, 0.0], 0.0, 0.0, false, false)
+    );
+    assert!(
+        e.energy_noise && e.shape_spread && e.speckle_sd_mm > 0.0,
+        "the noise stays"
+    );
+    let r = mean_ratio(none);
+    assert!((r - 1.0).abs() < 0.003, "{r}");
+    assert!(mean_ratio(PlantParams::default()) < 0.97, "debris dims the default rig");
+    // The model family's spread is symmetric: the mean drawn P is the nominal one.
+    let model = PlantParams {
+        crater: CraterFamily::Model,
+        ..PlantParams::default()
+    };
+    let plant = Plant::new(Heightfield::flat(g, 0.0), model, laser(), 1);
+    let m = (0..4000).map(|k| plant.shape(k).lti.p).sum::<f64>() / 4000.0;
+    assert!((m - LtiParams::default().p).abs() < 0.3, "{m}");
+}
+
+#[test]
+fn feedforward_and_feedback_see_the_same_draws_at_each_shot() {
+    // Common random numbers: the draws of shot k do not depend on the scans between shots.
+    let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
+    let p = PlantParams {
+        drift_sd_pct_per_min: 0.0, // drift and heat depend on the clock, which scans move
+        heat_gain: 0.0,
+        ..PlantParams::default()
+    };
+    let mut ff = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 5);
+    let mut fb = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 5);
+    assert_eq!(ff.pointing_offset_mm(), fb.pointing_offset_mm());
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    for k in 0..12 {
+        let s = shot(-2.0 + 0.35 * k as f64);
+        a.push(ff.fire(&s).unwrap());
+        if k % 3 == 2 {
+            fb.scan();
+        }
+        b.push(fb.fire(&s).unwrap());
+    }
+    assert_eq!(a, b);
+    // Scan j has the same noise whenever it is taken.
+    let (mut x, mut y) = (
+        Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 5),
+        Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 5),
+    );
+    x.fire(&shot(0.0)).unwrap();
+    let sx = x.scan();
+    let sy = y.scan();
+    let flat_far = g.index(2, 2);
+    assert_eq!(sx.z_mm[flat_far], sy.z_mm[flat_far], "same speckle on untouched tissue");
+    let other = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 6).scan();
+    assert_ne!(other.z_mm[flat_far], sy.z_mm[flat_far]);
+}
+
+#[test]
+fn defocus_and_energy_noise_weaken_deep_shots_on_average() {
+    let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
+    let p = PlantParams {
+        rayleigh_range_mm: 2.0,
+        energy_noise: true,
+        ..PlantParams::ideal()
+    };
+    let mut deep = Plant::new(Heightfield::flat(g, -2.0), p, laser(), 2);
+    let f = deep
+        .fire(&Shot {
+            z_mm: -2.0,
+            ..shot(0.0)
+        })
+        .unwrap();
+    // dz = 2 mm = z_R: fluence halves.
+    assert!((f.delivered_j / 6.75 - 0.5).abs() < 0.02, "{}", f.delivered_j);
+}
+
+#[test]
+fn scan_adds_speckle_of_the_set_size_and_shifts_the_surface() {
+    let g = Grid::centered(80, 80, 0.1, [0.0, 0.0]);
+    let z0 = Heightfield::from_fn(g, |x, _| (0.1 * x) as f32);
+    let p = PlantParams {
+        speckle_sd_mm: 0.02,
+        reposition_mm: [0.2, 0.0],
+        ..PlantParams::ideal()
+    };
+    let mut plant = Plant::new(z0.clone(), p, laser(), 3);
+    let s = plant.scan();
+    let d: Vec<f64> = s.z_mm.iter().zip(&z0.z_mm).map(|(a, b)| (a - b) as f64).collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    let sd = (d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+    // A 0.2 mm lateral shift on a 0.1 slope moves heights by at most 0.02 mm.
+    assert!(mean.abs() <= 0.021 && mean.abs() > 1e-4, "mean {mean}");
+    assert!((sd - 0.02).abs() < 0.002, "sd {sd}");
+    assert_ne!(plant.scan(), s, "every scan has its own noise");
+}
+
+/// The fitted super-Gaussian parameters of the default plant's craters (P free, as the
+/// paper fitted), at Table II's duty cycles with Table II's three trials each — repeated
+/// over 4 sessions: `(duty, A, sigma, P)`.
+fn fitted_table_ii() -> Vec<(f64, f64, f64, f64)> {
+    fitted_table_ii_with(PlantParams::default())
+}
+
+fn fitted_table_ii_with(base: PlantParams) -> Vec<(f64, f64, f64, f64)> {
+    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
+    let p = PlantParams {
+        energy_noise: false,
+        pointing_mm: [0.0, 0.0],
+        pointing_jitter_mm: 0.0,
+        rayleigh_range_mm: 0.0,
+        debris_loss_per_shot: 0.0,
+        heat_gain: 0.0,
+        drift_sd_pct_per_min: 0.0,
+        ..base
+    };
+    let mut out = Vec::new();
+    for session in 0..4u64 {
+        for (k, duty) in [30.0, 50.0, 70.0, 90.0].into_iter().enumerate() {
+            for trial in 0..3u64 {
+                let z0 = Heightfield::flat(g, 0.0);
+                let mut plant = Plant::new(z0, p.clone(), laser(), 100 + session);
+                plant.shots = (k as u64) * 3 + trial; // the trial's own shape draw
+                plant
+                    .fire(&Shot {
+                        duty_pct: duty,
+                        ..shot(0.0)
+                    })
+                    .unwrap();
+                let pts: Vec<[f64; 3]> = (0..g.len())
+                    .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
+                    .collect();
+                let e = laser().energy_from_duty(duty).unwrap();
+                let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Free, "plant").unwrap();
+                out.push((duty, f.a_mm_per_j, f.sigma_mm, f.p));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn super_gaussian_fits_of_the_plants_craters_look_like_table_ii() {
+    let rows = fitted_table_ii();
+    let stats = |v: Vec<f64>| {
+        let n = v.len() as f64;
+        let m = v.iter().sum::<f64>() / n;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
+    };
+    let col = |f: &dyn Fn(&(f64, f64, f64, f64)) -> f64, duty: Option<f64>| {
+        stats(rows.iter().filter(|r| duty.is_none_or(|d| r.0 == d)).map(f).collect())
+    };
+    let (a, a_sd) = col(&|r| r.1, None);
+    let (s, s_sd) = col(&|r| r.2, None);
+    let (p, p_sd) = col(&|r| r.3, None);
+    let (s30, _) = col(&|r| r.2, Some(30.0));
+    let (p30, _) = col(&|r| r.3, Some(30.0));
+    let (p_hi, _) = stats(rows.iter().filter(|r| r.0 > 40.0).map(|r| r.3).collect());
+    let msg = format!("A {a:.3}±{a_sd:.3} sigma {s:.3}±{s_sd:.3} P {p:.2}±{p_sd:.2}; 30 %: sigma {s30:.3} P {p30:.2}; 50-90 %: P {p_hi:.2}");
+    eprintln!("{msg}");
+    // Table II: A 0.334 ± 0.048, sigma 0.473 ± 0.054, P 12.73 ± 7.52; at 30 % sigma 0.40,
+    // P 3.0; at 50–90 % P 9–24.
+    assert!((a - 0.334).abs() < 0.03 && (s - 0.473).abs() < 0.03, "{msg}");
+    assert!((0.5 * 0.048..2.0 * 0.048).contains(&a_sd), "{msg}");
+    assert!((0.5 * 0.054..2.0 * 0.054).contains(&s_sd), "{msg}");
+    assert!((6.0..20.0).contains(&p) && p_sd > 3.0, "{msg}");
+    assert!(s30 < 0.45 && p30 < 6.0 && p_hi > 8.0, "{msg}");
+}

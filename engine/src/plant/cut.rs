@@ -7,7 +7,9 @@
 //! original points landing on it: the roots `s` of `s = |v_xy| d(p - s u)` (`u` the unit
 //! lateral direction of `v`), found by a scan over `[0, |v_xy| d_max]` and bisection; where
 //! several land (steep walls), the highest, and never above the column's old height
-//! (ablation removes material). Without it `q = p`, as the planner's model has it.
+//! (ablation removes material). Without it `q = p`, as the planner's model has it. A
+//! heightfield holds one height per column, so material a tilted shot removes beneath an
+//! overhanging rim is not represented: the column keeps its top, as an OCT would see it.
 //!
 //! With `incidence`, the energy reaching a surface element is the beam's times
 //! `|v · n|`, `n` the element's normal from central differences of the surface before

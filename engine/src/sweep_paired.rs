@@ -57,7 +57,13 @@ pub fn mean_ci(d: &[f64]) -> (f64, f64, f64) {
 /// Design points with no seed run in both modes are left out.
 pub fn paired_differences(rows: &[Value], label_cols: &[String]) -> Vec<BTreeMap<String, String>> {
     let labels: Vec<&String> = label_cols.iter().filter(|c| c.as_str() != "mode").collect();
-    let key = |r: &Value| -> Vec<String> { labels.iter().map(|c| r[c.as_str()].to_string()).collect() };
+    // A swept field's value as text: strings as themselves (a TOML string field arrives as
+    // the JSON string `"\"none\""`; its JSON form would keep the escapes), the rest as JSON.
+    let text = |v: &Value| match v {
+        Value::String(s) => s.trim_matches('"').to_string(),
+        v => v.to_string(),
+    };
+    let key = |r: &Value| -> Vec<String> { labels.iter().map(|c| text(&r[c.as_str()])).collect() };
     // design point → seed → (feedforward, feedback)
     type Pair<'a> = (Option<&'a Value>, Option<&'a Value>);
     let mut groups: BTreeMap<Vec<String>, BTreeMap<u64, Pair>> = BTreeMap::new();
@@ -78,7 +84,7 @@ pub fn paired_differences(rows: &[Value], label_cols: &[String]) -> Vec<BTreeMap
         }
         let mut row = BTreeMap::new();
         for (c, v) in labels.iter().zip(&k) {
-            row.insert((*c).clone(), v.trim_matches('"').replace(',', ";"));
+            row.insert((*c).clone(), v.replace(',', ";"));
         }
         row.insert("pairs".to_string(), pairs.len().to_string());
         for m in PAIRED_METRICS {
@@ -99,6 +105,22 @@ pub fn paired_differences(rows: &[Value], label_cols: &[String]) -> Vec<BTreeMap
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_string_field_is_written_without_quotes_or_escapes() {
+        let row = |mode: &str, seed: u64, iou: f64| serde_json::json!({"mode": mode, "seed": seed, "iou": iou, "plant.bias": "\"none\"", "scenario": "s"});
+        let rows = vec![
+            row("feedforward", 1, 0.5),
+            row("feedback", 1, 0.6),
+            row("feedforward", 2, 0.5),
+            row("feedback", 2, 0.7),
+        ];
+        let cols: Vec<String> = ["mode", "plant.bias", "scenario"].map(String::from).to_vec();
+        let p = paired_differences(&rows, &cols);
+        assert_eq!(p.len(), 1);
+        assert_eq!(p[0]["plant.bias"], "none");
+        assert_eq!(p[0]["scenario"], "s");
+    }
 
     #[test]
     fn t_quantiles_match_the_table_and_approach_the_normal() {

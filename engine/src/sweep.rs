@@ -475,41 +475,30 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
         }
         summary.push(row);
     }
-    if let Some(first) = summary.first() {
-        let keys: Vec<&String> = first.keys().collect();
-        let mut s = keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(",") + "\n";
-        for r in &summary {
-            s += &(keys
-                .iter()
-                .map(|k| r.get(*k).cloned().unwrap_or_default())
-                .collect::<Vec<_>>()
-                .join(",")
-                + "\n");
-        }
-        std::fs::write(out.join("summary.csv"), s).map_err(|source| EngineError::Write {
-            path: out.join("summary.csv"),
-            source,
-        })?;
-    }
+    write_table(&out.join("summary.csv"), &summary)?;
     // Feedback − feedforward per design point, paired by seed (common random numbers).
     let paired = crate::sweep_paired::paired_differences(&rows, &label_cols);
-    if let Some(first) = paired.first() {
-        let keys: Vec<&String> = first.keys().collect();
-        let mut s = keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(",") + "\n";
-        for r in &paired {
-            s += &(keys
-                .iter()
-                .map(|k| r.get(*k).cloned().unwrap_or_default())
-                .collect::<Vec<_>>()
-                .join(",")
-                + "\n");
-        }
-        std::fs::write(out.join(PAIRED_CSV), s).map_err(|source| EngineError::Write {
-            path: out.join(PAIRED_CSV),
-            source,
-        })?;
-    }
+    write_table(&out.join(PAIRED_CSV), &paired)?;
     Ok(summary)
+}
+
+/// Writes `rows` (all with the first row's columns) as CSV at `path`; nothing when empty.
+fn write_table(path: &Path, rows: &[BTreeMap<String, String>]) -> Result<()> {
+    let Some(first) = rows.first() else { return Ok(()) };
+    let keys: Vec<&String> = first.keys().collect();
+    let mut s = keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(",") + "\n";
+    for r in rows {
+        s += &(keys
+            .iter()
+            .map(|k| r.get(*k).cloned().unwrap_or_default())
+            .collect::<Vec<_>>()
+            .join(",")
+            + "\n");
+    }
+    std::fs::write(path, s).map_err(|source| EngineError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// The paired feedback − feedforward differences `summarize` writes when the sweep ran

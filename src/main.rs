@@ -20,6 +20,7 @@ mod rig_cmd;
 mod run_cmd;
 mod scan_cmd;
 mod sweep_cmd;
+mod table3_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -66,6 +67,9 @@ enum Command {
     Scan(scan_cmd::ScanArgs),
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench(bench_cmd::BenchArgs),
+    /// The paper's Table III (square_well, feedforward and feedback, both planner
+    /// presets, seeds 1..=N) beside the paper's rows, with table3.png.
+    Table3(table3_cmd::Table3Args),
 }
 
 fn main() -> ExitCode {
@@ -97,5 +101,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Calibrate(a) => calibrate_cmd::run(a),
         Command::Scan(a) => scan_cmd::run(a),
         Command::Bench(a) => bench_cmd::cmd_bench(a),
+        Command::Table3(a) => table3_cmd::cmd_table3(a),
     }
 }

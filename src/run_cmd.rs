@@ -49,6 +49,10 @@ pub struct RunArgs {
     /// Seed of every random choice of the run.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Planner preset (`default`, or `reference`: the reference code's choices, SPEC §6);
+    /// the scenario's own `[planner]` fields still apply on top.
+    #[arg(long, value_name = "NAME")]
+    preset: Option<String>,
     /// Output folder (metrics.json, shots.csv, progress.csv, surfaces, report.png).
     /// Default: rats-out/<scenario>-<mode>-seed<N>[-<rig>].
     #[arg(long)]
@@ -93,7 +97,12 @@ fn progress_bar(max_shots: usize, prefix: String) -> ProgressBar {
 
 /// `rats run`.
 pub fn cmd_run(a: RunArgs) -> Result<()> {
-    let sc = Scenario::resolve(a.scenario.as_deref().unwrap_or("square_well"))?;
+    let overrides: Vec<_> = a
+        .preset
+        .iter()
+        .map(|p| ("planner.preset".to_string(), toml::Value::String(p.clone())))
+        .collect();
+    let sc = Scenario::resolve_with(a.scenario.as_deref().unwrap_or("square_well"), &overrides)?;
     let mode = ModeArg::or_scenario(a.mode, &sc);
     if a.rig == Some(RigKind::Lab) && a.ideal {
         bail!("--ideal: the lab rig's plant is the real tissue; --ideal applies to simulations only");

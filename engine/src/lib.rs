@@ -70,6 +70,7 @@ pub mod shot;
 pub mod sweep;
 pub mod sweep_paired;
 pub mod sweep_plot;
+pub mod table3;
 pub mod tree;
 pub mod uncertainty;
 pub mod world;

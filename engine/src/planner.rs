@@ -114,6 +114,42 @@ impl Default for PlannerParams {
     }
 }
 
+/// Named sets of planner defaults (`[planner] preset = "…"`); fields set beside `preset`
+/// override it.
+pub const PRESETS: [&str; 2] = ["default", "reference"];
+
+impl PlannerParams {
+    /// The defaults of a named preset, or `None` for an unknown name:
+    ///
+    /// - `default`: this engine's choices ([`PlannerParams::default`]);
+    /// - `reference`: mirrors the reference code (SPEC §6) — node weights
+    ///   `max((C_max - C)^6, 1e-6)` on raw costs, 10 000 samples per search with rejected
+    ///   ones counted (`nodes = 10000`, `max_evaluations_factor = 1`), no per-shot depth
+    ///   cap, so the energies are its 100 values on `(phi, E_max]` with Table I's maximum
+    ///   energy, no finishing layer, the whole best branch executed (`horizon` = `nodes`;
+    ///   feedback still rescans every `rescan_every` shots), no regrown tree, the nominal
+    ///   model only (`robust_samples = 1`). Batched evaluation stays (it does not change
+    ///   what a search finds, only how fast).
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "default" => Some(PlannerParams::default()),
+            "reference" => Some(PlannerParams {
+                nodes: 10_000,
+                max_evaluations_factor: 1,
+                node_weight_power: 6.0,
+                normalize_node_weight: false,
+                max_shot_depth_mm: 0.0,
+                finish_layer_mm: 0.0,
+                horizon: 10_000,
+                stall_growth: 1,
+                robust_samples: 1,
+                ..PlannerParams::default()
+            }),
+            _ => None,
+        }
+    }
+}
+
 /// Most nodes a tree may hold, a regrown one (`nodes × stall_growth`) included: 4 million
 /// (64 bytes each on both backends, ~270 MB with the draw weights). The default tree has
 /// 10 000; a scenario asking for more than this ceiling would fail an allocation mid-run.

@@ -106,8 +106,15 @@ impl Sweep {
     /// Reads and validates a sweep file: every configuration's scenario is built and
     /// checked before any run starts.
     pub fn from_path(path: &Path) -> Result<Self> {
-        let src = path.display().to_string();
         let text = crate::input::read_text(path, crate::input::MAX_CONFIG_BYTES, "a sweep file")?;
+        let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        Self::from_text(&text, &path.display().to_string(), &base_dir)
+    }
+
+    /// [`Sweep::from_path`] on a sweep's text: `src` names it in errors, `base_dir` is the
+    /// folder its `scenario` path resolves against.
+    pub fn from_text(text: &str, src: &str, base_dir: &Path) -> Result<Self> {
+        let src = src.to_string();
         let parse = |m: String| EngineError::ParseScenario {
             path: src.clone(),
             message: m,
@@ -118,8 +125,7 @@ impl Sweep {
             value,
             reason,
         };
-        let f: SweepFile = toml::from_str(&text).map_err(|e| parse(e.to_string().trim_end().into()))?;
-        let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let f: SweepFile = toml::from_str(text).map_err(|e| parse(e.to_string().trim_end().into()))?;
         let scenario_path = base_dir.join(&f.scenario);
         let base = if scenario_path.exists() {
             ScenarioSource::read(&scenario_path)?

@@ -69,10 +69,28 @@ impl Scenario {
 
     /// Parses and validates TOML text; `source` names it in errors.
     pub fn from_toml(text: &str, source: &str, base_dir: PathBuf) -> Result<Self> {
-        let file: ScenarioFile = toml::from_str(text).map_err(|e| EngineError::ParseScenario {
+        let parse_err = |e: &dyn std::fmt::Display| EngineError::ParseScenario {
             path: source.into(),
             message: e.to_string().trim_end().to_string(),
-        })?;
+        };
+        // A `[planner] preset` is expanded on the document first; every other file is
+        // parsed straight into the schema (whose errors name the field, e.g. an integer
+        // beyond TOML's i64 range).
+        let with_preset = toml::from_str::<toml::Table>(text)
+            .ok()
+            .filter(|d| d.get("planner").and_then(|p| p.get("preset")).is_some());
+        let file: ScenarioFile = match with_preset {
+            Some(mut doc) => {
+                expand_planner_preset(&mut doc).map_err(|(value, reason)| EngineError::InvalidField {
+                    path: source.into(),
+                    field: "planner.preset".into(),
+                    value,
+                    reason,
+                })?;
+                doc.try_into().map_err(|e| parse_err(&e))?
+            }
+            None => toml::from_str(text).map_err(|e| parse_err(&e))?,
+        };
         let s = Scenario {
             file,
             source: source.into(),
@@ -406,6 +424,27 @@ impl ScenarioSource {
     }
 }
 
+/// Replaces `[planner] preset = NAME` by the preset's fields, under the fields the table
+/// sets itself ([`PlannerParams::preset`]); the error is `(value, reason)`.
+fn expand_planner_preset(doc: &mut toml::Table) -> std::result::Result<(), (String, String)> {
+    let Some(toml::Value::Table(planner)) = doc.get_mut("planner") else {
+        return Ok(());
+    };
+    let Some(v) = planner.remove("preset") else {
+        return Ok(());
+    };
+    let known = crate::planner::PRESETS.join(", ");
+    let name = v
+        .as_str()
+        .ok_or_else(|| (v.to_string(), format!("must be a string, one of {known}")))?;
+    let params = crate::planner::PlannerParams::preset(name)
+        .ok_or_else(|| (format!("{name:?}"), format!("unknown preset; known: {known}")))?;
+    let mut merged = toml::Table::try_from(&params).map_err(|e| (name.to_string(), e.to_string()))?;
+    merged.extend(std::mem::take(planner));
+    *planner = merged;
+    Ok(())
+}
+
 /// Sets the field at dotted path `dotted` of a TOML document, creating tables on the way;
 /// the error says which part of the path is not a table.
 pub fn set_field(doc: &mut toml::Table, dotted: &str, value: toml::Value) -> std::result::Result<(), String> {
@@ -438,6 +477,7 @@ pub(crate) fn test_scenario(extra: &str) -> Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::planner::PlannerParams;
 
     const MIN: &str = r#"
 name = "t"
@@ -458,6 +498,29 @@ depth_mm = 1.0
             let sc = s.build_scene(1).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(sc.roi_cells() > 0);
         }
+    }
+
+    #[test]
+    fn a_planner_preset_sets_its_fields_and_fields_beside_it_win() {
+        let parse =
+            |planner: &str| Scenario::from_toml(&format!("{MIN}\n[planner]\n{planner}\n"), "t.toml", PathBuf::new());
+        let r = parse("preset = \"reference\"").unwrap();
+        assert_eq!(r.file.planner, PlannerParams::preset("reference").unwrap());
+        assert!(!r.file.planner.normalize_node_weight && r.file.planner.max_shot_depth_mm == 0.0);
+        let r = parse("preset = \"reference\"\nnodes = 3000").unwrap();
+        assert_eq!(r.file.planner.nodes, 3000);
+        assert_eq!(r.file.planner.max_evaluations_factor, 1);
+        assert_eq!(
+            parse("preset = \"default\"").unwrap().file.planner,
+            PlannerParams::default()
+        );
+        let e = parse("preset = \"fast\"").unwrap_err().to_string();
+        assert!(
+            e.contains("t.toml") && e.contains("planner.preset") && e.contains("fast") && e.contains("reference"),
+            "{e}"
+        );
+        let e = parse("preset = 3").unwrap_err().to_string();
+        assert!(e.contains("planner.preset") && e.contains("string"), "{e}");
     }
 
     #[test]

@@ -147,11 +147,18 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
     };
     let root = BitMapBackend::new(png, (1200, 560)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(&e))?;
-    let (head, body) = root.split_vertically(50);
+    let (head, body) = root.split_vertically(70);
     head.draw(&Text::new(
-        "Table III, 6 x 6 x 2 mm square well: this engine (mean ± sd over seeds) beside the paper",
-        (15, 12),
+        "Table III, 6 x 6 x 2 mm square well: this engine beside the paper",
+        (15, 10),
         ("sans-serif", 20),
+    ))
+    .map_err(|e| fail(&e))?;
+    let runs = rows.iter().map(|r| r.runs).max().unwrap_or(0);
+    head.draw(&Text::new(
+        format!("def / ref: this engine, default / reference planner preset (blue / orange, mean ± sd over {runs} seeds); P: the paper (grey); ff / fb: feedforward / feedback"),
+        (15, 40),
+        ("sans-serif", 14),
     ))
     .map_err(|e| fail(&e))?;
     let panels = body.split_evenly((1, 2));
@@ -166,13 +173,13 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
         let mut chart = ChartBuilder::on(area)
             .caption(title, ("sans-serif", 18))
             .margin(12)
-            .x_label_area_size(150)
+            .x_label_area_size(35)
             .y_label_area_size(50)
             .build_cartesian_2d(-0.5..(n as f64 - 0.5), 0.0..y_hi)
             .map_err(|e| fail(&e))?;
         let labels: Vec<String> = rows
             .iter()
-            .map(|r| r.condition.replace(", simulation", ", sim"))
+            .map(|r| short_label(&r.condition))
             .collect();
         let fmt = move |x: &f64| {
             let i = x.round();
@@ -187,7 +194,7 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
             .disable_x_mesh()
             .x_labels(n)
             .x_label_formatter(&fmt)
-            .x_label_style(("sans-serif", 12).into_font().transform(FontTransform::Rotate90))
+            .x_label_style(("sans-serif", 12))
             .y_desc(title)
             .draw()
             .map_err(|e| fail(&e))?;
@@ -222,6 +229,20 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
         }
     }
     root.present().map_err(|e| fail(&e))
+}
+
+/// A bar's label: `def fb`, `ref ff`, `P fb real`, …
+fn short_label(condition: &str) -> String {
+    let engine = !condition.starts_with("paper");
+    let s = condition
+        .replace("engine (default): ", "def ")
+        .replace("engine (reference): ", "ref ")
+        .replace("paper: ", "P ")
+        .replace("feedforward", "ff")
+        .replace("feedback", "fb")
+        .replace(", simulation", if engine { "" } else { " sim" })
+        .replace(", real", " real");
+    s
 }
 
 #[cfg(test)]
@@ -270,6 +291,8 @@ mod tests {
         );
         assert!(md.contains("75.0 ± 7.5"), "{md}");
         assert_eq!(csv(&rows).lines().count(), 1 + rows.len());
+        assert_eq!(short_label(&rows[1].condition), "def fb");
+        assert_eq!(short_label(&rows[7].condition), "P fb real");
         // A missing preset × mode row is not papered over.
         assert!(super::rows(&summary[1..]).is_none());
     }

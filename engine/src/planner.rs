@@ -42,11 +42,17 @@ pub struct PlannerParams {
     pub parents_per_round: usize,
     /// Overcut weight lambda ≥ 1 of the cost `sqrt(mean((u + lambda o)^2))`.
     pub lambda: f64,
+    /// The cells the cost is taken over: `grid` (every cell, so a crater that reaches past
+    /// the ROI pays for the healthy tissue it removes there, as in the reference code's
+    /// whole-field norm) or `roi` (the metrics' region only; cuts outside it are free).
+    pub cost_cells: CostCells,
     /// Exponent of the node weight `max((C_max - C)^power, 1e-6)`.
     pub node_weight_power: f64,
     /// Divide `C_max - C` by the tree's cost range `C_max - C_min` before raising it to
-    /// `node_weight_power` (scale-free); `false` = the reference code's raw costs, under
-    /// which every node sits at the 1e-6 floor once costs differ by less than ~0.1 mm.
+    /// `node_weight_power` (scale-free; on the reference code's whole-field L2 cost its raw
+    /// weights are this distribution up to the floor); `false` = raw weights on this
+    /// engine's per-cell RMS cost, under which every node sits at the 1e-6 floor once
+    /// costs differ by less than ~0.1 mm.
     pub normalize_node_weight: bool,
     /// Largest tilt per axis (degrees); pairs whose total angle from the vertical exceeds
     /// SPEC §2's 10° are never sampled.
@@ -96,6 +102,7 @@ impl Default for PlannerParams {
             batch: 512,
             parents_per_round: 16,
             lambda: 2.0,
+            cost_cells: CostCells::Grid,
             node_weight_power: 6.0,
             normalize_node_weight: true,
             tilt_max_deg: 10.0,
@@ -114,6 +121,16 @@ impl Default for PlannerParams {
     }
 }
 
+/// The cells the planner's cost is taken over ([`PlannerParams::cost_cells`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CostCells {
+    /// Every cell of the grid.
+    Grid,
+    /// The region of interest only.
+    Roi,
+}
+
 /// Named sets of planner defaults (`[planner] preset = "…"`); fields set beside `preset`
 /// override it.
 pub const PRESETS: [&str; 2] = ["default", "reference"];
@@ -122,22 +139,29 @@ impl PlannerParams {
     /// The defaults of a named preset, or `None` for an unknown name:
     ///
     /// - `default`: this engine's choices ([`PlannerParams::default`]);
-    /// - `reference`: mirrors the reference code (SPEC §6) — node weights
-    ///   `max((C_max - C)^6, 1e-6)` on raw costs, 10 000 samples per search with rejected
-    ///   ones counted (`nodes = 10000`, `max_evaluations_factor = 1`), no per-shot depth
-    ///   cap, so the energies are its 100 values on `(phi, E_max]` with Table I's maximum
-    ///   energy, no finishing layer, the whole best branch executed (`horizon` = `nodes`;
-    ///   feedback still rescans every `rescan_every` shots), no regrown tree, the nominal
-    ///   model only (`robust_samples = 1`). Batched evaluation stays (it does not change
-    ///   what a search finds, only how fast).
+    /// - `reference`: mirrors the reference code (SPEC §6) — the cost over the whole grid
+    ///   (`cost_cells = "grid"`, as this engine's default too); node weights
+    ///   `max((C_max - C)^6, 1e-6)` on the reference's whole-field L2 cost, which is the
+    ///   range-normalised weight of this engine (`normalize_node_weight = true`: every
+    ///   ratio between two nodes' weights is the same, only the floor differs, 1e-6 of raw
+    ///   cost against 1/65 536 of the best node's weight; raw weights on this engine's
+    ///   per-cell RMS would put nearly every node at the floor, a uniform draw the
+    ///   reference never makes); 10 000 samples per search with rejected ones counted
+    ///   (`nodes = 10000`, `max_evaluations_factor = 1`); no per-shot depth cap, so the
+    ///   energies are its 100 values on `(phi, E_max]` with Table I's maximum energy; no
+    ///   finishing layer; the whole best branch executed (`horizon` = `nodes`; feedback
+    ///   still rescans every `rescan_every` shots); no regrown tree; the nominal model only
+    ///   (`robust_samples = 1`). Batched evaluation stays (it does not change what a
+    ///   search finds, only how fast).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "default" => Some(PlannerParams::default()),
             "reference" => Some(PlannerParams {
                 nodes: 10_000,
                 max_evaluations_factor: 1,
+                cost_cells: CostCells::Grid,
                 node_weight_power: 6.0,
-                normalize_node_weight: false,
+                normalize_node_weight: true,
                 max_shot_depth_mm: 0.0,
                 finish_layer_mm: 0.0,
                 horizon: 10_000,
@@ -389,6 +413,9 @@ pub struct Planner<'a> {
     params: &'a PlannerParams,
     evaluator: &'a dyn Evaluator,
     robust: kernels::Robustness,
+    /// Where the cost is taken (1) or not (0): the ROI, or every cell
+    /// ([`PlannerParams::cost_cells`]).
+    cost_mask: Vec<f32>,
 }
 
 impl<'a> Planner<'a> {
@@ -401,7 +428,15 @@ impl<'a> Planner<'a> {
             params,
             evaluator,
             robust: kernels::Robustness::nominal(),
+            cost_mask: match params.cost_cells {
+                CostCells::Grid => vec![1.0; scene.roi.len()],
+                CostCells::Roi => scene.roi.clone(),
+            },
         }
+    }
+
+    fn cost_cells(&self) -> usize {
+        self.cost_mask.iter().filter(|&&w| w > 0.0).count().max(1)
     }
 
     /// Evaluates candidates robustly: under `robust`'s spread, with the scenario's
@@ -421,8 +456,8 @@ impl<'a> Planner<'a> {
         let inputs = self.tree_inputs(surface, nodes, seed);
         let out = self.evaluator.grow_tree(&inputs);
         let scene = self.scene;
-        let n_roi = scene.roi_cells().max(1) as f64;
-        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &scene.roi, self.params.lambda as f32);
+        let n_roi = self.cost_cells() as f64;
+        let root_sum = kernels::sum_cost(&surface.z_mm, &scene.target, &self.cost_mask, self.params.lambda as f32);
         let st = out.state;
         Plan {
             shots: out.path.iter().map(|n| self.shot_of(n)).collect(),
@@ -471,7 +506,7 @@ impl<'a> Planner<'a> {
             &self.lti,
             &scene.target,
             &scene.constraint,
-            &scene.roi,
+            &self.cost_mask,
             &surface.z_mm,
             material,
             sampler.tilts,
@@ -495,8 +530,8 @@ impl<'a> Planner<'a> {
 
     /// Cost `C` of a surface under this planner's weighting.
     pub fn cost(&self, z: &[f32]) -> f64 {
-        let s = kernels::sum_cost(z, &self.scene.target, &self.scene.roi, self.params.lambda as f32);
-        (s / self.scene.roi_cells().max(1) as f64).sqrt()
+        let s = kernels::sum_cost(z, &self.scene.target, &self.cost_mask, self.params.lambda as f32);
+        (s / self.cost_cells() as f64).sqrt()
     }
 }
 
@@ -602,6 +637,26 @@ nodes = 1500
             "{cost} vs {}",
             plan.best_cost
         );
+    }
+
+    #[test]
+    fn the_cost_sees_healthy_tissue_cut_outside_the_roi_unless_told_roi_only() {
+        let (sc, scene) = small("");
+        // A cut 0.3 mm deep on cells outside the ROI (healthy tissue no metric sees).
+        let outside: Vec<usize> = (0..scene.roi.len()).filter(|&i| scene.roi[i] == 0.0).collect();
+        assert!(!outside.is_empty());
+        let mut z = scene.z0.z_mm.clone();
+        for &i in &outside {
+            z[i] -= 0.3;
+        }
+        let grid = Planner::new(&scene, &sc.laser(), &sc.file.planner, &CpuEvaluator);
+        assert!(grid.cost(&z) > grid.cost(&scene.z0.z_mm) + 0.1);
+        let roi_only = PlannerParams {
+            cost_cells: CostCells::Roi,
+            ..sc.file.planner.clone()
+        };
+        let roi = Planner::new(&scene, &sc.laser(), &roi_only, &CpuEvaluator);
+        assert_eq!(roi.cost(&z), roi.cost(&scene.z0.z_mm));
     }
 
     #[test]

@@ -177,10 +177,7 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
             .y_label_area_size(50)
             .build_cartesian_2d(-0.5..(n as f64 - 0.5), 0.0..y_hi)
             .map_err(|e| fail(&e))?;
-        let labels: Vec<String> = rows
-            .iter()
-            .map(|r| short_label(&r.condition))
-            .collect();
+        let labels: Vec<String> = rows.iter().map(|r| short_label(&r.condition)).collect();
         let fmt = move |x: &f64| {
             let i = x.round();
             if (x - i).abs() < 1e-6 && i >= 0.0 {

@@ -506,7 +506,7 @@ depth_mm = 1.0
             |planner: &str| Scenario::from_toml(&format!("{MIN}\n[planner]\n{planner}\n"), "t.toml", PathBuf::new());
         let r = parse("preset = \"reference\"").unwrap();
         assert_eq!(r.file.planner, PlannerParams::preset("reference").unwrap());
-        assert!(!r.file.planner.normalize_node_weight && r.file.planner.max_shot_depth_mm == 0.0);
+        assert!(r.file.planner.robust_samples == 1 && r.file.planner.max_shot_depth_mm == 0.0);
         let r = parse("preset = \"reference\"\nnodes = 3000").unwrap();
         assert_eq!(r.file.planner.nodes, 3000);
         assert_eq!(r.file.planner.max_evaluations_factor, 1);

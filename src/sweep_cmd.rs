@@ -64,12 +64,7 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
         sweep.runs().len(),
         ids.len()
     );
-    let bar = ProgressBar::new(ids.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} sweep [{bar:30}] {pos}/{len} runs {msg} ({elapsed}, eta {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = runs_bar(ids.len(), "sweep");
     let skipped = std::sync::atomic::AtomicUsize::new(0);
     let ran = sweep.execute(&ids, &out, a.jobs, backend.evaluator(), &|_, fresh| {
         if !fresh {
@@ -93,6 +88,19 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The progress bar of a batch of runs (`rats sweep`, `rats table3`).
+pub fn runs_bar(runs: usize, label: &str) -> ProgressBar {
+    let bar = ProgressBar::new(runs as u64);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {label} [{{bar:30}}] {{pos}}/{{len}} runs {{msg}} ({{elapsed}}, eta {{eta}})"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize)> {

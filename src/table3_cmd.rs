@@ -3,7 +3,6 @@
 use crate::backend::{self, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use rats_engine::sweep::{self, Sweep};
 use rats_engine::table3;
 use std::path::{Path, PathBuf};
@@ -47,12 +46,7 @@ pub fn cmd_table3(a: Table3Args) -> Result<()> {
         ids.len(),
         out.display()
     );
-    let bar = ProgressBar::new(ids.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} table3 [{bar:30}] {pos}/{len} runs ({elapsed}, eta {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let bar = crate::sweep_cmd::runs_bar(ids.len(), "table3");
     sweep.execute(&ids, out, a.jobs, backend.evaluator(), &|_, _| bar.inc(1))?;
     bar.finish_and_clear();
     let summary = sweep::summarize(out)?;

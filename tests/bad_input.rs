@@ -188,3 +188,13 @@ fn other_huge_inputs_are_exit_2_naming_the_file() {
         &["100000 × 100000", "16384"],
     );
 }
+
+#[test]
+fn an_unknown_planner_preset_is_exit_2_naming_the_field_and_the_known_ones() {
+    fails_cleanly(
+        &["run", "square_well", "--preset", "fastest", "--backend", "cpu"],
+        "square_well",
+        &["planner.preset", "fastest", "default", "reference"],
+    );
+    fails_cleanly(&["table3", "--seeds", "0"], "--seeds 0", &["[1, 1000]"]);
+}

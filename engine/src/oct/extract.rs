@@ -325,6 +325,20 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
     // A single crossing's noise sd (mm), from the deviations of the raw crossings from
     // their median; at least one axial pixel / √12 (the quantisation).
     let sigma_a = ((1.4826 * mad) as f64 * vol.spacing.z_mm).max(vol.spacing.z_mm / 12f64.sqrt()) as f32;
+    // Every crossing, outliers too, for the per-cell lower bound at walls and pits: the one
+    // A-scan that lands in a pit narrower than the median's window reads far below its
+    // neighbours and is rejected from the surface as an outlier, but it is the truth there
+    // (and a spurious deep crossing only makes the bound safer).
+    let all_z: Vec<f32> = iz_map
+        .iter()
+        .map(|&iz| {
+            if iz.is_nan() {
+                f32::NAN
+            } else {
+                vol.z_mm(iz as f64) as f32
+            }
+        })
+        .collect();
     let mut outliers = 0;
     for (v, m) in iz_map.iter_mut().zip(&med) {
         if !v.is_nan() && (m.is_nan() || (*v - m).abs() > limit) {
@@ -332,7 +346,7 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
             outliers += 1;
         }
     }
-    // The raw crossings that survived the outlier test, for the per-cell lower bound.
+    // The crossings that survived the outlier test.
     let raw_z: Vec<f32> = iz_map
         .iter()
         .map(|&iz| {
@@ -394,9 +408,11 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
                 bilinear_xy(&amap, vol.spacing.y_mm, &ascan_z, x, y)
             };
             // Lower bound: on smooth tissue the cell mean less 3 sd of a mean of `cnt`
-            // crossings; where the raw crossings within the filters' reach spread over more
-            // than 6 single-A-scan sd (a wall or a pit), the lowest of them.
-            let (mut lo_raw, mut hi_raw) = (f32::INFINITY, f32::NEG_INFINITY);
+            // crossings; where the surviving crossings within the filters' reach spread over
+            // more than 6 single-A-scan sd (a wall), or any crossing there, a rejected one
+            // included, lies that far below the cell's value (a pit narrower than the
+            // median's window), the lowest crossing within reach.
+            let (mut lo_raw, mut hi_raw, mut lo_all) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY);
             let (kx0, kx1) = (jx0.saturating_sub(reach), (jx1 + reach).min(nx));
             let (ky0, ky1) = (jy0.saturating_sub(reach), (jy1 + reach).min(ny));
             for jy in ky0..ky1 {
@@ -406,11 +422,19 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
                         lo_raw = lo_raw.min(v);
                         hi_raw = hi_raw.max(v);
                     }
+                    lo_all = lo_all.min(all_z[jy * nx + jx]);
                 }
             }
             let smooth = zc - 3.0 * sigma_a / (cnt.max(1) as f32).sqrt();
-            let lo = if hi_raw - lo_raw > 6.0 * sigma_a {
-                lo_raw.min(zc)
+            let lo = if hi_raw - lo_raw > 6.0 * sigma_a || zc - lo_all > 6.0 * sigma_a {
+                // A rejected crossing below every survivor is one A-scan's reading (the
+                // bottom of a pit narrower than the median's window): less its own 3 sd.
+                let pit = if lo_all < lo_raw {
+                    lo_all - 3.0 * sigma_a
+                } else {
+                    lo_raw
+                };
+                pit.min(zc)
             } else {
                 smooth.min(zc)
             };

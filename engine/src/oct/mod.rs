@@ -118,6 +118,43 @@ mod tests {
         );
     }
 
+    /// One-cell pits 0.06–0.12 mm deeper than their neighbours, seen by the closed loop's
+    /// scan (3 A-scans per cell, no box filter) without speckle, so that only the pits'
+    /// geometry is in play: only the A-scan at a pit's centre reads its depth, the median
+    /// rejects it as an outlier and the cell's surface reads high; the lower bound keeps the
+    /// rejected crossing and lies at or below the truth there. (With full speckle a single
+    /// crossing's sd is ~0.02 mm and a pit this shallow is within the noise.)
+    #[test]
+    fn a_pit_one_cell_wide_reads_high_but_the_lower_bound_holds_there() {
+        let g = Grid::centered(30, 30, 0.1, [0.0, 0.0]);
+        let mut truth = uneven_surface(g, 0.05, 1.0, &mut rng_for(7, "surface", 0));
+        let pits: Vec<(usize, f32)> = (0..6)
+            .map(|k| (g.index(6 + 3 * k, 8 + 2 * k), 0.06 + 0.012 * k as f32))
+            .collect();
+        for &(i, d) in &pits {
+            truth.z_mm[i] -= d;
+        }
+        let mut sp = ScannerParams::covering(&g, 3, 0.0, 0.3, 2.0);
+        sp.speckle_looks = 0.0;
+        let vol = SimScanner::new(sp).scan(&truth, &[], 1);
+        let ep = ExtractParams {
+            lateral_smooth: 0,
+            median_radius: 1,
+            ..ExtractParams::default()
+        };
+        let ex = extract_surface_with(&vol, &g, &ep, "pits").unwrap();
+        assert!(
+            ex.outliers >= pits.len(),
+            "the pits' centres are outliers ({})",
+            ex.outliers
+        );
+        for &(i, d) in &pits {
+            let (t, s, lo) = (truth.z_mm[i], ex.surface.z_mm[i], ex.surface_low.z_mm[i]);
+            assert!(s > t + d / 4.0, "a {d} mm pit reads high: surface {s}, truth {t}");
+            assert!(lo <= t + 0.002, "a {d} mm pit: lower bound {lo} above the truth {t}");
+        }
+    }
+
     #[test]
     fn dark_and_blank_scans_are_errors() {
         let g = Grid::centered(10, 10, 0.1, [0.0, 0.0]);

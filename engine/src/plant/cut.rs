@@ -13,7 +13,7 @@
 //!
 //! With `incidence`, the energy reaching a surface element is the beam's times
 //! `|v · n|`, `n` the element's normal from central differences of the surface before
-//! the shot.
+//! the shot over ±[`INCIDENCE_SCALE_MM`].
 
 use super::crater::CraterShape;
 use crate::heightfield::Heightfield;
@@ -39,6 +39,17 @@ pub struct CutEffects {
     /// Energy falling with the cosine of the incidence angle.
     pub incidence: bool,
 }
+
+/// Half-width (mm) of the central differences that give a surface element's normal for
+/// the incidence loss: the radius of the 0.9 mm spot (SPEC §3). The heat of a 1.5 s
+/// exposure spreads over the thermal diffusion length `sqrt(4 α t)` ≈ 0.9 mm (soft tissue,
+/// α ≈ 1.4e-7 m²/s), so a feature much narrower than the spot neither gains nor loses
+/// energy by its own walls. Differences over one grid cell made one-cell pits drill
+/// themselves near threshold, where the cut is most sensitive to the incidence: a pit's
+/// bottom read flat and took the full energy while its walls took less (60 shots at 21–32 %
+/// duty left pits 0.67 mm below all eight neighbours;
+/// `plant::tests::incidence_does_not_drill_one_cell_pits`).
+pub const INCIDENCE_SCALE_MM: f64 = 0.45;
 
 /// Steps of the root scan along the shift direction (then 20 bisections per root).
 const SHIFT_SCAN_STEPS: usize = 12;
@@ -88,7 +99,7 @@ pub fn cut(surface: &mut Heightfield, beam: &Beam, shape: &CraterShape, fx: CutE
         v[2] * e1[0] - v[0] * e1[2],
         v[0] * e1[1] - v[1] * e1[0],
     ];
-    let h = g.spacing_mm;
+    let hn = INCIDENCE_SCALE_MM.max(g.spacing_mm);
     let sample = |x: f64, y: f64| before.sample(x, y) as f64;
     // Depth along the beam of the original surface point above (x, y), at height z.
     let depth_at = |x: f64, y: f64, z: f64| {
@@ -98,15 +109,15 @@ pub fn cut(surface: &mut Heightfield, beam: &Beam, shape: &CraterShape, fx: CutE
         if ca * ca + cb * cb >= reach * reach {
             return 0.0;
         }
-        let e_cell = if fx.incidence {
-            let gx = (sample(x + h, y) - sample(x - h, y)) / (2.0 * h);
-            let gy = (sample(x, y + h) - sample(x, y - h)) / (2.0 * h);
+        let cos_i = if fx.incidence {
+            let gx = (sample(x + hn, y) - sample(x - hn, y)) / (2.0 * hn);
+            let gy = (sample(x, y + hn) - sample(x, y - hn)) / (2.0 * hn);
             let dot = (-v[0] * gx - v[1] * gy + v[2]) / (1.0 + gx * gx + gy * gy).sqrt();
-            e * dot.abs()
+            dot.abs()
         } else {
-            e
+            1.0
         };
-        shape.depth_mm(ca, cb, e, e_cell) * beam.depth_gain
+        shape.depth_mm(ca, cb, e, e * cos_i) * beam.depth_gain
     };
     let mut changed = 0;
     for iy in iy0..=iy1.max(iy0) {

@@ -451,3 +451,57 @@ fn super_gaussian_fits_of_the_plants_craters_look_like_table_ii() {
     assert!((6.0..20.0).contains(&p) && p_sd > 3.0, "{msg}");
     assert!(s30 < 0.45 && p30 < 6.0 && p_hi > 8.0, "{msg}");
 }
+
+/// Near-threshold shots (where the cut is most sensitive to the incidence) on an uneven
+/// surface: the incidence loss leaves no one-cell pit much deeper than the plant's own
+/// crater family does without it (the normal is taken over the spot, not over one cell).
+#[test]
+fn incidence_does_not_drill_one_cell_pits() {
+    use rand::Rng as _;
+    let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
+    let z0 = crate::scene::uneven_surface(g, 0.05, 1.0, &mut crate::rng::rng_for(3, "s", 0));
+    // The deepest drop of a cell below all eight of its neighbours (mm).
+    let deepest_pit = |f: &Heightfield| {
+        let mut worst = 0.0f32;
+        for iy in 1..g.ny - 1 {
+            for ix in 1..g.nx - 1 {
+                let mut lowest = f32::INFINITY;
+                for jy in iy - 1..=iy + 1 {
+                    for jx in ix - 1..=ix + 1 {
+                        if (jx, jy) != (ix, iy) {
+                            lowest = lowest.min(f.z_mm[g.index(jx, jy)]);
+                        }
+                    }
+                }
+                worst = worst.max(lowest - f.z_mm[g.index(ix, iy)]);
+            }
+        }
+        worst
+    };
+    let run = |incidence: bool| {
+        let p = PlantParams {
+            incidence,
+            ..PlantParams::default()
+        };
+        let mut plant = Plant::new(z0.clone(), p, laser(), 5);
+        let mut rng = crate::rng::rng_for(9, "shots", 0);
+        for _ in 0..60 {
+            plant
+                .fire(&Shot {
+                    x_mm: rng.random_range(-1.5..1.5),
+                    y_mm: rng.random_range(-1.5..1.5),
+                    z_mm: 0.0,
+                    tilt_x_rad: rng.random_range(-0.1..0.1),
+                    tilt_y_rad: rng.random_range(-0.1..0.1),
+                    duty_pct: rng.random_range(21.0..32.0),
+                })
+                .unwrap();
+        }
+        deepest_pit(&plant.surface)
+    };
+    let (on, off) = (run(true), run(false));
+    assert!(
+        on < off + 0.1,
+        "incidence drills pits {on} mm deep (without it {off} mm)"
+    );
+}

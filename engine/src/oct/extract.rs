@@ -329,16 +329,19 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
     // A-scan that lands in a pit narrower than the median's window reads far below its
     // neighbours and is rejected from the surface as an outlier, but it is the truth there
     // (and a spurious deep crossing only makes the bound safer).
-    let all_z: Vec<f32> = iz_map
-        .iter()
-        .map(|&iz| {
-            if iz.is_nan() {
-                f32::NAN
-            } else {
-                vol.z_mm(iz as f64) as f32
-            }
-        })
-        .collect();
+    let heights = |iz_map: &[f32]| -> Vec<f32> {
+        iz_map
+            .iter()
+            .map(|&iz| {
+                if iz.is_nan() {
+                    f32::NAN
+                } else {
+                    vol.z_mm(iz as f64) as f32
+                }
+            })
+            .collect()
+    };
+    let all_z = heights(&iz_map);
     let mut outliers = 0;
     for (v, m) in iz_map.iter_mut().zip(&med) {
         if !v.is_nan() && (m.is_nan() || (*v - m).abs() > limit) {
@@ -347,16 +350,7 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
         }
     }
     // The crossings that survived the outlier test.
-    let raw_z: Vec<f32> = iz_map
-        .iter()
-        .map(|&iz| {
-            if iz.is_nan() {
-                f32::NAN
-            } else {
-                vol.z_mm(iz as f64) as f32
-            }
-        })
-        .collect();
+    let raw_z = heights(&iz_map);
     // The filtered map: surviving A-scans, holes filled.
     let mut filt = iz_map;
     if filt.iter().all(|v| v.is_nan()) {

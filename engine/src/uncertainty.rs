@@ -139,7 +139,13 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
     let has_offset = plant.pointing_mm != [0.0, 0.0];
     let lateral = (jitter * jitter + offset_sd * offset_sd * has_offset as u8 as f64 + est.frame_sd_mm.powi(2)).sqrt();
     let shot_noise = if plant.energy_noise { shot_noise_rel(laser) } else { 0.0 };
-    let energy = (est.energy_scale_sd.powi(2) + shot_noise.powi(2) + debris_cycle_sd(plant).powi(2)).sqrt();
+    // How far the estimate moved from the rig model's own value counts as uncertainty too:
+    // the fit reads a crater family unlike the model's as an energy scale (the default
+    // plant's: ~0.8 against a true ~0.93 on subsurface_sphere), and a near-threshold
+    // shot's depth hangs on it (`A (s E − φ)`), so the formal sd alone let such shots cut
+    // 0.07–0.09 mm deeper than planned.
+    let gap = (est.energy_scale / mean_transmission(plant)).ln().abs();
+    let energy = (est.energy_scale_sd.powi(2) + gap * gap + shot_noise.powi(2) + debris_cycle_sd(plant).powi(2)).sqrt();
     let lti = &laser.lti;
     let (a, s, p) = if plant.shape_spread {
         (

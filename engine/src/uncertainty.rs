@@ -216,4 +216,27 @@ mod tests {
             "the offset's own sd joins the lateral term"
         );
     }
+
+    /// An energy-scale estimate far from the rig model's own value widens the robust energy
+    /// spread by that gap, however small the fit's formal sd: the gap is how wrong the
+    /// model may be where the data are thin (near threshold).
+    #[test]
+    fn an_estimate_far_from_the_rig_model_widens_the_energy_spread_by_the_gap() {
+        let p = PlantParams::default();
+        let prior = RigEstimate::prior(&p);
+        let at_prior = RigEstimate {
+            energy_scale_sd: 1e-3,
+            ..prior
+        };
+        let moved = RigEstimate {
+            energy_scale: 0.8 * prior.energy_scale,
+            ..at_prior
+        };
+        let (a, b) = (
+            robustness(&p, &laser(), &at_prior).energy_sd_rel as f64,
+            robustness(&p, &laser(), &moved).energy_sd_rel as f64,
+        );
+        let gap = 0.8f64.ln().abs();
+        assert!(((b * b - a * a).sqrt() - gap).abs() < 1e-3, "{a} -> {b}, gap {gap}");
+    }
 }

@@ -299,17 +299,11 @@ fn perturb(m: Model, s: KernelShot, r: Robustness, key: u32, k: u32) -> Perturbe
     let n1 = rng_normal(&g);
     let n2 = rng_normal(&g);
     let n3 = rng_normal(&g);
-    var n4 = rng_normal(&g);
-    var n5 = rng_normal(&g);
+    let n4 = rng_normal(&g);
+    let n5 = rng_normal(&g);
     let n6 = rng_normal(&g);
     let n7 = rng_normal(&g);
     let u = rng_uniform(&g);
-    // Sample 1 always carries the deepest cut the spread allows: energy and A at +3 sd
-    // (twin: kernels::perturb).
-    if (k == 1u) {
-        n4 = 3.0;
-        n5 = 3.0;
-    }
     let theta = 6.2831855 * (f32(k - 1u) + u) / f32(n - 1u);
     let ring = max(r.ring_mm + kap * r.ring_sd_mm * n3, 0.0);
     let dx = kap * r.lateral_sd_mm * n1 + ring * cos(theta);

@@ -287,11 +287,7 @@ impl Robustness {
 /// others draw, from the candidate's key: a lateral shift (normal per axis, plus an
 /// offset of unknown direction on a ring, its angles stratified over the samples), an
 /// energy factor, A, sigma and P (clamped as the plant clamps them: A ≥ A/4, sigma in
-/// [σ/2, 2σ], P in [1, 50]). Sample 1 takes the energy factor and A at +3 sd (the deepest
-/// cut the spread allows), so a candidate's feasibility never rests on the random draws
-/// missing the deep tail: near threshold, where a shot's depth hangs on the energy, they
-/// missed it often enough to cross the margin (subsurface_sphere, default plant).
-/// WGSL twin: `perturb` in `shaders/common.wgsl`.
+/// [σ/2, 2σ], P in [1, 50]). WGSL twin: `perturb` in `shaders/common.wgsl`.
 #[inline(always)]
 pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (KernelShot, Model) {
     let n = r.sample_count();
@@ -302,8 +298,6 @@ pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (
     let kap = r.inflation;
     let (n1, n2, n3) = (g.normal(), g.normal(), g.normal());
     let (n4, n5, n6, n7) = (g.normal(), g.normal(), g.normal(), g.normal());
-    // Sample 1 always carries the deepest cut the spread allows: energy and A at +3 sd.
-    let (n4, n5) = if k == 1 { (3.0, 3.0) } else { (n4, n5) };
     let u = g.uniform();
     let theta = std::f32::consts::TAU * ((k - 1) as f32 + u) / (n - 1) as f32;
     let ring = (r.ring_mm + kap * r.ring_sd_mm * n3).max(0.0);

@@ -376,7 +376,12 @@ impl Sweep {
 }
 
 fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let tmp = path.with_extension("json.tmp");
+    // A temporary name of this process and call: the batches of one sweep on a cluster
+    // (`rats.cluster.sweep_on_dask`) write the same `design.json` at once, and with one
+    // shared `.tmp` name one batch's rename found the file already renamed by another.
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let k = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("json.{}.{k}.tmp", std::process::id()));
     std::fs::write(&tmp, text).map_err(|source| EngineError::Write {
         path: tmp.clone(),
         source,

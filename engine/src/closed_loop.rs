@@ -225,6 +225,8 @@ impl RunResult {
             "estimated_energy_scale": self.estimate.energy_scale,
             "estimated_energy_scale_sd": self.estimate.energy_scale_sd,
             "true_energy_scale": self.rig_truth.map(|t| t.energy_scale),
+            "estimated_depth_scale": self.estimate.depth_scale,
+            "estimated_width_scale": self.estimate.width_scale,
             "calibration_steps": self.calibration_steps.len(),
             "iou_ceiling": self.iou_ceiling,
             "final_lateral_uncertainty_mm": self.final_lateral_uncertainty_mm,

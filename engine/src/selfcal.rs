@@ -30,7 +30,11 @@ use crate::plant::PlantParams;
 use crate::shot::Shot;
 use crate::uncertainty::RigEstimate;
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::{storage::Owned, DVector, Dyn, U5};
+use nalgebra::{storage::Owned, DVector, Dyn, U7};
+
+/// Parameters of a step: `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
+const NP: usize = 7;
+type Params = nalgebra::SVector<f64, NP>;
 use serde::Serialize;
 
 /// One fitted step.
@@ -42,8 +46,13 @@ pub struct StepFit {
     pub b_mm: [f64; 2],
     /// Delivered over nominal energy.
     pub energy_scale: f64,
-    /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale`.
-    pub sd: [f64; 5],
+    /// The craters' depth over the model's (a gain on A).
+    pub depth_scale: f64,
+    /// The craters' width over the model's (a gain on sigma).
+    pub width_scale: f64,
+    /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale`, `ln depth_scale`,
+    /// `ln width_scale`.
+    pub sd: [f64; NP],
     /// RMS of the data residuals (mm).
     pub rms_mm: f64,
     /// Shots in the step.
@@ -64,9 +73,9 @@ pub struct SelfCal {
     /// Inverse-variance sums for `c = o - d_0`: `Σ c/var`, `Σ 1/var` per axis.
     c_sum: [f64; 2],
     c_w: [f64; 2],
-    /// Inverse-variance sums for `ln s`.
-    lns_sum: f64,
-    lns_w: f64,
+    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`.
+    ln_sum: [f64; 3],
+    ln_w: [f64; 3],
     /// The fitted steps.
     pub steps: Vec<StepFit>,
 }
@@ -82,8 +91,8 @@ impl SelfCal {
             positions: vec![[0.0; 2]],
             c_sum: [0.0; 2],
             c_w: [0.0; 2],
-            lns_sum: 0.0,
-            lns_w: 0.0,
+            ln_sum: [0.0; 3],
+            ln_w: [0.0; 3],
             steps: Vec::new(),
         }
     }
@@ -118,16 +127,25 @@ impl SelfCal {
         } else {
             ([0.0; 2], None)
         };
-        let (energy_scale, energy_scale_sd) = if self.lns_w > 0.0 {
-            ((self.lns_sum / self.lns_w).exp(), (1.0 / self.lns_w).sqrt())
-        } else {
-            (self.prior.energy_scale, self.prior.energy_scale_sd)
+        let scale = |k: usize, prior: (f64, f64)| {
+            if self.ln_w[k] > 0.0 {
+                ((self.ln_sum[k] / self.ln_w[k]).exp(), (1.0 / self.ln_w[k]).sqrt())
+            } else {
+                prior
+            }
         };
+        let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
+        let (depth_scale, depth_scale_sd) = scale(1, (1.0, SHAPE_PRIOR_SD));
+        let (width_scale, width_scale_sd) = scale(2, (1.0, SHAPE_PRIOR_SD));
         RigEstimate {
             offset_mm,
             offset_sd_mm,
             energy_scale,
             energy_scale_sd,
+            depth_scale,
+            depth_scale_sd,
+            width_scale,
+            width_scale_sd,
             frame_sd_mm: frame_sd,
         }
     }
@@ -161,13 +179,23 @@ impl SelfCal {
         };
         let step_shift_sd = (2.0f64).sqrt() * self.reposition_sd.max(1e-3);
         let prior = Prior {
-            mean: [0.0, 0.0, c[0] - last[0], c[1] - last[1], est.energy_scale.ln()],
+            mean: [
+                0.0,
+                0.0,
+                c[0] - last[0],
+                c[1] - last[1],
+                est.energy_scale.ln(),
+                est.depth_scale.ln(),
+                est.width_scale.ln(),
+            ],
             sd: [
                 step_shift_sd,
                 step_shift_sd,
                 c_sd.max(1e-3),
                 c_sd.max(1e-3),
                 est.energy_scale_sd.max(0.01),
+                est.depth_scale_sd.max(0.01),
+                est.width_scale_sd.max(0.01),
             ],
         };
         let fit = if shots.is_empty() {
@@ -184,9 +212,11 @@ impl SelfCal {
                     self.c_sum[a] += ck * w;
                     self.c_w[a] += w;
                 }
-                let w = 1.0 / (f.sd[4] * f.sd[4]).max(1e-8);
-                self.lns_sum += f.energy_scale.ln() * w;
-                self.lns_w += w;
+                for (k, v) in [f.energy_scale, f.depth_scale, f.width_scale].iter().enumerate() {
+                    let w = 1.0 / (f.sd[4 + k] * f.sd[4 + k]).max(1e-8);
+                    self.ln_sum[k] += v.ln() * w;
+                    self.ln_w[k] += w;
+                }
                 self.positions.push(d);
                 self.steps.push(f);
                 Some(f)
@@ -199,10 +229,15 @@ impl SelfCal {
     }
 }
 
-/// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s)`.
+/// Sd of the prior of `ln kA` and `ln kσ` before any step: the rig's craters may differ
+/// from the fitted model by about Table II's crater-to-crater spread (A 14 %, sigma 11 %);
+/// an assumption, wide enough that the first steps' data decide.
+pub const SHAPE_PRIOR_SD: f64 = 0.15;
+
+/// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
 struct Prior {
-    mean: [f64; 5],
-    sd: [f64; 5],
+    mean: [f64; NP],
+    sd: [f64; NP],
 }
 
 /// The least-squares problem of one step.
@@ -212,32 +247,37 @@ struct Step<'a> {
     shots: Vec<(Shot, f64)>,
     lti: crate::LtiParams,
     grid: GridInfo,
-    model: Model,
     noise_mm: f64,
     prior: &'a Prior,
     /// Huber weights of the data residuals (1 on the first pass).
     weights: Vec<f64>,
-    x: nalgebra::Vector5<f64>,
+    x: Params,
 }
 
 impl Step<'_> {
-    fn predict(&self, x: &nalgebra::Vector5<f64>) -> Vec<f32> {
+    fn predict(&self, x: &Params) -> Vec<f32> {
         let mut z = self.prev.z_mm.clone();
         let s = x[4].exp();
+        let lti = crate::LtiParams {
+            a_mm_per_j: self.lti.a_mm_per_j * x[5].exp(),
+            sigma_mm: self.lti.sigma_mm * x[6].exp(),
+            ..self.lti
+        };
+        let model = Model::from(&lti);
         for (k, e) in &self.shots {
             let shot = KernelShot::new(
-                &self.lti,
+                &lti,
                 [(k.x_mm + x[2]) as f32, (k.y_mm + x[3]) as f32, k.z_mm as f32],
                 [k.tilt_x_rad as f32, k.tilt_y_rad as f32],
                 (e * s) as f32,
             );
             let (lo, hi) = bounds(&z);
-            kernels::apply_shot(&self.grid, &self.model, &mut z, &shot, lo, hi);
+            kernels::apply_shot(&self.grid, &model, &mut z, &shot, lo, hi);
         }
         z
     }
 
-    fn data_residuals(&self, x: &nalgebra::Vector5<f64>) -> Vec<f64> {
+    fn data_residuals(&self, x: &Params) -> Vec<f64> {
         let p = self.predict(x);
         let g = &self.prev.grid;
         let mut r = Vec::with_capacity(g.len());
@@ -251,35 +291,35 @@ impl Step<'_> {
         r
     }
 
-    fn residuals_at(&self, x: &nalgebra::Vector5<f64>) -> DVector<f64> {
+    fn residuals_at(&self, x: &Params) -> DVector<f64> {
         let d = self.data_residuals(x);
         let mut out: Vec<f64> = d.iter().zip(&self.weights).map(|(r, w)| r * w.sqrt()).collect();
-        for k in 0..5 {
+        for k in 0..NP {
             out.push((x[k] - self.prior.mean[k]) / self.prior.sd[k]);
         }
         DVector::from_vec(out)
     }
 }
 
-impl LeastSquaresProblem<f64, Dyn, U5> for Step<'_> {
+impl LeastSquaresProblem<f64, Dyn, U7> for Step<'_> {
     type ResidualStorage = Owned<f64, Dyn>;
-    type JacobianStorage = Owned<f64, Dyn, U5>;
-    type ParameterStorage = Owned<f64, U5>;
-    fn set_params(&mut self, x: &nalgebra::Vector5<f64>) {
+    type JacobianStorage = Owned<f64, Dyn, U7>;
+    type ParameterStorage = Owned<f64, U7>;
+    fn set_params(&mut self, x: &Params) {
         self.x = *x;
     }
-    fn params(&self) -> nalgebra::Vector5<f64> {
+    fn params(&self) -> Params {
         self.x
     }
     fn residuals(&self) -> Option<DVector<f64>> {
         let r = self.residuals_at(&self.x);
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
-    fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U5>> {
-        let n = self.weights.len() + 5;
-        let mut j = nalgebra::OMatrix::<f64, Dyn, U5>::zeros(n);
-        for k in 0..5 {
-            let h = if k == 4 { 1e-4 } else { 2e-4 };
+    fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U7>> {
+        let n = self.weights.len() + NP;
+        let mut j = nalgebra::OMatrix::<f64, Dyn, U7>::zeros(n);
+        for k in 0..NP {
+            let h = if k >= 4 { 1e-4 } else { 2e-4 };
             let (mut a, mut b) = (self.x, self.x);
             a[k] += h;
             b[k] -= h;
@@ -305,7 +345,6 @@ fn fit_step(
     noise_mm: f64,
     prior: &Prior,
 ) -> Option<StepFit> {
-    let model = Model::from(&laser.lti);
     let shots: Vec<(Shot, f64)> = shots
         .iter()
         .filter_map(|s| Some((*s, laser.energy_j(s).ok()?)))
@@ -319,11 +358,10 @@ fn fit_step(
         shots,
         lti: laser.lti,
         grid: GridInfo::from(&prev.grid),
-        model,
         noise_mm,
         prior,
         weights: vec![1.0; prev.grid.len()],
-        x: nalgebra::Vector5::from_column_slice(&prior.mean),
+        x: Params::from_column_slice(&prior.mean),
     };
     // Two passes: plain least squares, then Huber weights at 2 noise sd.
     for pass in 0..2 {
@@ -355,14 +393,16 @@ fn fit_step(
     let data = step.data_residuals(&x);
     let n = data.len() as f64;
     let rss: f64 = data.iter().zip(&step.weights).map(|(r, w)| r * r * w).sum();
-    let chi2 = (rss / (n - 5.0).max(1.0)).max(1.0);
+    let chi2 = (rss / (n - NP as f64).max(1.0)).max(1.0);
     let cov = (j.transpose() * &j).try_inverse()? * chi2;
-    let sd = [0, 1, 2, 3, 4].map(|k| cov[(k, k)].max(0.0).sqrt());
+    let sd = std::array::from_fn(|k| cov[(k, k)].max(0.0).sqrt());
     let rms_mm = (data.iter().map(|r| r * r).sum::<f64>() / n).sqrt() * noise_mm;
     Some(StepFit {
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
+        depth_scale: x[5].exp(),
+        width_scale: x[6].exp(),
         sd,
         rms_mm,
         shots: step.shots.len(),

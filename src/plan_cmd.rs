@@ -41,7 +41,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     // A plan file is executed open loop, with no rescan to correct it: with
     // `[constraint] plant_allowance` it is planned against the constraint made safe for
     // the plant's worst case, as the closed loop plans; the file says which.
-    let robust = a.out.is_some() && sc.file.constraint.plant_allowance;
+    let robust = a.out.is_some() && sc.file.constraint.allowance(false);
     let mut plan_scene = scene.clone();
     if robust {
         let opts = rats_engine::closed_loop::RunOptions {

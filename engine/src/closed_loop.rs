@@ -225,8 +225,7 @@ impl RunResult {
             "estimated_energy_scale": self.estimate.energy_scale,
             "estimated_energy_scale_sd": self.estimate.energy_scale_sd,
             "true_energy_scale": self.rig_truth.map(|t| t.energy_scale),
-            "estimated_depth_scale": self.estimate.depth_scale,
-            "estimated_width_scale": self.estimate.width_scale,
+            "estimated_shape_scale": self.estimate.shape_scale,
             "calibration_steps": self.calibration_steps.len(),
             "iou_ceiling": self.iou_ceiling,
             "final_lateral_uncertainty_mm": self.final_lateral_uncertainty_mm,
@@ -311,7 +310,8 @@ pub fn run<W: World>(
     let noise_mm = plant_params.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 });
     let mut raw_prev = first.surface;
     let mut raw_below = first.below_mm;
-    let allowance = f.constraint.plant_allowance && !opts.ideal;
+    let learns = opts.mode == Mode::Feedback && learn && f.planner.robust_samples > 1;
+    let allowance = f.constraint.allowance(learns) && !opts.ideal;
     // The scene the planner plans on, in the estimated truth frame: the first scan's
     // objective and constraint (OCT) moved by the first scan's estimated position, the
     // constraint (or its worst case against the plant) raised by the current scan's own

@@ -30,10 +30,10 @@ use crate::plant::PlantParams;
 use crate::shot::Shot;
 use crate::uncertainty::RigEstimate;
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::{storage::Owned, DVector, Dyn, U7};
+use nalgebra::{storage::Owned, DVector, Dyn, U8};
 
-/// Parameters of a step: `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
-const NP: usize = 7;
+/// Parameters of a step: `(Δx, Δy, bx, by, ln s, ln kA, ln kσ, ln kP)`.
+const NP: usize = 8;
 type Params = nalgebra::SVector<f64, NP>;
 use serde::Serialize;
 
@@ -46,12 +46,10 @@ pub struct StepFit {
     pub b_mm: [f64; 2],
     /// Delivered over nominal energy.
     pub energy_scale: f64,
-    /// The craters' depth over the model's (a gain on A).
-    pub depth_scale: f64,
-    /// The craters' width over the model's (a gain on sigma).
-    pub width_scale: f64,
-    /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale`, `ln depth_scale`,
-    /// `ln width_scale`.
+    /// The craters' shape over the model's: gains on A, sigma and P.
+    pub shape_scale: [f64; 3],
+    /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale` and the three
+    /// `ln shape_scale`.
     pub sd: [f64; NP],
     /// RMS of the data residuals (mm).
     pub rms_mm: f64,
@@ -73,9 +71,11 @@ pub struct SelfCal {
     /// Inverse-variance sums for `c = o - d_0`: `Σ c/var`, `Σ 1/var` per axis.
     c_sum: [f64; 2],
     c_w: [f64; 2],
-    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`.
-    ln_sum: [f64; 3],
-    ln_w: [f64; 3],
+    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`.
+    ln_sum: [f64; 4],
+    ln_w: [f64; 4],
+    /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
+    pub shape_prior_sd: [f64; 3],
     /// The fitted steps.
     pub steps: Vec<StepFit>,
 }
@@ -91,8 +91,9 @@ impl SelfCal {
             positions: vec![[0.0; 2]],
             c_sum: [0.0; 2],
             c_w: [0.0; 2],
-            ln_sum: [0.0; 3],
-            ln_w: [0.0; 3],
+            ln_sum: [0.0; 4],
+            ln_w: [0.0; 4],
+            shape_prior_sd: SHAPE_PRIOR_SD,
             steps: Vec::new(),
         }
     }
@@ -135,17 +136,18 @@ impl SelfCal {
             }
         };
         let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
-        let (depth_scale, depth_scale_sd) = scale(1, (1.0, SHAPE_PRIOR_SD));
-        let (width_scale, width_scale_sd) = scale(2, (1.0, SHAPE_PRIOR_SD));
+        let mut shape_scale = [1.0; 3];
+        let mut shape_scale_sd = [0.0; 3];
+        for k in 0..3 {
+            (shape_scale[k], shape_scale_sd[k]) = scale(k + 1, (1.0, self.shape_prior_sd[k]));
+        }
         RigEstimate {
             offset_mm,
             offset_sd_mm,
             energy_scale,
             energy_scale_sd,
-            depth_scale,
-            depth_scale_sd,
-            width_scale,
-            width_scale_sd,
+            shape_scale,
+            shape_scale_sd,
             frame_sd_mm: frame_sd,
         }
     }
@@ -185,8 +187,9 @@ impl SelfCal {
                 c[0] - last[0],
                 c[1] - last[1],
                 est.energy_scale.ln(),
-                est.depth_scale.ln(),
-                est.width_scale.ln(),
+                est.shape_scale[0].ln(),
+                est.shape_scale[1].ln(),
+                est.shape_scale[2].ln(),
             ],
             sd: [
                 step_shift_sd,
@@ -194,8 +197,9 @@ impl SelfCal {
                 c_sd.max(1e-3),
                 c_sd.max(1e-3),
                 est.energy_scale_sd.max(0.01),
-                est.depth_scale_sd.max(0.01),
-                est.width_scale_sd.max(0.01),
+                shape_sd(est.shape_scale_sd[0], self.shape_prior_sd[0]),
+                shape_sd(est.shape_scale_sd[1], self.shape_prior_sd[1]),
+                shape_sd(est.shape_scale_sd[2], self.shape_prior_sd[2]),
             ],
         };
         let fit = if shots.is_empty() {
@@ -212,7 +216,11 @@ impl SelfCal {
                     self.c_sum[a] += ck * w;
                     self.c_w[a] += w;
                 }
-                for (k, v) in [f.energy_scale, f.depth_scale, f.width_scale].iter().enumerate() {
+                let scales = [f.energy_scale, f.shape_scale[0], f.shape_scale[1], f.shape_scale[2]];
+                for (k, v) in scales.iter().enumerate() {
+                    if k > 0 && self.shape_prior_sd[k - 1] == 0.0 {
+                        continue;
+                    }
                     let w = 1.0 / (f.sd[4 + k] * f.sd[4 + k]).max(1e-8);
                     self.ln_sum[k] += v.ln() * w;
                     self.ln_w[k] += w;
@@ -229,10 +237,24 @@ impl SelfCal {
     }
 }
 
-/// Sd of the prior of `ln kA` and `ln kσ` before any step: the rig's craters may differ
-/// from the fitted model by about Table II's crater-to-crater spread (A 14 %, sigma 11 %);
-/// an assumption, wide enough that the first steps' data decide.
-pub const SHAPE_PRIOR_SD: f64 = 0.15;
+/// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step. The rig's craters need
+/// not be the model's family (the default plant's are not), and near threshold their
+/// width and profile differ most: sigma's 0.15 is Table II's crater-to-crater spread (11 %)
+/// rounded up, P's 0.6 is Table II's (7.52 / 12.73). A is held at the model's (0): its gain
+/// trades against the energy scale (`A s (E - φ/s)`) unless a step's shots span a wide
+/// range of energies; with it free the energy scale came out 14–34 % low on tapered
+/// craters at 20–80 % duty, with it held 0–3 % (`selfcal::tests`).
+pub const SHAPE_PRIOR_SD: [f64; 3] = [0.0, 0.15, 0.6];
+
+/// A step's prior sd of one `ln` shape gain: the running estimate's, at least 0.01; a gain
+/// held at 1 (`prior == 0`) is pinned.
+fn shape_sd(est_sd: f64, prior: f64) -> f64 {
+    if prior == 0.0 {
+        1e-6
+    } else {
+        est_sd.max(0.01)
+    }
+}
 
 /// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
 struct Prior {
@@ -261,6 +283,7 @@ impl Step<'_> {
         let lti = crate::LtiParams {
             a_mm_per_j: self.lti.a_mm_per_j * x[5].exp(),
             sigma_mm: self.lti.sigma_mm * x[6].exp(),
+            p: self.lti.p * x[7].exp(),
             ..self.lti
         };
         let model = Model::from(&lti);
@@ -301,10 +324,10 @@ impl Step<'_> {
     }
 }
 
-impl LeastSquaresProblem<f64, Dyn, U7> for Step<'_> {
+impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
     type ResidualStorage = Owned<f64, Dyn>;
-    type JacobianStorage = Owned<f64, Dyn, U7>;
-    type ParameterStorage = Owned<f64, U7>;
+    type JacobianStorage = Owned<f64, Dyn, U8>;
+    type ParameterStorage = Owned<f64, U8>;
     fn set_params(&mut self, x: &Params) {
         self.x = *x;
     }
@@ -315,9 +338,9 @@ impl LeastSquaresProblem<f64, Dyn, U7> for Step<'_> {
         let r = self.residuals_at(&self.x);
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
-    fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U7>> {
+    fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U8>> {
         let n = self.weights.len() + NP;
-        let mut j = nalgebra::OMatrix::<f64, Dyn, U7>::zeros(n);
+        let mut j = nalgebra::OMatrix::<f64, Dyn, U8>::zeros(n);
         for k in 0..NP {
             let h = if k >= 4 { 1e-4 } else { 2e-4 };
             let (mut a, mut b) = (self.x, self.x);
@@ -401,8 +424,7 @@ fn fit_step(
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
-        depth_scale: x[5].exp(),
-        width_scale: x[6].exp(),
+        shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
         sd,
         rms_mm,
         shots: step.shots.len(),
@@ -536,6 +558,58 @@ mod tests {
             e.energy_scale
         );
         assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
+    }
+
+    /// The default plant's tapered craters are not the model's super-Gaussian: near
+    /// threshold they are narrow bowls. Read with the model's shape they look like a weak
+    /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
+    /// 1–3); with sigma and P fitted beside them both are recovered.
+    #[test]
+    fn craters_unlike_the_models_are_learned_as_shape_not_as_energy_or_offset() {
+        let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
+        let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(2, "s", 0));
+        // Heat build-up and incidence loss change the depth with the history of the
+        // surface, which the step model does not carry; the crater family stays the rig's.
+        let params = PlantParams {
+            heat_gain: 0.0,
+            incidence: false,
+            rayleigh_range_mm: 0.0,
+            ..PlantParams::default()
+        };
+        assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
+        let mut plant = Plant::new(z0, params.clone(), laser(), 2);
+        let truth = plant.pointing_offset_mm();
+        let mut cal = SelfCal::new(&params);
+        let mut prev = plant.scan();
+        for k in 0..6 {
+            let batch: Vec<Shot> = shots(k, 9)
+                .into_iter()
+                .enumerate()
+                .map(|(i, s)| Shot {
+                    duty_pct: 20.5 + 0.9 * (i % 6) as f64,
+                    ..s
+                })
+                .collect();
+            for s in &batch {
+                plant.fire(s).unwrap();
+            }
+            let new = plant.scan();
+            cal.update(&prev, &new, &batch, &laser(), params.speckle_sd_mm)
+                .expect("fit");
+            prev = new;
+        }
+        let e = cal.estimate();
+        let err = ((e.offset_mm[0] - truth[0]).powi(2) + (e.offset_mm[1] - truth[1]).powi(2)).sqrt();
+        assert!(err < 0.05, "offset {:?} vs true {truth:?} ({err:.3} mm)", e.offset_mm);
+        let s_true = plant.energy_scale();
+        assert!(
+            (e.energy_scale / s_true - 1.0).abs() < 0.05,
+            "energy scale {} vs {s_true}",
+            e.energy_scale
+        );
+        // Near threshold the bowl is far from the model's flat top: P comes down.
+        assert!(e.shape_scale[2] < 0.5, "{:?}", e.shape_scale);
+        assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");
     }
 
     #[test]

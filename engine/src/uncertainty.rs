@@ -25,15 +25,11 @@ pub struct RigEstimate {
     pub energy_scale: f64,
     /// Sd of `energy_scale`.
     pub energy_scale_sd: f64,
-    /// The crater's depth gain over the model's A, and its sd (the rig's craters need not
-    /// be the model's: see `selfcal`).
-    pub depth_scale: f64,
-    /// Sd of `ln depth_scale`.
-    pub depth_scale_sd: f64,
-    /// The crater's width over the model's sigma, and its sd.
-    pub width_scale: f64,
-    /// Sd of `ln width_scale`.
-    pub width_scale_sd: f64,
+    /// The craters' gains over the model's A, sigma and P (the rig's craters need not be
+    /// the model's: see `selfcal`).
+    pub shape_scale: [f64; 3],
+    /// Sd of each `ln shape_scale`.
+    pub shape_scale_sd: [f64; 3],
     /// Sd per axis of the current scan's lateral placement in the planner's frame (mm).
     pub frame_sd_mm: f64,
 }
@@ -55,10 +51,8 @@ impl RigEstimate {
             offset_sd_mm: None,
             energy_scale: mean_transmission(plant),
             energy_scale_sd: if energy_effects { 0.05 } else { 0.0 },
-            depth_scale: 1.0,
-            depth_scale_sd: 0.0,
-            width_scale: 1.0,
-            width_scale_sd: 0.0,
+            shape_scale: [1.0; 3],
+            shape_scale_sd: [0.0; 3],
             frame_sd_mm: ((m * m + sd * sd) / 2.0).sqrt(),
         }
     }
@@ -69,15 +63,16 @@ impl RigEstimate {
     /// the crater model (`A s (E - φ/s) = A (s E - φ)`) and the crater's depth and width
     /// scales applied to A and sigma; the nominal laser when `learn` is off.
     pub fn laser(&self, nominal: &Laser, learn: bool) -> Laser {
-        if !learn || (self.energy_scale, self.depth_scale, self.width_scale) == (1.0, 1.0, 1.0) {
+        if !learn || (self.energy_scale, self.shape_scale) == (1.0, [1.0; 3]) {
             return *nominal;
         }
         let s = self.energy_scale;
         Laser {
             lti: crate::LtiParams {
-                a_mm_per_j: nominal.lti.a_mm_per_j * s * self.depth_scale,
+                a_mm_per_j: nominal.lti.a_mm_per_j * s * self.shape_scale[0],
                 phi_j: nominal.lti.phi_j / s,
-                sigma_mm: nominal.lti.sigma_mm * self.width_scale,
+                sigma_mm: nominal.lti.sigma_mm * self.shape_scale[1],
+                p: nominal.lti.p * self.shape_scale[2],
                 ..nominal.lti
             },
             ..*nominal
@@ -171,7 +166,8 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
         (0.0, 0.0, 0.0)
     };
     // The learned depth and width scales' own uncertainty adds to the per-shot spread.
-    let (a, s) = (a.hypot(est.depth_scale_sd), s.hypot(est.width_scale_sd));
+    let sd = est.shape_scale_sd;
+    let (a, s, p) = (a.hypot(sd[0]), s.hypot(sd[1]), p.hypot(lti.p * sd[2]));
     Robustness {
         lateral_sd_mm: keep(lateral, NEGLIGIBLE_LATERAL_SD_MM) as f32,
         ring_mm: if has_offset { ring as f32 } else { 0.0 },

@@ -115,15 +115,28 @@ pub struct ConstraintSpec {
     pub margin_mm: f64,
     /// Plan against the plant's worst case: the planner's constraint is the constraint
     /// grown by the plant's lateral error bounds and raised by its depth-error bound
-    /// (see `sim::worst_case_constraint`). Metrics always use the true constraint.
-    pub plant_allowance: bool,
+    /// (see `allowance::worst_case_constraint`). Metrics always use the true constraint.
+    /// Unset: [`ConstraintSpec::allowance`] decides.
+    pub plant_allowance: Option<bool>,
 }
 impl Default for ConstraintSpec {
     fn default() -> Self {
         ConstraintSpec {
             margin_mm: 0.2,
-            plant_allowance: true,
+            plant_allowance: None,
         }
+    }
+}
+
+impl ConstraintSpec {
+    /// Whether the planner plans against the plant's worst case: `plant_allowance` when the
+    /// scenario sets it; unset, only when the planner cannot learn the rig. A feedback loop
+    /// that calibrates itself from its rescans and evaluates every candidate under robust
+    /// samples of what it still does not know (`learns`) plans against the constraint
+    /// itself; a plan executed open loop, or a loop that learns nothing, gets the fixed
+    /// worst-case box.
+    pub fn allowance(&self, learns: bool) -> bool {
+        self.plant_allowance.unwrap_or(!learns)
     }
 }
 

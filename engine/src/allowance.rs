@@ -1,6 +1,7 @@
-//! The plant allowance (`[constraint] plant_allowance`, on by default): the planner
-//! predicts with the nominal model, the plant does not, so the planner is given a
-//! constraint made safe against the plant's worst case.
+//! The plant allowance (`[constraint] plant_allowance`; unset, on wherever the planner
+//! cannot learn the rig: open-loop plans, feedforward, a loop without self-calibration or
+//! robust samples): the planner predicts with the nominal model, the plant does not, so
+//! the planner is given a constraint made safe against the plant's worst case.
 
 use crate::heightfield::Grid;
 use crate::lti::Laser;

@@ -8,7 +8,8 @@
 //! - **What the planner plans on**: when the initial scan is an OCT volume the objective is
 //!   laid on the scanned surface and the constraint comes from segmenting that scan;
 //!   otherwise the scene's objective and constraint are used. With
-//!   `[constraint] plant_allowance` (on by default, off with an ideal plant) the planner
+//!   `[constraint] plant_allowance` (unset: on unless the loop learns the rig — feedback,
+//!   self-calibration and robust samples; always off with an ideal plant) the planner
 //!   respects [`worst_case_constraint`] instead, recomputed from every new scan.
 //! - Each tree's best path is executed for at most `horizon` shots (receding horizon).
 //! - **Stop rules**: the believed undercut reaches `stop_uc_pct` (confirmed on a fresh

@@ -10,7 +10,8 @@
 //!
 //! so `S_k(v) = P(v + Δ_k)` where `P` is `S_{k-1}` cut by the shots landing at `p + b_k`
 //! with energy `s E`, `Δ_k = d_k - d_{k-1}` and `b_k = o - d_{k-1}`. Levenberg–Marquardt
-//! (`levenberg-marquardt`) fits `(Δ_k, b_k, ln s)` over every cell, with each parameter's
+//! (`levenberg-marquardt`) fits `(Δ_k, b_k, ln s)` and gains on the crater model's A,
+//! sigma and P ([`SHAPE_PRIOR_SD`]: A is held) over every cell, with each parameter's
 //! prior as an extra residual (so a flat phantom that cannot separate `Δ` from `b` still
 //! gets a sensible split), two passes with Huber weights (crater shapes vary shot to
 //! shot). The covariance is the inverse of the normal matrix, scaled by the residuals'
@@ -139,7 +140,9 @@ impl SelfCal {
         let mut shape_scale = [1.0; 3];
         let mut shape_scale_sd = [0.0; 3];
         for k in 0..3 {
-            (shape_scale[k], shape_scale_sd[k]) = scale(k + 1, (1.0, self.shape_prior_sd[k]));
+            // Before the first step the planner knows the shape only by the rig model's own
+            // spread (`PlantParams::shape_sd`): no extra sd here.
+            (shape_scale[k], shape_scale_sd[k]) = scale(k + 1, (1.0, 0.0));
         }
         RigEstimate {
             offset_mm,
@@ -197,9 +200,9 @@ impl SelfCal {
                 c_sd.max(1e-3),
                 c_sd.max(1e-3),
                 est.energy_scale_sd.max(0.01),
-                shape_sd(est.shape_scale_sd[0], self.shape_prior_sd[0]),
-                shape_sd(est.shape_scale_sd[1], self.shape_prior_sd[1]),
-                shape_sd(est.shape_scale_sd[2], self.shape_prior_sd[2]),
+                self.shape_sd(0, est.shape_scale_sd[0]),
+                self.shape_sd(1, est.shape_scale_sd[1]),
+                self.shape_sd(2, est.shape_scale_sd[2]),
             ],
         };
         let fit = if shots.is_empty() {
@@ -246,13 +249,16 @@ impl SelfCal {
 /// craters at 20–80 % duty, with it held 0–3 % (`selfcal::tests`).
 pub const SHAPE_PRIOR_SD: [f64; 3] = [0.0, 0.15, 0.6];
 
-/// A step's prior sd of one `ln` shape gain: the running estimate's, at least 0.01; a gain
-/// held at 1 (`prior == 0`) is pinned.
-fn shape_sd(est_sd: f64, prior: f64) -> f64 {
-    if prior == 0.0 {
-        1e-6
-    } else {
-        est_sd.max(0.01)
+impl SelfCal {
+    /// A step's prior sd of the `ln` shape gain `k`: [`SelfCal::shape_prior_sd`] before the
+    /// first step, the running estimate's after (at least 0.01); a gain held at 1 (prior
+    /// sd 0) is pinned.
+    fn shape_sd(&self, k: usize, est_sd: f64) -> f64 {
+        match self.shape_prior_sd[k] {
+            0.0 => 1e-6,
+            p if self.ln_w[k + 1] == 0.0 => p,
+            _ => est_sd.max(0.01),
+        }
     }
 }
 

@@ -584,6 +584,19 @@ depth_mm = 1.0
     }
 
     #[test]
+    fn the_plant_allowance_is_off_only_where_the_loop_learns_unless_the_scenario_says() {
+        let unset = test_scenario("").file.constraint;
+        assert_eq!(unset.plant_allowance, None);
+        assert!(!unset.allowance(true) && unset.allowance(false));
+        for v in [true, false] {
+            let set = test_scenario(&format!("[constraint]\nplant_allowance = {v}\n"))
+                .file
+                .constraint;
+            assert_eq!((set.allowance(true), set.allowance(false)), (v, v));
+        }
+    }
+
+    #[test]
     fn wrong_type_and_malformed_toml_are_errors() {
         let text = MIN.replace("depth_mm = 1.0", "depth_mm = \"deep\"");
         let e = Scenario::from_toml(&text, "bad.toml", ".".into())

@@ -519,83 +519,21 @@ mod tests {
             .collect()
     }
 
-    /// A plant with a known pointing offset and debris, scanned with repositioning and
-    /// speckle: the steps recover the offset and the energy scale.
-    #[test]
-    fn the_offset_and_energy_scale_are_recovered_from_rescans() {
+    /// Six steps of nine shots (`shots`, duty cycles from `duty` when given) on a plant of
+    /// `params` (surface and plant seeds `seeds`), calibrated from its rescans; asserts the offset within 0.05 mm and the
+    /// energy scale within 5 % of the truth, and returns the estimate.
+    fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> RigEstimate {
         let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
-        let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(3, "s", 0));
-        // The estimator models an offset and an energy scale; the plant's own crater
-        // family, heat build-up and incidence loss change the cut volume without changing
-        // the energy, and would be read as a scale, so they are off here.
-        let params = PlantParams {
-            shape_spread: false,
-            rayleigh_range_mm: 0.0,
-            crater: crate::plant::CraterFamily::Model,
-            heat_gain: 0.0,
-            incidence: false,
-            ..PlantParams::default()
-        };
-        let mut plant = Plant::new(z0, params.clone(), laser(), 7);
+        let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(seeds[0], "s", 0));
+        let mut plant = Plant::new(z0, params.clone(), laser(), seeds[1]);
         let truth = plant.pointing_offset_mm();
         let mut cal = SelfCal::new(&params);
         let mut prev = plant.scan();
         for k in 0..6 {
-            let batch = shots(k, 9);
-            for s in &batch {
-                plant.fire(s).unwrap();
+            let mut batch = shots(k, 9);
+            if let Some(d) = duty {
+                batch.iter_mut().enumerate().for_each(|(i, s)| s.duty_pct = d(i));
             }
-            let new = plant.scan();
-            cal.update(&prev, &new, &batch, &laser(), params.speckle_sd_mm)
-                .expect("fit");
-            prev = new;
-        }
-        let e = cal.estimate();
-        let err = ((e.offset_mm[0] - truth[0]).powi(2) + (e.offset_mm[1] - truth[1]).powi(2)).sqrt();
-        assert!(
-            err < 0.05,
-            "offset {:?} vs true {truth:?} (error {err:.3} mm)",
-            e.offset_mm
-        );
-        let s_true = plant.energy_scale();
-        assert!(
-            (e.energy_scale / s_true - 1.0).abs() < 0.05,
-            "energy scale {} vs {s_true}",
-            e.energy_scale
-        );
-        assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
-    }
-
-    /// The default plant's tapered craters are not the model's super-Gaussian: near
-    /// threshold they are narrow bowls. Read with the model's shape they look like a weak
-    /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
-    /// 1–3); with sigma and P fitted beside them both are recovered.
-    #[test]
-    fn craters_unlike_the_models_are_learned_as_shape_not_as_energy_or_offset() {
-        let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
-        let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(2, "s", 0));
-        // Heat build-up and incidence loss change the depth with the history of the
-        // surface, which the step model does not carry; the crater family stays the rig's.
-        let params = PlantParams {
-            heat_gain: 0.0,
-            incidence: false,
-            rayleigh_range_mm: 0.0,
-            ..PlantParams::default()
-        };
-        assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
-        let mut plant = Plant::new(z0, params.clone(), laser(), 2);
-        let truth = plant.pointing_offset_mm();
-        let mut cal = SelfCal::new(&params);
-        let mut prev = plant.scan();
-        for k in 0..6 {
-            let batch: Vec<Shot> = shots(k, 9)
-                .into_iter()
-                .enumerate()
-                .map(|(i, s)| Shot {
-                    duty_pct: 20.5 + 0.9 * (i % 6) as f64,
-                    ..s
-                })
-                .collect();
             for s in &batch {
                 plant.fire(s).unwrap();
             }
@@ -613,6 +551,42 @@ mod tests {
             "energy scale {} vs {s_true}",
             e.energy_scale
         );
+        e
+    }
+
+    /// A plant with a known pointing offset and debris, scanned with repositioning and
+    /// speckle: the steps recover the offset and the energy scale.
+    #[test]
+    fn the_offset_and_energy_scale_are_recovered_from_rescans() {
+        // The plant's heat build-up and incidence loss change the cut with the surface's
+        // history, which the step model does not carry, so they are off here; the crater
+        // is the model's family (the next test takes the plant's own).
+        let params = PlantParams {
+            shape_spread: false,
+            rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            incidence: false,
+            ..PlantParams::default()
+        };
+        let e = calibrated(params, [3, 7], None);
+        assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
+    }
+
+    /// The default plant's tapered craters are not the model's super-Gaussian: near
+    /// threshold they are narrow bowls. Read with the model's shape they look like a weak
+    /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
+    /// 1–3); with sigma and P fitted beside them both are recovered.
+    #[test]
+    fn craters_unlike_the_models_are_learned_as_shape_not_as_energy_or_offset() {
+        let params = PlantParams {
+            heat_gain: 0.0,
+            incidence: false,
+            rayleigh_range_mm: 0.0,
+            ..PlantParams::default()
+        };
+        assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
+        let e = calibrated(params, [2, 2], Some(|i| 20.5 + 0.9 * (i % 6) as f64));
         // Near threshold the bowl is far from the model's flat top: P comes down.
         assert!(e.shape_scale[2] < 0.5, "{:?}", e.shape_scale);
         assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");

@@ -154,7 +154,16 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
     // shot's depth hangs on it (`A (s E − φ)`), so the formal sd alone let such shots cut
     // 0.07–0.09 mm deeper than planned.
     let gap = (est.energy_scale / mean_transmission(plant)).ln().abs();
-    let energy = (est.energy_scale_sd.powi(2) + gap * gap + shot_noise.powi(2) + debris_cycle_sd(plant).powi(2)).sqrt();
+    // Power drift: bounded at `drift_max_pct`, taken as that bound's third as an sd (the
+    // worst of the samples reaches about 3 sd).
+    let drift = if plant.drift_sd_pct_per_min > 0.0 {
+        plant.drift_max_pct / 300.0
+    } else {
+        0.0
+    };
+    let energy =
+        (est.energy_scale_sd.powi(2) + gap * gap + shot_noise.powi(2) + debris_cycle_sd(plant).powi(2) + drift * drift)
+            .sqrt();
     let lti = &laser.lti;
     let (a, s, p) = if plant.shape_spread {
         (
@@ -166,8 +175,12 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
         (0.0, 0.0, 0.0)
     };
     // The learned depth and width scales' own uncertainty adds to the per-shot spread.
+    // The learned shape gains' own sd adds to the per-shot spread; so does heat build-up,
+    // which deepens a crater by up to `heat_bound` (a share of A), taken as 3 sd like the
+    // drift: the worst-case allowance covered both, the samples must too.
     let sd = est.shape_scale_sd;
-    let (a, s, p) = (a.hypot(sd[0]), s.hypot(sd[1]), p.hypot(lti.p * sd[2]));
+    let heat = plant.heat_bound() / 3.0;
+    let (a, s, p) = (a.hypot(sd[0]).hypot(heat), s.hypot(sd[1]), p.hypot(lti.p * sd[2]));
     Robustness {
         lateral_sd_mm: keep(lateral, NEGLIGIBLE_LATERAL_SD_MM) as f32,
         ring_mm: if has_offset { ring as f32 } else { 0.0 },

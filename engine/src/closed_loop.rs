@@ -8,8 +8,8 @@
 //! - **What the planner plans on**: when the initial scan is an OCT volume the objective is
 //!   laid on the scanned surface and the constraint comes from segmenting that scan;
 //!   otherwise the scene's objective and constraint are used. With
-//!   `[constraint] plant_allowance` (unset: on unless the loop learns the rig — feedback,
-//!   self-calibration and robust samples; always off with an ideal plant) the planner
+//!   `[constraint] plant_allowance` (unset: on unless a simulated loop learns the rig —
+//!   feedback, self-calibration and robust samples; always off with an ideal plant) the planner
 //!   respects [`worst_case_constraint`] instead, recomputed from every new scan.
 //! - Each tree's best path is executed for at most `horizon` shots (receding horizon).
 //! - **Stop rules**: the believed undercut reaches `stop_uc_pct` (confirmed on a fresh
@@ -311,7 +311,10 @@ pub fn run<W: World>(
     let noise_mm = plant_params.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 });
     let mut raw_prev = first.surface;
     let mut raw_below = first.below_mm;
-    let learns = opts.mode == Mode::Feedback && learn && f.planner.robust_samples > 1;
+    // The robust samples replace the worst-case box where the loop learns the rig, in
+    // simulation: on a real rig (no truth) the box stays unless the scenario turns it off,
+    // since what let the learning loop drop it was measured against the simulated plant.
+    let learns = opts.mode == Mode::Feedback && learn && f.planner.robust_samples > 1 && world.truth().is_some();
     let allowance = f.constraint.allowance(learns) && !opts.ideal;
     // The scene the planner plans on, in the estimated truth frame: the first scan's
     // objective and constraint (OCT) moved by the first scan's estimated position, the

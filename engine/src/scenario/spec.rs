@@ -133,8 +133,8 @@ impl ConstraintSpec {
     /// scenario sets it; unset, only when the planner cannot learn the rig. A feedback loop
     /// that calibrates itself from its rescans and evaluates every candidate under robust
     /// samples of what it still does not know (`learns`) plans against the constraint
-    /// itself; a plan executed open loop, or a loop that learns nothing, gets the fixed
-    /// worst-case box.
+    /// itself; a plan executed open loop, a loop that learns nothing, and a loop on a real
+    /// rig (`closed_loop` passes `learns = false` there) get the fixed worst-case box.
     pub fn allowance(&self, learns: bool) -> bool {
         self.plant_allowance.unwrap_or(!learns)
     }

@@ -92,17 +92,39 @@ pub fn ceil_f32(x: f32) -> f32 {
     -floor_f32(-x)
 }
 
-/// Cells of a footprint row handled together: the crater math runs over a fixed-width
-/// window of cells (a loop the compiler vectorises without a scalar remainder), then the
-/// cost change is summed over the window's live cells in cell order.
+/// Cells of a footprint row handled together on a CPU without AVX2 (one SSE register):
+/// the crater math runs over a fixed-width window of cells (a loop the compiler vectorises
+/// without a scalar remainder), then the cost change is summed over the window's live
+/// cells in cell order. The width changes no result: a cell outside the crater adds
+/// exactly `+0` to the sum however the row is cut into windows.
 pub(crate) const LANES: usize = 4;
+/// The window's width where the kernels run their AVX2 copies (one 256-bit register).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) const LANES_AVX2: usize = 8;
 
-/// `f[i0..i0 + LANES]`, or where that runs past the end of `f`, the cells that exist and
+/// Whether this CPU runs the kernels' AVX2 + FMA copies ([`crate::kernels::evaluate_shot`],
+/// [`crate::kernels::apply_shot`]). Both copies compute the same bits: Rust never fuses a
+/// multiply and an add unless told (`mul_add`), so enabling FMA only lets the compiler use
+/// wider registers (`kernels::tests::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
+/// std caches the CPU's answer; the check is one atomic load.
+#[inline(always)]
+pub(crate) fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `f[i0..i0 + L]`, or where that runs past the end of `f`, the cells that exist and
 /// `fill` after them (the lanes past a row's end are masked by the caller).
 #[inline(always)]
-pub(crate) fn window(f: &[f32], i0: usize, fill: f32) -> [f32; LANES] {
-    match f.get(i0..i0 + LANES) {
-        Some(w) => w.try_into().unwrap_or([fill; LANES]),
+pub(crate) fn window<const L: usize>(f: &[f32], i0: usize, fill: f32) -> [f32; L] {
+    match f.get(i0..i0 + L) {
+        Some(w) => w.try_into().unwrap_or([fill; L]),
         None => std::array::from_fn(|j| f.get(i0 + j).copied().unwrap_or(fill)),
     }
 }

@@ -15,8 +15,8 @@
 
 use crate::hash_rng::{hash_u32, Rng};
 use crate::heightfield::Grid;
+use crate::kernel_math::{avx2, profile, window, LANES, LANES_AVX2};
 pub use crate::kernel_math::{ceil_f32, floor_f32};
-use crate::kernel_math::{profile, window, LANES};
 use crate::lti::{Laser, LtiParams};
 use crate::shot::Shot;
 
@@ -413,7 +413,7 @@ pub struct Footprint {
 
 impl Footprint {
     /// The footprint of shot `s`, or `None` when it cuts nothing or misses the grid.
-    #[inline]
+    #[inline(always)]
     pub fn new(g: &GridInfo, s: &KernelShot, z_lo: f32, z_hi: f32) -> Option<Footprint> {
         if s.r_max2 <= 0.0 {
             return None;
@@ -443,7 +443,7 @@ impl Footprint {
     }
 
     /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
-    #[inline]
+    #[inline(always)]
     pub fn row(&self, g: &GridInfo, y: f32) -> Option<(u32, u32)> {
         // Clip the segment to the part within `radius` of the row in y.
         let (mut l0, mut l1) = (0.0f32, 1.0f32);
@@ -502,36 +502,36 @@ fn column_x(g: &GridInfo, ix: i32) -> f32 {
     g.origin_x_mm + ix as f32 * g.spacing_mm
 }
 
-/// [`cell_after_shot`] over one window of a footprint row (columns `ix..ix + LANES`, the
+/// [`cell_after_shot`] over one window of a footprint row (columns `ix..ix + L`, the
 /// first `n` live): the new heights, the others' heights unchanged; `None` when no live
 /// cell lies inside the crater (the window is skipped: nothing changes there). Where every
 /// cell inside the crater is in its flat core (`q < q_flat`) the depth is the same for all
 /// and the profile is not evaluated — the same bits as `cell_after_shot` either way.
 #[inline(always)]
-fn window_after_shot(
+fn window_after_shot<const L: usize>(
     g: &GridInfo,
     m: &Model,
     s: &KernelShot,
     ix: usize,
     y: f32,
-    zs: &[f32; LANES],
+    zs: &[f32; L],
     n: usize,
-) -> Option<[f32; LANES]> {
-    let r2: [f32; LANES] = std::array::from_fn(|j| radial2(s, column_x(g, (ix + j) as i32), y, zs[j]));
-    let inside: [bool; LANES] = std::array::from_fn(|j| (j < n) & (r2[j] < s.r_max2));
+) -> Option<[f32; L]> {
+    let r2: [f32; L] = std::array::from_fn(|j| radial2(s, column_x(g, (ix + j) as i32), y, zs[j]));
+    let inside: [bool; L] = std::array::from_fn(|j| (j < n) & (r2[j] < s.r_max2));
     if !inside.iter().any(|&b| b) {
         return None;
     }
-    let flat = (0..LANES).all(|j| !inside[j] | (r2[j] * m.inv_two_sigma2 < m.q_flat));
+    let flat = (0..L).all(|j| !inside[j] | (r2[j] * m.inv_two_sigma2 < m.q_flat));
     let vz = s.dir[2].abs();
     let mut out = *zs;
     if flat {
         let d = m.a_mm_per_j * (s.energy_j * 1.0 - m.phi_j).max(0.0) * vz;
-        for j in 0..LANES {
+        for j in 0..L {
             out[j] = if inside[j] { zs[j] - d } else { zs[j] };
         }
     } else {
-        for j in 0..LANES {
+        for j in 0..L {
             let cut = zs[j] - crater_depth(m, r2[j], s.energy_j) * vz;
             out[j] = if inside[j] { cut } else { zs[j] };
         }
@@ -560,6 +560,48 @@ pub fn evaluate_shot(
     z_hi: f32,
     lambda: f32,
 ) -> Eval {
+    if avx2() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
+        return unsafe { evaluate_shot_avx2(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda) };
+    }
+    evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+}
+
+/// [`evaluate_shot`] compiled for AVX2 + FMA, 8 cells a window (the same bits).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+fn evaluate_shot_avx2(
+    g: &GridInfo,
+    m: &Model,
+    parent: &[f32],
+    target: &[f32],
+    constraint: &[f32],
+    roi: &[f32],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+    lambda: f32,
+) -> Eval {
+    evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+}
+
+/// [`evaluate_shot`]'s body over windows of `L` cells.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn evaluate_shot_in<const L: usize>(
+    g: &GridInfo,
+    m: &Model,
+    parent: &[f32],
+    target: &[f32],
+    constraint: &[f32],
+    roi: &[f32],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+    lambda: f32,
+) -> Eval {
     let mut out = Eval {
         delta_sum_sq: 0.0,
         z_min_mm: Z_NONE,
@@ -570,8 +612,8 @@ pub fn evaluate_shot(
         return out;
     };
     let nx = g.nx as usize;
-    let mut crossed = [false; LANES];
-    let mut low = [Z_NONE; LANES];
+    let mut crossed = [false; L];
+    let mut low = [Z_NONE; L];
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
@@ -579,16 +621,16 @@ pub fn evaluate_shot(
         while ix <= ix1 as usize {
             let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
-            let zs = window(parent, i0, 0.0);
-            let Some(z_new) = window_after_shot(g, m, s, ix, y, &zs, n) else {
-                ix += LANES;
+            let zs = window::<L>(parent, i0, 0.0);
+            let Some(z_new) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) else {
+                ix += L;
                 continue;
             };
-            let ts = window(target, i0, 0.0);
-            let cs = window(constraint, i0, NO_CONSTRAINT_MM);
-            let ws = window(roi, i0, 0.0);
-            let mut terms = [0f32; LANES];
-            for j in 0..LANES {
+            let ts = window::<L>(target, i0, 0.0);
+            let cs = window::<L>(constraint, i0, NO_CONSTRAINT_MM);
+            let ws = window::<L>(roi, i0, 0.0);
+            let mut terms = [0f32; L];
+            for j in 0..L {
                 let changed = z_new[j] < zs[j];
                 crossed[j] |= changed & (z_new[j] < cs[j]);
                 let l = if changed { z_new[j] } else { Z_NONE };
@@ -596,10 +638,10 @@ pub fn evaluate_shot(
                 terms[j] = cost_delta(z_new[j], zs[j], ts[j], lambda) * ws[j];
             }
             // In cell order, as the shader sums (a skipped window's cells add +0 there).
-            for &t in &terms[..n.min(LANES)] {
+            for &t in &terms[..n.min(L)] {
                 out.delta_sum_sq += t;
             }
-            ix += LANES;
+            ix += L;
         }
     }
     out.z_min_mm = low.iter().fold(Z_NONE, |a, &b| a.min(b));
@@ -653,10 +695,28 @@ pub fn combine_samples(evals: &[Eval]) -> Eval {
 /// changed). A cell outside the crater is written back unchanged (its new height is its
 /// height, bit for bit), which keeps the row loop branch-free.
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
+    if avx2() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
+        return unsafe { apply_shot_avx2(g, m, z, s, z_lo, z_hi) };
+    }
+    apply_shot_in::<LANES>(g, m, z, s, z_lo, z_hi)
+}
+
+/// [`apply_shot`] compiled for AVX2 + FMA, 8 cells a window (the same bits).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn apply_shot_avx2(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
+    apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)
+}
+
+/// [`apply_shot`]'s body over windows of `L` cells.
+#[inline(always)]
+fn apply_shot_in<const L: usize>(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return Z_NONE;
     };
-    let mut low = [Z_NONE; LANES];
+    let mut low = [Z_NONE; L];
     let nx = g.nx as usize;
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
@@ -665,20 +725,20 @@ pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: 
         while ix <= ix1 as usize {
             let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
-            let zs = window(z, i0, 0.0);
-            let Some(cut) = window_after_shot(g, m, s, ix, y, &zs, n) else {
-                ix += LANES;
+            let zs = window::<L>(z, i0, 0.0);
+            let Some(cut) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) else {
+                ix += L;
                 continue;
             };
-            for j in 0..LANES {
+            for j in 0..L {
                 let l = if cut[j] < zs[j] { cut[j] } else { Z_NONE };
                 low[j] = if l < low[j] { l } else { low[j] };
             }
-            match z.get_mut(i0..i0 + LANES) {
+            match z.get_mut(i0..i0 + L) {
                 Some(w) => w.copy_from_slice(&cut),
                 None => z[i0..i0 + n].copy_from_slice(&cut[..n]),
             }
-            ix += LANES;
+            ix += L;
         }
     }
     low.iter().fold(Z_NONE, |a, &b| a.min(b))
@@ -877,5 +937,76 @@ mod exactness {
             infeasible > 100 && tilted > 2000 && edge > 300,
             "infeasible {infeasible}, tilted {tilted}, edge {edge}"
         );
+    }
+
+    /// The AVX2 copies and the baseline's 4-cell windows compute the same bits (and so do
+    /// 8-cell windows without AVX2): the window width and the instruction set change no
+    /// plan. Fails where an x86-64 CPU lacks AVX2, so the check never passes vacuously
+    /// (`RATS_NO_AVX2=1` lets it compare the two widths alone there).
+    #[test]
+    fn the_avx2_copies_compute_the_same_bits_as_the_baseline() {
+        #[cfg(target_arch = "x86_64")]
+        assert!(
+            avx2() || std::env::var("RATS_NO_AVX2").as_deref() == Ok("1"),
+            "this CPU has no AVX2 + FMA, so the AVX2 copies cannot be checked here (RATS_NO_AVX2=1 checks the widths only)"
+        );
+        let grid = Grid::centered(64, 60, 0.1, [0.0, 0.0]);
+        let g = GridInfo::from(&grid);
+        let mut rng = rng_for(5, "avx2-bits", 0);
+        let parent0 = scene::uneven_surface(grid, 0.2, 0.6, &mut rng).z_mm;
+        let target: Vec<f32> = parent0.iter().map(|z| z - 0.8).collect();
+        let constraint: Vec<f32> = parent0
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| if i % 64 > 40 { z - 0.3 } else { NO_CONSTRAINT_MM })
+            .collect();
+        let roi: Vec<f32> = (0..parent0.len()).map(|i| ((i % 64) > 5) as u32 as f32).collect();
+        let (lo, hi) = (-2.0, 0.5);
+        let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
+        let (mut cut, mut infeasible) = (0, 0);
+        for p in [1.0f32, 12.7] {
+            let lti = LtiParams {
+                p: p as f64,
+                ..LtiParams::default()
+            };
+            let m = Model::from(&lti);
+            let mut parent = parent0.clone();
+            for k in 0..1500 {
+                let aim = [
+                    rng.random_range(x0 - 0.5..x1 + 0.5),
+                    rng.random_range(y0 - 0.5..y1 + 0.5),
+                ];
+                let tilt = [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)];
+                let z = crate::heightfield::bilinear(&grid, &parent, aim[0], aim[1]);
+                let s = KernelShot::new(&lti, [aim[0], aim[1], z], tilt, rng.random_range(1.5..11.0));
+                let e = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
+                for base in [
+                    evaluate_shot_in::<LANES>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                    evaluate_shot_in::<LANES_AVX2>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                ] {
+                    assert_eq!(
+                        bytemuck::bytes_of(&e),
+                        bytemuck::bytes_of(&base),
+                        "P {p}, candidate {k}: {e:?} vs {base:?}"
+                    );
+                }
+                let mut a = parent.clone();
+                let mut b = parent.clone();
+                assert_eq!(
+                    apply_shot(&g, &m, &mut a, &s, lo, hi).to_bits(),
+                    apply_shot_in::<LANES>(&g, &m, &mut b, &s, lo, hi).to_bits()
+                );
+                assert!(
+                    a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "P {p}, candidate {k}: apply_shot"
+                );
+                cut += e.cuts() as usize;
+                infeasible += (e.feasible == 0) as usize;
+                if k % 50 == 0 {
+                    parent = a; // the surface gains relief as the test goes
+                }
+            }
+        }
+        assert!(cut > 1500 && infeasible > 100, "cut {cut}, infeasible {infeasible}");
     }
 }

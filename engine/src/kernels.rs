@@ -568,7 +568,7 @@ pub fn evaluate_shot(
     evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
 }
 
-/// [`evaluate_shot`] compiled for AVX2 + FMA, 8 cells a window (the same bits).
+/// [`evaluate_shot`] compiled for AVX2 + FMA, [`LANES_AVX2`] cells a window (the same bits).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -703,7 +703,7 @@ pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: 
     apply_shot_in::<LANES>(g, m, z, s, z_lo, z_hi)
 }
 
-/// [`apply_shot`] compiled for AVX2 + FMA, 8 cells a window (the same bits).
+/// [`apply_shot`] compiled for AVX2 + FMA, [`LANES_AVX2`] cells a window (the same bits).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn apply_shot_avx2(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {

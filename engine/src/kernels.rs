@@ -20,6 +20,9 @@ pub use crate::kernel_math::{ceil_f32, floor_f32};
 use crate::lti::{Laser, LtiParams};
 use crate::shot::Shot;
 
+mod footprint;
+pub use footprint::Footprint;
+
 /// "No cell changed" value of [`Eval::z_min_mm`]. WGSL twin: `Z_NONE` in `common.wgsl`.
 pub const Z_NONE: f32 = 3.0e38;
 /// A constraint height that nothing falls below: where there is no structure. The kernels
@@ -391,90 +394,6 @@ pub fn cost_delta(z_new: f32, z: f32, t: f32, lambda: f32) -> f32 {
     (a - b) * (a + b)
 }
 
-/// The cells a shot can touch on a surface whose heights lie in `[z_lo, z_hi]`.
-///
-/// A surface point at height `z` is at least `|v_z| h` from the beam axis, where `h` is its
-/// lateral distance from the point where the axis crosses height `z`. Those crossing points
-/// for `z` in `[z_lo, z_hi]` form a segment, so every cell the shot cuts lies within
-/// `R = r_max / |v_z|` of that segment (a capsule). [`Footprint::row`] gives each row's
-/// column interval of the capsule's conservative hull; [`Footprint::rows`] its row range.
-#[derive(Clone, Copy, Debug)]
-pub struct Footprint {
-    /// Segment start and direction (mm): `s(l) = s0 + l d`, `l` in [0, 1].
-    s0: [f32; 2],
-    d: [f32; 2],
-    /// Capsule radius (mm), rounding margin included.
-    radius: f32,
-    /// Inclusive row range.
-    pub iy0: u32,
-    /// Inclusive row range.
-    pub iy1: u32,
-}
-
-impl Footprint {
-    /// The footprint of shot `s`, or `None` when it cuts nothing or misses the grid.
-    #[inline(always)]
-    pub fn new(g: &GridInfo, s: &KernelShot, z_lo: f32, z_hi: f32) -> Option<Footprint> {
-        if s.r_max2 <= 0.0 {
-            return None;
-        }
-        let vz = s.dir[2].min(-1e-3); // points into the tissue: v_z < 0
-        let at = |z: f32| {
-            let t = (z - s.aim[2]) / vz;
-            [s.aim[0] + t * s.dir[0], s.aim[1] + t * s.dir[1]]
-        };
-        let (a, b) = (at(z_lo.min(s.aim[2])), at(z_hi.max(s.aim[2])));
-        // A small margin for rounding; the exactness test checks it against a full-grid pass.
-        let radius = s.r_max2.sqrt() / -vz + 1e-3 * g.spacing_mm;
-        let y_lo = a[1].min(b[1]) - radius;
-        let y_hi = a[1].max(b[1]) + radius;
-        let fy0 = ceil_f32((y_lo - g.origin_y_mm) / g.spacing_mm).max(0.0);
-        let fy1 = floor_f32((y_hi - g.origin_y_mm) / g.spacing_mm).min((g.ny - 1) as f32);
-        if fy1 < fy0 {
-            return None;
-        }
-        Some(Footprint {
-            s0: a,
-            d: [b[0] - a[0], b[1] - a[1]],
-            radius,
-            iy0: fy0 as u32,
-            iy1: fy1 as u32,
-        })
-    }
-
-    /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
-    #[inline(always)]
-    pub fn row(&self, g: &GridInfo, y: f32) -> Option<(u32, u32)> {
-        // Clip the segment to the part within `radius` of the row in y.
-        let (mut l0, mut l1) = (0.0f32, 1.0f32);
-        if self.d[1].abs() > 1e-9 {
-            let la = (y - self.radius - self.s0[1]) / self.d[1];
-            let lb = (y + self.radius - self.s0[1]) / self.d[1];
-            l0 = la.min(lb).max(0.0);
-            l1 = la.max(lb).min(1.0);
-            if l1 < l0 {
-                return None;
-            }
-        } else if (y - self.s0[1]).abs() > self.radius {
-            return None;
-        }
-        let (ya, yb) = (self.s0[1] + l0 * self.d[1], self.s0[1] + l1 * self.d[1]);
-        let dy = if (ya - y) * (yb - y) <= 0.0 {
-            0.0
-        } else {
-            (ya - y).abs().min((yb - y).abs())
-        };
-        let w = (self.radius * self.radius - dy * dy).max(0.0).sqrt();
-        let (xa, xb) = (self.s0[0] + l0 * self.d[0], self.s0[0] + l1 * self.d[0]);
-        let fx0 = ceil_f32((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).max(0.0);
-        let fx1 = floor_f32((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm).min((g.nx - 1) as f32);
-        if fx1 < fx0 {
-            return None;
-        }
-        Some((fx0 as u32, fx1 as u32))
-    }
-}
-
 /// Squared distance (mm²) of the surface point `(x, y, z)` from shot `s`'s beam axis.
 #[inline(always)]
 fn radial2(s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
@@ -563,28 +482,22 @@ pub fn evaluate_shot(
     if avx2() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
-        return unsafe { evaluate_shot_avx2(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda) };
+        return unsafe {
+            with_avx2(|| evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda))
+        };
     }
     evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
 }
 
-/// [`evaluate_shot`] compiled for AVX2 + FMA, [`LANES_AVX2`] cells a window (the same bits).
+/// Runs `f` compiled for AVX2 + FMA. Each kernel's call passes a closure around its
+/// `_in` body (`#[inline(always)]`); the closure is called once and inlined here, so the
+/// body is generated with the wider instructions and [`LANES_AVX2`]-cell windows (checked:
+/// `objdump -d` shows ymm registers in both instances). The same bits as the baseline
+/// (`exactness::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-fn evaluate_shot_avx2(
-    g: &GridInfo,
-    m: &Model,
-    parent: &[f32],
-    target: &[f32],
-    constraint: &[f32],
-    roi: &[f32],
-    s: &KernelShot,
-    z_lo: f32,
-    z_hi: f32,
-    lambda: f32,
-) -> Eval {
-    evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
 }
 
 /// [`evaluate_shot`]'s body over windows of `L` cells.
@@ -698,16 +611,9 @@ pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: 
     if avx2() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
-        return unsafe { apply_shot_avx2(g, m, z, s, z_lo, z_hi) };
+        return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)) };
     }
     apply_shot_in::<LANES>(g, m, z, s, z_lo, z_hi)
-}
-
-/// [`apply_shot`] compiled for AVX2 + FMA, [`LANES_AVX2`] cells a window (the same bits).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn apply_shot_avx2(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
-    apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)
 }
 
 /// [`apply_shot`]'s body over windows of `L` cells.

@@ -106,6 +106,7 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
         "robust": robust_row,
         "peak_rss_mib": peak_rss_mib(),
         "threads": rayon::current_num_threads(),
+        "cpu_kernels": rats_engine::kernel_math::cpu_kernels(),
         "backend": evaluator.name(),
         "adapter": backend.adapter,
         "planner_batch": params.batch,
@@ -118,11 +119,12 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
     }
     eprintln!();
     println!(
-        "square_well, {}-node tree (batch {}), backend {} on {}: median {:.1} ms per tree, {} evaluations, {:.0} evaluations/s, peak RSS {:.1} MiB",
+        "square_well, {}-node tree (batch {}), backend {} on {} (CPU kernels: {}): median {:.1} ms per tree, {} evaluations, {:.0} evaluations/s, peak RSS {:.1} MiB",
         a.nodes,
         params.batch,
         evaluator.name(),
         backend.adapter,
+        rats_engine::kernel_math::cpu_kernels(),
         tree_ms,
         evaluations,
         eps,

@@ -194,6 +194,9 @@ fn bench_reports_its_keys() {
     ] {
         assert!(v.get(key).is_some(), "{key}: {v}");
     }
+    // Which CPU kernel copies produced the figures.
+    let kernels = v["cpu_kernels"].as_str().unwrap_or_default();
+    assert!(kernels.contains("-cell windows"), "cpu_kernels: {v}");
     assert_eq!(v["nodes"].as_u64(), Some(400));
     assert!(v["evaluations"].as_u64().unwrap() >= 399 && v["peak_rss_mib"].as_f64().unwrap() > 0.0);
 }

@@ -121,6 +121,16 @@ pub(crate) fn avx2() -> bool {
     }
 }
 
+/// Which copies of the CPU kernels this machine runs, for benchmark reports (a figure
+/// says what produced it): `"avx2+fma, 16-cell windows"` or `"baseline, 4-cell windows"`.
+pub fn cpu_kernels() -> &'static str {
+    if avx2() {
+        "avx2+fma, 16-cell windows"
+    } else {
+        "baseline, 4-cell windows"
+    }
+}
+
 /// `f[i0..i0 + L]`, or where that runs past the end of `f`, the cells that exist and
 /// `fill` after them (the lanes past a row's end are masked by the caller).
 #[inline(always)]

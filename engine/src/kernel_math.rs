@@ -107,7 +107,7 @@ pub(crate) const LANES_AVX2: usize = 16;
 /// Whether this CPU runs the kernels' AVX2 + FMA copies ([`crate::kernels::evaluate_shot`],
 /// [`crate::kernels::apply_shot`]). Both copies compute the same bits: Rust never fuses a
 /// multiply and an add unless told (`mul_add`), so enabling FMA only lets the compiler use
-/// wider registers (`kernels::tests::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
+/// wider registers (`kernels::exactness::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
 /// std caches the CPU's answer; the check is one atomic load.
 #[inline(always)]
 pub(crate) fn avx2() -> bool {

@@ -11,7 +11,7 @@ use crate::kernel_math::{ceil_f32, floor_f32};
 /// lateral distance from the point where the axis crosses height `z`. Those crossing points
 /// for `z` in `[z_lo, z_hi]` form a segment, so every cell the shot cuts lies within
 /// `R = r_max / |v_z|` of that segment (a capsule). [`Footprint::row`] gives each row's
-/// column interval of the capsule's conservative hull; [`Footprint::rows`] its row range.
+/// column interval of the capsule's conservative hull; `iy0..=iy1` its row range.
 #[derive(Clone, Copy, Debug)]
 pub struct Footprint {
     /// Segment start and direction (mm): `s(l) = s0 + l d`, `l` in [0, 1].

@@ -278,9 +278,25 @@ pub fn run<W: World>(
     // replan.
     let from_scan = first.oct.is_some();
     let gseed = scenario.geometry_seed(opts.seed);
+    // The robust samples replace the worst-case box where the loop learns the rig, in
+    // simulation: on a real rig (no truth) the box stays unless the scenario turns it off,
+    // since what let the learning loop drop it was measured against the simulated plant.
+    let learns = opts.mode == Mode::Feedback && learn && f.planner.robust_samples > 1 && world.truth().is_some();
+    // The segmented constraint is grown laterally by the scan's repositioning error unless
+    // the loop learns the rig: there every scan is placed by registration and the beam's
+    // offset is learned against the first scan's frame, so where a shot lands relative to
+    // the segmented structure is uncertain only by the offset estimate's sd, the per-shot
+    // jitter and the frame's sd, which the robust samples draw (`uncertainty::robustness`).
+    // Growing the constraint as well counted the same error twice (on the bearing's
+    // flanks, slope ≈ 1, it raised the constraint by about the growth, 0.1–0.14 mm).
+    let lateral_allowance_mm = if learns {
+        0.0
+    } else {
+        plant_params.reposition_mm[0] + 3.0 * plant_params.reposition_mm[1]
+    };
     let segment_params = |k: u64| SegmentParams {
         margin_mm: f.constraint.margin_mm,
-        lateral_allowance_mm: plant_params.reposition_mm[0] + 3.0 * plant_params.reposition_mm[1],
+        lateral_allowance_mm,
         seed: derive_seed(opts.seed, "oct-segment", k),
         ..Default::default()
     };
@@ -311,10 +327,6 @@ pub fn run<W: World>(
     let noise_mm = plant_params.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 });
     let mut raw_prev = first.surface;
     let mut raw_below = first.below_mm;
-    // The robust samples replace the worst-case box where the loop learns the rig, in
-    // simulation: on a real rig (no truth) the box stays unless the scenario turns it off,
-    // since what let the learning loop drop it was measured against the simulated plant.
-    let learns = opts.mode == Mode::Feedback && learn && f.planner.robust_samples > 1 && world.truth().is_some();
     let allowance = f.constraint.allowance(learns) && !opts.ideal;
     // The scene the planner plans on, in the estimated truth frame: the first scan's
     // objective and constraint (OCT) moved by the first scan's estimated position, the

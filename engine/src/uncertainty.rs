@@ -178,9 +178,18 @@ pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robu
     // The learned shape gains' own sd adds to the per-shot spread; so does heat build-up,
     // which deepens a crater by up to `heat_bound` (a share of A), taken as 3 sd like the
     // drift: the worst-case allowance covered both, the samples must too.
+    // P's spread is the rig model's relative one (Table II's sd over its P) about the
+    // model's P: a learned P far below the nominal one (the tapered craters of the default
+    // plant read P ≈ 0.8 against 12.7) must not be spread by the nominal P's sd (7.5), which
+    // made every other sample a flat-topped crater of the full radius.
     let sd = est.shape_scale_sd;
     let heat = plant.heat_bound() / 3.0;
-    let (a, s, p) = (a.hypot(sd[0]).hypot(heat), s.hypot(sd[1]), p.hypot(lti.p * sd[2]));
+    let p_model = lti.p * est.shape_scale[2];
+    let (a, s, p) = (
+        a.hypot(sd[0]).hypot(heat),
+        s.hypot(sd[1]),
+        p_model * (p / lti.p).hypot(sd[2]),
+    );
     Robustness {
         lateral_sd_mm: keep(lateral, NEGLIGIBLE_LATERAL_SD_MM) as f32,
         ring_mm: if has_offset { ring as f32 } else { 0.0 },
@@ -263,5 +272,28 @@ mod tests {
         );
         let gap = 0.8f64.ln().abs();
         assert!(((b * b - a * a).sqrt() - gap).abs() < 1e-3, "{a} -> {b}, gap {gap}");
+    }
+
+    /// The rig model's spread of P is relative to P: a learned P far below the nominal one
+    /// gets the same relative spread, not the nominal P's absolute sd (which made every
+    /// other sample of a P ≈ 0.8 model a flat-topped crater of the full radius).
+    #[test]
+    fn the_spread_of_p_follows_the_learned_p() {
+        let p = PlantParams::default();
+        let prior = RigEstimate::prior(&p);
+        let nominal = robustness(&p, &laser(), &prior).p_sd as f64;
+        assert!((nominal - p.shape_sd[2]).abs() < 1e-4, "{nominal}");
+        let learned = RigEstimate {
+            shape_scale: [1.0, 1.0, 0.065],
+            shape_scale_sd: [0.0, 0.0, 0.1],
+            ..prior
+        };
+        let got = robustness(&p, &laser(), &learned).p_sd as f64;
+        let model_p = laser().lti.p * 0.065;
+        let want = model_p * (p.shape_sd[2] / laser().lti.p).hypot(0.1);
+        assert!(
+            (got - want).abs() < 1e-4 && got < 1.0,
+            "{got} vs {want} (model P {model_p:.2})"
+        );
     }
 }

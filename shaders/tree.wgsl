@@ -91,7 +91,7 @@ struct TreeState {
 @group(0) @binding(5) var<storage, read> tilts: array<vec2<f32>>;
 @group(0) @binding(6) var<storage, read> dirs: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> energies: array<vec2<f32>>;
-@group(0) @binding(8) var<storage, read> probes: array<vec2<f32>>;
+@group(0) @binding(8) var<storage, read> probes: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> nodes: array<Node>;
 @group(0) @binding(10) var<storage, read_write> state: TreeState;
 @group(0) @binding(11) var<storage, read_write> wsum: array<u32>;
@@ -428,13 +428,14 @@ fn sample_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     let n_e = tp.n_energies;
     var ne = n_e;
     if (tp.has_constraint != 0u) {
-        var cap = NO_DEPTH_CAP_MM;
+        // At each probe the crater's depth is `A (E f - phi)` at most (`o.z = 1 / f`).
+        var e_cap = NO_DEPTH_CAP_MM;
         for (var q = 0u; q < tp.n_probes; q = q + 1u) {
             let o = probes[q];
             let b = bilin_at(ax + o.x, ay + o.y);
-            cap = min(cap, (surface_at(base, b) - constraint_at(b)) * dir.w);
+            let cap = (surface_at(base, b) - constraint_at(b)) * dir.w;
+            e_cap = min(e_cap, (tp.phi_j + max(cap, 0.0) / tp.cap_depth_factor * tp.inv_a_j_per_mm) * o.z);
         }
-        let e_cap = tp.phi_j + max(cap, 0.0) / tp.cap_depth_factor * tp.inv_a_j_per_mm;
         var cnt = 0u;
         while (cnt < n_e && energies[cnt].x <= e_cap) {
             cnt = cnt + 1u;

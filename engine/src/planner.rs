@@ -485,7 +485,7 @@ impl<'a> Planner<'a> {
                 scene.target[i] < scene.z0.z_mm[i] && surface.z_mm[i] > scene.target[i]
             })
             .collect();
-        let sampler = ShotSampler::new(&self.lti, self.params);
+        let sampler = ShotSampler::new(&self.lti, self.params, &self.robust);
         let settings = TreeSettings {
             nodes,
             parents: self.params.parents_per_round,
@@ -535,18 +535,47 @@ impl<'a> Planner<'a> {
     }
 }
 
+/// `1 / f` of a probe point the crater cannot reach at any energy.
+const PROBE_UNREACHED: f32 = 1e6;
+
 /// The sampling tables of a tree (SPEC §6 sampling choices): tilt values, energy values
 /// and the constraint probe offsets. The sampling itself is the `sample_shot` kernel.
 struct ShotSampler {
     tilts: Vec<f32>,
     energies: Vec<f32>,
-    /// Lateral offsets (mm) of the points where a shot's depth is checked against the
-    /// constraint before it is proposed: the aim and rings out to the largest crater radius.
-    probes: Vec<[f32; 2]>,
+    /// The points where a shot's depth is checked against the constraint before it is
+    /// proposed: the aim and rings out to the largest crater radius, each `[dx, dy,
+    /// 1 / f, 0]` with `f` the least share of the axis depth the crater can reach there
+    /// (see [`probe_depth_share`]).
+    probes: Vec<[f32; 4]>,
+}
+
+/// The least share of the crater's axis fluence `exp(-(r² / 2σ²)^P)` that a point
+/// `d_mm` from the aim can receive under the planner's spread: the point comes
+/// `cos(tilt)` closer to a tilted beam's axis, the robust samples may land the shot up to
+/// about 2 sd nearer (`robust`'s lateral spread and unknown-direction offset), and its
+/// sigma and P lie within 2 sd of the model's, each taken at its deepest for that distance.
+/// The sampler caps a shot's energy so that `A (E f - φ)` stays above the constraint at the
+/// point; the feasibility test of every sample (`evaluate_shot`) remains the safety check,
+/// so this only keeps the sampler from proposing shots that test would reject, or from
+/// withholding shots whose crater flank stays clear of a structure near the aim.
+fn probe_depth_share(lti: &LtiParams, robust: &kernels::Robustness, tilt_max_rad: f64, d_mm: f64) -> f64 {
+    let k = if robust.samples > 1 {
+        2.0 * robust.inflation as f64
+    } else {
+        0.0
+    };
+    let reach = k * robust.lateral_sd_mm as f64 + robust.ring_mm as f64 + k * robust.ring_sd_mm as f64;
+    let r = (d_mm * tilt_max_rad.cos() - reach).max(0.0);
+    let sigma = lti.sigma_mm * (1.0 + k * robust.sigma_sd_rel as f64);
+    let q = r * r / (2.0 * sigma * sigma);
+    let p_sd = k * robust.p_sd as f64;
+    let p = if q < 1.0 { lti.p + p_sd } else { (lti.p - p_sd).max(0.1) };
+    (-q.powf(p)).exp()
 }
 
 impl ShotSampler {
-    fn new(lti: &LtiParams, p: &PlannerParams) -> Self {
+    fn new(lti: &LtiParams, p: &PlannerParams, robust: &kernels::Robustness) -> Self {
         let tmax = p.tilt_max_deg.to_radians();
         let tilts = if p.tilt_steps == 1 {
             vec![0.0]
@@ -564,11 +593,14 @@ impl ShotSampler {
             .map(|k| (lo + (hi - lo) * k as f64 / p.energy_steps as f64) as f32)
             .collect();
         let r = lti.radius_mm(lti.e_max_j) as f32;
-        let mut probes = vec![[0.0f32, 0.0]];
+        let mut probes = vec![[0.0f32, 0.0, 1.0, 0.0]];
         for (ring, n) in [(0.5f32, 6usize), (0.8, 12), (1.0, 16)] {
+            let f = probe_depth_share(lti, robust, tmax, (ring * r) as f64);
+            // A point the crater cannot reach caps nothing (finite, for the WGSL twin).
+            let inv_f = (1.0 / f).min(PROBE_UNREACHED as f64) as f32;
             for k in 0..n {
                 let a = std::f32::consts::TAU * (k as f32 + 0.5 * ring) / n as f32;
-                probes.push([ring * r * a.cos(), ring * r * a.sin()]);
+                probes.push([ring * r * a.cos(), ring * r * a.sin(), inv_f, 0.0]);
             }
         }
         ShotSampler {
@@ -620,6 +652,44 @@ nodes = 1500
             kernels::apply_shot(&g, &m, &mut z, &k, lo, hi);
         }
         z
+    }
+
+    /// The sampler's energy cap at a probe point, `(φ + cap / A) / f`, never lets the
+    /// model's crater reach deeper than `cap` there (vertical beam, nominal model), for a
+    /// Gaussian and a flat-topped profile; the robust spread and the tilt only lower `f`.
+    #[test]
+    fn the_probe_energy_cap_keeps_the_crater_within_the_depth_at_the_probe() {
+        let nominal = kernels::Robustness::nominal();
+        let spread = kernels::Robustness {
+            samples: 16,
+            inflation: 1.7,
+            lateral_sd_mm: 0.05,
+            sigma_sd_rel: 0.1,
+            p_sd: 0.5,
+            ..nominal
+        };
+        for lti in [LtiParams::default(), LtiParams::default().gaussian()] {
+            let mut last = 1.0;
+            for k in 0..=40 {
+                let d = 0.025 * k as f64;
+                let f = probe_depth_share(&lti, &nominal, 0.0, d);
+                assert!(f <= last + 1e-12, "share rises with distance at {d} mm (P {})", lti.p);
+                last = f;
+                for cap in [0.0, 0.05, 0.2, 0.6] {
+                    let e = (lti.phi_j + cap / lti.a_mm_per_j) / f.max(1e-6);
+                    let depth = lti.depth_mm(d, e);
+                    assert!(
+                        depth <= cap + 1e-6,
+                        "P {}: {depth} mm at {d} mm under a cap of {cap}",
+                        lti.p
+                    );
+                }
+                let tilted = probe_depth_share(&lti, &nominal, 10f64.to_radians(), d);
+                let robust = probe_depth_share(&lti, &spread, 0.0, d);
+                assert!(tilted >= f - 1e-12 && robust >= f - 1e-12, "{d}: {f} {tilted} {robust}");
+            }
+            assert_eq!(probe_depth_share(&lti, &spread, 0.0, 0.0), 1.0);
+        }
     }
 
     #[test]

@@ -82,7 +82,7 @@ pub enum TreeBinding {
     Dirs,
     /// `energies`: (energy, r_max2) per energy value.
     Energies,
-    /// `probes`: constraint probe offsets.
+    /// `probes`: constraint probe offsets and depth shares.
     Probes,
     /// `nodes`.
     Nodes,

@@ -88,7 +88,7 @@ impl TreeCaps {
             TreeBinding::Tilts => n(self.dirs, 8),
             TreeBinding::Dirs => n(self.dirs, 16),
             TreeBinding::Energies => n(self.energies, 8),
-            TreeBinding::Probes => n(self.probes, 8),
+            TreeBinding::Probes => n(self.probes, 16),
             TreeBinding::Nodes => n(self.nodes, node),
             TreeBinding::State => std::mem::size_of::<TreeState>() as u64,
             TreeBinding::Wsum => n(self.nodes, 4),

@@ -131,7 +131,7 @@ pub fn inputs(
     material: Vec<u32>,
     tilts: Vec<f32>,
     energies: &[f32],
-    probes: Vec<[f32; 2]>,
+    probes: Vec<[f32; 4]>,
     settings: &TreeSettings,
 ) -> TreeInputs {
     let (root_lo, root_hi) = root

@@ -257,12 +257,13 @@ pub fn sample_shot(
     let n_e = p.n_energies as usize;
     let mut ne = n_e;
     if p.has_constraint != 0 {
-        let mut cap = NO_DEPTH_CAP_MM;
+        // At each probe the crater's depth is `A (E f - φ)` at most (`o[2] = 1 / f`).
+        let mut e_cap = NO_DEPTH_CAP_MM; // as an energy (J), far above any laser's
         for o in &inp.probes {
             let at = bilin_at(p, ax + o[0], ay + o[1]);
-            cap = cap.min((bilin(p, surf, at) - bilin(p, &inp.constraint, at)) * dir[3]);
+            let cap = (bilin(p, surf, at) - bilin(p, &inp.constraint, at)) * dir[3];
+            e_cap = e_cap.min((p.phi_j + cap.max(0.0) / p.cap_depth_factor * p.inv_a_j_per_mm) * o[2]);
         }
-        let e_cap = p.phi_j + cap.max(0.0) / p.cap_depth_factor * p.inv_a_j_per_mm;
         let mut c = 0usize;
         while c < n_e && inp.energies[c][0] <= e_cap {
             c += 1;

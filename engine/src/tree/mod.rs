@@ -215,8 +215,9 @@ pub struct TreeInputs {
     pub dirs: Vec<[f32; 4]>,
     /// Energy values (J) and their squared crater radius: `(energy, r_max2)`.
     pub energies: Vec<[f32; 2]>,
-    /// Constraint probe offsets (mm).
-    pub probes: Vec<[f32; 2]>,
+    /// Constraint probes: `[dx, dy, 1 / f, 0]`, offsets (mm) from the aim and the inverse
+    /// of the least share `f` of the axis fluence a crater reaches there.
+    pub probes: Vec<[f32; 4]>,
     /// The spread of the perturbation samples every candidate is evaluated under.
     pub robust: crate::kernels::Robustness,
 }

@@ -23,6 +23,13 @@
 //! `d_0 ≈ -mean(D)`, `o ≈ c - mean(D)` and scan `k` sits at `d_k ≈ D_k - mean(D)`; an error
 //! common to all `D` (a bad first split) cancels. The energy scale is the inverse-variance
 //! mean of the steps' `ln s`.
+//!
+//! Each step is fitted twice. The fit above uses the planner's model, so its `s` is the
+//! scale that model predicts its cuts with (the planner uses it). The second carries the
+//! incidence loss — a surface element on a slope receives the beam's energy times
+//! `|v · n|` (`apply_with_incidence`) — which the planner's kernels do not: where much
+//! of the cut lies on slopes (a well's walls, the cusps between craters) the first reads
+//! the loss as a weak laser, the second gives the delivered energy (`delivered_*`).
 
 use crate::heightfield::{bilinear, Heightfield};
 use crate::kernels::{self, GridInfo, KernelShot, Model};
@@ -45,8 +52,12 @@ pub struct StepFit {
     pub delta_mm: [f64; 2],
     /// Landing offset in the previous scan's frame, `o - d_{k-1}` (mm).
     pub b_mm: [f64; 2],
-    /// Delivered over nominal energy.
+    /// Delivered over nominal energy as the planner's model reads it (its crater family,
+    /// no incidence loss): the scale the planner uses.
     pub energy_scale: f64,
+    /// Delivered over nominal energy from the step model with the incidence loss, and the
+    /// sd of its `ln`; `None` when that fit failed.
+    pub delivered_energy_scale: Option<(f64, f64)>,
     /// The craters' shape over the model's: gains on A, sigma and P.
     pub shape_scale: [f64; 3],
     /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale` and the three
@@ -75,6 +86,9 @@ pub struct SelfCal {
     /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`.
     ln_sum: [f64; 4],
     ln_w: [f64; 4],
+    /// Inverse-variance sums for the delivered energy's `ln s` (the fit with incidence).
+    delivered_sum: f64,
+    delivered_w: f64,
     /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
     pub shape_prior_sd: [f64; 3],
     /// The fitted steps.
@@ -94,6 +108,8 @@ impl SelfCal {
             c_w: [0.0; 2],
             ln_sum: [0.0; 4],
             ln_w: [0.0; 4],
+            delivered_sum: 0.0,
+            delivered_w: 0.0,
             shape_prior_sd: SHAPE_PRIOR_SD,
             steps: Vec::new(),
         }
@@ -137,6 +153,14 @@ impl SelfCal {
             }
         };
         let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
+        let (delivered_energy_scale, delivered_energy_scale_sd) = if self.delivered_w > 0.0 {
+            (
+                (self.delivered_sum / self.delivered_w).exp(),
+                (1.0 / self.delivered_w).sqrt(),
+            )
+        } else {
+            (self.prior.delivered_energy_scale, self.prior.delivered_energy_scale_sd)
+        };
         let mut shape_scale = [1.0; 3];
         let mut shape_scale_sd = [0.0; 3];
         for k in 0..3 {
@@ -149,6 +173,8 @@ impl SelfCal {
             offset_sd_mm,
             energy_scale,
             energy_scale_sd,
+            delivered_energy_scale,
+            delivered_energy_scale_sd,
             shape_scale,
             shape_scale_sd,
             frame_sd_mm: frame_sd,
@@ -205,13 +231,28 @@ impl SelfCal {
                 self.shape_sd(2, est.shape_scale_sd[2]),
             ],
         };
-        let fit = if shots.is_empty() {
+        let mut fit = if shots.is_empty() {
             None
         } else {
-            fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior)
+            fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior, None)
         };
+        if let Some(f) = fit.as_mut() {
+            // The same step read by the step model with the incidence loss, for the
+            // delivered energy (its own running estimate as the prior).
+            let mut with = prior;
+            with.mean[4] = est.delivered_energy_scale.ln();
+            with.sd[4] = est.delivered_energy_scale_sd.max(0.01);
+            let at = Some(laser.lti.sigma_mm);
+            f.delivered_energy_scale =
+                fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &with, at).map(|d| (d.energy_scale, d.sd[4]));
+        }
         match fit {
             Some(f) => {
+                if let Some((v, sd)) = f.delivered_energy_scale {
+                    let w = 1.0 / (sd * sd).max(1e-8);
+                    self.delivered_sum += v.ln() * w;
+                    self.delivered_w += w;
+                }
                 let d = [last[0] + f.delta_mm[0], last[1] + f.delta_mm[1]];
                 for (a, (&b, &sd)) in [f.b_mm[0], f.b_mm[1]].iter().zip(&f.sd[2..4]).enumerate() {
                     let ck = b + last[a];
@@ -263,6 +304,7 @@ impl SelfCal {
 }
 
 /// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
+#[derive(Clone, Copy)]
 struct Prior {
     mean: [f64; NP],
     sd: [f64; NP],
@@ -274,9 +316,11 @@ struct Step<'a> {
     new: &'a Heightfield,
     shots: Vec<(Shot, f64)>,
     lti: crate::LtiParams,
-    grid: GridInfo,
     noise_mm: f64,
     prior: &'a Prior,
+    /// The half-width (mm) of the surface normals of the incidence loss; `None`: the
+    /// planner's model, without it.
+    incidence_mm: Option<f64>,
     /// Huber weights of the data residuals (1 on the first pass).
     weights: Vec<f64>,
     x: Params,
@@ -300,8 +344,13 @@ impl Step<'_> {
                 [k.tilt_x_rad as f32, k.tilt_y_rad as f32],
                 (e * s) as f32,
             );
-            let (lo, hi) = bounds(&z);
-            kernels::apply_shot(&self.grid, &model, &mut z, &shot, lo, hi);
+            match self.incidence_mm {
+                Some(h) => apply_with_incidence(&self.prev.grid, &model, &mut z, &shot, h),
+                None => {
+                    let (lo, hi) = bounds(&z);
+                    kernels::apply_shot(&GridInfo::from(&self.prev.grid), &model, &mut z, &shot, lo, hi);
+                }
+            }
         }
         z
     }
@@ -359,12 +408,67 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
     }
 }
 
+/// Cuts `shot` into `z` as the planner's model does ([`kernels::cell_after_shot`]), except
+/// that the energy reaching each surface element is the beam's times `|v · n|`, `n` the
+/// element's normal from central differences of the surface before the shot over
+/// `±scale_mm` (at least one cell; one-sided at the grid's edge). Without it every
+/// sloped element (a crater's wall, a well's side) cuts less than the model says, and the
+/// fit reads that as a weak laser: the energy scale came out 17–21 % low on `square_well`
+/// (a 2 mm well), 0.2–0.4 % off with the plant's incidence loss switched off. The scale is
+/// the crater model's sigma: a 1.5 s exposure's heat spreads over about the spot, so a
+/// feature much narrower than the spot neither gains nor loses energy by its own walls.
+fn apply_with_incidence(g: &crate::heightfield::Grid, m: &Model, z: &mut [f32], shot: &KernelShot, scale_mm: f64) {
+    let before = z.to_vec();
+    let (lo, hi) = bounds(&before);
+    let v = shot.dir;
+    let vz = v[2].abs().max(1e-3);
+    let r = shot.r_max2.sqrt();
+    // The axis crosses heights lo and hi at these points; every cut cell lies within
+    // r / |v_z| of the segment between them.
+    let at = |h: f32| {
+        let t = (h - shot.aim[2]) / v[2].min(-1e-3);
+        [shot.aim[0] + t * v[0], shot.aim[1] + t * v[1]]
+    };
+    let (a, b) = (at(lo), at(hi));
+    let pad = (r / vz) as f64 + g.spacing_mm;
+    let to_i = |c: f32, o: f64, n: usize| ((c as f64 - o) / g.spacing_mm).clamp(0.0, n as f64 - 1.0);
+    let ix0 = to_i(a[0].min(b[0]), g.origin_mm[0] + pad, g.nx).ceil() as usize;
+    let ix1 = to_i(a[0].max(b[0]), g.origin_mm[0] - pad, g.nx).floor() as usize;
+    let iy0 = to_i(a[1].min(b[1]), g.origin_mm[1] + pad, g.ny).ceil() as usize;
+    let iy1 = to_i(a[1].max(b[1]), g.origin_mm[1] - pad, g.ny).floor() as usize;
+    let k = ((scale_mm / g.spacing_mm).round() as usize).max(1);
+    // Central difference along one axis at index `i` of `n`: the slope over ±k cells.
+    let diff = |i: usize, n: usize, at: &dyn Fn(usize) -> f32| {
+        let (l, h) = (i.saturating_sub(k), (i + k).min(n - 1));
+        if h == l {
+            0.0
+        } else {
+            (at(h) - at(l)) as f64 / ((h - l) as f64 * g.spacing_mm)
+        }
+    };
+    for iy in iy0..=iy1 {
+        for ix in ix0..=ix1 {
+            let i = g.index(ix, iy);
+            let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
+            let gx = diff(ix, g.nx, &|j| before[g.index(j, iy)]);
+            let gy = diff(iy, g.ny, &|j| before[g.index(ix, j)]);
+            let dot = (-v[0] as f64 * gx - v[1] as f64 * gy + v[2] as f64) / (1.0 + gx * gx + gy * gy).sqrt();
+            let cell = KernelShot {
+                energy_j: shot.energy_j * dot.abs() as f32,
+                ..*shot
+            };
+            z[i] = kernels::cell_after_shot(m, &cell, x, y, before[i]);
+        }
+    }
+}
+
 fn bounds(z: &[f32]) -> (f32, f32) {
     z.iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
 }
 
-/// Fits one step (see the module docs); `None` when the fit does not converge to finite
+/// Fits one step (see the module docs), with the incidence loss over normals of
+/// half-width `incidence_mm` when given; `None` when the fit does not converge to finite
 /// values.
 fn fit_step(
     prev: &Heightfield,
@@ -373,6 +477,7 @@ fn fit_step(
     laser: &Laser,
     noise_mm: f64,
     prior: &Prior,
+    incidence_mm: Option<f64>,
 ) -> Option<StepFit> {
     let shots: Vec<(Shot, f64)> = shots
         .iter()
@@ -386,9 +491,9 @@ fn fit_step(
         new,
         shots,
         lti: laser.lti,
-        grid: GridInfo::from(&prev.grid),
         noise_mm,
         prior,
+        incidence_mm,
         weights: vec![1.0; prev.grid.len()],
         x: Params::from_column_slice(&prior.mean),
     };
@@ -430,6 +535,7 @@ fn fit_step(
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
+        delivered_energy_scale: incidence_mm.map(|_| (x[4].exp(), 0.0)),
         shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
         sd,
         rms_mm,
@@ -520,9 +626,10 @@ mod tests {
     }
 
     /// Six steps of nine shots (`shots`, duty cycles from `duty` when given) on a plant of
-    /// `params` (surface and plant seeds `seeds`), calibrated from its rescans; asserts the offset within 0.05 mm and the
-    /// energy scale within 5 % of the truth, and returns the estimate.
-    fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> RigEstimate {
+    /// `params` (surface and plant seeds `seeds`), calibrated from its rescans; asserts the
+    /// energy scale within 5 % of the truth, and returns the estimate and the offset's
+    /// error (mm).
+    fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64) {
         let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
         let z0 = crate::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(seeds[0], "s", 0));
         let mut plant = Plant::new(z0, params.clone(), laser(), seeds[1]);
@@ -544,52 +651,98 @@ mod tests {
         }
         let e = cal.estimate();
         let err = ((e.offset_mm[0] - truth[0]).powi(2) + (e.offset_mm[1] - truth[1]).powi(2)).sqrt();
-        assert!(err < 0.05, "offset {:?} vs true {truth:?} ({err:.3} mm)", e.offset_mm);
         let s_true = plant.energy_scale();
         assert!(
-            (e.energy_scale / s_true - 1.0).abs() < 0.05,
-            "energy scale {} vs {s_true}",
-            e.energy_scale
+            (e.delivered_energy_scale / s_true - 1.0).abs() < 0.05,
+            "delivered energy scale {} vs {s_true}",
+            e.delivered_energy_scale
         );
-        e
+        (e, err)
     }
 
     /// A plant with a known pointing offset and debris, scanned with repositioning and
     /// speckle: the steps recover the offset and the energy scale.
     #[test]
     fn the_offset_and_energy_scale_are_recovered_from_rescans() {
-        // The plant's heat build-up and incidence loss change the cut with the surface's
-        // history, which the step model does not carry, so they are off here; the crater
-        // is the model's family (the next test takes the plant's own).
+        // The plant's heat build-up changes the cut with the surface's history, which the
+        // step model does not carry, so it is off here; the crater is the model's family
+        // (the next test takes the plant's own). The incidence loss is on: the step model
+        // carries it.
         let params = PlantParams {
             shape_spread: false,
             rayleigh_range_mm: 0.0,
             crater: crate::plant::CraterFamily::Model,
             heat_gain: 0.0,
-            incidence: false,
             ..PlantParams::default()
         };
-        let e = calibrated(params, [3, 7], None);
+        let (e, err) = calibrated(params, [3, 7], None);
+        assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
         assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
     }
 
     /// The default plant's tapered craters are not the model's super-Gaussian: near
     /// threshold they are narrow bowls. Read with the model's shape they look like a weak
     /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
-    /// 1–3); with sigma and P fitted beside them both are recovered.
+    /// 1–3); with sigma and P fitted beside them both are recovered. The plant's incidence
+    /// loss is on: over six sessions the offset's error is 0.018–0.050 mm (median 0.039).
     #[test]
     fn craters_unlike_the_models_are_learned_as_shape_not_as_energy_or_offset() {
         let params = PlantParams {
             heat_gain: 0.0,
-            incidence: false,
             rayleigh_range_mm: 0.0,
             ..PlantParams::default()
         };
         assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
-        let e = calibrated(params, [2, 2], Some(|i| 20.5 + 0.9 * (i % 6) as f64));
-        // Near threshold the bowl is far from the model's flat top: P comes down.
-        assert!(e.shape_scale[2] < 0.5, "{:?}", e.shape_scale);
-        assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");
+        let mut errs = Vec::new();
+        for seeds in [[2, 2], [2, 3], [3, 4], [5, 6], [7, 8], [9, 1]] {
+            let (e, err) = calibrated(params.clone(), seeds, Some(|i| 20.5 + 0.9 * (i % 6) as f64));
+            // Near threshold the bowl is far from the model's flat top: P comes down.
+            assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);
+            assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");
+            assert!(err < 0.06, "{seeds:?}: offset {:?} off by {err:.3} mm", e.offset_mm);
+            errs.push(err);
+        }
+        errs.sort_by(f64::total_cmp);
+        let median = 0.5 * (errs[2] + errs[3]);
+        assert!(median < 0.05, "median offset error {median:.3} mm ({errs:?})");
+    }
+
+    /// The step model's incidence loss: a vertical beam on a plane of slope 0.5 cuts each
+    /// cell as the model does with the energy times `cos` of the incidence angle
+    /// (`1/sqrt(1.25)`), and on a flat surface as the planner's kernel does.
+    #[test]
+    fn the_step_model_cuts_sloped_surfaces_with_the_projected_energy() {
+        let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
+        let lti = crate::LtiParams::default();
+        let m = Model::from(&lti);
+        let shot = KernelShot::new(&lti, [0.0, 0.0, 0.0], [0.0, 0.0], 6.0);
+        let flat = vec![0.0f32; g.len()];
+        let (mut a, mut b) = (flat.clone(), flat);
+        apply_with_incidence(&g, &m, &mut a, &shot, lti.sigma_mm);
+        kernels::apply_shot(&crate::kernels::GridInfo::from(&g), &m, &mut b, &shot, 0.0, 0.0);
+        // The kernel's windowed (AVX2) form agrees with the per-cell one within rounding.
+        let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "flat surface: {worst} mm from the kernel");
+        assert!(a.iter().any(|&z| z < -0.5));
+        let plane = Heightfield::from_fn(g, |x, _| (0.5 * x) as f32);
+        let mut z = plane.z_mm.clone();
+        apply_with_incidence(&g, &m, &mut z, &shot, lti.sigma_mm);
+        let cos = 1.0 / 1.25f32.sqrt();
+        let slanted = KernelShot {
+            energy_j: shot.energy_j * cos,
+            ..shot
+        };
+        let mut cut = 0;
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                let i = g.index(ix, iy);
+                let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
+                let want = kernels::cell_after_shot(&m, &slanted, x, y, plane.z_mm[i]);
+                assert!((z[i] - want).abs() < 1e-5, "cell ({ix}, {iy}): {} vs {want}", z[i]);
+                cut += usize::from(want < plane.z_mm[i]);
+            }
+        }
+        assert!(cut > 50, "{cut} cells cut");
     }
 
     #[test]

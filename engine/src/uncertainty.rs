@@ -21,10 +21,17 @@ pub struct RigEstimate {
     /// Sd of each component of `offset_mm`; `None` until the first estimate (the offset is
     /// then known only by its magnitude, in an unknown direction).
     pub offset_sd_mm: Option<f64>,
-    /// Delivered energy over the nominal (window transmission, defocus, power drift).
+    /// Delivered energy over the nominal (window transmission, defocus, power drift) as the
+    /// planner's crater model reads it: with that model's family and no incidence loss, so
+    /// sloped tissue that takes less energy lowers it (`selfcal`). The planner uses this.
     pub energy_scale: f64,
     /// Sd of `energy_scale`.
     pub energy_scale_sd: f64,
+    /// Delivered energy over the nominal from the step model that carries the incidence
+    /// loss: the rig's own scale, reported.
+    pub delivered_energy_scale: f64,
+    /// Sd of `ln delivered_energy_scale` (about its relative sd).
+    pub delivered_energy_scale_sd: f64,
     /// The craters' gains over the model's A, sigma and P (the rig's craters need not be
     /// the model's: see `selfcal`).
     pub shape_scale: [f64; 3],
@@ -51,6 +58,8 @@ impl RigEstimate {
             offset_sd_mm: None,
             energy_scale: mean_transmission(plant),
             energy_scale_sd: if energy_effects { 0.05 } else { 0.0 },
+            delivered_energy_scale: mean_transmission(plant),
+            delivered_energy_scale_sd: if energy_effects { 0.05 } else { 0.0 },
             shape_scale: [1.0; 3],
             shape_scale_sd: [0.0; 3],
             frame_sd_mm: ((m * m + sd * sd) / 2.0).sqrt(),

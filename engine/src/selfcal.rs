@@ -91,6 +91,9 @@ pub struct SelfCal {
     delivered_w: f64,
     /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
     pub shape_prior_sd: [f64; 3],
+    /// Whether the rig model has the incidence loss (`plant.incidence`): only then does the
+    /// second fit carry it; without it the delivered energy is the first fit's.
+    incidence: bool,
     /// The fitted steps.
     pub steps: Vec<StepFit>,
 }
@@ -111,6 +114,7 @@ impl SelfCal {
             delivered_sum: 0.0,
             delivered_w: 0.0,
             shape_prior_sd: SHAPE_PRIOR_SD,
+            incidence: plant.effective().incidence,
             steps: Vec::new(),
         }
     }
@@ -236,7 +240,9 @@ impl SelfCal {
         } else {
             fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior, None)
         };
-        if let Some(f) = fit.as_mut() {
+        if let Some(f) = fit.as_mut().filter(|_| !self.incidence) {
+            f.delivered_energy_scale = Some((f.energy_scale, f.sd[4]));
+        } else if let Some(f) = fit.as_mut() {
             // The same step read by the step model with the incidence loss, for the
             // delivered energy (its own running estimate as the prior).
             let mut with = prior;
@@ -678,6 +684,26 @@ mod tests {
         let (e, err) = calibrated(params, [3, 7], None);
         assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
         assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
+    }
+
+    /// A rig model without the incidence loss (`--ideal`, `bias = "none"`, or
+    /// `incidence = false`) gets no second fit: the delivered energy is the planner fit's.
+    #[test]
+    fn without_incidence_in_the_rig_model_the_delivered_energy_is_the_planner_fits() {
+        let params = PlantParams {
+            shape_spread: false,
+            rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            incidence: false,
+            ..PlantParams::default()
+        };
+        let (e, err) = calibrated(params, [3, 7], None);
+        assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
+        assert_eq!(
+            (e.delivered_energy_scale, e.delivered_energy_scale_sd),
+            (e.energy_scale, e.energy_scale_sd)
+        );
     }
 
     /// The default plant's tapered craters are not the model's super-Gaussian: near

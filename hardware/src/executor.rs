@@ -42,6 +42,12 @@ pub const POLL: Duration = Duration::from_millis(2);
 pub const SETTLE_SAMPLES: usize = 3;
 /// How soon after a `movel` the controller must show it runs it.
 pub const SCRIPT_START_TIMEOUT: Duration = Duration::from_millis(500);
+/// A focal point this far (mm) or a beam this far (deg) from where it was at the `movel`
+/// means the arm moved: the script started. Far above the UR5e's RTDE pose noise
+/// (micrometres) and far below any planned move.
+pub const MOVED_MM: f64 = 0.02;
+/// See [`MOVED_MM`].
+pub const MOVED_DEG: f64 = 0.01;
 
 /// A function that stops the laser on its own connection (error paths, watchdog).
 pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
@@ -348,6 +354,7 @@ impl<'a> Executor<'a> {
         let t0 = Instant::now();
         let mut good = 0usize;
         let mut started = false;
+        let mut first: Option<DAffine3> = None;
         let mut last: Option<RobotState> = None;
         loop {
             self.kick();
@@ -358,7 +365,13 @@ impl<'a> Executor<'a> {
                 let (dp_mm, da) = self.chain.aim_error(&flange, &target.base_from_ee);
                 let still = last.is_some_and(|l| self.chain.aim_error(&self.chain.flange(&l), &flange).0 < 1e-3);
                 let at = dp_mm <= r.settle_tolerance_mm && da.to_degrees() <= r.settle_tolerance_deg;
-                started |= s.runtime_state == crate::rtde::RUNTIME_PLAYING || at;
+                // The script runs if the controller says so, if the arm is there, or if it
+                // has left where it was: a short move can start and end between two samples
+                // read under load, and `runtime_state` alone then looked like a rejection.
+                let from = *first.get_or_insert(flange);
+                let (moved_mm, moved_rad) = self.chain.aim_error(&from, &flange);
+                let moved = moved_mm > MOVED_MM || moved_rad.to_degrees() > MOVED_DEG;
+                started |= s.runtime_state == crate::rtde::RUNTIME_PLAYING || at || moved;
                 if at && still {
                     good += 1;
                 } else {

@@ -870,6 +870,25 @@ fn aim_is_checked_at_the_focal_point_not_the_flange() {
     assert_safe_end(&s, &log, "focal point", &err);
 }
 
+/// A controller whose RTDE never shows the program running (a short move that starts and
+/// ends between two samples read under load) still moved the arm: that is a started
+/// script, and the session ends on the aim check, not on a false "rejected the script".
+/// Before the fix this was `aim_is_checked_at_the_focal_point_not_the_flange`'s flake on a
+/// loaded 2-core CI machine.
+#[test]
+fn a_move_seen_only_by_the_arm_leaving_counts_as_a_started_script() {
+    let mut s = setup(Faults {
+        runtime_never_playing: true,
+        ..Faults::default()
+    });
+    s.sim.state().settle_rotation_deg = 0.08;
+    let log = s.dir.path().join("s.mcap");
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert!(err.to_string().contains("focal point"), "{err}");
+    assert_eq!(s.sim.state().emissions.len(), 0, "nothing fired off target");
+    assert_safe_end(&s, &log, "focal point", &err);
+}
+
 /// A controller in local control ignores scripts from the network. Before the
 /// dashboard client this showed up as a move timeout; now the session is refused at
 /// start, naming the cause, before any move.

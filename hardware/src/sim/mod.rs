@@ -65,6 +65,9 @@ pub struct Faults {
     /// The controller ignores every script although the dashboard reports it ready (a
     /// script it rejects, as a syntax error or a safety setting makes it do).
     pub scripts_ignored: bool,
+    /// RTDE never reports a program running (`runtime_state` stays 1) although scripts
+    /// move the arm: a short move can start and end between two samples the client reads.
+    pub runtime_never_playing: bool,
     /// When the laser comes on, rotate the flange about its own x axis by this much
     /// (deg): the flange stays where it was, the focal point 150 mm away moves.
     pub rotate_when_on_deg: f64,
@@ -245,7 +248,11 @@ impl SimState {
             robot_mode: rtde::ROBOT_MODE_RUNNING,
             safety_status: self.safety_status,
             tcp_offset: self.tcp_offset,
-            runtime_state: if self.motion.is_some() { 2 } else { 1 },
+            runtime_state: if self.motion.is_some() && !self.faults.runtime_never_playing {
+                2
+            } else {
+                1
+            },
         }
     }
 

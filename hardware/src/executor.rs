@@ -42,12 +42,9 @@ pub const POLL: Duration = Duration::from_millis(2);
 pub const SETTLE_SAMPLES: usize = 3;
 /// How soon after a `movel` the controller must show it runs it.
 pub const SCRIPT_START_TIMEOUT: Duration = Duration::from_millis(500);
-/// A focal point this far (mm) or a beam this far (deg) from where it was at the `movel`
-/// means the arm moved: the script started. Far above the UR5e's RTDE pose noise
-/// (micrometres) and far below any planned move.
-pub const MOVED_MM: f64 = 0.02;
-/// See [`MOVED_MM`].
-pub const MOVED_DEG: f64 = 0.01;
+/// A focal point this far (mm, deg) from where it was at the `movel` means the arm moved:
+/// the script started. Far above RTDE's pose noise (µm), far below any planned move.
+pub const MOVED_MM_DEG: (f64, f64) = (0.02, 0.01);
 
 /// A function that stops the laser on its own connection (error paths, watchdog).
 pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
@@ -365,12 +362,10 @@ impl<'a> Executor<'a> {
                 let (dp_mm, da) = self.chain.aim_error(&flange, &target.base_from_ee);
                 let still = last.is_some_and(|l| self.chain.aim_error(&self.chain.flange(&l), &flange).0 < 1e-3);
                 let at = dp_mm <= r.settle_tolerance_mm && da.to_degrees() <= r.settle_tolerance_deg;
-                // The script runs if the controller says so, if the arm is there, or if it
-                // has left where it was: a short move can start and end between two samples
-                // read under load, and `runtime_state` alone then looked like a rejection.
-                let from = *first.get_or_insert(flange);
-                let (moved_mm, moved_rad) = self.chain.aim_error(&from, &flange);
-                let moved = moved_mm > MOVED_MM || moved_rad.to_degrees() > MOVED_DEG;
+                // Started: the controller says so, the arm is there, or it has left where it
+                // was (a short move can start and end between two samples read under load).
+                let (moved_mm, moved_rad) = self.chain.aim_error(first.get_or_insert(flange), &flange);
+                let moved = moved_mm > MOVED_MM_DEG.0 || moved_rad.to_degrees() > MOVED_MM_DEG.1;
                 started |= s.runtime_state == crate::rtde::RUNTIME_PLAYING || at || moved;
                 if at && still {
                     good += 1;

@@ -56,7 +56,7 @@ pub struct StepFit {
     /// no incidence loss): the scale the planner uses.
     pub energy_scale: f64,
     /// Delivered over nominal energy from the step model with the incidence loss, and the
-    /// sd of its `ln`; `None` when that fit failed.
+    /// sd of its `ln`, filled in by [`SelfCal::update`]; `None` when that fit failed.
     pub delivered_energy_scale: Option<(f64, f64)>,
     /// The craters' shape over the model's: gains on A, sigma and P.
     pub shape_scale: [f64; 3],
@@ -426,22 +426,12 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
 fn apply_with_incidence(g: &crate::heightfield::Grid, m: &Model, z: &mut [f32], shot: &KernelShot, scale_mm: f64) {
     let before = z.to_vec();
     let (lo, hi) = bounds(&before);
-    let v = shot.dir;
-    let vz = v[2].abs().max(1e-3);
-    let r = shot.r_max2.sqrt();
-    // The axis crosses heights lo and hi at these points; every cut cell lies within
-    // r / |v_z| of the segment between them.
-    let at = |h: f32| {
-        let t = (h - shot.aim[2]) / v[2].min(-1e-3);
-        [shot.aim[0] + t * v[0], shot.aim[1] + t * v[1]]
+    let gi = GridInfo::from(g);
+    // The cells the kernel's own footprint covers (the incidence only lowers the energy).
+    let Some(fp) = kernels::Footprint::new(&gi, shot, lo, hi) else {
+        return;
     };
-    let (a, b) = (at(lo), at(hi));
-    let pad = (r / vz) as f64 + g.spacing_mm;
-    let to_i = |c: f32, o: f64, n: usize| ((c as f64 - o) / g.spacing_mm).clamp(0.0, n as f64 - 1.0);
-    let ix0 = to_i(a[0].min(b[0]), g.origin_mm[0] + pad, g.nx).ceil() as usize;
-    let ix1 = to_i(a[0].max(b[0]), g.origin_mm[0] - pad, g.nx).floor() as usize;
-    let iy0 = to_i(a[1].min(b[1]), g.origin_mm[1] + pad, g.ny).ceil() as usize;
-    let iy1 = to_i(a[1].max(b[1]), g.origin_mm[1] - pad, g.ny).floor() as usize;
+    let v = shot.dir;
     let k = ((scale_mm / g.spacing_mm).round() as usize).max(1);
     // Central difference along one axis at index `i` of `n`: the slope over ±k cells.
     let diff = |i: usize, n: usize, at: &dyn Fn(usize) -> f32| {
@@ -452,8 +442,11 @@ fn apply_with_incidence(g: &crate::heightfield::Grid, m: &Model, z: &mut [f32], 
             (at(h) - at(l)) as f64 / ((h - l) as f64 * g.spacing_mm)
         }
     };
-    for iy in iy0..=iy1 {
-        for ix in ix0..=ix1 {
+    for iy in fp.iy0 as usize..=fp.iy1 as usize {
+        let Some((ix0, ix1)) = fp.row(&gi, gi.origin_y_mm + iy as f32 * gi.spacing_mm) else {
+            continue;
+        };
+        for ix in ix0 as usize..=ix1 as usize {
             let i = g.index(ix, iy);
             let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
             let gx = diff(ix, g.nx, &|j| before[g.index(j, iy)]);
@@ -541,7 +534,7 @@ fn fit_step(
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
-        delivered_energy_scale: incidence_mm.map(|_| (x[4].exp(), 0.0)),
+        delivered_energy_scale: None,
         shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
         sd,
         rms_mm,

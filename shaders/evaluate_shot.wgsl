@@ -32,6 +32,11 @@ fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     out.z_min_mm = Z_NONE;
     out.feasible = 1u;
     out._pad = 0u;
+    // Partial sums by column offset in the footprint row (CPU twin: kernel_math::SLOTS).
+    var acc: array<f32, 16>;
+    for (var k = 0u; k < 16u; k = k + 1u) {
+        acc[k] = 0.0;
+    }
     let fp = footprint_new(g, s, parent_lo[c.slot], params.z_hi);
     for (var iy = fp.iy0; iy <= fp.iy1; iy = iy + 1) {
         let y = g.origin_y_mm + f32(iy) * g.spacing_mm;
@@ -47,9 +52,24 @@ fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
                     out.feasible = 0u;
                 }
                 out.z_min_mm = min(out.z_min_mm, z_new);
-                out.delta_sum_sq = out.delta_sum_sq + cost_delta(z_new, z, target_mm[i], params.lambda) * roi[i];
+                let a = u32(ix - cols.x) % 16u;
+                acc[a] = acc[a] + cost_delta(z_new, z, target_mm[i], params.lambda) * roi[i];
             }
         }
     }
+    out.delta_sum_sq = reduce_slots(acc);
     evals[t] = out;
+}
+
+// The partial sums' total in a fixed tree. CPU twin: kernel_math::reduce_slots.
+fn reduce_slots(a: array<f32, 16>) -> f32 {
+    var h: array<f32, 8>;
+    for (var j = 0u; j < 8u; j = j + 1u) {
+        h[j] = a[j] + a[j + 8u];
+    }
+    var q: array<f32, 4>;
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        q[j] = h[j] + h[j + 4u];
+    }
+    return (q[0] + q[2]) + (q[1] + q[3]);
 }

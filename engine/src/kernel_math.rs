@@ -94,9 +94,9 @@ pub fn ceil_f32(x: f32) -> f32 {
 
 /// Cells of a footprint row handled together on a CPU without AVX2 (one SSE register):
 /// the crater math runs over a fixed-width window of cells (a loop the compiler vectorises
-/// without a scalar remainder), then the cost change is summed over the window's live
-/// cells in cell order. The width changes no result: a cell outside the crater adds
-/// exactly `+0` to the sum however the row is cut into windows.
+/// without a scalar remainder), then the window's cost changes are added lane by lane into
+/// the [`SLOTS`] partial sums. The width changes no result: a cell outside the crater adds
+/// exactly `+0` to its sum however the row is cut into windows.
 pub(crate) const LANES: usize = 4;
 /// The window's width where the kernels run their AVX2 copies: two 256-bit registers, so
 /// two independent chains run through the profile's polynomials at once (1.24× the batch
@@ -104,10 +104,76 @@ pub(crate) const LANES: usize = 4;
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) const LANES_AVX2: usize = 16;
 
+/// The window's width where the kernels run their AVX-512 copies: one 512-bit register.
+/// 32 cells (two registers, as on AVX2) was slower here: the footprint rows are ~12–18
+/// cells wide, so a second register is mostly masked lanes.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) const LANES_AVX512: usize = 16;
+
+/// Partial sums of a footprint's cost change: the cell in column `ix0 + c` of a row whose
+/// footprint starts at `ix0` adds into sum `c mod SLOTS`, row after row, then
+/// [`reduce_slots`] adds the sums in a fixed tree. So a window of `L` cells (`L` divides
+/// `SLOTS`) adds lane by lane instead of through one serial chain, and every width gives
+/// the same bits. WGSL twin: the `acc` array of `shaders/evaluate_shot.wgsl`.
+pub const SLOTS: usize = 16;
+
+/// The partial sums' total, in a fixed tree. WGSL twin: `reduce_slots` in
+/// `shaders/evaluate_shot.wgsl`.
+#[inline(always)]
+pub fn reduce_slots(a: &[f32; SLOTS]) -> f32 {
+    let h: [f32; 8] = std::array::from_fn(|j| a[j] + a[j + 8]);
+    let q: [f32; 4] = std::array::from_fn(|j| h[j] + h[j + 4]);
+    (q[0] + q[2]) + (q[1] + q[3])
+}
+
+/// Runs `f` compiled for AVX2 + FMA. Each kernel's call passes a closure around its
+/// `_in` body (`#[inline(always)]`); the closure is called once and inlined here, so the
+/// body is generated with the wider instructions and [`LANES_AVX2`]-cell windows (checked:
+/// `objdump -d` shows ymm registers in both instances). The same bits as the baseline
+/// (`kernels::exactness::the_vector_copies_compute_the_same_bits_as_the_baseline`).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA ([`avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// [`with_avx2`] for AVX-512 (F, BW, DQ, VL) with [`LANES_AVX512`]-cell windows: zmm
+/// registers and mask registers for the lanes past a row's end. 1.19× the batch rate of
+/// the AVX2 copy on this project's 2-core AMD EPYC machine (README, Benchmarks).
+///
+/// # Safety
+/// The CPU must have AVX-512 F, BW, DQ, VL, AVX2 and FMA ([`avx512`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+pub(crate) unsafe fn with_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// Whether this CPU runs the kernels' AVX-512 copies. Like [`avx2`], the same bits as the
+/// baseline; std caches the CPU's answers.
+#[inline(always)]
+pub(crate) fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512dq")
+            && std::is_x86_feature_detected!("avx512vl")
+            && avx2()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Whether this CPU runs the kernels' AVX2 + FMA copies ([`crate::kernels::evaluate_shot`],
 /// [`crate::kernels::apply_shot`]). Both copies compute the same bits: Rust never fuses a
 /// multiply and an add unless told (`mul_add`), so enabling FMA only lets the compiler use
-/// wider registers (`kernels::exactness::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
+/// wider registers (`kernels::exactness::the_vector_copies_compute_the_same_bits_as_the_baseline`).
 /// std caches the CPU's answer; the check is one atomic load.
 #[inline(always)]
 pub(crate) fn avx2() -> bool {
@@ -122,9 +188,12 @@ pub(crate) fn avx2() -> bool {
 }
 
 /// Which copies of the CPU kernels this machine runs, for benchmark reports (a figure
-/// says what produced it): `"avx2+fma, 16-cell windows"` or `"baseline, 4-cell windows"`.
+/// says what produced it): `"avx512, 16-cell windows"`, `"avx2+fma, 16-cell windows"` or
+/// `"baseline, 4-cell windows"`.
 pub fn cpu_kernels() -> &'static str {
-    if avx2() {
+    if avx512() {
+        "avx512, 16-cell windows"
+    } else if avx2() {
         "avx2+fma, 16-cell windows"
     } else {
         "baseline, 4-cell windows"

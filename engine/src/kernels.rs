@@ -15,8 +15,10 @@
 
 use crate::hash_rng::{hash_u32, Rng};
 use crate::heightfield::Grid;
-use crate::kernel_math::{avx2, profile, window, LANES, LANES_AVX2};
+use crate::kernel_math::{avx2, avx512, profile, reduce_slots, window, LANES, LANES_AVX2, SLOTS};
 pub use crate::kernel_math::{ceil_f32, floor_f32};
+#[cfg(target_arch = "x86_64")]
+use crate::kernel_math::{with_avx2, with_avx512, LANES_AVX512};
 use crate::lti::{Laser, LtiParams};
 use crate::shot::Shot;
 
@@ -341,7 +343,7 @@ pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Eval {
     /// Change of the cost's sum of squares, `Σ_roi (term_child - term_parent)`, summed in
-    /// f32 in cell order as the shader does.
+    /// f32 into [`SLOTS`] partial sums by column offset as the shader does.
     pub delta_sum_sq: f32,
     /// Lowest new height over the changed cells, or [`Z_NONE`] when nothing changed.
     pub z_min_mm: f32,
@@ -463,9 +465,10 @@ fn window_after_shot<const L: usize>(
 ///
 /// `target`, `constraint` and `roi` are full-grid fields (`constraint` is
 /// [`NO_CONSTRAINT_MM`] or `-inf` where no structure lies; `roi` is 1 inside the region of
-/// interest, 0 outside). The cost change is summed in f32 in cell order (rows, then
-/// columns), as the shader sums it; an unchanged cell adds exactly `+0`, so summing every
-/// footprint cell equals summing the changed ones.
+/// interest, 0 outside). The cost change is summed in f32 into [`SLOTS`] partial sums by
+/// the cell's column offset in its footprint row, rows in order, then the sums in a fixed
+/// tree ([`reduce_slots`]), as the shader sums it; an unchanged cell adds exactly `+0`, so
+/// summing every footprint cell equals summing the changed ones.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_shot(
     g: &GridInfo,
@@ -479,25 +482,21 @@ pub fn evaluate_shot(
     z_hi: f32,
     lambda: f32,
 ) -> Eval {
-    if avx2() {
-        #[cfg(target_arch = "x86_64")]
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
+        return unsafe {
+            with_avx512(|| {
+                evaluate_shot_in::<LANES_AVX512>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+            })
+        };
+    } else if avx2() {
         // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
         return unsafe {
             with_avx2(|| evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda))
         };
     }
     evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
-}
-
-/// Runs `f` compiled for AVX2 + FMA. Each kernel's call passes a closure around its
-/// `_in` body (`#[inline(always)]`); the closure is called once and inlined here, so the
-/// body is generated with the wider instructions and [`LANES_AVX2`]-cell windows (checked:
-/// `objdump -d` shows ymm registers in both instances). The same bits as the baseline
-/// (`exactness::the_avx2_copies_compute_the_same_bits_as_the_baseline`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
-    f()
 }
 
 /// [`evaluate_shot`]'s body over windows of `L` cells.
@@ -527,6 +526,7 @@ fn evaluate_shot_in<const L: usize>(
     let nx = g.nx as usize;
     let mut crossed = [false; L];
     let mut low = [Z_NONE; L];
+    let mut sums = [0f32; SLOTS];
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
@@ -550,13 +550,16 @@ fn evaluate_shot_in<const L: usize>(
                 low[j] = if l < low[j] { l } else { low[j] };
                 terms[j] = cost_delta(z_new[j], zs[j], ts[j], lambda) * ws[j];
             }
-            // In cell order, as the shader sums (a skipped window's cells add +0 there).
-            for &t in &terms[..n.min(L)] {
-                out.delta_sum_sq += t;
+            // Into the partial sums by column offset (`SLOTS`); the lanes past the row's
+            // end add exactly +0 (their height is unchanged), as skipped windows would.
+            let a0 = (ix - ix0 as usize) % SLOTS;
+            for j in 0..L {
+                sums[(a0 + j) % SLOTS] += terms[j];
             }
             ix += L;
         }
     }
+    out.delta_sum_sq = reduce_slots(&sums);
     out.z_min_mm = low.iter().fold(Z_NONE, |a, &b| a.min(b));
     let crossed = crossed.iter().any(|&c| c);
     out.feasible = (!crossed) as u32;
@@ -608,8 +611,11 @@ pub fn combine_samples(evals: &[Eval]) -> Eval {
 /// changed). A cell outside the crater is written back unchanged (its new height is its
 /// height, bit for bit), which keeps the row loop branch-free.
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
-    if avx2() {
-        #[cfg(target_arch = "x86_64")]
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
+        return unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(g, m, z, s, z_lo, z_hi)) };
+    } else if avx2() {
         // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
         return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)) };
     }
@@ -845,17 +851,24 @@ mod exactness {
         );
     }
 
-    /// The AVX2 copies and the baseline's 4-cell windows compute the same bits (and so do
-    /// 8-cell windows without AVX2): the window width and the instruction set change no
-    /// plan. Fails where an x86-64 CPU lacks AVX2, so the check never passes vacuously
-    /// (`RATS_NO_AVX2=1` lets it compare the two widths alone there).
+    /// The AVX-512 and AVX2 copies and the baseline's 4- and 16-cell windows compute the
+    /// same bits: the window width and the instruction set change no plan. Fails where an
+    /// x86-64 CPU lacks AVX2 or AVX-512, so the check never passes vacuously
+    /// (`RATS_NO_AVX2=1` / `RATS_NO_AVX512=1` let it compare the copies that run there).
     #[test]
-    fn the_avx2_copies_compute_the_same_bits_as_the_baseline() {
+    fn the_vector_copies_compute_the_same_bits_as_the_baseline() {
+        let flag = |k: &str| std::env::var(k).as_deref() == Ok("1");
         #[cfg(target_arch = "x86_64")]
-        assert!(
-            avx2() || std::env::var("RATS_NO_AVX2").as_deref() == Ok("1"),
-            "this CPU has no AVX2 + FMA, so the AVX2 copies cannot be checked here (RATS_NO_AVX2=1 checks the widths only)"
-        );
+        {
+            assert!(
+                avx2() || flag("RATS_NO_AVX2"),
+                "this CPU has no AVX2 + FMA, so the AVX2 copies cannot be checked here (RATS_NO_AVX2=1 checks the others)"
+            );
+            assert!(
+                avx512() || flag("RATS_NO_AVX512"),
+                "this CPU has no AVX-512 (F, BW, DQ, VL), so the AVX-512 copies cannot be checked here (RATS_NO_AVX512=1 checks the others)"
+            );
+        }
         let grid = Grid::centered(64, 60, 0.1, [0.0, 0.0]);
         let g = GridInfo::from(&grid);
         let mut rng = rng_for(5, "avx2-bits", 0);
@@ -885,11 +898,53 @@ mod exactness {
                 let tilt = [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)];
                 let z = crate::heightfield::bilinear(&grid, &parent, aim[0], aim[1]);
                 let s = KernelShot::new(&lti, [aim[0], aim[1], z], tilt, rng.random_range(1.5..11.0));
-                let e = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
-                for base in [
-                    evaluate_shot_in::<LANES>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
-                    evaluate_shot_in::<LANES_AVX2>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
-                ] {
+                let e = evaluate_shot_in::<LANES>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
+                let mut copies = vec![
+                    evaluate_shot_in::<16>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                    evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                ];
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if avx2() {
+                        // SAFETY: checked just above.
+                        copies.push(unsafe {
+                            with_avx2(|| {
+                                evaluate_shot_in::<LANES_AVX2>(
+                                    &g,
+                                    &m,
+                                    &parent,
+                                    &target,
+                                    &constraint,
+                                    &roi,
+                                    &s,
+                                    lo,
+                                    hi,
+                                    2.0,
+                                )
+                            })
+                        });
+                    }
+                    if avx512() {
+                        // SAFETY: checked just above.
+                        copies.push(unsafe {
+                            with_avx512(|| {
+                                evaluate_shot_in::<LANES_AVX512>(
+                                    &g,
+                                    &m,
+                                    &parent,
+                                    &target,
+                                    &constraint,
+                                    &roi,
+                                    &s,
+                                    lo,
+                                    hi,
+                                    2.0,
+                                )
+                            })
+                        });
+                    }
+                }
+                for base in copies {
                     assert_eq!(
                         bytemuck::bytes_of(&e),
                         bytemuck::bytes_of(&base),
@@ -897,15 +952,32 @@ mod exactness {
                     );
                 }
                 let mut a = parent.clone();
+                let low = apply_shot_in::<LANES>(&g, &m, &mut a, &s, lo, hi);
+                let mut applied = vec![];
                 let mut b = parent.clone();
-                assert_eq!(
-                    apply_shot(&g, &m, &mut a, &s, lo, hi).to_bits(),
-                    apply_shot_in::<LANES>(&g, &m, &mut b, &s, lo, hi).to_bits()
-                );
-                assert!(
-                    a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
-                    "P {p}, candidate {k}: apply_shot"
-                );
+                applied.push((apply_shot(&g, &m, &mut b, &s, lo, hi), b));
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if avx2() {
+                        let mut b = parent.clone();
+                        // SAFETY: checked just above.
+                        let l = unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(&g, &m, &mut b, &s, lo, hi)) };
+                        applied.push((l, b));
+                    }
+                    if avx512() {
+                        let mut b = parent.clone();
+                        // SAFETY: checked just above.
+                        let l = unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(&g, &m, &mut b, &s, lo, hi)) };
+                        applied.push((l, b));
+                    }
+                }
+                for (l, b) in applied {
+                    assert_eq!(low.to_bits(), l.to_bits());
+                    assert!(
+                        a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "P {p}, candidate {k}: apply_shot"
+                    );
+                }
                 cut += e.cuts() as usize;
                 infeasible += (e.feasible == 0) as usize;
                 if k % 50 == 0 {

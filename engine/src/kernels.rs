@@ -898,50 +898,25 @@ mod exactness {
                 let tilt = [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)];
                 let z = crate::heightfield::bilinear(&grid, &parent, aim[0], aim[1]);
                 let s = KernelShot::new(&lti, [aim[0], aim[1], z], tilt, rng.random_range(1.5..11.0));
-                let e = evaluate_shot_in::<LANES>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
+                macro_rules! eval {
+                    ($l:expr) => {
+                        evaluate_shot_in::<{ $l }>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0)
+                    };
+                }
+                let e = eval!(LANES);
                 let mut copies = vec![
-                    evaluate_shot_in::<16>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                    eval!(16),
                     evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
                 ];
                 #[cfg(target_arch = "x86_64")]
                 {
                     if avx2() {
                         // SAFETY: checked just above.
-                        copies.push(unsafe {
-                            with_avx2(|| {
-                                evaluate_shot_in::<LANES_AVX2>(
-                                    &g,
-                                    &m,
-                                    &parent,
-                                    &target,
-                                    &constraint,
-                                    &roi,
-                                    &s,
-                                    lo,
-                                    hi,
-                                    2.0,
-                                )
-                            })
-                        });
+                        copies.push(unsafe { with_avx2(|| eval!(LANES_AVX2)) });
                     }
                     if avx512() {
                         // SAFETY: checked just above.
-                        copies.push(unsafe {
-                            with_avx512(|| {
-                                evaluate_shot_in::<LANES_AVX512>(
-                                    &g,
-                                    &m,
-                                    &parent,
-                                    &target,
-                                    &constraint,
-                                    &roi,
-                                    &s,
-                                    lo,
-                                    hi,
-                                    2.0,
-                                )
-                            })
-                        });
+                        copies.push(unsafe { with_avx512(|| eval!(LANES_AVX512)) });
                     }
                 }
                 for base in copies {

@@ -239,13 +239,14 @@ fn gpu_and_cpu_backends_give_the_same_metrics_within_the_plant_noise() {
     }
     let dir = tempfile::tempdir().unwrap();
     let sc = scenario(dir.path(), SMALL);
-    let go = |backend: &str| {
-        let out = dir.path().join(backend);
+    let go = |backend: &str, seed: u32| {
+        let out = dir.path().join(format!("{backend}-{seed}"));
+        let seed = seed.to_string();
         let o = rats(&[
             "run",
             sc.to_str().unwrap(),
             "--seed",
-            "5",
+            &seed,
             "--backend",
             backend,
             "--out",
@@ -256,25 +257,35 @@ fn gpu_and_cpu_backends_give_the_same_metrics_within_the_plant_noise() {
         let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         (m, std::fs::read(out.join("shots.csv")).unwrap())
     };
-    let (mc, sc_cpu) = go("cpu");
-    let (mg, sc_gpu) = go("gpu");
-    assert_eq!(mg["backend"].as_str(), Some("gpu"));
-    assert!(mg["adapter"].as_str().is_some_and(|a| !a.is_empty()));
-    eprintln!("run parity on adapter {}", mg["adapter"]);
-    // Plans agree until the first near-tie, then diverge (see README, Backends); the runs
-    // must still agree within the plant's noise: 4× the CPU backend's seed-to-seed standard
-    // deviation on this scenario (IoU 0.014, %OC 1.2, %UC 1.0, RMSE 0.014 mm; seeds 1–8).
-    let first_diff = sc_cpu.iter().zip(&sc_gpu).take_while(|(a, b)| a == b).count();
-    eprintln!("shots.csv identical for the first {first_diff} bytes");
-    for (k, tol) in [
-        ("iou", 0.056),
-        ("overcut_pct", 4.8),
-        ("undercut_pct", 4.0),
-        ("rmse_mm", 0.056),
+    let seeds = [5, 6, 7, 8];
+    let cpu: Vec<_> = seeds.iter().map(|&s| go("cpu", s)).collect();
+    let gpu: Vec<_> = seeds.iter().map(|&s| go("gpu", s)).collect();
+    assert!(gpu.iter().all(|(m, _)| m["backend"].as_str() == Some("gpu")));
+    let adapter = &gpu[0].0["adapter"];
+    assert!(adapter.as_str().is_some_and(|a| !a.is_empty()));
+    eprintln!("run parity on adapter {adapter}");
+    // Plans agree until the first near-tie, then diverge (see README, Backends), so the two
+    // backends' runs of one seed are two draws of the plant's noise: compare their means
+    // over four seeds, within 3 sd of that mean difference (0.71 σ, σ the CPU backend's
+    // seed-to-seed standard deviation on this scenario: IoU 0.020, %OC 1.6, %UC 2.0,
+    // RMSE 0.020 mm over seeds 1–12 at cf0cf8f).
+    for (k, sd) in [
+        ("iou", 0.020),
+        ("overcut_pct", 1.6),
+        ("undercut_pct", 2.0),
+        ("rmse_mm", 0.020),
     ] {
-        let (c, g) = (mc[k].as_f64().unwrap(), mg[k].as_f64().unwrap());
-        eprintln!("{k}: cpu {c} gpu {g}");
+        let mean = |runs: &[(serde_json::Value, Vec<u8>)]| {
+            runs.iter().map(|(m, _)| m[k].as_f64().unwrap()).sum::<f64>() / runs.len() as f64
+        };
+        let (c, g) = (mean(&cpu), mean(&gpu));
+        let tol = 3.0 * 0.71 * sd;
+        eprintln!("{k}: mean over seeds {seeds:?}: cpu {c} gpu {g}");
         assert!((c - g).abs() <= tol, "{k}: {c} (cpu) vs {g} (gpu), tolerance {tol}");
+    }
+    for (s, ((_, a), (_, b))) in seeds.iter().zip(cpu.iter().zip(&gpu)) {
+        let same = a.iter().zip(b).take_while(|(x, y)| x == y).count();
+        eprintln!("seed {s}: shots.csv identical for the first {same} bytes");
     }
 }
 

@@ -142,7 +142,9 @@ pub(crate) unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
 
 /// [`with_avx2`] for AVX-512 (F, BW, DQ, VL) with [`LANES_AVX512`]-cell windows: zmm
 /// registers and mask registers for the lanes past a row's end. 1.19× the batch rate of
-/// the AVX2 copy on this project's 2-core AMD EPYC machine (README, Benchmarks).
+/// the AVX2 copy on this project's 2-core AMD EPYC machine (README, Benchmarks). Runs
+/// `apply_shot`; `evaluate_shot` has its own AVX-512 copy, which evaluates the profile on
+/// the crater wall's cells only (`kernels/avx512.rs`).
 ///
 /// # Safety
 /// The CPU must have AVX-512 F, BW, DQ, VL, AVX2 and FMA ([`avx512`]).
@@ -188,11 +190,11 @@ pub(crate) fn avx2() -> bool {
 }
 
 /// Which copies of the CPU kernels this machine runs, for benchmark reports (a figure
-/// says what produced it): `"avx512, 16-cell windows"`, `"avx2+fma, 16-cell windows"` or
-/// `"baseline, 4-cell windows"`.
+/// says what produced it): `"avx512, 16-cell windows, packed profile"` (`evaluate_shot`
+/// in `kernels/avx512.rs`), `"avx2+fma, 16-cell windows"` or `"baseline, 4-cell windows"`.
 pub fn cpu_kernels() -> &'static str {
     if avx512() {
-        "avx512, 16-cell windows"
+        "avx512, 16-cell windows, packed profile"
     } else if avx2() {
         "avx2+fma, 16-cell windows"
     } else {

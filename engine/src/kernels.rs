@@ -22,6 +22,8 @@ use crate::kernel_math::{with_avx2, with_avx512, LANES_AVX512};
 use crate::lti::{Laser, LtiParams};
 use crate::shot::Shot;
 
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 mod footprint;
 pub use footprint::Footprint;
 
@@ -355,6 +357,14 @@ pub struct Eval {
 const _: () = assert!(std::mem::size_of::<Eval>() == 16);
 
 impl Eval {
+    /// A shot that changes no cell.
+    pub const NO_CUT: Eval = Eval {
+        delta_sum_sq: 0.0,
+        z_min_mm: Z_NONE,
+        feasible: 1,
+        _pad: 0,
+    };
+
     /// True when the shot changed at least one cell.
     pub fn cuts(&self) -> bool {
         self.z_min_mm < Z_NONE
@@ -485,11 +495,7 @@ pub fn evaluate_shot(
     #[cfg(target_arch = "x86_64")]
     if avx512() {
         // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
-        return unsafe {
-            with_avx512(|| {
-                evaluate_shot_in::<LANES_AVX512>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
-            })
-        };
+        return unsafe { avx512::evaluate_shot_avx512(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda) };
     } else if avx2() {
         // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
         return unsafe {
@@ -514,19 +520,11 @@ fn evaluate_shot_in<const L: usize>(
     z_hi: f32,
     lambda: f32,
 ) -> Eval {
-    let mut out = Eval {
-        delta_sum_sq: 0.0,
-        z_min_mm: Z_NONE,
-        feasible: 1,
-        _pad: 0,
-    };
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
-        return out;
+        return Eval::NO_CUT;
     };
     let nx = g.nx as usize;
-    let mut crossed = [false; L];
-    let mut low = [Z_NONE; L];
-    let mut sums = [0f32; SLOTS];
+    let mut acc = Lanes::<L>::new();
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let Some((ix0, ix1)) = fp.row(g, y) else { continue };
@@ -535,35 +533,73 @@ fn evaluate_shot_in<const L: usize>(
             let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
             let zs = window::<L>(parent, i0, 0.0);
-            let Some(z_new) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) else {
-                ix += L;
-                continue;
-            };
-            let ts = window::<L>(target, i0, 0.0);
-            let cs = window::<L>(constraint, i0, NO_CONSTRAINT_MM);
-            let ws = window::<L>(roi, i0, 0.0);
-            let mut terms = [0f32; L];
-            for j in 0..L {
-                let changed = z_new[j] < zs[j];
-                crossed[j] |= changed & (z_new[j] < cs[j]);
-                let l = if changed { z_new[j] } else { Z_NONE };
-                low[j] = if l < low[j] { l } else { low[j] };
-                terms[j] = cost_delta(z_new[j], zs[j], ts[j], lambda) * ws[j];
-            }
-            // Into the partial sums by column offset (`SLOTS`); the lanes past the row's
-            // end add exactly +0 (their height is unchanged), as skipped windows would.
-            let a0 = (ix - ix0 as usize) % SLOTS;
-            for j in 0..L {
-                sums[(a0 + j) % SLOTS] += terms[j];
+            if let Some(z_new) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) {
+                let fields = (target, constraint, roi, lambda);
+                acc.add(&z_new, &zs, i0, (ix - ix0 as usize) % SLOTS, fields);
             }
             ix += L;
         }
     }
-    out.delta_sum_sq = reduce_slots(&sums);
-    out.z_min_mm = low.iter().fold(Z_NONE, |a, &b| a.min(b));
-    let crossed = crossed.iter().any(|&c| c);
-    out.feasible = (!crossed) as u32;
-    out
+    acc.eval()
+}
+
+/// What a footprint's windows of `L` cells accumulate, lane by lane.
+pub(crate) struct Lanes<const L: usize> {
+    crossed: [bool; L],
+    low: [f32; L],
+    sums: [f32; SLOTS],
+}
+
+impl<const L: usize> Lanes<L> {
+    #[inline(always)]
+    pub(crate) fn new() -> Self {
+        Lanes {
+            crossed: [false; L],
+            low: [Z_NONE; L],
+            sums: [0.0; SLOTS],
+        }
+    }
+
+    /// Adds the window at cell `i0` whose heights go from `zs` to `z_new`, its first cell
+    /// at column offset `a0` (mod [`SLOTS`]) in its footprint row. `fields`: target,
+    /// constraint, ROI weights, lambda.
+    #[inline(always)]
+    pub(crate) fn add(
+        &mut self,
+        z_new: &[f32; L],
+        zs: &[f32; L],
+        i0: usize,
+        a0: usize,
+        (target, constraint, roi, lambda): (&[f32], &[f32], &[f32], f32),
+    ) {
+        let ts = window::<L>(target, i0, 0.0);
+        let cs = window::<L>(constraint, i0, NO_CONSTRAINT_MM);
+        let ws = window::<L>(roi, i0, 0.0);
+        let mut terms = [0f32; L];
+        for j in 0..L {
+            let changed = z_new[j] < zs[j];
+            self.crossed[j] |= changed & (z_new[j] < cs[j]);
+            let l = if changed { z_new[j] } else { Z_NONE };
+            self.low[j] = if l < self.low[j] { l } else { self.low[j] };
+            terms[j] = cost_delta(z_new[j], zs[j], ts[j], lambda) * ws[j];
+        }
+        // Into the partial sums by column offset (`SLOTS`); the lanes past the row's end
+        // add exactly +0 (their height is unchanged), as skipped windows would.
+        for j in 0..L {
+            self.sums[(a0 + j) % SLOTS] += terms[j];
+        }
+    }
+
+    /// The footprint's result.
+    #[inline(always)]
+    pub(crate) fn eval(&self) -> Eval {
+        Eval {
+            delta_sum_sq: reduce_slots(&self.sums),
+            z_min_mm: self.low.iter().fold(Z_NONE, |a, &b| a.min(b)),
+            feasible: (!self.crossed.iter().any(|&c| c)) as u32,
+            _pad: 0,
+        }
+    }
 }
 
 /// Kernel `evaluate_shot`, robust form: candidate `c` under sample `k` of its
@@ -882,7 +918,7 @@ mod exactness {
         let roi: Vec<f32> = (0..parent0.len()).map(|i| ((i % 64) > 5) as u32 as f32).collect();
         let (lo, hi) = (-2.0, 0.5);
         let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
-        let (mut cut, mut infeasible) = (0, 0);
+        let (mut cut, mut infeasible, mut big) = (0, 0, 0);
         for p in [1.0f32, 12.7] {
             let lti = LtiParams {
                 p: p as f64,
@@ -916,7 +952,9 @@ mod exactness {
                     }
                     if avx512() {
                         // SAFETY: checked just above.
-                        copies.push(unsafe { with_avx512(|| eval!(LANES_AVX512)) });
+                        copies.push(unsafe {
+                            avx512::evaluate_shot_avx512(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0)
+                        });
                     }
                 }
                 for base in copies {
@@ -955,11 +993,21 @@ mod exactness {
                 }
                 cut += e.cuts() as usize;
                 infeasible += (e.feasible == 0) as usize;
+                // Footprints of more 16-cell windows than the AVX-512 copy gathers at once
+                // (its `BLOCK`, 32), so its blocks also run part-way through a footprint.
+                let windows = Footprint::new(&g, &s, lo, hi).map_or(0, |fp| {
+                    let rows = (fp.iy0..=fp.iy1).filter_map(|iy| fp.row(&g, g.origin_y_mm + iy as f32 * g.spacing_mm));
+                    rows.map(|(a, b)| (b - a) as usize / 16 + 1).sum::<usize>()
+                });
+                big += (windows > 32) as usize;
                 if k % 50 == 0 {
                     parent = a; // the surface gains relief as the test goes
                 }
             }
         }
-        assert!(cut > 1500 && infeasible > 100, "cut {cut}, infeasible {infeasible}");
+        assert!(
+            cut > 1500 && infeasible > 100 && big > 50,
+            "cut {cut}, infeasible {infeasible}, footprints over 32 windows {big}"
+        );
     }
 }

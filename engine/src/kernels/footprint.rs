@@ -59,19 +59,46 @@ impl Footprint {
     /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
     #[inline(always)]
     pub fn row(&self, g: &GridInfo, y: f32) -> Option<(u32, u32)> {
-        // Clip the segment to the part within `radius` of the row in y.
-        let (mut l0, mut l1) = (0.0f32, 1.0f32);
-        if self.d[1].abs() > 1e-9 {
-            let la = (y - self.radius - self.s0[1]) / self.d[1];
-            let lb = (y + self.radius - self.s0[1]) / self.d[1];
-            l0 = la.min(lb).max(0.0);
-            l1 = la.max(lb).min(1.0);
-            if l1 < l0 {
-                return None;
-            }
-        } else if (y - self.s0[1]).abs() > self.radius {
-            return None;
+        let (fx0, fx1, miss) = self.span(g, y);
+        (!miss).then_some((fx0 as u32, fx1 as u32))
+    }
+
+    /// [`Footprint::row`] for the `R` rows `iy..iy + R` at once, lane by lane, so the rows
+    /// run side by side in vector registers; `(1, 0)` where a row misses or lies past the
+    /// footprint. (Loops, not `array::from_fn`: a closure does not inherit a caller's
+    /// target features.)
+    #[inline(always)]
+    pub fn rows<const R: usize>(&self, g: &GridInfo, iy: u32) -> [(u32, u32); R] {
+        let (mut fx0, mut fx1, mut miss) = ([0f32; R], [0f32; R], [false; R]);
+        for k in 0..R {
+            let y = g.origin_y_mm + (iy + k as u32) as f32 * g.spacing_mm;
+            (fx0[k], fx1[k], miss[k]) = self.span(g, y);
+            miss[k] |= iy + k as u32 > self.iy1;
         }
+        let mut out = [(1u32, 0u32); R];
+        for k in 0..R {
+            if !miss[k] {
+                out[k] = (fx0[k] as u32, fx1[k] as u32);
+            }
+        }
+        out
+    }
+
+    /// Row `y`'s column range as floats and whether the row misses, without branches (the
+    /// values of a missed row are meaningless).
+    #[inline(always)]
+    fn span(&self, g: &GridInfo, y: f32) -> (f32, f32, bool) {
+        // Clip the segment to the part within `radius` of the row in y.
+        let tilted = self.d[1].abs() > 1e-9;
+        let la = (y - self.radius - self.s0[1]) / self.d[1];
+        let lb = (y + self.radius - self.s0[1]) / self.d[1];
+        let l0 = if tilted { la.min(lb).max(0.0) } else { 0.0 };
+        let l1 = if tilted { la.max(lb).min(1.0) } else { 1.0 };
+        let off = if tilted {
+            l1 < l0
+        } else {
+            (y - self.s0[1]).abs() > self.radius
+        };
         let (ya, yb) = (self.s0[1] + l0 * self.d[1], self.s0[1] + l1 * self.d[1]);
         let dy = if (ya - y) * (yb - y) <= 0.0 {
             0.0
@@ -82,9 +109,6 @@ impl Footprint {
         let (xa, xb) = (self.s0[0] + l0 * self.d[0], self.s0[0] + l1 * self.d[0]);
         let fx0 = ceil_f32((xa.min(xb) - w - g.origin_x_mm) / g.spacing_mm).max(0.0);
         let fx1 = floor_f32((xa.max(xb) + w - g.origin_x_mm) / g.spacing_mm).min((g.nx - 1) as f32);
-        if fx1 < fx0 {
-            return None;
-        }
-        Some((fx0 as u32, fx1 as u32))
+        (fx0, fx1, off | (fx1 < fx0))
     }
 }

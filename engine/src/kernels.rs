@@ -13,7 +13,6 @@
 //! distance `r` from that axis is removed to depth `d(r)` along the beam; its height
 //! drops by `d(r) * |dir.z|` (the lateral shift, at most `d * sin(tilt)`, is ignored).
 
-use crate::hash_rng::{hash_u32, Rng};
 use crate::heightfield::Grid;
 use crate::kernel_math::{avx2, avx512, profile, reduce_slots, window, LANES, LANES_AVX2, SLOTS};
 pub use crate::kernel_math::{ceil_f32, floor_f32};
@@ -25,7 +24,9 @@ use crate::shot::Shot;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 mod footprint;
+mod robust;
 pub use footprint::Footprint;
+pub use robust::{combine_samples, evaluate_sample, perturb, Robustness};
 
 /// "No cell changed" value of [`Eval::z_min_mm`]. WGSL twin: `Z_NONE` in `common.wgsl`.
 pub const Z_NONE: f32 = 3.0e38;
@@ -209,134 +210,6 @@ impl Candidate {
             _pad2: 0,
         }
     }
-}
-
-/// How the planner's nominal model may differ from what the plant does to a shot: the
-/// spread of the samples [`perturb`] draws (robust evaluation). WGSL twin: `struct
-/// Robustness` in `shaders/common.wgsl`. Every normal draw is scaled by `inflation`.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct Robustness {
-    /// Samples per candidate; sample 0 is the nominal model. 1 = nominal only.
-    pub samples: u32,
-    /// Scale of every normal draw (the risk level: ≈ how many sd the worst of the samples
-    /// reaches, divided by the expected maximum of `samples` normal draws).
-    pub inflation: f32,
-    /// Lateral error sd per axis (mm): offset estimate, per-shot jitter, scan frame.
-    pub lateral_sd_mm: f32,
-    /// An offset of unknown direction (mm): its magnitude's mean (0 once it is estimated).
-    pub ring_mm: f32,
-    /// Sd of that magnitude (mm).
-    pub ring_sd_mm: f32,
-    /// Relative sd of the delivered energy (scale estimate, shot noise, window debris).
-    pub energy_sd_rel: f32,
-    /// Relative sd of A.
-    pub a_sd_rel: f32,
-    /// Relative sd of sigma.
-    pub sigma_sd_rel: f32,
-    /// Sd of P.
-    pub p_sd: f32,
-    /// Padding to the WGSL layout (no data).
-    pub _pad0: u32,
-    /// Padding.
-    pub _pad1: u32,
-    /// Padding.
-    pub _pad2: u32,
-}
-const _: () = assert!(std::mem::size_of::<Robustness>() == 48);
-
-impl Robustness {
-    /// The nominal model only: one sample, no spread.
-    pub fn nominal() -> Self {
-        Robustness {
-            samples: 1,
-            inflation: 1.0,
-            lateral_sd_mm: 0.0,
-            ring_mm: 0.0,
-            ring_sd_mm: 0.0,
-            energy_sd_rel: 0.0,
-            a_sd_rel: 0.0,
-            sigma_sd_rel: 0.0,
-            p_sd: 0.0,
-            _pad0: 0,
-            _pad1: 0,
-            _pad2: 0,
-        }
-    }
-
-    /// True when every spread is zero (more samples would all equal the nominal one).
-    pub fn is_nominal(&self) -> bool {
-        [
-            self.lateral_sd_mm,
-            self.ring_mm,
-            self.ring_sd_mm,
-            self.energy_sd_rel,
-            self.a_sd_rel,
-            self.sigma_sd_rel,
-            self.p_sd,
-        ]
-        .iter()
-        .all(|&v| v == 0.0)
-    }
-
-    /// Samples each candidate is evaluated under (1 when nominal).
-    pub fn sample_count(&self) -> u32 {
-        if self.is_nominal() {
-            1
-        } else {
-            self.samples.max(1)
-        }
-    }
-}
-
-/// Sample `k` of the plant's perturbation of shot `s` under model `m`: the shot and the
-/// crater model the plant might really apply. Sample 0 is the nominal model itself. The
-/// others draw, from the candidate's key: a lateral shift (normal per axis, plus an
-/// offset of unknown direction on a ring, its angles stratified over the samples), an
-/// energy factor, A, sigma and P (clamped as the plant clamps them: A ≥ A/4, sigma in
-/// [σ/2, 2σ], P in [1, 50]). WGSL twin: `perturb` in `shaders/common.wgsl`.
-#[inline(always)]
-pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (KernelShot, Model) {
-    let n = r.sample_count();
-    if k == 0 || n <= 1 {
-        return (*s, *m);
-    }
-    let mut g = Rng::from_key(hash_u32(key ^ hash_u32(k.wrapping_mul(0x85EB_CA6B))));
-    let kap = r.inflation;
-    let (n1, n2, n3) = (g.normal(), g.normal(), g.normal());
-    let (n4, n5, n6, n7) = (g.normal(), g.normal(), g.normal(), g.normal());
-    let u = g.uniform();
-    let theta = std::f32::consts::TAU * ((k - 1) as f32 + u) / (n - 1) as f32;
-    let ring = (r.ring_mm + kap * r.ring_sd_mm * n3).max(0.0);
-    let dx = kap * r.lateral_sd_mm * n1 + ring * theta.cos();
-    let dy = kap * r.lateral_sd_mm * n2 + ring * theta.sin();
-    let energy = s.energy_j * (1.0 + kap * r.energy_sd_rel * n4).max(0.0);
-    let a = (m.a_mm_per_j * (1.0 + kap * r.a_sd_rel * n5)).max(0.25 * m.a_mm_per_j);
-    let sig = (1.0 + kap * r.sigma_sd_rel * n6).clamp(0.5, 2.0);
-    let p = (m.p + kap * r.p_sd * n7).clamp(1.0, 50.0);
-    let inv_two_sigma2 = m.inv_two_sigma2 / (sig * sig);
-    let model = Model {
-        a_mm_per_j: a,
-        inv_two_sigma2,
-        p,
-        phi_j: m.phi_j,
-        q_flat: (-26.0 / p).exp2(),
-        _pad0: 0,
-        _pad1: 0,
-        _pad2: 0,
-    };
-    let r_max2 = if energy > m.phi_j {
-        (energy / m.phi_j).ln().powf(1.0 / p) / inv_two_sigma2 * 1.0001
-    } else {
-        0.0
-    };
-    let shot = KernelShot {
-        aim: [s.aim[0] + dx, s.aim[1] + dy, s.aim[2]],
-        energy_j: energy,
-        dir: s.dir,
-        r_max2,
-    };
-    (shot, model)
 }
 
 /// What evaluating one candidate yields. WGSL twin: `struct Eval` in
@@ -600,45 +473,6 @@ impl<const L: usize> Lanes<L> {
             _pad: 0,
         }
     }
-}
-
-/// Kernel `evaluate_shot`, robust form: candidate `c` under sample `k` of its
-/// perturbations ([`perturb`]), on its parent's surface. Invocation `c * samples + k` of
-/// the shader. The tree's `accept` combines a candidate's samples: feasible only if every
-/// sample is, cost change the mean over the samples, lowest height the nominal sample's.
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate_sample(
-    g: &GridInfo,
-    m: &Model,
-    r: &Robustness,
-    parent: &[f32],
-    target: &[f32],
-    constraint: &[f32],
-    roi: &[f32],
-    c: &Candidate,
-    k: u32,
-    z_lo: f32,
-    z_hi: f32,
-    lambda: f32,
-) -> Eval {
-    let (shot, model) = perturb(m, &c.shot, r, c.rng_key, k);
-    evaluate_shot(g, &model, parent, target, constraint, roi, &shot, z_lo, z_hi, lambda)
-}
-
-/// A candidate's evaluation from its samples' (`evals[0]` the nominal one): feasible only
-/// if every sample is, cost change the mean over the samples (summed in f32 in sample
-/// order), lowest new height the nominal sample's. WGSL twin: `combine_samples` in
-/// `shaders/tree.wgsl`.
-#[inline(always)]
-pub fn combine_samples(evals: &[Eval]) -> Eval {
-    let mut out = evals[0];
-    let mut sum = 0.0f32;
-    for e in evals {
-        sum += e.delta_sum_sq;
-        out.feasible &= e.feasible;
-    }
-    out.delta_sum_sq = sum / evals.len() as f32;
-    out
 }
 
 /// Kernel `apply_shot`: cuts shot `s` into `z` in place (the same cell math as

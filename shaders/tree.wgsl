@@ -48,7 +48,7 @@ struct TreeParams {
     samples: u32,
     cap_depth_factor: f32,
     finish_layer_mm: f32,
-    _pad0: u32,
+    cost_mean: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -478,7 +478,8 @@ fn sample_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
 
 // ---- kernel 6: accept (one workgroup). CPU twin: tree::accept.
 // A candidate's samples combined: feasible only if every sample is, cost change their
-// mean, lowest height the nominal sample's. CPU twin: kernels::combine_samples.
+// mean (tp.cost_mean = 1) or the nominal sample's, lowest height the nominal sample's.
+// CPU twin: kernels::combine_samples.
 fn combine_samples(c: u32) -> Eval {
     let ns = max(tp.samples, 1u);
     var out = evals[c * ns];
@@ -488,7 +489,9 @@ fn combine_samples(c: u32) -> Eval {
         sum = sum + e.delta_sum_sq;
         out.feasible = out.feasible & e.feasible;
     }
-    out.delta_sum_sq = sum / f32(ns);
+    if (tp.cost_mean != 0u) {
+        out.delta_sum_sq = sum / f32(ns);
+    }
     return out;
 }
 

@@ -155,6 +155,8 @@ pub struct RunResult {
     pub evaluations: u64,
     /// Candidate × perturbation-sample evaluations over all trees.
     pub sample_evaluations: u64,
+    /// Candidates rejected because a sample crossed the constraint, over all trees.
+    pub rejected: u64,
     /// Seconds spent planning.
     pub plan_s: f64,
     /// Seconds of the whole run.
@@ -186,7 +188,7 @@ impl RunResult {
     /// ideal, backend, shots, replans, rescans, stop_reason, metrics_from, rmse_mm,
     /// mae_mm, overcut_pct, undercut_pct, iou, objective_volume_mm3, removed_volume_mm3,
     /// collateral_mm3, max_overcut_mm, predicted_iou, predicted_constraint_violations, true_constraint_violations,
-    /// evaluations, evaluations_per_s, wall_s, grid`.
+    /// evaluations, sample_evaluations, rejected_candidates, evaluations_per_s, wall_s, grid`.
     pub fn metrics_json(
         &self,
         scenario: &str,
@@ -234,6 +236,7 @@ impl RunResult {
             "final_lateral_uncertainty_mm": self.final_lateral_uncertainty_mm,
             "evaluations": self.evaluations,
             "sample_evaluations": self.sample_evaluations,
+            "rejected_candidates": self.rejected,
             "evaluations_per_s": self.evaluations as f64 / self.plan_s.max(1e-9),
             "wall_s": self.wall_s,
             "grid": grid,
@@ -399,7 +402,7 @@ pub fn run<W: World>(
     let mut shots: Vec<Shot> = Vec::new();
     let mut deliveries: Vec<Delivery> = Vec::new();
     let (mut replans, mut rescans, mut evaluations, mut plan_s) = (0usize, 0usize, 0u64, 0.0f64);
-    let mut sample_evaluations = 0u64;
+    let (mut sample_evaluations, mut rejected) = (0u64, 0u64);
     let mut violated = vec![false; grid.len()];
     let record = |n: usize, truth: Option<&Heightfield>, belief: &[f32]| {
         let t = truth.map(|t| metrics::compute(scene, &t.z_mm));
@@ -462,6 +465,7 @@ pub fn run<W: World>(
         let mut plan = planner.plan_tree(&belief, f.planner.nodes, derive_seed(opts.seed, "plan", replans as u64));
         evaluations += plan.evaluations;
         sample_evaluations += plan.sample_evaluations;
+        rejected += plan.rejected;
         plan_s += plan.wall_s;
         if plan.shots.is_empty() && f.planner.stall_growth > 1 {
             plan = planner.plan_tree(
@@ -471,6 +475,7 @@ pub fn run<W: World>(
             );
             evaluations += plan.evaluations;
             sample_evaluations += plan.sample_evaluations;
+            rejected += plan.rejected;
             plan_s += plan.wall_s;
         }
         replans += 1;
@@ -554,6 +559,7 @@ pub fn run<W: World>(
         stop_reason,
         evaluations,
         sample_evaluations,
+        rejected,
         plan_s,
         wall_s: t0.elapsed().as_secs_f64(),
         final_surface,

@@ -86,10 +86,18 @@ pub struct PlannerParams {
     pub max_evaluations_factor: usize,
     /// Robust evaluation: each candidate is evaluated under this many samples of the
     /// plant's possible deviation from the nominal model (sample 0 is the nominal model);
-    /// it is feasible only if none of them crosses the constraint, and its cost change is
-    /// their mean. 1 = the nominal model only. The spread comes from the closed loop's
-    /// current uncertainty (`kernels::Robustness`).
+    /// it is feasible only if none of them crosses the constraint, and its cost change
+    /// comes from them as `robust_cost` says. 1 = the nominal model only. The spread comes
+    /// from the closed loop's current uncertainty (`kernels::Robustness`).
     pub robust_samples: usize,
+    /// The risk measure of a candidate's cost change over its samples: `nominal` (the
+    /// nominal model's; the samples then decide feasibility only, and the CPU twins skip
+    /// every sample whose footprint holds no constrained cell, since it cannot cross) or
+    /// `mean` (the expected change under the plant's possible deviations). `nominal` is
+    /// the default: on square_well and subsurface_sphere (seeds 1–10) it cut more with
+    /// the same safety and planned 3× faster where there is no structure (README,
+    /// "Robust cost").
+    pub robust_cost: RobustCost,
     /// Scale of every normal draw of the samples: the worst of `robust_samples` draws then
     /// reaches about `inflation ×` their expected maximum in sd (see `scenarios/README.md`).
     pub robust_inflation: f64,
@@ -116,6 +124,7 @@ impl Default for PlannerParams {
             stall_growth: 4,
             max_evaluations_factor: 20,
             robust_samples: 16,
+            robust_cost: RobustCost::Nominal,
             robust_inflation: 1.7,
         }
     }
@@ -129,6 +138,17 @@ pub enum CostCells {
     Grid,
     /// The region of interest only.
     Roi,
+}
+
+/// How a candidate's cost change comes from its robust samples
+/// ([`PlannerParams::robust_cost`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RobustCost {
+    /// The mean over the samples.
+    Mean,
+    /// The nominal sample's (sample 0); the others decide feasibility only.
+    Nominal,
 }
 
 /// Named sets of planner defaults (`[planner] preset = "…"`); fields set beside `preset`
@@ -499,6 +519,7 @@ impl<'a> Planner<'a> {
             uniform_frac: self.params.energy_uniform_frac as f32,
             robust: self.robust,
             finish_layer_mm: self.params.finish_layer_mm as f32,
+            cost_mean: self.params.robust_cost == RobustCost::Mean,
         };
         tree::inputs(
             &grid,

@@ -288,6 +288,9 @@ mod planner_parity {
         let cases = [
             ("", "nodes = 1500"),
             (sphere, "nodes = 1500"),
+            // The nominal cost: the CPU twins skip the samples that cannot cross, the
+            // device evaluates them all; the rejected counts must still agree.
+            (sphere, "nodes = 1500\nrobust_cost = \"nominal\""),
             // Tiny batches, deep trees.
             ("", "nodes = 300\nbatch = 16\nparents_per_round = 4"),
             // Huge batches: 4096 candidates from 64 parents per round.

@@ -56,6 +56,26 @@ impl Footprint {
         })
     }
 
+    /// Inclusive row range.
+    #[inline(always)]
+    pub fn rows_range(&self) -> (u32, u32) {
+        (self.iy0, self.iy1)
+    }
+
+    /// Inclusive column range of every row together (a conservative bound of
+    /// [`Footprint::row`]'s; `x1 < x0` when it misses the grid).
+    #[inline(always)]
+    pub fn columns(&self, g: &GridInfo) -> (u32, u32) {
+        let (xa, xb) = (self.s0[0], self.s0[0] + self.d[0]);
+        let fx0 = ceil_f32((xa.min(xb) - self.radius - g.origin_x_mm) / g.spacing_mm).max(0.0);
+        let fx1 = floor_f32((xa.max(xb) + self.radius - g.origin_x_mm) / g.spacing_mm).min((g.nx - 1) as f32);
+        if fx1 < fx0 {
+            (1, 0)
+        } else {
+            (fx0 as u32, fx1 as u32)
+        }
+    }
+
     /// Inclusive column range of row `iy` (at height `y`), or `None` when the row misses.
     #[inline(always)]
     pub fn row(&self, g: &GridInfo, y: f32) -> Option<(u32, u32)> {

@@ -158,16 +158,18 @@ pub fn evaluate_sample(
 
 /// A candidate's evaluation from its samples' (`evals[0]` the nominal one): feasible only
 /// if every sample is, cost change the mean over the samples (summed in f32 in sample
-/// order), lowest new height the nominal sample's. WGSL twin: `combine_samples` in
-/// `shaders/tree.wgsl`.
+/// order) when `mean`, else the nominal sample's; lowest new height the nominal
+/// sample's. WGSL twin: `combine_samples` in `shaders/tree.wgsl`.
 #[inline(always)]
-pub fn combine_samples(evals: &[Eval]) -> Eval {
+pub fn combine_samples(evals: &[Eval], mean: bool) -> Eval {
     let mut out = evals[0];
     let mut sum = 0.0f32;
     for e in evals {
         sum += e.delta_sum_sq;
         out.feasible &= e.feasible;
     }
-    out.delta_sum_sq = sum / evals.len() as f32;
+    if mean {
+        out.delta_sum_sq = sum / evals.len() as f32;
+    }
     out
 }

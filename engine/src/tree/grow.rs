@@ -7,7 +7,7 @@ use super::{
     TreeOutput, TreeParams, TreeState, MAX_DEPTH,
 };
 use crate::heightfield::Grid;
-use crate::kernels::{self, Candidate, Eval, GridInfo, KernelShot, Model};
+use crate::kernels::{self, Candidate, Eval, Footprint, GridInfo, KernelShot, Model};
 use bytemuck::Zeroable;
 use rayon::prelude::*;
 
@@ -53,6 +53,7 @@ pub fn grow_tree_cpu_from(
     let mut evals = vec![Eval::zeroed(); n_cands * ns_k];
     let mut starts = vec![None; np];
     let mut cache = SurfaceCache::new(n_cells, np, p.nodes_max as usize);
+    let constrained = ConstrainedCells::new(&p.grid, &inp.constraint);
     while st.done == 0 && ran < max_rounds {
         ran += 1;
         draw_parents(p, &nodes, &mut st, &mut wsum, &mut slots, &mut slot_lo, &mut paths);
@@ -85,26 +86,39 @@ pub fn grow_tree_cpu_from(
             .zip(evals.par_chunks_mut(CANDIDATES_PER_TASK * ns_k))
             .enumerate()
             .for_each(|(b, (cs, es))| {
+                let mut hot = 0usize;
                 for (j, (c, e)) in cs.iter_mut().zip(es.chunks_mut(ns_k)).enumerate() {
                     *c = sample_shot(inp, &st_round, &slots, &surfaces, &aim_cum, b * CANDIDATES_PER_TASK + j);
                     let slot = c.slot as usize;
                     let surf = &surfaces[slot * n_cells..(slot + 1) * n_cells];
-                    for (k, ev) in e.iter_mut().enumerate() {
-                        *ev = kernels::evaluate_sample(
-                            &p.grid,
-                            &p.model,
-                            &inp.robust,
+                    let (z_lo, g) = (slot_lo[slot], &p.grid);
+                    let eval = |k: usize| {
+                        let (shot, model) = kernels::perturb(&p.model, &c.shot, &inp.robust, c.rng_key, k as u32);
+                        // Under the nominal cost a sample only decides feasibility, and
+                        // one whose footprint holds no constrained cell cannot cross.
+                        if k > 0 && p.cost_mean == 0 {
+                            let free = match Footprint::new(g, &shot, z_lo, p.z_hi) {
+                                None => true,
+                                Some(fp) => !constrained.any_in(fp.rows_range(), fp.columns(g)),
+                            };
+                            if free {
+                                return None;
+                            }
+                        }
+                        Some(kernels::evaluate_shot(
+                            g,
+                            &model,
                             surf,
                             &inp.target,
                             &inp.constraint,
                             &inp.roi,
-                            c,
-                            k as u32,
-                            slot_lo[slot],
+                            &shot,
+                            z_lo,
                             p.z_hi,
                             p.lambda,
-                        );
-                    }
+                        ))
+                    };
+                    evaluate_samples(e, &mut hot, eval);
                 }
             });
         accept(p, &mut st, &mut nodes, &slots, &cands, &evals);
@@ -116,6 +130,70 @@ pub fn grow_tree_cpu_from(
         best: nodes[st.best as usize],
     };
     (out, nodes)
+}
+
+/// Evaluates one candidate's samples into `out` (`eval(k)`: sample `k`, or `None` for a
+/// sample that cannot cross the constraint and whose cost is not needed: it gets
+/// [`Eval::NO_CUT`], feasible), stopping at the first infeasible one: a candidate is
+/// feasible only if every sample is, so the rest cannot change whether it joins the tree,
+/// and [`accept`] reads nothing else of a rejected candidate (it counts it as rejected
+/// either way). The remaining slots get a copy of the infeasible sample's evaluation.
+/// `hot` is the sample that last proved a candidate infeasible (in this task); it goes
+/// first, since neighbouring candidates tend to fail under the same perturbation. A
+/// feasible candidate's samples all run and land in their own slots, so its combined cost
+/// is the same bits in any order.
+#[inline(always)]
+fn evaluate_samples(out: &mut [Eval], hot: &mut usize, eval: impl Fn(usize) -> Option<Eval>) {
+    let n = out.len();
+    let first = if *hot < n { *hot } else { 0 };
+    for i in 0..n {
+        // `first`, then 0, 1, … skipping `first`.
+        let k = match i {
+            0 => first,
+            i if i <= first => i - 1,
+            i => i,
+        };
+        let e = eval(k).unwrap_or(Eval::NO_CUT);
+        out[k] = e;
+        if e.feasible == 0 {
+            *hot = k;
+            out.fill(e);
+            return;
+        }
+    }
+}
+
+/// Which cells carry a constraint, as a summed-area table, so that whether a rectangle
+/// holds any is one lookup.
+struct ConstrainedCells {
+    nx: usize,
+    /// `(nx + 1) × (ny + 1)` counts; `sat[y][x]` = constrained cells in rows `< y`, columns `< x`.
+    sat: Vec<u32>,
+}
+
+impl ConstrainedCells {
+    fn new(g: &GridInfo, constraint: &[f32]) -> Self {
+        let (nx, ny) = (g.nx as usize, g.ny as usize);
+        let mut sat = vec![0u32; (nx + 1) * (ny + 1)];
+        for y in 0..ny {
+            let mut row = 0u32;
+            for x in 0..nx {
+                row += (constraint[y * nx + x] > kernels::NO_CONSTRAINT_MM) as u32;
+                sat[(y + 1) * (nx + 1) + x + 1] = sat[y * (nx + 1) + x + 1] + row;
+            }
+        }
+        ConstrainedCells { nx, sat }
+    }
+
+    /// Whether rows `y0..=y1` × columns `x0..=x1` hold a constrained cell.
+    fn any_in(&self, (y0, y1): (u32, u32), (x0, x1): (u32, u32)) -> bool {
+        if y1 < y0 || x1 < x0 {
+            return false;
+        }
+        let w = self.nx + 1;
+        let (y0, y1, x0, x1) = (y0 as usize, y1 as usize + 1, x0 as usize, x1 as usize + 1);
+        self.sat[y1 * w + x1] + self.sat[y0 * w + x0] != self.sat[y0 * w + x1] + self.sat[y1 * w + x0]
+    }
 }
 
 /// Builds a tree's inputs from the planner's problem.
@@ -218,7 +296,7 @@ pub fn inputs(
         },
         samples: settings.robust.sample_count(),
         finish_layer_mm: settings.finish_layer_mm,
-        _pad0: 0,
+        cost_mean: settings.cost_mean as u32,
         _pad1: 0,
         _pad2: 0,
         cap_depth_factor: {
@@ -289,4 +367,145 @@ pub struct TreeSettings {
     pub robust: crate::kernels::Robustness,
     /// Finishing layer (mm).
     pub finish_layer_mm: f32,
+    /// A candidate's cost change is the mean over its samples (`false`: the nominal
+    /// sample's).
+    pub cost_mean: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::combine_samples;
+    use std::cell::RefCell;
+
+    fn ev(k: usize, feasible: bool) -> Eval {
+        Eval {
+            delta_sum_sq: -(k as f32) - 1.0,
+            z_min_mm: -0.1 * k as f32,
+            feasible: feasible as u32,
+            _pad: 0,
+        }
+    }
+
+    #[test]
+    fn samples_stop_at_the_first_infeasible_one_and_keep_the_verdict() {
+        for n in [1usize, 2, 5, 16] {
+            for bad in (0..n).map(Some).chain([None]) {
+                for hot0 in [0usize, n / 2, n - 1, n + 3] {
+                    let calls = RefCell::new(Vec::new());
+                    let mut out = vec![Eval::NO_CUT; n];
+                    let mut hot = hot0;
+                    evaluate_samples(&mut out, &mut hot, |k| {
+                        calls.borrow_mut().push(k);
+                        Some(ev(k, Some(k) != bad))
+                    });
+                    let calls = calls.into_inner();
+                    let full: Vec<Eval> = (0..n).map(|k| ev(k, Some(k) != bad)).collect();
+                    let (a, b) = (combine_samples(&out, true), combine_samples(&full, true));
+                    assert_eq!(a.feasible, b.feasible, "n {n} bad {bad:?} hot {hot0}");
+                    let mut seen = calls.clone();
+                    seen.sort_unstable();
+                    seen.dedup();
+                    assert_eq!(seen.len(), calls.len(), "a sample ran twice: {calls:?}");
+                    assert_eq!(calls[0], if hot0 < n { hot0 } else { 0 });
+                    match bad {
+                        None => {
+                            // Every sample ran, each in its own slot: the same bits.
+                            assert_eq!(calls.len(), n);
+                            assert_eq!(a.delta_sum_sq.to_bits(), b.delta_sum_sq.to_bits());
+                            assert_eq!(a.z_min_mm.to_bits(), b.z_min_mm.to_bits());
+                            assert_eq!(hot, hot0);
+                        }
+                        Some(k) => {
+                            assert_eq!(*calls.last().unwrap(), k, "stopped after the infeasible one");
+                            assert_eq!(hot, k);
+                            assert!(out.iter().all(|e| e.feasible == 0));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_constrained_cell_table_answers_like_a_scan_of_the_rectangle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let g = GridInfo {
+            nx: 23,
+            ny: 17,
+            spacing_mm: 0.1,
+            origin_x_mm: 0.0,
+            origin_y_mm: 0.0,
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
+        };
+        for density in [0.0, 0.01, 0.2] {
+            let c: Vec<f32> = (0..23 * 17)
+                .map(|_| {
+                    if rng.random::<f64>() < density {
+                        -1.0
+                    } else {
+                        kernels::NO_CONSTRAINT_MM
+                    }
+                })
+                .collect();
+            let t = ConstrainedCells::new(&g, &c);
+            for _ in 0..2000 {
+                let (y0, y1) = (rng.random_range(0..17u32), rng.random_range(0..17u32));
+                let (x0, x1) = (rng.random_range(0..23u32), rng.random_range(0..23u32));
+                let scan = (y0..=y1).any(|y| (x0..=x1).any(|x| c[(y * 23 + x) as usize] > kernels::NO_CONSTRAINT_MM));
+                assert_eq!(
+                    t.any_in((y0, y1), (x0, x1)),
+                    scan,
+                    "rows {y0}..={y1} columns {x0}..={x1}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_footprints_columns_hold_every_rows_range() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let g = GridInfo {
+            nx: 60,
+            ny: 50,
+            spacing_mm: 0.1,
+            origin_x_mm: -3.0,
+            origin_y_mm: -2.5,
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
+        };
+        let mut checked = 0;
+        for _ in 0..3000 {
+            let (tx, ty) = (rng.random_range(-0.17f32..0.17), rng.random_range(-0.17f32..0.17));
+            let n = (tx * tx + ty * ty + 1.0).sqrt();
+            let s = KernelShot {
+                aim: [
+                    rng.random_range(-4.0..4.0),
+                    rng.random_range(-3.5..3.5),
+                    rng.random_range(-1.0..0.0),
+                ],
+                energy_j: 3.0,
+                dir: [tx / n, ty / n, -1.0 / n],
+                r_max2: rng.random_range(0.0f32..1.0),
+            };
+            let Some(fp) = Footprint::new(&g, &s, -2.0, 0.5) else {
+                continue;
+            };
+            let (x0, x1) = fp.columns(&g);
+            let (y0, y1) = fp.rows_range();
+            for iy in y0..=y1 {
+                let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+                if let Some((a, b)) = fp.row(&g, y) {
+                    assert!(x0 <= a && b <= x1, "row {iy}: {a}..={b} outside {x0}..={x1}");
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 10_000, "only {checked} rows checked");
+    }
 }

@@ -354,7 +354,7 @@ pub fn accept(
     let (mut c_lo, mut c_hi) = (st.cost_min, st.cost_max);
     let mut depth = st.max_depth;
     for (k, c) in cands.iter().enumerate() {
-        let e = &combine_samples(&evals[k * ns..(k + 1) * ns]);
+        let e = &combine_samples(&evals[k * ns..(k + 1) * ns], p.cost_mean != 0);
         valid += c.valid;
         if c.valid != 0 && e.feasible == 0 {
             rejected += 1;

@@ -18,7 +18,8 @@
 //!    perturbation sample: cost change, feasibility and lowest new height over the
 //!    footprint.
 //! 6. [`accept`] — each candidate's samples combined ([`crate::kernels::combine_samples`]:
-//!    feasible only if every sample is, cost change their mean); feasible children join
+//!    feasible only if every sample is, cost change the nominal sample's or their mean,
+//!    `TreeParams::cost_mean`); feasible children join
 //!    the tree in candidate order; counters, the cost range and the stop flag are updated.
 //!
 //! At the end [`best_node`] finds the lowest-cost node (ties to the earliest) and its path.
@@ -127,9 +128,10 @@ pub struct TreeParams {
     /// Finishing layer (mm): a shot aims to leave this much above the objective unless
     /// less than twice it remains (then it aims for all of it).
     pub finish_layer_mm: f32,
+    /// 1 = a candidate's cost change is the mean over its samples; 0 = the nominal
+    /// sample's (the planner's `robust_cost`).
+    pub cost_mean: u32,
     /// Padding to the WGSL layout (no data).
-    pub _pad0: u32,
-    /// Padding.
     pub _pad1: u32,
     /// Padding.
     pub _pad2: u32,

@@ -427,20 +427,25 @@ mod tests {
         }
     }
 
+    /// A 0.1 mm grid of `nx × ny` cells whose cell (0, 0) is at `origin` (mm).
+    fn grid(nx: u32, ny: u32, origin: [f32; 2]) -> GridInfo {
+        GridInfo {
+            nx,
+            ny,
+            spacing_mm: 0.1,
+            origin_x_mm: origin[0],
+            origin_y_mm: origin[1],
+            _pad0: 0,
+            _pad1: 0,
+            _pad2: 0,
+        }
+    }
+
     #[test]
     fn the_constrained_cell_table_answers_like_a_scan_of_the_rectangle() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-        let g = GridInfo {
-            nx: 23,
-            ny: 17,
-            spacing_mm: 0.1,
-            origin_x_mm: 0.0,
-            origin_y_mm: 0.0,
-            _pad0: 0,
-            _pad1: 0,
-            _pad2: 0,
-        };
+        let g = grid(23, 17, [0.0, 0.0]);
         for density in [0.0, 0.01, 0.2] {
             let c: Vec<f32> = (0..23 * 17)
                 .map(|_| {
@@ -469,16 +474,7 @@ mod tests {
     fn a_footprints_columns_hold_every_rows_range() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let g = GridInfo {
-            nx: 60,
-            ny: 50,
-            spacing_mm: 0.1,
-            origin_x_mm: -3.0,
-            origin_y_mm: -2.5,
-            _pad0: 0,
-            _pad1: 0,
-            _pad2: 0,
-        };
+        let g = grid(60, 50, [-3.0, -2.5]);
         let mut checked = 0;
         for _ in 0..3000 {
             let (tx, ty) = (rng.random_range(-0.17f32..0.17), rng.random_range(-0.17f32..0.17));

@@ -231,15 +231,14 @@ pub fn draw(rows: &[Row], png: &Path) -> Result<(), ReportError> {
 /// A bar's label: `def fb`, `ref ff`, `P fb real`, …
 fn short_label(condition: &str) -> String {
     let engine = !condition.starts_with("paper");
-    let s = condition
+    condition
         .replace("engine (default): ", "def ")
         .replace("engine (reference): ", "ref ")
         .replace("paper: ", "P ")
         .replace("feedforward", "ff")
         .replace("feedback", "fb")
         .replace(", simulation", if engine { "" } else { " sim" })
-        .replace(", real", " real");
-    s
+        .replace(", real", " real")
 }
 
 #[cfg(test)]

@@ -468,7 +468,7 @@ impl<'a> Executor<'a> {
     pub fn execute_shot(&mut self, index: usize, shot: &Shot, target: &Target) -> Result<()> {
         self.check_cancel()?;
         let label = format!("shot {index}");
-        check_shot(shot, &self.rig, &format!("{label}"))?;
+        check_shot(shot, &self.rig, &label)?;
         if self.opts.dry_run {
             return self.log.write(
                 "/shot",

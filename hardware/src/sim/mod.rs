@@ -270,7 +270,7 @@ impl SimState {
                 // The target is the TCP; the flange goes to target · tcp_offset⁻¹.
                 let mut to = ur_pose_to_affine_mm(&pose) * ur_pose_to_affine_mm(&self.tcp_offset).inverse();
                 if self.settle_rotation_deg != 0.0 {
-                    to = to * DAffine3::from_rotation_x(self.settle_rotation_deg.to_radians());
+                    to *= DAffine3::from_rotation_x(self.settle_rotation_deg.to_radians());
                 }
                 if kinematics::inverse_nearest(&crate::chain::mm_to_m(&to), &self.q).is_none() {
                     self.safety_status = rtde::SAFETY_PROTECTIVE_STOP;
@@ -358,7 +358,7 @@ impl SimState {
                 self.interlock_violations += 1;
             }
             if self.faults.rotate_when_on_deg != 0.0 {
-                self.pose = self.pose * DAffine3::from_rotation_x(self.faults.rotate_when_on_deg.to_radians());
+                self.pose *= DAffine3::from_rotation_x(self.faults.rotate_when_on_deg.to_radians());
                 self.faults.rotate_when_on_deg = 0.0;
             }
             let p = self.arm_pose();

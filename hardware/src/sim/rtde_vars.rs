@@ -111,7 +111,7 @@ mod tests {
     fn every_name_of_ur_rtdes_default_recipe_is_offered_with_its_size() {
         let s = RobotState {
             timestamp_s: 1.0,
-            tcp_pose: [0.1, 0.2, 0.3, 0.0, 3.14, 0.0],
+            tcp_pose: [0.1, 0.2, 0.3, 0.0, 3.0, 0.0],
             q: [0.0, -1.5, 1.5, -1.5, -1.57, 0.0],
             robot_mode: 7,
             safety_status: 1,

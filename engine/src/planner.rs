@@ -91,8 +91,9 @@ pub struct PlannerParams {
     /// from the closed loop's current uncertainty (`kernels::Robustness`).
     pub robust_samples: usize,
     /// The risk measure of a candidate's cost change over its samples: `nominal` (the
-    /// nominal model's; the samples then decide feasibility only, and the CPU twins skip
-    /// every sample whose footprint holds no constrained cell, since it cannot cross) or
+    /// nominal model's; the samples then decide feasibility only: the CPU twins skip
+    /// every sample whose footprint holds no constrained cell, since it cannot cross,
+    /// and a scene without a constraint takes one sample on both backends) or
     /// `mean` (the expected change under the plant's possible deviations). `nominal` is
     /// the default: on square_well and subsurface_sphere (seeds 1–10) it cut more with
     /// the same safety and planned 3× faster where there is no structure (README,
@@ -673,6 +674,40 @@ nodes = 1500
             kernels::apply_shot(&g, &m, &mut z, &k, lo, hi);
         }
         z
+    }
+
+    /// Under the nominal cost the samples only decide feasibility, so a scene without a
+    /// constraint is planned with one sample, and that tree is the tree all 16 samples
+    /// grow; under the mean cost every sample counts.
+    #[test]
+    fn without_a_constraint_the_nominal_cost_takes_one_sample_and_the_same_tree() {
+        let (sc, scene) = small("");
+        let spread = kernels::Robustness {
+            samples: 16,
+            inflation: 1.7,
+            lateral_sd_mm: 0.05,
+            energy_sd_rel: 0.05,
+            sigma_sd_rel: 0.1,
+            p_sd: 0.5,
+            ..kernels::Robustness::nominal()
+        };
+        let mut params = sc.file.planner.clone();
+        params.robust_cost = RobustCost::Nominal;
+        let planner = Planner::new(&scene, &sc.laser(), &params, &CpuEvaluator).with_robustness(spread);
+        let one = planner.tree_inputs(&scene.z0, params.nodes, 3);
+        assert_eq!(one.params.samples, 1);
+        let mut all = one.clone();
+        all.params.samples = 16;
+        let (a, na) = tree::grow_tree_cpu_nodes(&one);
+        let (b, nb) = tree::grow_tree_cpu_nodes(&all);
+        assert_eq!(
+            (a.state.n_nodes, a.state.evaluations),
+            (b.state.n_nodes, b.state.evaluations)
+        );
+        assert!(na.len() > 100 && na == nb, "the trees differ");
+        params.robust_cost = RobustCost::Mean;
+        let planner = Planner::new(&scene, &sc.laser(), &params, &CpuEvaluator).with_robustness(spread);
+        assert_eq!(planner.tree_inputs(&scene.z0, params.nodes, 3).params.samples, 16);
     }
 
     /// The sampler's energy cap at a probe point, `(φ + cap / A) / f`, never lets the

@@ -108,7 +108,7 @@ mod kernels {
     }
 
     /// The default plant's spread before any estimate, `samples` per candidate.
-    fn default_spread(samples: u32) -> Robustness {
+    pub(super) fn default_spread(samples: u32) -> Robustness {
         let plant = crate::plant::PlantParams::default();
         let laser = crate::lti::Laser {
             lti: LtiParams::default(),
@@ -288,15 +288,19 @@ mod planner_parity {
         let cases = [
             ("", "nodes = 1500"),
             (sphere, "nodes = 1500"),
-            // The nominal cost: the CPU twins skip the samples that cannot cross, the
-            // device evaluates them all; the rejected counts must still agree.
-            (sphere, "nodes = 1500\nrobust_cost = \"nominal\""),
+            // Robust trees, 16 samples of the default plant's prior spread, under either
+            // cost: the CPU twins stop a candidate's samples at the first infeasible one
+            // and, under the nominal cost, skip those whose footprint holds no
+            // constrained cell; the device evaluates them all. Counters (rejected ones
+            // included) and nodes must still agree.
+            (sphere, "nodes = 1500\nrobust_cost = \"mean\"\n# robust"),
+            (sphere, "nodes = 1500\nrobust_cost = \"nominal\"\n# robust"),
             // Tiny batches, deep trees.
             ("", "nodes = 300\nbatch = 16\nparents_per_round = 4"),
             // Huge batches: 4096 candidates from 64 parents per round.
             (sphere, "nodes = 9000\nbatch = 4096\nparents_per_round = 64"),
         ];
-        let (mut rounds_checked, mut nodes_checked) = (0usize, 0usize);
+        let (mut rounds_checked, mut nodes_checked, mut rejected_checked) = (0usize, 0usize, 0usize);
         // A well that reaches the grid's edges: aims, projections and craters at the border.
         let edge = "name = \"edge\"\n[grid]\nsize_mm = [4.0, 3.0]\n[surface]\nkind = \"uneven\"\n\
                     amplitude_mm = 0.05\ncorrelation_mm = 1.0\n[objective]\nkind = \"rect_well\"\n\
@@ -312,8 +316,12 @@ mod planner_parity {
             let scene = sc.build_scene(6).unwrap();
             let params = &sc.file.planner;
             for seed in [1u64, 2] {
-                let planner = Planner::new(&scene, &sc.laser(), params, &CpuEvaluator);
+                let mut planner = Planner::new(&scene, &sc.laser(), params, &CpuEvaluator);
+                if settings.ends_with("# robust") {
+                    planner = planner.with_robustness(super::kernels::default_spread(16));
+                }
                 let inp = planner.tree_inputs(&scene.z0, params.nodes, seed);
+                assert_eq!(inp.params.samples > 1, settings.ends_with("# robust"), "{settings}");
                 let mut nodes = vec![inp.root_node];
                 let mut st = crate::tree::initial_state(&inp.root_node);
                 while st.done == 0 {
@@ -372,6 +380,9 @@ mod planner_parity {
                     nodes = cpu_nodes;
                     st = cpu.state;
                 }
+                if settings.ends_with("# robust") {
+                    rejected_checked += st.rejected as usize;
+                }
                 // best_node alone (zero rounds) on the final tree.
                 let dev = gpu.try_grow_tree_from(&inp, &nodes, st, Some(0)).expect("best_node");
                 let mut cpu_st = st;
@@ -384,7 +395,11 @@ mod planner_parity {
                 );
             }
         }
-        eprintln!("tree parity: {rounds_checked} rounds, {nodes_checked} nodes agree");
+        eprintln!("tree parity: {rounds_checked} rounds, {nodes_checked} nodes agree, {rejected_checked} rejected candidates counted alike");
+        assert!(
+            rejected_checked > 0,
+            "no tree rejected a candidate: the feasibility path went untested"
+        );
         assert!(!gpu.fell_back());
     }
 

@@ -294,7 +294,13 @@ pub fn inputs(
         } else {
             0.0
         },
-        samples: settings.robust.sample_count(),
+        // Under the nominal cost the samples only decide feasibility: with no constraint
+        // anywhere they cannot, and one sample (the nominal one) gives the same tree.
+        samples: if settings.cost_mean || has_constraint {
+            settings.robust.sample_count()
+        } else {
+            1
+        },
         finish_layer_mm: settings.finish_layer_mm,
         cost_mean: settings.cost_mean as u32,
         _pad1: 0,

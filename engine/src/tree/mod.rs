@@ -195,6 +195,7 @@ pub struct TreeState {
 const _: () = assert!(std::mem::size_of::<TreeState>() == 48);
 
 /// Everything one tree reads: the constants and the read-only tables.
+#[derive(Clone)]
 pub struct TreeInputs {
     /// Constants.
     pub params: TreeParams,

@@ -153,7 +153,8 @@ pub struct RunResult {
     pub plan_scene: Scene,
     /// Candidate evaluations over all trees.
     pub evaluations: u64,
-    /// Candidate × perturbation-sample evaluations over all trees.
+    /// Candidates × their perturbation samples over all trees (what the device evaluates;
+    /// the CPU twins skip the samples that cannot change a verdict).
     pub sample_evaluations: u64,
     /// Candidates rejected because a sample crossed the constraint, over all trees.
     pub rejected: u64,

@@ -400,7 +400,8 @@ pub struct Plan {
     pub nodes: usize,
     /// Candidates evaluated (rejected ones included).
     pub evaluations: u64,
-    /// Candidate × perturbation-sample evaluations.
+    /// Candidates × their perturbation samples (what the device evaluates; the CPU twins
+    /// skip the samples that cannot change a verdict).
     pub sample_evaluations: u64,
     /// Candidates rejected for violating the constraint.
     pub rejected: u64,

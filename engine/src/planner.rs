@@ -696,9 +696,9 @@ nodes = 1500
         params.robust_cost = RobustCost::Nominal;
         let planner = Planner::new(&scene, &sc.laser(), &params, &CpuEvaluator).with_robustness(spread);
         let one = planner.tree_inputs(&scene.z0, params.nodes, 3);
-        assert_eq!(one.params.samples, 1);
+        assert_eq!((one.params.samples, one.robust.sample_count()), (1, 1));
         let mut all = one.clone();
-        all.params.samples = 16;
+        (all.params.samples, all.robust) = (16, spread);
         let (a, na) = tree::grow_tree_cpu_nodes(&one);
         let (b, nb) = tree::grow_tree_cpu_nodes(&all);
         assert_eq!(

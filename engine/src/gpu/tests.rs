@@ -292,9 +292,12 @@ mod planner_parity {
             // cost: the CPU twins stop a candidate's samples at the first infeasible one
             // and, under the nominal cost, skip those whose footprint holds no
             // constrained cell; the device evaluates them all. Counters (rejected ones
-            // included) and nodes must still agree.
-            (sphere, "nodes = 1500\nrobust_cost = \"mean\"\n# robust"),
-            (sphere, "nodes = 1500\nrobust_cost = \"nominal\"\n# robust"),
+            // included) and nodes must still agree. Without a constraint the nominal cost
+            // takes one sample, and the mean all 16.
+            (sphere, "nodes = 1500\nrobust_cost = \"mean\"\n# robust 16"),
+            (sphere, "nodes = 1500\nrobust_cost = \"nominal\"\n# robust 16"),
+            ("", "nodes = 1500\nrobust_cost = \"nominal\"\n# robust 1"),
+            ("", "nodes = 1000\nrobust_cost = \"mean\"\n# robust 16"),
             // Tiny batches, deep trees.
             ("", "nodes = 300\nbatch = 16\nparents_per_round = 4"),
             // Huge batches: 4096 candidates from 64 parents per round.
@@ -317,11 +320,14 @@ mod planner_parity {
             let params = &sc.file.planner;
             for seed in [1u64, 2] {
                 let mut planner = Planner::new(&scene, &sc.laser(), params, &CpuEvaluator);
-                if settings.ends_with("# robust") {
+                let robust = settings.contains("# robust");
+                if robust {
                     planner = planner.with_robustness(super::kernels::default_spread(16));
                 }
                 let inp = planner.tree_inputs(&scene.z0, params.nodes, seed);
-                assert_eq!(inp.params.samples > 1, settings.ends_with("# robust"), "{settings}");
+                let want = if settings.ends_with("# robust 16") { 16 } else { 1 };
+                assert_eq!(inp.params.samples, want, "{settings}");
+                assert_eq!(inp.robust.sample_count(), want, "{settings}: the spread's count");
                 let mut nodes = vec![inp.root_node];
                 let mut st = crate::tree::initial_state(&inp.root_node);
                 while st.done == 0 {
@@ -380,7 +386,7 @@ mod planner_parity {
                     nodes = cpu_nodes;
                     st = cpu.state;
                 }
-                if settings.ends_with("# robust") {
+                if robust {
                     rejected_checked += st.rejected as usize;
                 }
                 // best_node alone (zero rounds) on the final tree.

@@ -252,6 +252,17 @@ pub fn inputs(
         .collect();
     let [x_min, y_min, x_max, y_max] = grid.bounds_mm().map(|v| v as f32);
     let has_constraint = constraint.iter().any(|c| c.is_finite());
+    // Under the nominal cost the samples only decide feasibility: with no constraint
+    // anywhere they cannot, and one sample (the nominal one) gives the same tree. Both the
+    // tree's constants and the spread every backend draws from say so.
+    let robust = if settings.cost_mean || has_constraint {
+        settings.robust
+    } else {
+        crate::kernels::Robustness {
+            samples: 1,
+            ..settings.robust
+        }
+    };
     let params = TreeParams {
         grid: GridInfo::from(grid),
         model,
@@ -294,13 +305,7 @@ pub fn inputs(
         } else {
             0.0
         },
-        // Under the nominal cost the samples only decide feasibility: with no constraint
-        // anywhere they cannot, and one sample (the nominal one) gives the same tree.
-        samples: if settings.cost_mean || has_constraint {
-            settings.robust.sample_count()
-        } else {
-            1
-        },
+        samples: robust.sample_count(),
         finish_layer_mm: settings.finish_layer_mm,
         cost_mean: settings.cost_mean as u32,
         _pad1: 0,
@@ -342,7 +347,7 @@ pub fn inputs(
         dirs,
         energies,
         probes,
-        robust: settings.robust,
+        robust,
     }
 }
 

@@ -56,12 +56,6 @@ impl Footprint {
         })
     }
 
-    /// Inclusive row range.
-    #[inline(always)]
-    pub fn rows_range(&self) -> (u32, u32) {
-        (self.iy0, self.iy1)
-    }
-
     /// Inclusive column range of every row together (a conservative bound of
     /// [`Footprint::row`]'s; `x1 < x0` when it misses the grid).
     #[inline(always)]

@@ -99,7 +99,7 @@ pub fn grow_tree_cpu_from(
                         if k > 0 && p.cost_mean == 0 {
                             let free = match Footprint::new(g, &shot, z_lo, p.z_hi) {
                                 None => true,
-                                Some(fp) => !constrained.any_in(fp.rows_range(), fp.columns(g)),
+                                Some(fp) => !constrained.any_in((fp.iy0, fp.iy1), fp.columns(g)),
                             };
                             if free {
                                 return None;
@@ -504,7 +504,7 @@ mod tests {
                 continue;
             };
             let (x0, x1) = fp.columns(&g);
-            let (y0, y1) = fp.rows_range();
+            let (y0, y1) = (fp.iy0, fp.iy1);
             for iy in y0..=y1 {
                 let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
                 if let Some((a, b)) = fp.row(&g, y) {

@@ -528,6 +528,23 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_sweep_file_loads_and_validates() {
+        // The README's sweep commands name these files: a misspelt field or a value a
+        // scenario refuses fails here, not on a user's machine.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/sweeps");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let s = Sweep::from_path(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                assert!(!s.runs().is_empty(), "{} has no runs", p.display());
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "{n} sweep files in {}", dir.display());
+    }
+
+    #[test]
     fn design_is_the_grid_product_times_modes_and_seeds() {
         let dir = std::env::temp_dir().join(format!("rats-sweep-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -383,8 +383,9 @@ pub fn run<W: World>(
         Scene::new(z0, target, c, roi, outline.clone())
     };
     // The belief: the latest scan moved into the estimated truth frame.
+    let scan_frame = |cal: &SelfCal| if learn { cal.latest_position() } else { [0.0; 2] };
     let belief_of = |cal: &SelfCal, raw: &Heightfield, below: &[f32]| {
-        let d = if learn { cal.latest_position() } else { [0.0; 2] };
+        let d = scan_frame(cal);
         (selfcal::to_truth_frame(raw, d), selfcal::shift_values(&grid, below, d))
     };
     let (mut belief, scan_below) = belief_of(&cal, &raw_prev, &raw_below);
@@ -436,6 +437,9 @@ pub fn run<W: World>(
             (raw_prev, raw_below) = (scan.surface, scan.below_mm);
             let (b, scan_below) = belief_of(&cal, &raw_prev, &raw_below);
             let predicted = std::mem::replace(&mut belief, b);
+            let blind: Vec<f32> = scan.blind.iter().map(|&b| b as u8 as f32).collect();
+            let blind = selfcal::shift_values(&grid, &blind, scan_frame(&cal));
+            trust_model_where_blind(&mut belief.z_mm, &predicted.z_mm, &blind);
             for (((l, z), sb), p) in low.iter_mut().zip(&belief.z_mm).zip(&scan_below).zip(&predicted.z_mm) {
                 *l = (z - sb).min(*p);
             }
@@ -576,6 +580,24 @@ pub fn run<W: World>(
 fn min_max(z: &[f32]) -> (f32, f32) {
     z.iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
+}
+
+/// Where the scan could not see, the model: on a blind cell (`world::Scan::blind`: its
+/// surface lies below the scanned field, so the scan's height there is a fill from the
+/// neighbours, and one that reads high) the belief keeps the model's prediction from the
+/// previous scan and the shots since, where that lies lower. Otherwise a crater cut below
+/// the field reads shallower than it is, is fired at again, and the next scan misses it
+/// again (a vessel scene with 0.15 mm relief drilled one spot 4.3 mm past its objective).
+/// `blind` is a weight per cell (> 0: blind). Returns the cells lowered.
+fn trust_model_where_blind(belief: &mut [f32], predicted: &[f32], blind: &[f32]) -> usize {
+    let mut lowered = 0;
+    for ((z, &p), &b) in belief.iter_mut().zip(predicted).zip(blind) {
+        if b > 0.0 && p < *z {
+            *z = p;
+            lowered += 1;
+        }
+    }
+    lowered
 }
 
 #[cfg(test)]
@@ -752,6 +774,33 @@ mod tests {
         assert_ne!(r.plan_constraint(), &scene.constraint[..]);
         assert_eq!(r.metrics.constraint_violations, 0);
         assert_eq!(r.final_surface, go().final_surface, "seeded");
+    }
+
+    /// Craters cut below the bottom of the scanned field (a 1.5 mm well, a scan reaching
+    /// 1.25 mm below 0.3 mm above the highest initial height) are blind to the OCT, and the
+    /// scan's fill from their neighbours reads them high. The loop keeps its model's
+    /// prediction there. An ideal plant isolates that: the prediction is then exact. When the
+    /// loop trusted the fill, the planner fired into the same cells again and again: 7.0 mm
+    /// below the objective and %OC 144 on this case, against 0.88 mm and 17.6 with the
+    /// prediction kept (the rest is walls the scan reads high).
+    #[test]
+    fn a_scan_that_cannot_see_the_floor_does_not_drill_through_it() {
+        let sc = test_scenario(
+            "[planner]\nnodes = 400\n[run]\nrescan_every = 3\nmax_shots = 30\n\
+             [scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 1.25\n",
+        );
+        let scene = sc.build_scene(5).unwrap();
+        let r = quiet_run(&sc, &scene, Mode::Feedback, true, 5);
+        let truth = r.final_surface.as_ref().expect("a simulation has a truth");
+        let bottom = scene.z0.min_max().1 + 0.3 - 1.25;
+        let below = truth.z_mm.iter().filter(|&&z| z < bottom).count();
+        assert!(below > 300, "the case must cut below the field: {below} cells");
+        let deepest = (0..truth.z_mm.len())
+            .filter(|&i| scene.target[i] < scene.z0.z_mm[i])
+            .map(|i| scene.target[i] - truth.z_mm[i])
+            .fold(0.0f32, f32::max);
+        assert!(deepest < 1.5, "cut {deepest:.2} mm below the objective");
+        assert!(r.metrics.overcut_pct < 40.0, "%OC {:.1}", r.metrics.overcut_pct);
     }
 
     /// The planner cannot see the truth: the loop is handed a "truth" scene whose initial

@@ -96,13 +96,14 @@ impl World for PlantWorld {
         volume.origin_mm = nominal;
         let extraction = oct::extract_surface_with(&volume, grid, &o.extract, "simulated OCT scan")?;
         let (surface, low) = (extraction.surface.clone(), extraction.surface_low.z_mm.clone());
+        let blind = extraction.blind.clone();
         let oct = OctScan {
             volume,
             extraction,
             grid: *grid,
             oct_from_tissue: None,
         };
-        Ok(Scan::from_bounds(surface, &low, Some(oct)))
+        Ok(Scan::from_bounds(surface, &low, blind, Some(oct)))
     }
 
     fn fire(&mut self, _index: usize, shot: &Shot) -> Result<Option<Delivery>> {

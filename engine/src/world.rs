@@ -59,6 +59,9 @@ pub struct Scan {
     /// Per cell, how far below `surface` the true surface may lie (mm, ≥ 0): the scan's
     /// own error, which the planner must keep between its cuts and the constraint.
     pub below_mm: Vec<f32>,
+    /// Per cell: the scan saw no surface there (it lies below the scanned field) and its
+    /// height is a fill from the neighbours ([`crate::oct::SurfaceExtraction::blind`]).
+    pub blind: Vec<bool>,
     /// The OCT volume behind it, when the scan came from an OCT: the loop segments the
     /// first one for the structures it must protect.
     pub oct: Option<OctScan>,
@@ -71,14 +74,20 @@ impl Scan {
         Scan {
             surface,
             below_mm: vec![below_mm.max(0.0); n],
+            blind: vec![false; n],
             oct: None,
         }
     }
 
-    /// A scan from an OCT extraction's surface and lower bound (same grid).
-    pub fn from_bounds(surface: Heightfield, low: &[f32], oct: Option<OctScan>) -> Self {
+    /// A scan from an OCT extraction's surface, lower bound and blind cells (same grid).
+    pub fn from_bounds(surface: Heightfield, low: &[f32], blind: Vec<bool>, oct: Option<OctScan>) -> Self {
         let below_mm = surface.z_mm.iter().zip(low).map(|(z, l)| (z - l).max(0.0)).collect();
-        Scan { surface, below_mm, oct }
+        Scan {
+            surface,
+            below_mm,
+            blind,
+            oct,
+        }
     }
 }
 

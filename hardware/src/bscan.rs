@@ -102,13 +102,29 @@ pub fn scan_in_tissue(vol: Volume, oct_from_tissue: &DAffine3, grid: &Grid, p: &
         Resample::Lowest,
         "OCT scan",
     )?;
+    // Blind cells as -inf (which the frame change keeps) so that the lowest of the four
+    // samples finds any blind A-scan cell a tissue cell lies among.
+    let unseen: Vec<f32> = extraction
+        .blind
+        .iter()
+        .map(|&b| if b { f32::NEG_INFINITY } else { 0.0 })
+        .collect();
+    let blind = field_in_tissue(&og, &unseen, oct_from_tissue, grid, Resample::Lowest, "OCT scan")?
+        .iter()
+        .map(|v| !v.is_finite())
+        .collect();
     let oct = OctScan {
         volume: vol,
         extraction,
         grid: og,
         oct_from_tissue: Some(*oct_from_tissue),
     };
-    Ok(Scan::from_bounds(Heightfield { grid: *grid, z_mm }, &low, Some(oct)))
+    Ok(Scan::from_bounds(
+        Heightfield { grid: *grid, z_mm },
+        &low,
+        blind,
+        Some(oct),
+    ))
 }
 
 #[cfg(test)]
@@ -160,5 +176,44 @@ mod tests {
             .to_string()
             .contains("outside the scanned field"));
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_crater_below_the_field_is_blind_in_the_tissue_frame() {
+        let sp = OctSpacing {
+            x_mm: 0.1,
+            y_mm: 0.1,
+            z_mm: 0.01459,
+        };
+        // A 2.9 mm deep field; the surface 1 mm down, a pit 0.5 mm across 4 mm deeper.
+        let oct_from_tissue = DAffine3::from_translation(DVec3::new(-1.0, 0.5, -1.0));
+        let pit = |x: f64, y: f64| (x - 1.0).powi(2) + (y + 0.5).powi(2) < 0.25 * 0.25;
+        let f = |x: f64, y: f64| {
+            let t = oct_from_tissue.inverse().transform_point3(DVec3::new(x, y, 0.0));
+            if pit(t.x, t.y) {
+                -5.0
+            } else {
+                -1.0
+            }
+        };
+        let v = render(31, 21, 200, sp, &f, &[], 3);
+        let g = Grid::centered(20, 14, 0.1, [1.0, -0.5]);
+        let scan = scan_in_tissue(v, &oct_from_tissue, &g, &ExtractParams::default()).unwrap();
+        let at = |x: f64, y: f64| {
+            g.index(
+                ((x - g.origin_mm[0]) / 0.1).round() as usize,
+                ((y - g.origin_mm[1]) / 0.1).round() as usize,
+            )
+        };
+        assert!(scan.blind[at(1.0, -0.5)], "the pit's cell");
+        for (i, &b) in scan.blind.iter().enumerate() {
+            let (x, y) = (g.x_mm(i % g.nx), g.y_mm(i / g.nx));
+            if (x - 1.0).powi(2) + (y + 0.5).powi(2) > 0.6 * 0.6 {
+                assert!(!b, "cell ({x:.2}, {y:.2}) is seen");
+            }
+        }
+        // The scan reads the pit high (a fill); its bound is at most the field's bottom.
+        assert!(scan.surface.z_mm[at(1.0, -0.5)] > -2.0);
+        assert!(scan.surface.z_mm[at(1.0, -0.5)] - scan.below_mm[at(1.0, -0.5)] <= -1.9);
     }
 }

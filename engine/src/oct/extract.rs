@@ -17,6 +17,12 @@
 //!   alone finds nothing).
 //! - Holes (no crossing: dark A-scans, dropped outliers) are filled by repeated averaging
 //!   of valid neighbours. A scan without a single valid A-scan is an error.
+//! - Below the field: an A-scan that never reaches the threshold, from the top of the field
+//!   to its bottom, sees no tissue at all. Cuts only go down, so its surface lies below the
+//!   field (a crater deeper than the scan reaches). Its filled height is a guess from its
+//!   neighbours, and one that reads high. So its cell is marked in
+//!   [`SurfaceExtraction::blind`], and the cell's lower bound is at most the field's
+//!   bottom.
 //! - Resampling: each grid cell takes the mean of the A-scan heights inside its square
 //!   footprint; a cell holding no A-scan is bilinearly interpolated; cells outside the
 //!   scanned field take the nearest edge value and are counted in
@@ -62,12 +68,18 @@ pub struct SurfaceExtraction {
     /// the raw crossings' spread about their median); beside a wall or in a pit (raw
     /// crossings within the filters' reach spread over more than 6 sd) the lowest raw
     /// crossing, since the filters read such cells high (see
-    /// `oct::tests::walls_read_high_and_the_lower_bound_holds_outside_narrow_pits`).
+    /// `oct::tests::walls_read_high_and_the_lower_bound_holds_outside_narrow_pits`); on a
+    /// [`blind`](Self::blind) cell at most the field's bottom.
     pub surface_low: Heightfield,
     /// Height per A-scan after filtering and hole filling (mm), `[iy * nx + ix]`.
     pub ascan_z_mm: Vec<f32>,
     /// Depth pixel (fractional) of the surface per A-scan.
     pub ascan_iz: Vec<f32>,
+    /// Per grid cell: an A-scan it takes its height from saw no tissue anywhere in the
+    /// field, so the surface there lies below the field's bottom and the height is a fill
+    /// from the neighbours (see the module docs). The closed loop trusts its model's
+    /// prediction over such a cell's height when the prediction is lower.
+    pub blind: Vec<bool>,
     /// A-scans without a crossing (dark) before filling.
     pub dark_ascans: usize,
     /// A-scans dropped as outliers before filling.
@@ -264,13 +276,17 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
     let sustained = (m0 + 6.0 * sd0) as f32;
     let window = (2 * hz).max(2);
     let mut iz_map = vec![f32::NAN; nx * ny];
+    // A-scans that never reach the threshold: no tissue in the field (see the module docs).
+    let mut below_field = vec![false; nx * ny];
     let mut prof = vec![0.0f32; nz];
     for iy in 0..ny {
         for ix in 0..nx {
             for (iz, v) in prof.iter_mut().enumerate() {
                 *v = s[(iy * nz + iz) * nx + ix];
             }
-            if let Some(k) = prof.iter().position(|&v| v >= threshold) {
+            let first = prof.iter().position(|&v| v >= threshold);
+            below_field[iy * nx + ix] = first.is_none();
+            if let Some(k) = first {
                 if k == 0 {
                     continue; // tissue touches the top of the field: no interface seen
                 }
@@ -373,6 +389,8 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
     let [bx0, by0, bx1, by1] = vol.bounds_mm();
     let mut z = Vec::with_capacity(grid.len());
     let mut z_low = Vec::with_capacity(grid.len());
+    let mut blind = Vec::with_capacity(grid.len());
+    let bottom = vol.z_mm((nz - 1) as f64) as f32;
     let mut outside = 0;
     let half = 0.5 * grid.spacing_mm;
     // How far (A-scans) the lateral box filter and the median reach beyond a cell.
@@ -389,11 +407,12 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
             let jx1 = fx(x + half).ceil().min(nx as f64).max(0.0) as usize;
             let jy0 = fy(y - half).ceil().max(0.0) as usize;
             let jy1 = fy(y + half).ceil().min(ny as f64).max(0.0) as usize;
-            let (mut sum, mut cnt) = (0.0f64, 0usize);
+            let (mut sum, mut cnt, mut unseen) = (0.0f64, 0usize, false);
             for jy in jy0..jy1 {
                 for jx in jx0..jx1 {
                     sum += ascan_z[jy * nx + jx] as f64;
                     cnt += 1;
+                    unseen |= below_field[jy * nx + jx];
                 }
             }
             let zc = if cnt > 0 {
@@ -409,6 +428,12 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
             let (mut lo_raw, mut hi_raw, mut lo_all) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY);
             let (kx0, kx1) = (jx0.saturating_sub(reach), (jx1 + reach).min(nx));
             let (ky0, ky1) = (jy0.saturating_sub(reach), (jy1 + reach).min(ny));
+            if cnt == 0 {
+                // An interpolated cell: blind if an A-scan within the filters' reach is.
+                for jy in ky0..ky1 {
+                    unseen |= below_field[jy * nx + kx0..jy * nx + kx1].iter().any(|&b| b);
+                }
+            }
             for jy in ky0..ky1 {
                 for jx in kx0..kx1 {
                     let v = raw_z[jy * nx + jx];
@@ -433,7 +458,8 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
                 smooth.min(zc)
             };
             z.push(zc);
-            z_low.push(lo);
+            z_low.push(if unseen { lo.min(bottom) } else { lo });
+            blind.push(unseen);
         }
     }
     let surface = Heightfield { grid: *grid, z_mm: z };
@@ -446,6 +472,7 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
         },
         ascan_z_mm: ascan_z,
         ascan_iz: filt,
+        blind,
         dark_ascans: dark,
         outliers,
         outside_cells: outside,

@@ -118,6 +118,58 @@ mod tests {
         );
     }
 
+    /// A crater cut below the bottom of the scanned field: its A-scans see no tissue, the
+    /// fill from the neighbours reads it high, so its cells are marked blind and their
+    /// lower bound is at most the field's bottom; cells the scan sees are not blind.
+    #[test]
+    fn a_crater_below_the_field_is_blind_and_bounded_by_the_field_bottom() {
+        let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
+        let mut truth = uneven_surface(g, 0.05, 1.0, &mut rng_for(3, "surface", 0));
+        // A pit 0.5 mm across and 3 mm deep in the middle; the field reaches 1.5 mm down.
+        let r2 = |x: f64, y: f64| x * x + y * y;
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                if r2(g.x_mm(ix), g.y_mm(iy)) < 0.25 * 0.25 {
+                    truth.z_mm[g.index(ix, iy)] = -3.0;
+                }
+            }
+        }
+        let sp = ScannerParams::covering(&g, 3, 0.0, 0.3, 1.8);
+        let vol = SimScanner::new(sp).scan(&truth, &[], 1);
+        let bottom = vol.z_mm((vol.nz - 1) as f64) as f32;
+        assert!(
+            bottom > -3.0 && bottom < -1.0,
+            "the pit must lie below the field: {bottom}"
+        );
+        let ep = ExtractParams {
+            lateral_smooth: 0,
+            median_radius: 1,
+            ..ExtractParams::default()
+        };
+        let ex = extract_surface_with(&vol, &g, &ep, "t").unwrap();
+        let centre = g.index(g.nx / 2, g.ny / 2);
+        assert!(
+            ex.surface.z_mm[centre] > bottom,
+            "the fill reads high: {}",
+            ex.surface.z_mm[centre]
+        );
+        assert!(ex.blind[centre]);
+        assert!(
+            ex.surface_low.z_mm[centre] <= bottom,
+            "{} vs {bottom}",
+            ex.surface_low.z_mm[centre]
+        );
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                let i = g.index(ix, iy);
+                if r2(g.x_mm(ix), g.y_mm(iy)) > 0.5 * 0.5 {
+                    assert!(!ex.blind[i], "cell ({ix}, {iy}) is seen");
+                }
+                assert!(ex.surface_low.z_mm[i] <= ex.surface.z_mm[i]);
+            }
+        }
+    }
+
     /// One-cell pits 0.06–0.12 mm deeper than their neighbours, seen by the closed loop's
     /// scan (3 A-scans per cell, no box filter) without speckle, so that only the pits'
     /// geometry is in play: only the A-scan at a pit's centre reads its depth, the median

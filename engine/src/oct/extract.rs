@@ -429,9 +429,11 @@ pub fn extract_surface_with(vol: &Volume, grid: &Grid, p: &ExtractParams, source
             let (kx0, kx1) = (jx0.saturating_sub(reach), (jx1 + reach).min(nx));
             let (ky0, ky1) = (jy0.saturating_sub(reach), (jy1 + reach).min(ny));
             if cnt == 0 {
-                // An interpolated cell: blind if an A-scan within the filters' reach is.
-                for jy in ky0..ky1 {
-                    unseen |= below_field[jy * nx + kx0..jy * nx + kx1].iter().any(|&b| b);
+                // An interpolated cell: blind if one of the A-scans around it is.
+                let k = reach.max(1);
+                let (ax0, ax1) = (jx0.saturating_sub(k), (jx1 + k).min(nx));
+                for jy in jy0.saturating_sub(k)..(jy1 + k).min(ny) {
+                    unseen |= below_field[jy * nx + ax0..jy * nx + ax1].iter().any(|&b| b);
                 }
             }
             for jy in ky0..ky1 {

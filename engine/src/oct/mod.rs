@@ -168,6 +168,12 @@ mod tests {
                 assert!(ex.surface_low.z_mm[i] <= ex.surface.z_mm[i]);
             }
         }
+        // On a grid finer than the A-scans (cells holding none are interpolated) too.
+        let fine = Grid::centered(60, 60, 0.02, [0.0, 0.0]);
+        let ex = extract_surface_with(&vol, &fine, &ep, "t").unwrap();
+        let centre = fine.index(fine.nx / 2, fine.ny / 2);
+        assert!(ex.blind[centre] && ex.surface_low.z_mm[centre] <= bottom);
+        assert!(!ex.blind[fine.index(2, 2)], "a corner 0.8 mm away is seen");
     }
 
     /// One-cell pits 0.06–0.12 mm deeper than their neighbours, seen by the closed loop's

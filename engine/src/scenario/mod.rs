@@ -479,6 +479,27 @@ mod tests {
     use super::*;
     use crate::planner::PlannerParams;
 
+    #[test]
+    fn the_vessel_mesh_scenario_protects_the_tube_and_nothing_beside_it() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/vessel_mesh.toml");
+        let sc = Scenario::from_path(&path).unwrap();
+        let scene = sc.build_scene(1).unwrap();
+        let g = *scene.grid();
+        let at = |x: f64, y: f64| {
+            let i = g.index(
+                ((x - g.origin_mm[0]) / g.spacing_mm).round() as usize,
+                ((y - g.origin_mm[1]) / g.spacing_mm).round() as usize,
+            );
+            scene.constraint[i]
+        };
+        // The tube's top at x = 0 lies at z = -0.6 (axis at y = 0.3), plus the 0.2 mm margin.
+        assert!((at(0.0, 0.3) + 0.4).abs() < 0.02, "{}", at(0.0, 0.3));
+        assert_eq!(at(0.0, -2.5), f32::NEG_INFINITY, "2.8 mm beside the axis");
+        let protected = scene.constraint.iter().filter(|c| c.is_finite()).count();
+        // About 0.8 mm wide along the 8 mm grid: 640 cells of 0.01 mm².
+        assert!((500..800).contains(&protected), "{protected} cells");
+    }
+
     const MIN: &str = r#"
 name = "t"
 [grid]

@@ -588,16 +588,13 @@ fn min_max(z: &[f32]) -> (f32, f32) {
 /// previous scan and the shots since, where that lies lower. Otherwise a crater cut below
 /// the field reads shallower than it is, is fired at again, and the next scan misses it
 /// again (a vessel scene with 0.15 mm relief drilled one spot 4.3 mm past its objective).
-/// `blind` is a weight per cell (> 0: blind). Returns the cells lowered.
-fn trust_model_where_blind(belief: &mut [f32], predicted: &[f32], blind: &[f32]) -> usize {
-    let mut lowered = 0;
+/// `blind` is a weight per cell (> 0: blind).
+fn trust_model_where_blind(belief: &mut [f32], predicted: &[f32], blind: &[f32]) {
     for ((z, &p), &b) in belief.iter_mut().zip(predicted).zip(blind) {
-        if b > 0.0 && p < *z {
-            *z = p;
-            lowered += 1;
+        if b > 0.0 {
+            *z = z.min(p);
         }
     }
-    lowered
 }
 
 #[cfg(test)]

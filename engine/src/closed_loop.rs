@@ -303,6 +303,7 @@ pub fn run<W: World>(
     let segment_params = |k: u64| SegmentParams {
         margin_mm: f.constraint.margin_mm,
         lateral_allowance_mm,
+        shadow_bound: f.scan.shadow_bound,
         seed: derive_seed(opts.seed, "oct-segment", k),
         ..Default::default()
     };

@@ -286,4 +286,48 @@ mod tests {
         let seg = segment_structures(&vol, &surf, &g, &p).unwrap();
         assert!(seg.structures.is_empty() && seg.constraint.iter().all(|c| *c == f32::NEG_INFINITY));
     }
+
+    #[test]
+    fn the_shadow_bounds_a_thin_structures_hidden_flanks_and_the_constraint_still_covers_it() {
+        // A 0.8 mm ball 0.6 mm down: its top is seen only where its slope is gentle, so
+        // the tangent plane alone protects a wide cone of tissue beside it (633 cells
+        // against 52 true ones when written); its shadow confines that to the ball and the
+        // constraint's growth (112).
+        let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
+        let z0 = uneven_surface(g, 0.05, 1.5, &mut rng_for(5, "surface", 0));
+        let (r, top) = (0.4, z0.sample(0.0, 0.0) as f64 - 0.6);
+        let ball = Structure::Sphere {
+            center_mm: [0.0, 0.0, top - r],
+            radius_mm: r,
+        };
+        let vol =
+            SimScanner::new(ScannerParams::covering(&g, 3, 0.2, 0.6, 2.8)).scan(&z0, std::slice::from_ref(&ball), 5);
+        let surf = extract_surface_with(&vol, &g, &ExtractParams::default(), "sim").unwrap();
+        let truth = constraint_from_structures(&g, std::slice::from_ref(&ball), 0.2);
+        let true_cells = truth.iter().filter(|t| t.is_finite()).count();
+        let run = |shadow_bound: bool| {
+            let p = SegmentParams {
+                shadow_bound,
+                ..SegmentParams::default()
+            };
+            let seg = segment_structures(&vol, &surf, &g, &p).unwrap();
+            assert_eq!(seg.structures.len(), 1, "shadow_bound {shadow_bound}");
+            let worst = (0..g.len())
+                .filter(|&i| truth[i].is_finite())
+                .map(|i| (seg.constraint[i] - truth[i]) as f64)
+                .fold(f64::INFINITY, f64::min);
+            let protected = seg.constraint.iter().filter(|c| c.is_finite()).count();
+            (worst, protected)
+        };
+        let (worst_on, on) = run(true);
+        let (worst_off, off) = run(false);
+        assert!(
+            worst_on >= -0.02 && worst_off >= -0.02,
+            "below the truth by {worst_on} / {worst_off}"
+        );
+        assert!(
+            off > 8 * true_cells && on < 3 * true_cells,
+            "protected cells: {on} with the shadow bound, {off} without, {true_cells} true"
+        );
+    }
 }

@@ -32,6 +32,16 @@
 //!   an upper bound for a convex structure — for at most `extend_mm`
 //!   and not below the bottom of the scanned field. This over-covers the flank (the safe
 //!   side) rather than leave a hidden flank unprotected.
+//! - **Shadow bound** (`shadow_bound`, on by default). An opaque structure (the paper's
+//!   steel bearing; a blood vessel attenuates as strongly) shadows everything beneath
+//!   its surface, its dim hidden flank too. So where the A-scans above a hidden cell show
+//!   tissue, and nothing bright or dark, down to some depth, the structure lies below it:
+//!   the extrapolated top is lowered to that depth, and a cell whose A-scans show tissue
+//!   to the field's bottom is not protected. Besides a thin vessel the tangent plane alone
+//!   protected about 1 mm of healthy tissue each side. Judged against the tissue's median
+//!   at the same depth and the noise floor of the air above the surface; where the two
+//!   are no longer 8 noise sd apart the column ends (the bound stays there). A structure
+//!   that lets light through (no shadow) needs it off.
 
 use crate::error::{EngineError, Result};
 use crate::heightfield::Grid;
@@ -70,6 +80,10 @@ pub struct SegmentParams {
     pub lateral_allowance_mm: f64,
     /// How far beyond the visible footprint the top is extrapolated (mm).
     pub extend_mm: f64,
+    /// Bound a hidden flank by the depth down to which tissue is seen in the A-scans
+    /// above it (an opaque structure shadows everything beneath its surface). Off for
+    /// structures that do not shadow.
+    pub shadow_bound: bool,
     /// Seed of the RANSAC sampling.
     pub seed: u64,
 }
@@ -87,6 +101,7 @@ impl Default for SegmentParams {
             margin_mm: 0.2,
             lateral_allowance_mm: 0.1,
             extend_mm: 1.0,
+            shadow_bound: true,
             seed: 0,
         }
     }
@@ -297,6 +312,11 @@ pub fn segment_structures(
         .collect();
     // Nothing below the scanned field is seen.
     let floor_z = vol.z_mm(nz as f64 - 1.0);
+    let clear = if p.shadow_bound {
+        clear_heights(vol, &prof, &btop, &stats, [mx, my], skip_px, [hz, bz], p.bright_k)
+    } else {
+        None
+    };
     // Bright voxels, axially decimated.
     let mut pts: Vec<[f64; 3]> = Vec::new();
     let mut pblock: Vec<(usize, usize)> = Vec::new();
@@ -425,7 +445,16 @@ pub fn segment_structures(
                     if d > p.extend_mm || z < floor_z {
                         continue;
                     }
-                    z.min(v.data().z)
+                    let z = z.min(v.data().z);
+                    // Tissue seen down to `cz` above this cell: the structure lies lower.
+                    match &clear {
+                        Some(cl) => match cell_clear(cl, vol, [bx, by, mx], q.x, q.y, grid.spacing_mm) {
+                            Some(cz) if cz <= floor_z => continue,
+                            Some(cz) => z.min(cz),
+                            None => z,
+                        },
+                        None => z,
+                    }
                 };
                 c[grid.index(ix, iy)] = (z + p.margin_mm + allowance_mm) as f32;
             }
@@ -444,6 +473,101 @@ pub fn segment_structures(
         bright_voxels,
         floor_z_mm: floor_z,
     })
+}
+
+/// Per analysis block, the height down to which the block's A-scans show tissue and
+/// nothing else (`None` when the air above the surface gives no noise floor to judge by).
+///
+/// From the block's surface down, the column ends at the first bright pixel (the
+/// tissue's median at that depth plus `bright_k` robust sd: a structure's top), at the
+/// start of the first run of dark pixels (below halfway from the noise floor to the
+/// tissue's median; a run of a smoothing width and a block height, since a shadow stays
+/// dark, so speckle does not end it), or where tissue and noise floor are no longer 8
+/// noise sd apart. The height returned lies a smoothing half-width, a block height (a top
+/// reflection too dim to be bright, above its shadow) and a pixel above that pixel: an
+/// opaque structure in the block lies below it; the surface itself where the column ends
+/// at once (the skipped layer under the surface is not looked at). `-inf` where tissue is
+/// seen down to the field's bottom.
+fn clear_heights(
+    vol: &Volume,
+    prof: &[f32],
+    btop: &[f64],
+    stats: &[(f64, f64)],
+    [mx, my]: [usize; 2],
+    skip_px: i64,
+    [hz, bz]: [usize; 2],
+    bright_k: f64,
+) -> Option<Vec<f64>> {
+    let nz = vol.nz;
+    // A shadow is dark to the field's bottom: a run of this many dark pixels, not one.
+    let run = 2 * hz + 1 + bz;
+    // The noise floor: smoothed air, at least a smoothing width and the skip above the surface.
+    let mut air: Vec<f64> = Vec::new();
+    for b in 0..mx * my {
+        let top = btop[b].floor() as i64 - skip_px - 2 * hz as i64;
+        for iz in 0..top.clamp(0, nz as i64) as usize {
+            air.push(prof[b * nz + iz] as f64);
+        }
+    }
+    if air.len() < 64 {
+        return None;
+    }
+    let bg = median(&mut air);
+    let mut dev: Vec<f64> = air.iter().map(|x| (x - bg).abs()).collect();
+    let bg_sd = (1.4826 * median(&mut dev)).max(1e-6);
+    Some(
+        (0..mx * my)
+            .map(|b| {
+                let top = btop[b].ceil() as i64;
+                let start = (top + skip_px).max(0) as usize;
+                let mut iz = start;
+                let mut dark = 0usize;
+                while iz < nz {
+                    let (m, sd) = stats[(iz as i64 - top) as usize];
+                    let v = prof[b * nz + iz] as f64;
+                    if !(m.is_finite() && m - bg > 8.0 * bg_sd) || v > m + bright_k * sd {
+                        break;
+                    }
+                    dark = if v < 0.5 * (bg + m) { dark + 1 } else { 0 };
+                    if dark >= run {
+                        iz -= run - 1;
+                        break;
+                    }
+                    iz += 1;
+                }
+                if iz >= nz {
+                    f64::NEG_INFINITY
+                } else if iz <= start + hz {
+                    // Dark or bright from the first pixel looked at: the structure may lie
+                    // anywhere below the surface, within the skipped layer too.
+                    vol.z_mm(btop[b])
+                } else {
+                    vol.z_mm(iz as f64 - (hz + bz) as f64 - 1.0)
+                }
+            })
+            .collect(),
+    )
+}
+
+/// The least tight of the clear heights of the blocks under the grid cell centred at
+/// `(x, y)` of pitch `cell_mm` (`None` when no A-scan lies under it).
+fn cell_clear(clear: &[f64], vol: &Volume, [bx, by, mx]: [usize; 3], x: f64, y: f64, cell_mm: f64) -> Option<f64> {
+    let h = 0.5 * cell_mm;
+    let span = |c: f64, o: f64, s: f64, n: usize| {
+        let lo = ((c - h - o) / s).ceil().max(0.0) as usize;
+        let hi = (((c + h - o) / s).floor() as i64).min(n as i64 - 1);
+        (lo, hi)
+    };
+    let (ix0, ix1) = span(x, vol.origin_mm[0], vol.spacing.x_mm, vol.nx);
+    let (iy0, iy1) = span(y, vol.origin_mm[1], vol.spacing.y_mm, vol.ny);
+    let mut best: Option<f64> = None;
+    for iy in iy0 as i64..=iy1 {
+        for ix in ix0 as i64..=ix1 {
+            let c = clear[(iy as usize / by) * mx + ix as usize / bx];
+            best = Some(best.map_or(c, |b: f64| b.max(c)));
+        }
+    }
+    best
 }
 
 /// Grey dilation: each cell takes the largest value within `radius_mm` (`-inf` ignored).

@@ -170,6 +170,9 @@ pub struct ScanSpec {
     pub extract_lateral_smooth: usize,
     /// Surface extraction's lateral median half-width (A-scans) (`oct`).
     pub extract_median_radius: usize,
+    /// Bound a structure's hidden flanks by its shadow (`oct::SegmentParams::shadow_bound`;
+    /// off for structures that let light through) (`oct`).
+    pub shadow_bound: bool,
 }
 impl Default for ScanSpec {
     fn default() -> Self {
@@ -184,6 +187,7 @@ impl Default for ScanSpec {
             extract_lateral_smooth: 0,
             extract_median_radius: 1,
             resegment: true,
+            shadow_bound: true,
         }
     }
 }

@@ -286,6 +286,9 @@ struct Perturbed {
     model: Model,
 }
 
+// The energy draw of sample 1 (CPU twin: `kernels::robust::HOT_DRAW`).
+const HOT_DRAW: f32 = 1.5;
+
 fn perturb(m: Model, s: KernelShot, r: Robustness, key: u32, k: u32) -> Perturbed {
     var out: Perturbed;
     out.shot = s;
@@ -299,8 +302,12 @@ fn perturb(m: Model, s: KernelShot, r: Robustness, key: u32, k: u32) -> Perturbe
     let n1 = rng_normal(&g);
     let n2 = rng_normal(&g);
     let n3 = rng_normal(&g);
-    let n4 = rng_normal(&g);
+    var n4 = rng_normal(&g);
     let n5 = rng_normal(&g);
+    // Sample 1 always cuts deep (CPU twin: `kernels::robust::perturb`).
+    if (k == 1u) {
+        n4 = HOT_DRAW;
+    }
     let n6 = rng_normal(&g);
     let n7 = rng_normal(&g);
     let u = rng_uniform(&g);

@@ -83,12 +83,17 @@ impl Robustness {
     }
 }
 
+/// The energy draw of sample 1 (sd, before `inflation`): about the largest of 15 normal
+/// draws. WGSL twin: `HOT_DRAW` in `shaders/common.wgsl`.
+pub const HOT_DRAW: f32 = 1.5;
+
 /// Sample `k` of the plant's perturbation of shot `s` under model `m`: the shot and the
 /// crater model the plant might really apply. Sample 0 is the nominal model itself. The
 /// others draw, from the candidate's key: a lateral shift (normal per axis, plus an
 /// offset of unknown direction on a ring, its angles stratified over the samples), an
 /// energy factor, A, sigma and P (clamped as the plant clamps them: A ≥ A/4, sigma in
-/// [σ/2, 2σ], P in [1, 50]). WGSL twin: `perturb` in `shaders/common.wgsl`.
+/// [σ/2, 2σ], P in [1, 50]); sample 1's energy draw is [`HOT_DRAW`] instead.
+/// WGSL twin: `perturb` in `shaders/common.wgsl`.
 #[inline(always)]
 pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (KernelShot, Model) {
     let n = r.sample_count();
@@ -99,6 +104,11 @@ pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (
     let kap = r.inflation;
     let (n1, n2, n3) = (g.normal(), g.normal(), g.normal());
     let (n4, n5, n6, n7) = (g.normal(), g.normal(), g.normal(), g.normal());
+    // Sample 1 always cuts deep: its energy draw is HOT_DRAW sd whatever the key, so no
+    // candidate passes because its random draws happened to be mild (the tree keeps the
+    // best-looking candidates, and mild draws look best). Energy, not A: near threshold,
+    // where shots next to a structure are, depth `A (E − φ)` hangs on the energy.
+    let n4 = if k == 1 { HOT_DRAW } else { n4 };
     let u = g.uniform();
     let theta = std::f32::consts::TAU * ((k - 1) as f32 + u) / (n - 1) as f32;
     let ring = (r.ring_mm + kap * r.ring_sd_mm * n3).max(0.0);
@@ -172,4 +182,47 @@ pub fn combine_samples(evals: &[Eval], mean: bool) -> Eval {
         out.delta_sum_sq = sum / evals.len() as f32;
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lti::LtiParams;
+
+    /// Sample 1 cuts deep for every candidate: its energy sits at `HOT_DRAW` sd whatever
+    /// the key, while its other draws and the other samples' follow the key.
+    #[test]
+    fn sample_one_draws_the_hot_energy_for_every_key() {
+        let lti = LtiParams::default();
+        let m = Model::from(&lti);
+        let s = KernelShot::new(&lti, [0.0, 0.0, 0.0], [0.0, 0.0], 3.0);
+        let r = Robustness {
+            samples: 16,
+            inflation: 1.7,
+            energy_sd_rel: 0.1,
+            a_sd_rel: 0.05,
+            ..Robustness::nominal()
+        };
+        let hot_e = 3.0 * (1.0 + 1.7 * 0.1 * HOT_DRAW);
+        let (mut others, mut a1) = (Vec::new(), Vec::new());
+        for key in 0..200u32 {
+            let key = key.wrapping_mul(0x9E37_79B9);
+            let (shot, model) = perturb(&m, &s, &r, key, 1);
+            assert!((shot.energy_j - hot_e).abs() < 1e-5, "key {key}: {}", shot.energy_j);
+            a1.push(model.a_mm_per_j);
+            others.push(perturb(&m, &s, &r, key, 2).0.energy_j);
+        }
+        // A random draw falls below the hot one most of the time (P(n < 1.5) ≈ 0.93).
+        let below = others.iter().filter(|e| **e < hot_e).count();
+        assert!(
+            (150..200).contains(&below),
+            "{below} of 200 random draws below the hot one"
+        );
+        let spread =
+            a1.iter().fold(f32::NEG_INFINITY, |a, b| a.max(*b)) - a1.iter().fold(f32::INFINITY, |a, b| a.min(*b));
+        assert!(
+            spread > 0.01 * m.a_mm_per_j,
+            "sample 1's A does not follow the key: {spread}"
+        );
+    }
 }

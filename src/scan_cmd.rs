@@ -6,9 +6,10 @@
 //!   extracts the surface, segments the bearing and reports the errors against the known
 //!   truth: surface RMSE, bearing top, constraint vs true top + margin. `--out DIR` also
 //!   writes the B-scans as .tif (as the vendor saves them) and the volume as .npy.
-//! - `rats scan extract VOLUME [--grid-spacing-mm G] [--out DIR]` — loads a B-scan folder
-//!   or .npy, extracts the surface onto a grid over the field (OCT frame) and segments
-//!   subsurface structures; writes `surface.npy` and `constraint.npy` (f32, rows = y).
+//! - `rats scan extract VOLUME [--grid-spacing-mm G] [--no-shadow-bound] [--out DIR]` —
+//!   loads a B-scan folder or .npy, extracts the surface onto a grid over the field (OCT
+//!   frame) and segments subsurface structures; writes `surface.npy` and `constraint.npy`
+//!   (f32, rows = y).
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
@@ -56,6 +57,10 @@ enum Action {
         /// Clearance margin (mm).
         #[arg(long, default_value_t = 0.2)]
         margin_mm: f64,
+        /// Do not bound hidden flanks by the structure's shadow (for structures that let
+        /// light through; see `[scan] shadow_bound` in scenarios/README.md).
+        #[arg(long)]
+        no_shadow_bound: bool,
         /// Output folder for surface.npy and constraint.npy.
         #[arg(long, default_value = ".")]
         out: PathBuf,
@@ -191,6 +196,7 @@ pub fn run(a: ScanArgs) -> Result<()> {
             volume,
             grid_spacing_mm,
             margin_mm,
+            no_shadow_bound,
             out,
         } => {
             let vol = Volume::load(&volume)?;
@@ -199,6 +205,7 @@ pub fn run(a: ScanArgs) -> Result<()> {
             let ex = oct::extract_surface_with(&vol, &g, &ExtractParams::default(), &src)?;
             let p = SegmentParams {
                 margin_mm,
+                shadow_bound: !no_shadow_bound,
                 ..Default::default()
             };
             let seg = oct::segment_structures(&vol, &ex, &g, &p)?;

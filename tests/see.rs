@@ -117,6 +117,39 @@ fn scan_extract_turns_saved_bscans_into_a_surface() {
 }
 
 #[test]
+fn scan_extract_bounds_a_thin_structures_flanks_by_its_shadow_unless_told_not_to() {
+    use rats_engine::heightfield::{Grid, Heightfield};
+    use rats_engine::oct::{ScannerParams, SimScanner};
+    use rats_engine::scene::Structure;
+    let dir = tempfile::tempdir().unwrap();
+    let g = Grid::centered(30, 30, 0.1, [0.0, 0.0]);
+    let flat = Heightfield::from_fn(g, |_, _| 0.0);
+    // A 0.8 mm ball 0.6 mm down: its top is seen only near the crown.
+    let ball = Structure::Sphere {
+        center_mm: [0.0, 0.0, -1.0],
+        radius_mm: 0.4,
+    };
+    let vol = SimScanner::new(ScannerParams::covering(&g, 3, 0.0, 0.4, 2.6)).scan(&flat, &[ball], 4);
+    let npy = dir.path().join("ball.npy");
+    vol.save_npy(&npy).unwrap();
+    let protected = |extra: &[&str]| {
+        let out = dir.path().join(format!("out{}", extra.len()));
+        let mut args = vec!["scan", "extract", npy.to_str().unwrap(), "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = rats(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(stdout(&o).contains("1 structure(s)"), "{}", stdout(&o));
+        let c = Heightfield::read_npy_raw(&out.join("constraint.npy")).unwrap();
+        c.iter().filter(|v| v.is_finite()).count()
+    };
+    let (with, without) = (protected(&[]), protected(&["--no-shadow-bound"]));
+    assert!(
+        2 * with < without,
+        "protected cells: {with} with the shadow bound, {without} without"
+    );
+}
+
+#[test]
 fn calibrate_hand_eye_recovers_the_transform_from_poses_json() {
     use glam::{DAffine3, DQuat, DVec3};
     let dir = tempfile::tempdir().unwrap();

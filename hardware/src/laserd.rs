@@ -732,16 +732,21 @@ mod tests {
         let t_on = Instant::now();
         assert_eq!(duty(&out), 40.0);
         // Keepalives hold it on past the deadman interval.
+        let mut sent_at = Instant::now();
         for _ in 0..5 {
             std::thread::sleep(Duration::from_millis(100));
+            sent_at = Instant::now();
             assert_eq!(ask(&mut s, r#"{"action":"keepalive"}"#)["duty_cycle"], 40.0);
         }
         let silent_at = Instant::now();
         let off = wait_off(&out, Duration::from_secs(1)).expect("the deadman switched it off");
-        let after = silent_at.elapsed();
+        // The daemon counts from when it read the last keepalive: after it was sent and
+        // before its reply came back (under load the two are milliseconds apart).
+        let (after_sent, after_reply) = (sent_at.elapsed(), silent_at.elapsed());
         assert!(
-            after >= Duration::from_millis(250) && after < Duration::from_millis(300),
-            "off {after:?} after the last keepalive ({off:?} waited; on since {:?})",
+            after_sent >= Duration::from_millis(250) && after_reply < Duration::from_millis(300),
+            "off {after_sent:?} after the last keepalive was sent, {after_reply:?} after its reply \
+             ({off:?} waited; on since {:?})",
             t_on.elapsed()
         );
         let st = ask(&mut s, r#"{"action":"status"}"#);

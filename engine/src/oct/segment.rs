@@ -313,7 +313,15 @@ pub fn segment_structures(
     // Nothing below the scanned field is seen.
     let floor_z = vol.z_mm(nz as f64 - 1.0);
     let clear = if p.shadow_bound {
-        clear_heights(vol, &prof, &btop, &stats, [mx, my], skip_px, [hz, bz], p.bright_k)
+        clear_heights(
+            vol,
+            &prof,
+            &btop,
+            &stats,
+            [mx, my],
+            [skip_px.max(0) as usize, hz, bz],
+            p.bright_k,
+        )
     } else {
         None
     };
@@ -477,6 +485,8 @@ pub fn segment_structures(
 
 /// Per analysis block, the height down to which the block's A-scans show tissue and
 /// nothing else (`None` when the air above the surface gives no noise floor to judge by).
+/// `px`: the skipped layer under the surface, the axial smoothing half-width and the block
+/// height, in depth pixels.
 ///
 /// From the block's surface down, the column ends at the first bright pixel (the
 /// tissue's median at that depth plus `bright_k` robust sd: a structure's top), at the
@@ -494,17 +504,17 @@ fn clear_heights(
     btop: &[f64],
     stats: &[(f64, f64)],
     [mx, my]: [usize; 2],
-    skip_px: i64,
-    [hz, bz]: [usize; 2],
+    px: [usize; 3],
     bright_k: f64,
 ) -> Option<Vec<f64>> {
     let nz = vol.nz;
+    let [skip_px, hz, bz] = px;
     // A shadow is dark to the field's bottom: a run of this many dark pixels, not one.
     let run = 2 * hz + 1 + bz;
     // The noise floor: smoothed air, at least a smoothing width and the skip above the surface.
     let mut air: Vec<f64> = Vec::new();
     for b in 0..mx * my {
-        let top = btop[b].floor() as i64 - skip_px - 2 * hz as i64;
+        let top = btop[b].floor() as i64 - (skip_px + 2 * hz) as i64;
         for iz in 0..top.clamp(0, nz as i64) as usize {
             air.push(prof[b * nz + iz] as f64);
         }
@@ -519,7 +529,7 @@ fn clear_heights(
         (0..mx * my)
             .map(|b| {
                 let top = btop[b].ceil() as i64;
-                let start = (top + skip_px).max(0) as usize;
+                let start = (top + skip_px as i64).max(0) as usize;
                 let mut iz = start;
                 let mut dark = 0usize;
                 while iz < nz {

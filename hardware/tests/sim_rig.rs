@@ -1274,14 +1274,7 @@ fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
         ..Faults::default()
     });
     let log = log_path(&s);
-    // A 150 ms exposure (time scale 0.1), not 15 ms: at 0.01 a loaded machine's RTDE
-    // stream could publish no sample within the exposure, and the motion was then seen
-    // only after it (a fresh-clone CI: exposure fraction 1).
-    let o = Options {
-        time_scale: 0.1,
-        ..Options::default()
-    };
-    let err = run(&mut s, &plan(2), &log, o, &BTreeSet::new()).unwrap_err();
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
     assert!(err.to_string().contains("moved while the laser was armed"), "{err}");
     assert_safe_end(&s, &log, "moved while the laser was armed", &err);
     let w = s.sim.state();

@@ -312,6 +312,19 @@ pub fn segment_structures(
         .collect();
     // Nothing below the scanned field is seen.
     let floor_z = vol.z_mm(nz as f64 - 1.0);
+    let clear = if p.shadow_bound {
+        clear_heights(
+            vol,
+            &prof,
+            &btop,
+            &stats,
+            [mx, my],
+            [skip_px.max(0) as usize, hz, bz],
+            p.bright_k,
+        )
+    } else {
+        None
+    };
     // Bright voxels, axially decimated.
     let mut pts: Vec<[f64; 3]> = Vec::new();
     let mut pblock: Vec<(usize, usize)> = Vec::new();
@@ -399,20 +412,6 @@ pub fn segment_structures(
         }
     }
     let allowance_mm = 3.0 * structures.iter().map(|s| s.top_sd_mm).fold(0.0, f64::max);
-    // Only a found structure has hidden flanks to bound.
-    let clear = if p.shadow_bound && !structures.is_empty() {
-        clear_heights(
-            vol,
-            &prof,
-            &btop,
-            &stats,
-            [mx, my],
-            [skip_px.max(0) as usize, hz, bz],
-            p.bright_k,
-        )
-    } else {
-        None
-    };
     let mut constraint = vec![f32::NEG_INFINITY; grid.len()];
     for s in &structures {
         let mut tri: DelaunayTriangulation<TopPoint> = DelaunayTriangulation::new();

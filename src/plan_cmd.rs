@@ -44,11 +44,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let robust = a.out.is_some() && sc.file.constraint.allowance(false);
     let mut plan_scene = scene.clone();
     if robust {
-        let opts = rats_engine::closed_loop::RunOptions {
-            mode: sc.file.run.mode,
-            ideal: false,
-            seed: a.seed,
-        };
+        let opts = rats_engine::closed_loop::RunOptions::simulation(sc.file.run.mode, false, a.seed);
         plan_scene.constraint = rats_engine::allowance::worst_case_constraint(
             scene.grid(),
             &scene.constraint,

@@ -110,10 +110,11 @@ pub fn cmd_run(a: RunArgs) -> Result<()> {
     let sink = recording::sink(a.rerun, a.rerun_connect)?;
     let backend = backend::open(a.backend)?;
     let scene = sc.build_scene(a.seed)?;
+    // A simulation (the plant, or the simulated rig) lets the loop learn the rig; the lab's
+    // rig does not (see `RunOptions::learn_rig`).
     let opts = RunOptions {
-        mode,
-        ideal: a.ideal,
-        seed: a.seed,
+        learn_rig: !matches!(a.rig, Some(RigKind::Lab)),
+        ..RunOptions::simulation(mode, a.ideal, a.seed)
     };
     let rig_name = a.rig.map(RigKind::name);
     let out = a.out.unwrap_or_else(|| {

@@ -168,12 +168,12 @@ fn the_closed_loop_logic_is_written_once() {
     for d in ["engine/src", "hardware/src", "src"] {
         rust_files(&ws.join(d), &mut files);
     }
-    for needle in ["\"plan-retry\"", "since_scan >= f.run.rescan_every"] {
+    for needle in ["\"plan-retry\"", "since_scan >= cfg.rescan_every"] {
         let hits: Vec<_> = files
             .iter()
             .filter(|f| !f.ends_with("house_rules.rs") && code(f).contains(needle))
             .collect();
         assert_eq!(hits.len(), 1, "{needle}: {hits:?}");
-        assert!(hits[0].ends_with("engine/src/closed_loop.rs"), "{:?}", hits[0]);
+        assert!(hits[0].starts_with(ws.join("engine/src/closed_loop")), "{:?}", hits[0]);
     }
 }

@@ -44,6 +44,7 @@ pub mod calib;
 pub mod closed_loop;
 pub mod error;
 pub mod fit;
+pub mod frame;
 pub mod gpu;
 pub mod hash_rng;
 pub mod heightfield;

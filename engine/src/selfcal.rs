@@ -542,58 +542,6 @@ fn fit_step(
     })
 }
 
-/// `field` seen from a probe at `d` moved back into the truth frame: `T(x) = S(x - d)`
-/// (bilinear; `-inf` cells stay `-inf` where any neighbour is, a constraint's safe side).
-pub fn to_truth_frame(field: &Heightfield, d: [f64; 2]) -> Heightfield {
-    let g = field.grid;
-    let mut out = field.clone();
-    if d == [0.0, 0.0] {
-        return out;
-    }
-    for iy in 0..g.ny {
-        for ix in 0..g.nx {
-            out.z_mm[g.index(ix, iy)] = field.sample(g.x_mm(ix) - d[0], g.y_mm(iy) - d[1]);
-        }
-    }
-    out
-}
-
-/// A field's values moved like [`to_truth_frame`], for per-cell quantities (`below_mm`).
-pub fn shift_values(grid: &crate::heightfield::Grid, v: &[f32], d: [f64; 2]) -> Vec<f32> {
-    to_truth_frame(
-        &Heightfield {
-            grid: *grid,
-            z_mm: v.to_vec(),
-        },
-        d,
-    )
-    .z_mm
-}
-
-/// The constraint seen from a probe at `d` moved into the truth frame: the highest of the
-/// four cells around each source point (resampling never lowers a protected height).
-pub fn constraint_to_truth_frame(grid: &crate::heightfield::Grid, c: &[f32], d: [f64; 2]) -> Vec<f32> {
-    if d == [0.0, 0.0] {
-        return c.to_vec();
-    }
-    let mut out = vec![f32::NEG_INFINITY; grid.len()];
-    for iy in 0..grid.ny {
-        for ix in 0..grid.nx {
-            let fx = ((grid.x_mm(ix) - d[0] - grid.origin_mm[0]) / grid.spacing_mm).clamp(0.0, (grid.nx - 1) as f64);
-            let fy = ((grid.y_mm(iy) - d[1] - grid.origin_mm[1]) / grid.spacing_mm).clamp(0.0, (grid.ny - 1) as f64);
-            let (jx, jy) = (fx.floor() as usize, fy.floor() as usize);
-            let mut best = f32::NEG_INFINITY;
-            for (kx, ky) in [(jx, jy), (jx + 1, jy), (jx, jy + 1), (jx + 1, jy + 1)] {
-                if kx < grid.nx && ky < grid.ny {
-                    best = best.max(c[grid.index(kx, ky)]);
-                }
-            }
-            out[grid.index(ix, iy)] = best;
-        }
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -762,21 +710,5 @@ mod tests {
             }
         }
         assert!(cut > 50, "{cut} cells cut");
-    }
-
-    #[test]
-    fn moving_a_field_into_the_truth_frame_undoes_the_probe_shift() {
-        let g = Grid::centered(40, 40, 0.1, [0.0, 0.0]);
-        let t = Heightfield::from_fn(g, |x, y| (0.2 * x - 0.1 * y) as f32);
-        let d = [0.15, -0.05];
-        // The probe at d sees S(v) = T(v + d).
-        let s = Heightfield::from_fn(g, |x, y| (0.2 * (x + d[0]) - 0.1 * (y + d[1])) as f32);
-        let back = to_truth_frame(&s, d);
-        for iy in 5..35 {
-            for ix in 5..35 {
-                let i = g.index(ix, iy);
-                assert!((back.z_mm[i] - t.z_mm[i]).abs() < 1e-5);
-            }
-        }
     }
 }

@@ -94,11 +94,7 @@ pub fn start_sim_with(
     ports: SimPorts,
 ) -> Result<(SimRig, RigConfig)> {
     let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell));
-    let opts = RunOptions {
-        mode: sc.file.run.mode,
-        ideal,
-        seed,
-    };
+    let opts = RunOptions::simulation(sc.file.run.mode, ideal, seed);
     let plant = Plant::new(
         scene.z0.clone(),
         opts.plant_params(sc),

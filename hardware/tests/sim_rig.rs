@@ -453,11 +453,7 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
     use rats_engine::planner::CpuEvaluator;
     use rats_engine::scenario::Mode;
     let sc = scenario();
-    let opts = |seed| RunOptions {
-        mode: Mode::Feedback,
-        ideal: false,
-        seed,
-    };
+    let opts = |seed| RunOptions::simulation(Mode::Feedback, false, seed);
     let direct = |seed: u64| {
         let scene = sc.build_scene(seed).unwrap();
         closed_loop::simulate(&sc, &scene, opts(seed), &CpuEvaluator, &mut |_| {}).unwrap()

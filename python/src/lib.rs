@@ -279,7 +279,7 @@ fn run<'py>(
             let b = Backend::open(choice)?;
             let scene = sc.build_scene(seed)?;
             let mode = mode.unwrap_or(sc.file.run.mode);
-            let opts = RunOptions { mode, ideal, seed };
+            let opts = RunOptions::simulation(mode, ideal, seed);
             let r = closed_loop::simulate(&sc, &scene, opts, b.evaluator(), &mut |_| {})?;
             let mut m = r.metrics_json(&sc.file.name, mode, seed, ideal, b.evaluator().name(), scene.grid());
             m["adapter"] = json!(b.adapter);

@@ -56,11 +56,7 @@ pub fn field_in_tissue(
                     dst.y_mm(iy)
                 )));
             }
-            let z = match how {
-                Resample::Bilinear => crate::heightfield::bilinear(src, field, p.x as f32, p.y as f32),
-                Resample::Highest => around(src, field, p.x, p.y, f32::max),
-                Resample::Lowest => around(src, field, p.x, p.y, f32::min),
-            };
+            let z = sample(src, field, p.x, p.y, how);
             out[dst.index(ix, iy)] = if z.is_finite() {
                 tissue_from_oct.transform_point3(DVec3::new(p.x, p.y, z as f64)).z as f32
             } else {
@@ -69,6 +65,16 @@ pub fn field_in_tissue(
         }
     }
     Ok(out)
+}
+
+/// `field` (one value per cell of `src`) at `(x, y)` (mm, `src`'s frame), sampled `how`;
+/// a point beyond the grid takes the nearest edge's values.
+pub fn sample(src: &Grid, field: &[f32], x: f64, y: f64, how: Resample) -> f32 {
+    match how {
+        Resample::Bilinear => crate::heightfield::bilinear(src, field, x as f32, y as f32),
+        Resample::Highest => around(src, field, x, y, f32::max),
+        Resample::Lowest => around(src, field, x, y, f32::min),
+    }
 }
 
 /// The (up to) four cells around `(x, y)` combined by `pick` (`f32::max` or `f32::min`).

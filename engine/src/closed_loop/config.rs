@@ -1,0 +1,196 @@
+//! The loop's configuration: every scenario field and option the loop reads, read once.
+
+use super::RunOptions;
+use crate::heightfield::Grid;
+use crate::lti::Laser;
+use crate::oct::SegmentParams;
+use crate::planner::PlannerParams;
+use crate::plant::PlantParams;
+use crate::rng::derive_seed;
+use crate::scenario::{Mode, Scenario};
+use crate::selfcal::SelfCal;
+use crate::uncertainty::RigEstimate;
+
+/// What one run of the loop does, decided before its first scan.
+#[derive(Clone, Debug)]
+pub struct LoopConfig {
+    /// The run's options.
+    pub opts: RunOptions,
+    /// The planner's grid (the scene's).
+    pub grid: Grid,
+    /// The laser as commanded (Table I, the nominal crater model).
+    pub laser: Laser,
+    /// The rig model the loop plans against: the scenario's `[plant]` (effective), or the
+    /// ideal plant.
+    pub plant: PlantParams,
+    /// The planner's settings.
+    pub planner: PlannerParams,
+    /// Self-calibration (`run.self_calibrate`): estimate the beam's offset, the energy
+    /// scale and the scans' placement from the rescans.
+    pub self_calibrate: bool,
+    /// The loop learns the rig and plans against robust samples of what it still does not
+    /// know, in place of the worst-case plant allowance: feedback, self-calibration,
+    /// `planner.robust_samples > 1`, and [`RunOptions::learn_rig`].
+    pub learns: bool,
+    /// The planner's constraint is the plant's worst case (`constraint.plant_allowance`,
+    /// by default on unless the loop learns; never with an ideal plant).
+    pub allowance: bool,
+    /// Shots executed from each tree's best path.
+    pub horizon: usize,
+    /// Feedback: rescan after this many shots.
+    pub rescan_every: usize,
+    /// Stop when the believed undercut is at most this (%).
+    pub stop_uc_pct: f64,
+    /// The shot budget.
+    pub max_shots: usize,
+    /// Segment every later OCT scan too (`scan.resegment`).
+    pub resegment: bool,
+    /// Segmentation settings, but for the seed (see [`LoopConfig::segment_params`]).
+    segment: SegmentParams,
+}
+
+impl LoopConfig {
+    /// The configuration of a run of `scenario` on `grid` with `opts`.
+    pub fn new(scenario: &Scenario, grid: Grid, opts: RunOptions) -> Self {
+        let f = &scenario.file;
+        let plant = opts.plant_params(scenario);
+        let self_calibrate = f.run.self_calibrate;
+        let learns =
+            opts.mode == Mode::Feedback && self_calibrate && f.planner.robust_samples > 1 && opts.learn_rig;
+        // The segmented constraint is grown laterally by the scan's repositioning error
+        // unless the loop learns the rig: there every scan is placed by registration and the
+        // beam's offset is learned against the first scan's frame, so where a shot lands
+        // relative to the segmented structure is uncertain only by the offset estimate's sd,
+        // the per-shot jitter and the frame's sd, which the robust samples draw
+        // (`uncertainty::robustness`). Growing the constraint as well counted the same error
+        // twice (on the bearing's flanks, slope ≈ 1, it raised the constraint by about the
+        // growth, 0.1–0.14 mm).
+        let lateral_allowance_mm = if learns {
+            0.0
+        } else {
+            plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1]
+        };
+        let horizon = match opts.mode {
+            Mode::Feedforward => f.planner.horizon,
+            Mode::Feedback => f.planner.horizon.min(f.run.rescan_every),
+        };
+        LoopConfig {
+            grid,
+            laser: scenario.laser(),
+            planner: f.planner.clone(),
+            self_calibrate,
+            learns,
+            allowance: f.constraint.allowance(learns) && !opts.ideal,
+            horizon,
+            rescan_every: f.run.rescan_every,
+            stop_uc_pct: f.run.stop_uc_pct,
+            max_shots: f.run.max_shots,
+            resegment: f.scan.resegment,
+            segment: SegmentParams {
+                margin_mm: f.constraint.margin_mm,
+                lateral_allowance_mm,
+                shadow_bound: f.scan.shadow_bound,
+                ..Default::default()
+            },
+            plant,
+            opts,
+        }
+    }
+
+    /// Feedback mode.
+    pub fn feedback(&self) -> bool {
+        self.opts.mode == Mode::Feedback
+    }
+
+    /// The settings that segment scan `k` (0: the first scan).
+    pub fn segment_params(&self, k: u64) -> SegmentParams {
+        SegmentParams {
+            seed: derive_seed(self.opts.seed, "oct-segment", k),
+            ..self.segment.clone()
+        }
+    }
+
+    /// What the loop knows of the rig now: the self-calibration's estimate, or the rig
+    /// model's prior when the loop does not calibrate itself.
+    pub fn estimate(&self, cal: &SelfCal) -> RigEstimate {
+        if self.self_calibrate {
+            cal.estimate()
+        } else {
+            RigEstimate::prior(&self.plant)
+        }
+    }
+
+    /// Where scan `k` sat over the tissue, as the loop estimates it (mm); `[0, 0]`
+    /// without self-calibration.
+    pub fn scan_position(&self, cal: &SelfCal, k: usize) -> [f64; 2] {
+        if self.self_calibrate {
+            cal.scan_position(k)
+        } else {
+            [0.0; 2]
+        }
+    }
+
+    /// Where the latest scan sat over the tissue, as the loop estimates it (mm).
+    pub fn latest_scan_position(&self, cal: &SelfCal) -> [f64; 2] {
+        if self.self_calibrate {
+            cal.latest_position()
+        } else {
+            [0.0; 2]
+        }
+    }
+
+    /// The planning tree's seed for replan `replan` (`retry`: the larger tree regrown when
+    /// the first found no improving shot).
+    pub fn plan_seed(&self, replan: usize, retry: bool) -> u64 {
+        derive_seed(
+            self.opts.seed,
+            if retry { "plan-retry" } else { "plan" },
+            replan as u64,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::test_scenario;
+
+    fn opts(mode: Mode, learn_rig: bool) -> RunOptions {
+        RunOptions {
+            mode,
+            ideal: false,
+            seed: 1,
+            learn_rig,
+        }
+    }
+
+    #[test]
+    fn only_a_feedback_loop_that_calibrates_itself_with_robust_samples_and_is_told_to_learns() {
+        let sc = test_scenario("[planner]\nrobust_samples = 8\n");
+        let g = *sc.build_scene(1).unwrap().grid();
+        let c = LoopConfig::new(&sc, g, opts(Mode::Feedback, true));
+        assert!(c.learns && !c.allowance);
+        assert_eq!(c.segment_params(0).lateral_allowance_mm, 0.0);
+        for (mode, learn_rig) in [(Mode::Feedforward, true), (Mode::Feedback, false)] {
+            let c = LoopConfig::new(&sc, g, opts(mode, learn_rig));
+            assert!(!c.learns && c.allowance, "{mode:?} {learn_rig}");
+            // The scan's repositioning error (0.071 + 3 · 0.009 mm) grows the constraint.
+            assert!((c.segment_params(0).lateral_allowance_mm - 0.098).abs() < 1e-9);
+        }
+        let sc = test_scenario("[planner]\nrobust_samples = 1\n");
+        assert!(!LoopConfig::new(&sc, g, opts(Mode::Feedback, true)).learns);
+        let sc = test_scenario("[planner]\nrobust_samples = 8\n[run]\nself_calibrate = false\n");
+        assert!(!LoopConfig::new(&sc, g, opts(Mode::Feedback, true)).learns);
+    }
+
+    #[test]
+    fn a_feedback_horizon_never_outlasts_the_rescan_cadence_and_segment_seeds_differ_per_scan() {
+        let sc = test_scenario("[planner]\nhorizon = 12\n[run]\nrescan_every = 5\n");
+        let g = *sc.build_scene(1).unwrap().grid();
+        assert_eq!(LoopConfig::new(&sc, g, opts(Mode::Feedback, true)).horizon, 5);
+        let ff = LoopConfig::new(&sc, g, opts(Mode::Feedforward, true));
+        assert_eq!(ff.horizon, 12);
+        assert_ne!(ff.segment_params(0).seed, ff.segment_params(1).seed);
+        assert_ne!(ff.plan_seed(3, false), ff.plan_seed(3, true));
+    }
+}

@@ -1,0 +1,225 @@
+//! The planning frame: what the planner plans on, never the truth.
+//!
+//! The objective is laid on the first scan's surface and the ROI drawn around it; the
+//! constraint is segmented from that scan (an OCT volume) or, where the scan is a surface
+//! only, made of the scenario's structures as declared, placed on the scanned surface (a
+//! preoperative plan registered to the scan). All of it lives in the first scan's frame
+//! and is moved into the estimated truth frame whenever the planner's scene is made.
+//!
+//! Later OCT scans are segmented too (`scan.resegment`): where a structure is seen in two
+//! scans its constraint is the lower of their upper bounds (a flank hidden under thick
+//! tissue in the first scan shows once the tissue above it is cut); where only one scan
+//! sees it, that one.
+
+use super::belief::Belief;
+use super::config::LoopConfig;
+use crate::allowance::worst_case_constraint;
+use crate::error::Result;
+use crate::frame;
+use crate::heightfield::Heightfield;
+use crate::scenario::Scenario;
+use crate::scene::Scene;
+use crate::selfcal::SelfCal;
+use crate::world::{LoopEvent, Scan};
+
+/// One later scan's segmented constraint, in that scan's frame.
+#[derive(Clone, Debug)]
+struct Segmentation {
+    /// The scan's index (0: the first scan).
+    scan: usize,
+    /// The constraint (`-inf` where none).
+    constraint: Vec<f32>,
+    /// The segmentation's allowance for its own error (mm).
+    allowance_mm: f64,
+}
+
+/// The objective, ROI and constraints the planner plans on, in the first scan's frame.
+#[derive(Clone, Debug)]
+pub struct PlanningFrame {
+    /// The first scan's surface.
+    z0: Heightfield,
+    /// The objective laid on it.
+    target: Vec<f32>,
+    /// The objective's outline (mm).
+    outline: Vec<[f64; 2]>,
+    /// The ROI drawn around it.
+    roi: Vec<f32>,
+    /// The first scan's constraint and its segmentation allowance.
+    first: Segmentation,
+    /// Later scans' segmentations.
+    later: Vec<Segmentation>,
+    /// Where the first constraint came from.
+    source: &'static str,
+    /// Sd of the scans' height noise the self-calibration assumes (mm).
+    pub noise_mm: f64,
+}
+
+impl PlanningFrame {
+    /// The frame of a run whose first scan is `first`.
+    pub fn from_first_scan(cfg: &LoopConfig, scenario: &Scenario, first: &Scan) -> Result<Self> {
+        let gseed = scenario.geometry_seed(cfg.opts.seed);
+        let (target, outline) = scenario.objective_on(&first.surface, gseed);
+        let (constraint, allowance_mm, source) = match &first.oct {
+            Some(o) => {
+                let (c, a) = o.constraint(&cfg.grid, &cfg.segment_params(0))?;
+                (c, a, "segmented first scan")
+            }
+            None => (
+                scenario.constraint_on(&first.surface)?,
+                0.0,
+                "declared structures on the first scan",
+            ),
+        };
+        let roi = scenario.roi_on(&first.surface, &target, &constraint);
+        let from_scan = first.oct.is_some();
+        Ok(PlanningFrame {
+            z0: first.surface.clone(),
+            target,
+            outline,
+            roi,
+            first: Segmentation {
+                scan: 0,
+                constraint,
+                allowance_mm,
+            },
+            later: Vec::new(),
+            source,
+            noise_mm: cfg.plant.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 }),
+        })
+    }
+
+    /// The event that says which constraint the planner respects.
+    pub fn event(&self) -> LoopEvent {
+        LoopEvent::Constraint {
+            protected_cells: self.first.constraint.iter().filter(|c| c.is_finite()).count(),
+            source: self.source,
+        }
+    }
+
+    /// Adds the segmentation of later scan number `k`, when it is an OCT scan and the
+    /// scenario re-segments.
+    pub fn add_scan(&mut self, cfg: &LoopConfig, k: usize, scan: &Scan) -> Result<()> {
+        if let (Some(o), true) = (&scan.oct, cfg.resegment) {
+            let (constraint, allowance_mm) = o.constraint(&cfg.grid, &cfg.segment_params(k as u64))?;
+            self.later.push(Segmentation {
+                scan: k,
+                constraint,
+                allowance_mm,
+            });
+        }
+        Ok(())
+    }
+
+    /// The scene the planner plans on, in the estimated truth frame: the first scan's
+    /// objective and constraint moved by the first scan's estimated position, merged with
+    /// the later segmentations; against the plant's worst case where the loop plans so;
+    /// raised by the current scan's own error (the true surface may lie that much below
+    /// the belief).
+    pub fn scene(&self, cfg: &LoopConfig, cal: &SelfCal, belief: &Belief) -> Scene {
+        let grid = &cfg.grid;
+        let d0 = cfg.scan_position(cal, self.first.scan);
+        let z0 = frame::surface_to_truth(&self.z0, d0);
+        let target = frame::values_to_truth(grid, &self.target, d0);
+        let roi = frame::values_to_truth(grid, &self.roi, d0);
+        let mut base = frame::constraint_to_truth(grid, &self.first.constraint, d0);
+        let mut a = self.first.allowance_mm as f32;
+        for s in &self.later {
+            let ck = frame::constraint_to_truth(grid, &s.constraint, cfg.scan_position(cal, s.scan));
+            for (b, c) in base.iter_mut().zip(&ck) {
+                *b = if b.is_finite() && c.is_finite() {
+                    b.min(*c)
+                } else {
+                    b.max(*c)
+                };
+            }
+            a = a.max(s.allowance_mm as f32);
+        }
+        let mut c = if cfg.allowance {
+            worst_case_constraint(grid, &base, &belief.surface.z_mm, &cfg.plant, &cfg.laser)
+        } else {
+            base
+        };
+        // The segmentation's allowance for its own error and the scan's error below the
+        // belief are independent: they add in quadrature.
+        for (c, b) in c.iter_mut().zip(&belief.below) {
+            if c.is_finite() {
+                *c += (a * a + b * b).sqrt() - a;
+            }
+        }
+        Scene::new(z0, target, c, roi, self.outline.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::closed_loop::RunOptions;
+    use crate::scenario::{test_scenario, Mode};
+
+    fn cfg(sc: &Scenario, grid: crate::heightfield::Grid) -> LoopConfig {
+        let opts = RunOptions {
+            mode: Mode::Feedback,
+            ideal: true,
+            seed: 3,
+            learn_rig: true,
+        };
+        LoopConfig::new(sc, grid, opts)
+    }
+
+    #[test]
+    fn a_surface_scan_plans_on_the_declared_structures_placed_on_it_and_later_scans_add_nothing() {
+        let sc = test_scenario(
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 1.0\ntop_below_surface_mm = 0.5\n",
+        );
+        let scene = sc.build_scene(3).unwrap();
+        let cfg = cfg(&sc, *scene.grid());
+        // A scan 0.1 mm above the truth: the objective and the structure follow it.
+        let mut surface = scene.z0.clone();
+        surface.z_mm.iter_mut().for_each(|z| *z += 0.1);
+        let scan = Scan::surface(surface, 0.0);
+        let mut f = PlanningFrame::from_first_scan(&cfg, &sc, &scan).unwrap();
+        assert!(matches!(
+            f.event(),
+            LoopEvent::Constraint { protected_cells, source: "declared structures on the first scan" } if protected_cells > 0
+        ));
+        let cal = SelfCal::new(&cfg.plant);
+        let belief = Belief::from_first_scan(&cfg, &cal, &scan);
+        let s = f.scene(&cfg, &cal, &belief);
+        let g = scene.grid();
+        let centre = g.index(g.nx / 2, g.ny / 2);
+        assert!((s.constraint[centre] - scene.constraint[centre] - 0.1).abs() < 1e-4);
+        assert!((s.target[centre] - scene.target[centre] - 0.1).abs() < 1e-4);
+        f.add_scan(&cfg, 1, &scan).unwrap();
+        assert!(f.later.is_empty(), "a surface scan carries no volume to segment");
+    }
+
+    #[test]
+    fn where_two_scans_see_a_structure_the_lower_bound_wins_and_the_scan_error_raises_it() {
+        let sc = test_scenario("");
+        let scene = sc.build_scene(3).unwrap();
+        let g = *scene.grid();
+        let cfg = cfg(&sc, g);
+        let scan = Scan::surface(scene.z0.clone(), 0.0);
+        let mut f = PlanningFrame::from_first_scan(&cfg, &sc, &scan).unwrap();
+        let (i, j) = (g.index(5, 5), g.index(6, 5));
+        f.first.constraint[i] = -1.0;
+        f.first.allowance_mm = 0.03;
+        let mut later = vec![f32::NEG_INFINITY; g.len()];
+        later[i] = -1.2;
+        later[j] = -0.8;
+        f.later.push(Segmentation {
+            scan: 1,
+            constraint: later,
+            allowance_mm: 0.04,
+        });
+        let cal = SelfCal::new(&cfg.plant);
+        let mut belief = Belief::from_first_scan(&cfg, &cal, &scan);
+        belief.below = vec![0.03; g.len()];
+        let s = f.scene(&cfg, &cal, &belief);
+        // The lower of the two bounds, and the one scan that saw the other cell; raised by
+        // sqrt(a² + b²) − a with the larger allowance a = 0.04 and b = 0.03: 0.01 mm.
+        assert!((s.constraint[i] + 1.2 - 0.01).abs() < 1e-6, "{}", s.constraint[i]);
+        assert!((s.constraint[j] + 0.8 - 0.01).abs() < 1e-6, "{}", s.constraint[j]);
+        assert_eq!(s.constraint[g.index(0, 0)], f32::NEG_INFINITY);
+    }
+}

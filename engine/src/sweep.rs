@@ -1,5 +1,6 @@
-//! Parameter sweeps: a design (full-factorial grid and/or seeded random samples) over any
-//! scenario field, crossed with modes and seeds. Runs are numbered in a fixed order, so a
+//! Parameter sweeps: a design (full-factorial grid, seeded random samples and/or named
+//! cases) over any scenario field, on one or several scenarios, crossed with modes and
+//! seeds. Runs are numbered in a fixed order, so a
 //! shard `I/N` (runs with `index % N == I`) is the same slice on every machine and the
 //! union of all shards is the whole sweep. Each run writes `runs/<index>/metrics.json`
 //! atomically; a restarted sweep skips runs whose file exists.
@@ -15,6 +16,20 @@
 //! samples = 4
 //! seed = 7
 //! fields = { "planner.lambda" = [1.0, 4.0] }
+//! ```
+//!
+//! Named cases change a few fields at a time (one-at-a-time designs: a sensitivity or a
+//! mis-specification table), each crossed with the grid and random design (when any) and
+//! run on every scenario of `scenarios`:
+//!
+//! ```toml
+//! scenarios = ["../square_well.toml", "subsurface_sphere"]
+//! seeds = { first = 1, count = 5 }
+//! [[cases]]
+//! name = "default"
+//! [[cases]]
+//! name = "heat 2x"
+//! set = { "plant.heat_gain" = 1.0 }
 //! ```
 
 use crate::closed_loop::{self, RunOptions};
@@ -55,8 +70,21 @@ struct RandomSpec {
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
+struct CaseSpec {
+    name: String,
+    #[serde(default)]
+    set: BTreeMap<String, toml::Value>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct SweepFile {
-    scenario: String,
+    #[serde(default)]
+    scenario: Option<String>,
+    #[serde(default)]
+    scenarios: Vec<String>,
+    #[serde(default)]
+    cases: Vec<CaseSpec>,
     seeds: Seeds,
     #[serde(default)]
     modes: Vec<Mode>,
@@ -74,6 +102,8 @@ pub struct Config {
     pub fields: Vec<(String, toml::Value)>,
     /// Mode of the runs.
     pub mode: Mode,
+    /// The named case (`[[cases]]`) it belongs to, if any.
+    pub case: Option<String>,
     /// The scenario with the overrides applied (validated).
     pub scenario: Scenario,
 }
@@ -126,24 +156,54 @@ impl Sweep {
             reason,
         };
         let f: SweepFile = toml::from_str(text).map_err(|e| parse(e.to_string().trim_end().into()))?;
-        let scenario_path = base_dir.join(&f.scenario);
-        let base = if scenario_path.exists() {
-            ScenarioSource::read(&scenario_path)?
-        } else if let Some(b) = ScenarioSource::builtin(&f.scenario) {
-            b
-        } else {
-            return Err(invalid(
-                "scenario",
-                f.scenario.clone(),
-                "no such file (relative to the sweep file) and not a built-in scenario".into(),
-            ));
+        let names: Vec<(String, String)> = match (&f.scenario, f.scenarios.is_empty()) {
+            (Some(one), true) => vec![("scenario".into(), one.clone())],
+            (None, false) => f
+                .scenarios
+                .iter()
+                .enumerate()
+                .map(|(k, n)| (format!("scenarios[{k}]"), n.clone()))
+                .collect(),
+            (Some(_), false) => {
+                return Err(invalid(
+                    "scenarios",
+                    format!("{:?}", f.scenarios),
+                    "give `scenario` or `scenarios`, not both".into(),
+                ))
+            }
+            (None, true) => return Err(invalid("scenario", "(none)".into(), "a sweep needs `scenario` or `scenarios`".into())),
         };
-        // Errors of a configuration name the sweep file, then the scenario and overrides.
-        let base = ScenarioSource {
-            source: format!("{src} (scenario {})", base.source),
-            ..base
-        };
-        toml::from_str::<toml::Table>(&base.text).map_err(|e| parse(format!("{}: {e}", base.source)))?;
+        let mut bases = Vec::new();
+        for (field, name) in &names {
+            let path = base_dir.join(name);
+            let base = if path.exists() {
+                ScenarioSource::read(&path)?
+            } else if let Some(b) = ScenarioSource::builtin(name) {
+                b
+            } else {
+                return Err(invalid(
+                    field,
+                    name.clone(),
+                    "no such file (relative to the sweep file) and not a built-in scenario".into(),
+                ));
+            };
+            // Errors of a configuration name the sweep file, then the scenario and overrides.
+            let base = ScenarioSource {
+                source: format!("{src} (scenario {})", base.source),
+                ..base
+            };
+            toml::from_str::<toml::Table>(&base.text).map_err(|e| parse(format!("{}: {e}", base.source)))?;
+            bases.push(base);
+        }
+        for (k, c) in f.cases.iter().enumerate() {
+            if c.name.trim().is_empty() || f.cases[..k].iter().any(|o| o.name == c.name) {
+                return Err(invalid(
+                    &format!("cases[{k}].name"),
+                    format!("{:?}", c.name),
+                    "every case needs a name of its own".into(),
+                ));
+            }
+        }
         // The design's size, counted before anything is expanded.
         let n_seeds = match &f.seeds {
             Seeds::List(v) => v.len() as u64,
@@ -166,14 +226,19 @@ impl Sweep {
                 Some(r) => g.checked_mul(r.samples as u64),
                 None => Some(g),
             });
-        let n_configs = n_points.and_then(|p| p.checked_mul(f.modes.len().max(1) as u64));
+        let n_configs = n_points
+            .and_then(|p| p.checked_mul(f.modes.len().max(1) as u64))
+            .and_then(|p| p.checked_mul(f.cases.len().max(1) as u64))
+            .and_then(|p| p.checked_mul(bases.len() as u64));
         match n_configs {
             Some(c) if c <= MAX_SWEEP_CONFIGS => {}
             _ => {
                 return Err(invalid(
                     "grid",
                     n_configs.map_or("more than 2^64".into(), |c| c.to_string()) + " configurations",
-                    format!("the design (grid values × random.samples × modes) may have at most {MAX_SWEEP_CONFIGS}"),
+                    format!(
+                        "the design (grid values × random.samples × cases × modes × scenarios) may have at most {MAX_SWEEP_CONFIGS}"
+                    ),
                 ))
             }
         }
@@ -241,17 +306,32 @@ impl Sweep {
         } else {
             f.modes.iter().map(|m| Some(*m)).collect()
         };
+        // Each named case's fields on top of every design point.
+        let cases: Vec<(Option<String>, Vec<(String, toml::Value)>)> = if f.cases.is_empty() {
+            vec![(None, Vec::new())]
+        } else {
+            f.cases
+                .iter()
+                .map(|c| (Some(c.name.clone()), c.set.iter().map(|(k, v)| (k.clone(), v.clone())).collect()))
+                .collect()
+        };
         let mut configs = Vec::new();
-        for p in &points {
-            let scenario = base.build(p)?;
-            scenario.build_scene(seeds[0])?;
-            for m in &modes {
-                let mode = m.unwrap_or(scenario.file.run.mode);
-                configs.push(Config {
-                    fields: p.clone(),
-                    mode,
-                    scenario: scenario.clone(),
-                });
+        for base in &bases {
+            for (case, set) in &cases {
+                for p in &points {
+                    let fields = [p.clone(), set.clone()].concat();
+                    let scenario = base.build(&fields)?;
+                    scenario.build_scene(seeds[0])?;
+                    for m in &modes {
+                        let mode = m.unwrap_or(scenario.file.run.mode);
+                        configs.push(Config {
+                            fields: fields.clone(),
+                            mode,
+                            case: case.clone(),
+                            scenario: scenario.clone(),
+                        });
+                    }
+                }
             }
         }
         Ok(Sweep {
@@ -294,7 +374,7 @@ impl Sweep {
                     .iter()
                     .map(|(f, v)| (f.clone(), serde_json::Value::String(v.to_string())))
                     .collect();
-                serde_json::json!({"config": k, "mode": c.mode.to_string(), "fields": fields})
+                serde_json::json!({"config": k, "scenario": c.scenario.file.name, "case": c.case, "mode": c.mode.to_string(), "fields": fields})
             })
             .collect();
         let v = serde_json::json!({"columns": self.columns, "seeds": self.seeds, "ideal": self.ideal, "configs": configs, "runs": self.runs().len()});
@@ -336,11 +416,7 @@ impl Sweep {
                     let r = closed_loop::simulate(
                         &c.scenario,
                         &scene,
-                        RunOptions {
-                            mode: c.mode,
-                            ideal: self.ideal,
-                            seed: id.seed,
-                        },
+                        RunOptions::simulation(c.mode, self.ideal, id.seed),
                         evaluator,
                         &mut |_| {},
                     )?;
@@ -356,6 +432,9 @@ impl Sweep {
                     m["config"] = id.config.into();
                     for (f, v) in &c.fields {
                         m[f.as_str()] = serde_json::Value::String(v.to_string());
+                    }
+                    if let Some(case) = &c.case {
+                        m["case"] = case.as_str().into();
                     }
                     std::fs::create_dir_all(&dir).map_err(|source| EngineError::Write {
                         path: dir.clone(),
@@ -461,7 +540,7 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
     }
     let label_cols: Vec<String> = cols
         .iter()
-        .filter(|c| c.contains('.') || c.as_str() == "mode" || c.as_str() == "scenario")
+        .filter(|c| c.contains('.') || ["mode", "scenario", "case"].contains(&c.as_str()))
         .cloned()
         .collect();
     let mut summary = Vec::new();
@@ -484,6 +563,21 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
             row.insert(format!("{m}_mean"), format!("{mean:.6}"));
             row.insert(format!("{m}_sd"), format!("{sd:.6}"));
         }
+        // Safety at a glance: the worst run's violated cells and how the runs ended.
+        let worst = rs
+            .iter()
+            .filter_map(|r| r["true_constraint_violations"].as_u64())
+            .max();
+        row.insert(
+            "true_constraint_violations_max".into(),
+            worst.map(|w| w.to_string()).unwrap_or_default(),
+        );
+        let mut stops: BTreeMap<String, usize> = BTreeMap::new();
+        for r in rs {
+            *stops.entry(r["stop_reason"].as_str().unwrap_or("?").to_string()).or_default() += 1;
+        }
+        let stops: Vec<String> = stops.iter().map(|(k, n)| format!("{k}:{n}")).collect();
+        row.insert("stop_reasons".into(), stops.join(" "));
         summary.push(row);
     }
     write_table(&out.join("summary.csv"), &summary)?;
@@ -557,6 +651,36 @@ mod tests {
         assert_eq!(s.configs.last().unwrap().scenario.file.plant.debris_loss_per_shot, 0.02);
         let shards: Vec<usize> = (0..3).map(|i| s.shard(i, 3).len()).collect();
         assert_eq!(shards, vec![8, 8, 8]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn cases_run_one_at_a_time_on_every_scenario_and_are_named() {
+        let dir = std::env::temp_dir().join(format!("rats-sweep-cases-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = write(
+            &dir,
+            "scenarios = [\"square_well\", \"subsurface_sphere\"]\nseeds = [1, 2]\n\
+             [[cases]]\nname = \"default\"\n\
+             [[cases]]\nname = \"heat 2x\"\nset = { \"plant.heat_gain\" = 1.0 }\n\
+             [[cases]]\nname = \"no drift, no debris\"\nset = { \"plant.drift_sd_pct_per_min\" = 0.0, \"plant.debris_loss_per_shot\" = 0.0 }\n",
+        );
+        let s = Sweep::from_path(&p).unwrap();
+        assert_eq!((s.configs.len(), s.runs().len()), (2 * 3, 12));
+        let c = &s.configs[1];
+        assert_eq!((c.scenario.file.name.as_str(), c.case.as_deref()), ("square_well", Some("heat 2x")));
+        assert_eq!(c.scenario.file.plant.heat_gain, 1.0);
+        let last = s.configs.last().unwrap();
+        assert_eq!(last.scenario.file.name, "subsurface_sphere");
+        assert_eq!((last.scenario.file.plant.debris_loss_per_shot, last.scenario.file.plant.drift_sd_pct_per_min), (0.0, 0.0));
+        assert_eq!(s.configs[3].scenario.file.plant.heat_gain, crate::plant::PlantParams::default().heat_gain);
+        // Two cases of one name, or both `scenario` and `scenarios`, are errors naming the field.
+        let dup = write(&dir, "scenario = \"square_well\"\nseeds = [1]\n[[cases]]\nname = \"a\"\n[[cases]]\nname = \"a\"\n");
+        let e = Sweep::from_path(&dup).unwrap_err().to_string();
+        assert!(e.contains("cases[1].name"), "{e}");
+        let both = write(&dir, "scenario = \"square_well\"\nscenarios = [\"square_well\"]\nseeds = [1]\n");
+        let e = Sweep::from_path(&both).unwrap_err().to_string();
+        assert!(e.contains("scenarios"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -9,7 +9,8 @@ use crate::plant::PlantParams;
 use crate::rng::derive_seed;
 use crate::scenario::{Mode, Scenario};
 use crate::selfcal::SelfCal;
-use crate::uncertainty::RigEstimate;
+use crate::kernels::Robustness;
+use crate::uncertainty::{self, RigEstimate};
 
 /// What one run of the loop does, decided before its first scan.
 #[derive(Clone, Debug)]
@@ -118,6 +119,16 @@ impl LoopConfig {
         } else {
             RigEstimate::prior(&self.plant)
         }
+    }
+
+    /// What the planner plans with now: the rig estimate, the laser as the planner models
+    /// it (the estimate folded in where the loop calibrates itself), and the spread of the
+    /// robust samples.
+    pub fn knowledge(&self, cal: &SelfCal) -> (RigEstimate, Laser, Robustness) {
+        let est = self.estimate(cal);
+        let model_laser = est.laser(&self.laser, self.self_calibrate);
+        let robust = uncertainty::robustness(&self.plant, &self.laser, &est);
+        (est, model_laser, robust)
     }
 
     /// Where scan `k` sat over the tissue, as the loop estimates it (mm); `[0, 0]`

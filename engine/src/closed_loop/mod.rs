@@ -45,8 +45,9 @@ use crate::scenario::{Mode, Scenario};
 use crate::scene::Scene;
 use crate::selfcal::SelfCal;
 use crate::shot::Shot;
-use crate::uncertainty::{self, RigEstimate};
-use crate::world::{LoopEvent, World};
+use crate::uncertainty;
+use crate::lti::Laser;
+use crate::world::{LoopEvent, Scan, World};
 use belief::Belief;
 use config::LoopConfig;
 use frame::PlanningFrame;
@@ -165,41 +166,27 @@ pub fn run<W: World>(
 ) -> Result<RunResult, W::Error> {
     let t0 = Instant::now();
     let cfg = LoopConfig::new(scenario, *scene.grid(), opts);
-    let mut cal = SelfCal::new(&cfg.plant);
     let first = world.scan(&cfg.grid)?;
-    let mut frame = PlanningFrame::from_first_scan(&cfg, scenario, &first)?;
-    world.note(&frame.event())?;
-    let mut belief = Belief::from_first_scan(&cfg, &cal, &first);
-    let mut plan_scene = frame.scene(&cfg, &cal, &belief);
-    let mut stats = PlanStats::default();
-    let mut log = Executed::new(scene, world.truth().as_ref(), &belief);
+    let mut st = State::new(&cfg, scenario, scene, &first, world.truth().as_ref())?;
+    world.note(&st.frame.event())?;
     let (mut since_scan, mut rescan_before_stopping) = (0usize, false);
     let stop_reason = loop {
         if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping) {
             let scan = world.scan(&cfg.grid)?;
-            if cfg.self_calibrate {
-                cal.update(&belief.raw, &scan.surface, &log.since_scan, &cfg.laser, frame.noise_mm);
-            }
-            stats.rescans += 1;
-            frame.add_scan(&cfg, stats.rescans, &scan)?;
-            belief.rescan(&cfg, &cal, &scan);
-            plan_scene = frame.scene(&cfg, &cal, &belief);
-            log.since_scan.clear();
+            st.rescan(&cfg, &scan)?;
             (since_scan, rescan_before_stopping) = (0, false);
         }
-        let est = cfg.estimate(&cal);
-        let model_laser = est.laser(&cfg.laser, cfg.self_calibrate);
-        let robust = uncertainty::robustness(&cfg.plant, &cfg.laser, &est);
-        let planner = Planner::new(&plan_scene, &model_laser, &cfg.planner, evaluator).with_robustness(robust);
-        let uc = metrics::compute(&plan_scene, &belief.surface.z_mm).undercut_pct;
+        let (est, model_laser, robust) = cfg.knowledge(&st.cal);
+        let planner = Planner::new(&st.plan_scene, &model_laser, &cfg.planner, evaluator).with_robustness(robust);
+        let uc = metrics::compute(&st.plan_scene, &st.belief.surface.z_mm).undercut_pct;
         let plan = if uc <= cfg.stop_uc_pct {
             None
-        } else if log.shots.len() >= cfg.max_shots {
+        } else if st.log.shots.len() >= cfg.max_shots {
             break StopReason::ShotBudget;
         } else {
-            let plan = plan_with_retry(&cfg, &planner, &belief.surface, &mut stats);
+            let plan = plan_with_retry(&cfg, &planner, &st.belief.surface, &mut st.stats);
             world.note(&LoopEvent::Planned {
-                replan: stats.replans,
+                replan: st.stats.replans,
                 shots: plan.shots.len(),
                 belief_uc_pct: uc,
             })?;
@@ -217,43 +204,20 @@ pub fn run<W: World>(
                 StopReason::NoImprovingShot
             };
         };
-        let k = cfg.horizon.min(plan.shots.len()).min(cfg.max_shots - log.shots.len());
-        let (g, model) = (GridInfo::from(&cfg.grid), Model::from(&model_laser.lti));
+        let k = cfg.horizon.min(plan.shots.len()).min(cfg.max_shots - st.log.shots.len());
         for (k_in_plan, shot) in plan.shots[..k].iter().enumerate() {
             // The planner chose where the beam should land; the rig is commanded that
             // point less the estimated offset.
             let commanded = est.commanded(shot);
-            let delivery = world.fire(log.shots.len(), &commanded)?;
-            let before = belief.apply_shot(&g, &model, &KernelShot::of(shot, &model_laser)?);
+            let delivery = world.fire(st.log.shots.len(), &commanded)?;
             let truth = world.truth();
-            log.record(scene, commanded, delivery, truth.as_ref(), &belief.surface.z_mm);
-            log.note_violations(&before, &belief.surface.z_mm, &plan_scene.constraint);
+            st.record_shot(&cfg, scene, shot, &model_laser, commanded, delivery, truth.as_ref())?;
             since_scan += 1;
-            progress(Progress {
-                shots: log.shots.len(),
-                max_shots: cfg.max_shots,
-                replans: stats.replans,
-                belief_uc_pct: uc,
-                shot: &commanded,
-                delivery: delivery.as_ref(),
-                truth: truth.as_ref(),
-                belief: &belief.surface,
-                history: log.history.last().expect("just recorded"),
-                first_of_plan: k_in_plan == 0,
-            });
+            progress(st.progress(&cfg, uc, k_in_plan == 0, delivery.as_ref(), truth.as_ref()));
         }
     };
-    let end = Ending {
-        stop_reason,
-        stats,
-        plan_scene,
-        belief,
-        estimate: cfg.estimate(&cal),
-        calibration_steps: cal.steps.clone(),
-        final_surface: world.truth(),
-        rig_truth: world.rig_truth(),
-    };
-    Ok(log.into_result(&cfg, scene, end, t0))
+    let (truth, rig_truth) = (world.truth(), world.rig_truth());
+    Ok(st.finish(&cfg, scene, stop_reason, truth, rig_truth, t0))
 }
 
 /// One tree from `surface`; when it finds no improving shot and `planner.stall_growth` is
@@ -274,6 +238,18 @@ fn plan_with_retry(cfg: &LoopConfig, planner: &Planner, surface: &Heightfield, s
     plan
 }
 
+/// What the loop holds between its steps: what it has learned of the rig, the planning
+/// frame, the belief and the scene it plans on, its counts, and what it executed.
+struct State {
+    cal: SelfCal,
+    frame: PlanningFrame,
+    belief: Belief,
+    /// The scene the planner plans on now ([`PlanningFrame::scene`]).
+    plan_scene: Scene,
+    stats: PlanStats,
+    log: Executed,
+}
+
 /// What the loop executed: the shots, what reached the tissue, the volumes after each.
 struct Executed {
     /// The shots as commanded.
@@ -287,88 +263,140 @@ struct Executed {
     violated: Vec<bool>,
 }
 
-/// How a run ended, and what the loop held then.
-struct Ending {
-    stop_reason: StopReason,
-    stats: PlanStats,
-    plan_scene: Scene,
-    belief: Belief,
-    estimate: RigEstimate,
-    calibration_steps: Vec<crate::selfcal::StepFit>,
-    final_surface: Option<Heightfield>,
-    rig_truth: Option<crate::world::RigTruth>,
-}
-
-impl Executed {
-    fn new(scene: &Scene, truth: Option<&Heightfield>, belief: &Belief) -> Self {
-        Executed {
+impl State {
+    /// The state after the first scan.
+    fn new(cfg: &LoopConfig, scenario: &Scenario, scene: &Scene, first: &Scan, truth: Option<&Heightfield>) -> Result<Self> {
+        let cal = SelfCal::new(&cfg.plant);
+        let frame = PlanningFrame::from_first_scan(cfg, scenario, first)?;
+        let belief = Belief::from_first_scan(cfg, &cal, first);
+        let plan_scene = frame.scene(cfg, &cal, &belief);
+        let log = Executed {
             shots: Vec::new(),
             since_scan: Vec::new(),
             deliveries: Vec::new(),
             history: vec![history_row(scene, 0, truth, &belief.surface.z_mm)],
             violated: vec![false; belief.surface.z_mm.len()],
-        }
+        };
+        Ok(State {
+            cal,
+            frame,
+            belief,
+            plan_scene,
+            stats: PlanStats::default(),
+            log,
+        })
     }
 
-    /// Records a shot fired as `commanded`, and the volumes after it (`belief`: the
-    /// planner's heights after it).
-    fn record(
+    /// A rescan: the self-calibration learns from it, later OCT scans are segmented, the
+    /// belief and the planning scene follow it.
+    fn rescan(&mut self, cfg: &LoopConfig, scan: &Scan) -> Result<()> {
+        if cfg.self_calibrate {
+            self.cal
+                .update(&self.belief.raw, &scan.surface, &self.log.since_scan, &cfg.laser, self.frame.noise_mm);
+        }
+        self.stats.rescans += 1;
+        self.frame.add_scan(cfg, self.stats.rescans, scan)?;
+        self.belief.rescan(cfg, &self.cal, scan);
+        self.plan_scene = self.frame.scene(cfg, &self.cal, &self.belief);
+        self.log.since_scan.clear();
+        Ok(())
+    }
+
+    /// Records `shot` (planned, with the planner's `model_laser`), fired as `commanded`:
+    /// the belief follows the model's prediction of it.
+    #[allow(clippy::too_many_arguments)]
+    fn record_shot(
         &mut self,
+        cfg: &LoopConfig,
         scene: &Scene,
+        shot: &Shot,
+        model_laser: &Laser,
         commanded: Shot,
         delivery: Option<Delivery>,
         truth: Option<&Heightfield>,
-        belief: &[f32],
-    ) {
-        self.shots.push(commanded);
-        self.since_scan.push(commanded);
-        self.deliveries.extend(delivery);
-        self.history.push(history_row(scene, self.shots.len(), truth, belief));
+    ) -> Result<()> {
+        let (g, model) = (GridInfo::from(&cfg.grid), Model::from(&model_laser.lti));
+        let before = self.belief.apply_shot(&g, &model, &KernelShot::of(shot, model_laser)?);
+        let after = &self.belief.surface.z_mm;
+        for (i, ((&b, &a), &c)) in before.iter().zip(after).zip(&self.plan_scene.constraint).enumerate() {
+            if a < b && a < c {
+                self.log.violated[i] = true;
+            }
+        }
+        let log = &mut self.log;
+        log.shots.push(commanded);
+        log.since_scan.push(commanded);
+        log.deliveries.extend(delivery);
+        log.history.push(history_row(scene, log.shots.len(), truth, after));
+        Ok(())
     }
 
-    /// Marks the cells a shot lowered (`before` → `after`) below `constraint`.
-    fn note_violations(&mut self, before: &[f32], after: &[f32], constraint: &[f32]) {
-        for (i, ((&b, &a), &c)) in before.iter().zip(after).zip(constraint).enumerate() {
-            if a < b && a < c {
-                self.violated[i] = true;
-            }
+    /// The progress report after the latest shot.
+    fn progress<'a>(
+        &'a self,
+        cfg: &LoopConfig,
+        belief_uc_pct: f64,
+        first_of_plan: bool,
+        delivery: Option<&'a Delivery>,
+        truth: Option<&'a Heightfield>,
+    ) -> Progress<'a> {
+        Progress {
+            shots: self.log.shots.len(),
+            max_shots: cfg.max_shots,
+            replans: self.stats.replans,
+            belief_uc_pct,
+            shot: self.log.shots.last().expect("a shot was recorded"),
+            delivery,
+            truth,
+            belief: &self.belief.surface,
+            history: self.log.history.last().expect("a shot was recorded"),
+            first_of_plan,
         }
     }
 
-    fn into_result(self, cfg: &LoopConfig, scene: &Scene, end: Ending, t0: Instant) -> RunResult {
-        let predicted = metrics::compute(scene, &end.belief.surface.z_mm);
-        let robust = uncertainty::robustness(&cfg.plant, &cfg.laser, &end.estimate);
+    /// The run's result.
+    fn finish(
+        self,
+        cfg: &LoopConfig,
+        scene: &Scene,
+        stop_reason: StopReason,
+        final_surface: Option<Heightfield>,
+        rig_truth: Option<crate::world::RigTruth>,
+        t0: Instant,
+    ) -> RunResult {
+        let estimate = cfg.estimate(&self.cal);
+        let predicted = metrics::compute(scene, &self.belief.surface.z_mm);
+        let robust = uncertainty::robustness(&cfg.plant, &cfg.laser, &estimate);
         let lateral_mm = uncertainty::lateral_reach_mm(&robust);
         let lti = &cfg.laser.lti;
         let r_tool_mm =
             lti.radius_mm(lti.phi_j + (cfg.laser.energy_ceiling_j() - lti.phi_j) / cfg.planner.energy_steps as f64);
-        let s = end.stats;
+        let (s, log) = (self.stats, self.log);
         RunResult {
-            metrics: end
-                .final_surface
+            metrics: final_surface
                 .as_ref()
                 .map(|t| metrics::compute(scene, &t.z_mm))
                 .unwrap_or(predicted),
-            metrics_from_truth: end.final_surface.is_some(),
+            metrics_from_truth: final_surface.is_some(),
             predicted,
-            predicted_violations: self.violated.iter().filter(|&&v| v).count(),
-            plan_scene: end.plan_scene,
-            shots: self.shots,
-            deliveries: self.deliveries,
-            history: self.history,
+            predicted_violations: log.violated.iter().filter(|&&v| v).count(),
+            plan_scene: self.plan_scene,
+            shots: log.shots,
+            deliveries: log.deliveries,
+            history: log.history,
             replans: s.replans,
             rescans: s.rescans,
-            stop_reason: end.stop_reason,
+            stop_reason,
             evaluations: s.evaluations,
             sample_evaluations: s.sample_evaluations,
             rejected: s.rejected,
             plan_s: s.plan_s,
             wall_s: t0.elapsed().as_secs_f64(),
-            final_surface: end.final_surface,
-            belief: end.belief.surface,
-            estimate: end.estimate,
-            rig_truth: end.rig_truth,
-            calibration_steps: end.calibration_steps,
+            final_surface,
+            belief: self.belief.surface,
+            estimate,
+            rig_truth,
+            calibration_steps: self.cal.steps,
             iou_ceiling: metrics::iou_ceiling(scene, r_tool_mm, lateral_mm),
             final_lateral_uncertainty_mm: lateral_mm,
         }

@@ -19,6 +19,7 @@ mod recording;
 mod rig_cmd;
 mod run_cmd;
 mod scan_cmd;
+mod set_arg;
 mod sweep_cmd;
 mod table3_cmd;
 

@@ -28,19 +28,22 @@ pub struct PlanArgs {
     /// Also write the executable plan file (for `rats execute`).
     #[arg(long, value_name = "PLAN.json")]
     out: Option<PathBuf>,
+    #[command(flatten)]
+    set: crate::set_arg::SetArgs,
 }
 
 /// `rats plan`.
 pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let name = a.scenario.as_deref().unwrap_or("square_well");
-    let sc = Scenario::resolve(name)?;
+    let sc = Scenario::resolve_with(name, &a.set.set)?;
     let backend = backend::open(a.backend)?;
     let scene = sc.build_scene(a.seed)?;
     let laser = sc.laser();
     let evaluator = backend.evaluator();
     // A plan file is executed open loop, with no rescan to correct it: with
     // `[constraint] plant_allowance` it is planned against the constraint made safe for
-    // the plant's worst case, as the closed loop plans; the file says which.
+    // its rig model's worst case (`[rig_model]`), as the closed loop plans; the file says
+    // which.
     let robust = a.out.is_some() && sc.file.constraint.allowance(false);
     let mut plan_scene = scene.clone();
     if robust {
@@ -49,7 +52,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
             scene.grid(),
             &scene.constraint,
             &scene.z0.z_mm,
-            &opts.plant_params(&sc),
+            &opts.rig_model(&sc),
             &laser,
         );
     }

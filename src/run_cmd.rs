@@ -53,6 +53,8 @@ pub struct RunArgs {
     /// the scenario's own `[planner]` fields still apply on top.
     #[arg(long, value_name = "NAME")]
     preset: Option<String>,
+    #[command(flatten)]
+    set: crate::set_arg::SetArgs,
     /// Output folder (metrics.json, shots.csv, progress.csv, surfaces, report.png).
     /// Default: rats-out/<scenario>-<mode>-seed<N>[-<rig>].
     #[arg(long)]
@@ -101,6 +103,7 @@ pub fn cmd_run(a: RunArgs) -> Result<()> {
         .preset
         .iter()
         .map(|p| ("planner.preset".to_string(), toml::Value::String(p.clone())))
+        .chain(a.set.set.iter().cloned())
         .collect();
     let sc = Scenario::resolve_with(a.scenario.as_deref().unwrap_or("square_well"), &overrides)?;
     let mode = ModeArg::or_scenario(a.mode, &sc);

@@ -29,6 +29,9 @@ pub struct SweepArgs {
     /// Evaluation backend.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: BackendArg,
+    /// Overrides applied on top of every configuration of the sweep.
+    #[command(flatten)]
+    set: crate::set_arg::SetArgs,
 }
 
 #[derive(Subcommand)]
@@ -53,7 +56,7 @@ pub fn cmd_sweep(a: SweepArgs) -> Result<()> {
     let out = a.out.context("rats sweep: --out DIR is required")?;
     let (i, n) = a.shard.as_deref().map(parse_shard).transpose()?.unwrap_or((0, 1));
     let backend = backend::open(a.backend)?;
-    let sweep = Sweep::from_path(&file)?;
+    let sweep = Sweep::from_path_with(&file, &a.set.set)?;
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     sweep.write_design(&out)?;
     let ids = sweep.shard(i, n);

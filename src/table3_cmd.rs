@@ -23,6 +23,9 @@ pub struct Table3Args {
     /// Evaluation backend.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: BackendArg,
+    /// Overrides applied on top of every run of the table.
+    #[command(flatten)]
+    set: crate::set_arg::SetArgs,
 }
 
 /// `rats table3`.
@@ -31,7 +34,7 @@ pub fn cmd_table3(a: Table3Args) -> Result<()> {
         bail!("--seeds {}: must be in [1, 1000]", a.seeds);
     }
     let text = table3::sweep_text(a.seeds);
-    let sweep = Sweep::from_text(&text, "<rats table3>", Path::new("scenarios"))?;
+    let sweep = Sweep::from_text_with(&text, "<rats table3>", Path::new("scenarios"), &a.set.set)?;
     let out = &a.out;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     std::fs::write(out.join("sweep.toml"), &text)
@@ -40,8 +43,9 @@ pub fn cmd_table3(a: Table3Args) -> Result<()> {
     let backend = backend::open(a.backend)?;
     let ids = sweep.runs();
     eprintln!(
-        "table3: square_well, {} presets × 2 modes × {} seeds = {} runs in {}",
-        table3::PRESETS.len(),
+        "table3: square_well, {} cases × {} stop values × 2 modes × {} seeds = {} runs in {}",
+        table3::CASES.len(),
+        table3::STOPS.len(),
         a.seeds,
         ids.len(),
         out.display()
@@ -66,8 +70,9 @@ pub fn cmd_table3(a: Table3Args) -> Result<()> {
     let mut lines = paired.lines();
     let head: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |name: &str| head.iter().position(|h| *h == name);
-    if let (Some(p), Some(m), Some(lo), Some(hi)) = (
-        col("planner.preset"),
+    if let (Some(c), Some(st), Some(m), Some(lo), Some(hi)) = (
+        col("case"),
+        col("run.stop_uc_pct"),
         col("iou_diff_mean"),
         col("iou_diff_ci_lo"),
         col("iou_diff_ci_hi"),
@@ -76,8 +81,9 @@ pub fn cmd_table3(a: Table3Args) -> Result<()> {
             let f: Vec<&str> = l.split(',').collect();
             let get = |i: usize| f.get(i).copied().unwrap_or_default();
             println!(
-                "feedback − feedforward IoU ({}), paired by seed: {} [95 % CI {}, {}]",
-                get(p).trim_matches('"'),
+                "feedback − feedforward IoU ({}, stop {} %), paired by seed: {} [95 % CI {}, {}]",
+                get(c).trim_matches('"'),
+                get(st).trim_matches('"'),
                 get(m),
                 get(lo),
                 get(hi)

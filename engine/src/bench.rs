@@ -93,15 +93,15 @@ impl BatchBench {
         }
     }
 
-    /// The robust spread of the default plant before any estimate, with `samples`
+    /// The robust spread of the default rig model before any estimate, with `samples`
     /// samples per candidate (the benchmark of robust evaluation).
     pub fn default_robustness(&self, samples: u32) -> Robustness {
-        let plant = crate::plant::PlantParams::default();
-        let est = crate::uncertainty::RigEstimate::prior(&plant);
+        let rig = crate::rig_model::RigModel::default();
+        let est = crate::uncertainty::RigEstimate::prior(&rig);
         Robustness {
             samples,
             inflation: 1.7,
-            ..crate::uncertainty::robustness(&plant, &self.scenario.laser(), &est)
+            ..crate::uncertainty::robustness(&rig, &self.scenario.laser(), &est)
         }
     }
 

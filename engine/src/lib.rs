@@ -1,3 +1,4 @@
+#![recursion_limit = "256"]
 //! RATS engine: laser–tissue model, sampling-based MPC planner and closed-loop
 //! simulation of OCT-guided robotic laser resection. Conventions (the project's `SPEC.md`,
 //! in the `shared/` folder beside the repository): tissue frame z up, millimetres,
@@ -63,6 +64,7 @@ pub mod plant_world;
 mod proptests;
 pub mod report;
 pub mod rig;
+pub mod rig_model;
 pub mod rng;
 pub mod scenario;
 pub mod scene;

@@ -36,7 +36,7 @@ use crate::closed_loop::{self, RunOptions};
 use crate::error::{EngineError, Result};
 use crate::planner::Evaluator;
 use crate::rng::rng_for;
-use crate::scenario::{Mode, Scenario, ScenarioSource};
+use crate::scenario::{Mode, Override, Scenario, ScenarioSource};
 use rand::Rng as _;
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -74,6 +74,8 @@ struct CaseSpec {
     name: String,
     #[serde(default)]
     set: BTreeMap<String, toml::Value>,
+    /// The ideal plant for this case (default: the sweep's `ideal`).
+    ideal: Option<bool>,
 }
 
 #[derive(Deserialize)]
@@ -104,6 +106,8 @@ pub struct Config {
     pub mode: Mode,
     /// The named case (`[[cases]]`) it belongs to, if any.
     pub case: Option<String>,
+    /// Its runs simulate the ideal plant.
+    pub ideal: bool,
     /// The scenario with the overrides applied (validated).
     pub scenario: Scenario,
 }
@@ -136,14 +140,24 @@ impl Sweep {
     /// Reads and validates a sweep file: every configuration's scenario is built and
     /// checked before any run starts.
     pub fn from_path(path: &Path) -> Result<Self> {
+        Self::from_path_with(path, &[])
+    }
+
+    /// [`Sweep::from_path`] with `overrides` on top of every configuration (`--set`).
+    pub fn from_path_with(path: &Path, overrides: &[Override]) -> Result<Self> {
         let text = crate::input::read_text(path, crate::input::MAX_CONFIG_BYTES, "a sweep file")?;
         let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        Self::from_text(&text, &path.display().to_string(), &base_dir)
+        Self::from_text_with(&text, &path.display().to_string(), &base_dir, overrides)
     }
 
     /// [`Sweep::from_path`] on a sweep's text: `src` names it in errors, `base_dir` is the
     /// folder its `scenario` path resolves against.
     pub fn from_text(text: &str, src: &str, base_dir: &Path) -> Result<Self> {
+        Self::from_text_with(text, src, base_dir, &[])
+    }
+
+    /// [`Sweep::from_text`] with `overrides` on top of every configuration.
+    pub fn from_text_with(text: &str, src: &str, base_dir: &Path, overrides: &[Override]) -> Result<Self> {
         let src = src.to_string();
         let parse = |m: String| EngineError::ParseScenario {
             path: src.clone(),
@@ -307,20 +321,27 @@ impl Sweep {
             f.modes.iter().map(|m| Some(*m)).collect()
         };
         // Each named case's fields on top of every design point.
-        let cases: Vec<(Option<String>, Vec<(String, toml::Value)>)> = if f.cases.is_empty() {
-            vec![(None, Vec::new())]
+        type Case = (Option<String>, Vec<(String, toml::Value)>, bool);
+        let cases: Vec<Case> = if f.cases.is_empty() {
+            vec![(None, Vec::new(), f.ideal)]
         } else {
             f.cases
                 .iter()
-                .map(|c| (Some(c.name.clone()), c.set.iter().map(|(k, v)| (k.clone(), v.clone())).collect()))
+                .map(|c| {
+                    (
+                        Some(c.name.clone()),
+                        c.set.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+                        c.ideal.unwrap_or(f.ideal),
+                    )
+                })
                 .collect()
         };
         let mut configs = Vec::new();
         for base in &bases {
-            for (case, set) in &cases {
+            for (case, set, ideal) in &cases {
                 for p in &points {
                     let fields = [p.clone(), set.clone()].concat();
-                    let scenario = base.build(&fields)?;
+                    let scenario = base.build(&[fields.clone(), overrides.to_vec()].concat())?;
                     scenario.build_scene(seeds[0])?;
                     for m in &modes {
                         let mode = m.unwrap_or(scenario.file.run.mode);
@@ -328,6 +349,7 @@ impl Sweep {
                             fields: fields.clone(),
                             mode,
                             case: case.clone(),
+                            ideal: *ideal,
                             scenario: scenario.clone(),
                         });
                     }
@@ -374,7 +396,7 @@ impl Sweep {
                     .iter()
                     .map(|(f, v)| (f.clone(), serde_json::Value::String(v.to_string())))
                     .collect();
-                serde_json::json!({"config": k, "scenario": c.scenario.file.name, "case": c.case, "mode": c.mode.to_string(), "fields": fields})
+                serde_json::json!({"config": k, "scenario": c.scenario.file.name, "case": c.case, "ideal": c.ideal, "mode": c.mode.to_string(), "fields": fields})
             })
             .collect();
         let v = serde_json::json!({"columns": self.columns, "seeds": self.seeds, "ideal": self.ideal, "configs": configs, "runs": self.runs().len()});
@@ -416,7 +438,7 @@ impl Sweep {
                     let r = closed_loop::simulate(
                         &c.scenario,
                         &scene,
-                        RunOptions::simulation(c.mode, self.ideal, id.seed),
+                        RunOptions::simulation(c.mode, c.ideal, id.seed),
                         evaluator,
                         &mut |_| {},
                     )?;
@@ -424,7 +446,7 @@ impl Sweep {
                         &c.scenario.file.name,
                         c.mode,
                         id.seed,
-                        self.ideal,
+                        c.ideal,
                         evaluator.name(),
                         scene.grid(),
                     );
@@ -540,7 +562,7 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
     }
     let label_cols: Vec<String> = cols
         .iter()
-        .filter(|c| c.contains('.') || ["mode", "scenario", "case"].contains(&c.as_str()))
+        .filter(|c| c.contains('.') || ["mode", "scenario", "case", "ideal"].contains(&c.as_str()))
         .cloned()
         .collect();
     let mut summary = Vec::new();

@@ -1,16 +1,17 @@
 //! What the closed loop knows about the rig, and the spread of the robust planner's
 //! perturbation samples that follows from it.
 //!
-//! The loop's model of the rig is the scenario's `[plant]` (the rig's specified
-//! variability: Table I energy noise, Table II shape spread, per-shot pointing jitter,
-//! window debris) plus what it has learned from its own scans ([`RigEstimate`]): the
-//! session's pointing offset and the delivered energy's scale, each with its sd. Before
-//! the first estimate the offset is known only by its magnitude (`plant.pointing_mm`) in
-//! an unknown direction: the samples put it on a ring.
+//! The loop's model of the rig is the scenario's `[rig_model]` ([`RigModel`]: Table I
+//! energy noise, Table II shape spread, the calibration and repositioning errors, per-shot
+//! pointing jitter, stated bounds for debris, heat and drift), never the plant's own
+//! settings, plus what it has learned from its own scans ([`RigEstimate`]): the session's
+//! pointing offset and the delivered energy's scale, each with its sd. Before the first
+//! estimate the offset is known only by its magnitude (`rig_model.pointing_mm`) in an
+//! unknown direction: the samples put it on a ring.
 
 use crate::kernels::Robustness;
-use crate::lti::{Laser, TABLE_DUTY_PCT};
-use crate::plant::PlantParams;
+use crate::lti::Laser;
+use crate::rig_model::RigModel;
 use crate::shot::Shot;
 
 /// The loop's estimates of the rig (tissue frame of the planner).
@@ -43,23 +44,20 @@ pub struct RigEstimate {
 
 impl RigEstimate {
     /// What the loop knows before its first rescan: the offset's magnitude only; the
-    /// energy scale of the rig model (the window's mean transmission over a cleaning cycle)
-    /// with an sd of 5 % when the rig has any effect on the delivered energy (an
-    /// assumption: the model's own error), 0 for an ideal rig; the first scan placed within
-    /// the OCT's repositioning error.
-    pub fn prior(plant: &PlantParams) -> Self {
-        let [m, sd] = plant.reposition_mm;
-        let energy_effects = plant.energy_noise
-            || plant.debris_loss_per_shot > 0.0
-            || plant.rayleigh_range_mm > 0.0
-            || plant.drift_sd_pct_per_min > 0.0;
+    /// energy scale of the rig model (the window's mean transmission over a cleaning cycle
+    /// at the expected debris loss) with an sd of 5 % when the rig has any effect on the
+    /// delivered energy (an assumption: the model's own error), 0 for an exact rig; the
+    /// first scan placed within the OCT's repositioning error.
+    pub fn prior(rig: &RigModel) -> Self {
+        let [m, sd] = rig.reposition_mm;
+        let energy_sd = if rig.energy_effects() { 0.05 } else { 0.0 };
         RigEstimate {
             offset_mm: [0.0; 2],
             offset_sd_mm: None,
-            energy_scale: mean_transmission(plant),
-            energy_scale_sd: if energy_effects { 0.05 } else { 0.0 },
-            delivered_energy_scale: mean_transmission(plant),
-            delivered_energy_scale_sd: if energy_effects { 0.05 } else { 0.0 },
+            energy_scale: rig.mean_transmission(),
+            energy_scale_sd: energy_sd,
+            delivered_energy_scale: rig.mean_transmission(),
+            delivered_energy_scale_sd: energy_sd,
             shape_scale: [1.0; 3],
             shape_scale_sd: [0.0; 3],
             frame_sd_mm: ((m * m + sd * sd) / 2.0).sqrt(),
@@ -105,37 +103,6 @@ pub fn lateral_reach_mm(r: &Robustness) -> f64 {
     3.0 * r.lateral_sd_mm as f64 + r.ring_mm as f64 + 3.0 * r.ring_sd_mm as f64
 }
 
-/// The window's mean transmission over a cleaning cycle (`(1 - loss)^k`, `k = 0 …
-/// clean_every - 1`; the never-cleaned window of `clean_every = 0` counts one cycle of 5).
-pub fn mean_transmission(plant: &PlantParams) -> f64 {
-    let loss = plant.debris_loss_per_shot;
-    if loss <= 0.0 {
-        return 1.0;
-    }
-    let n = if plant.clean_every == 0 { 5 } else { plant.clean_every };
-    (0..n).map(|k| (1.0 - loss).powi(k as i32)).sum::<f64>() / n as f64
-}
-
-/// Relative sd of the window's transmission over a cleaning cycle (`(1 - loss)^k`,
-/// `k = 0 … clean_every - 1`); 0 when the window is never dirty.
-pub fn debris_cycle_sd(plant: &PlantParams) -> f64 {
-    let (loss, n) = (plant.debris_loss_per_shot, plant.clean_every);
-    if loss <= 0.0 || n <= 1 {
-        return 0.0;
-    }
-    let t: Vec<f64> = (0..n).map(|k| (1.0 - loss).powi(k as i32)).collect();
-    let mean = t.iter().sum::<f64>() / n as f64;
-    (t.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt() / mean
-}
-
-/// The largest relative sd of a shot's energy over Table I's duty cycles.
-pub fn shot_noise_rel(laser: &Laser) -> f64 {
-    TABLE_DUTY_PCT
-        .iter()
-        .filter_map(|&d| Some(laser.energy_sd_j(d) / laser.energy_from_duty(d).ok()?))
-        .fold(0.0, f64::max)
-}
-
 /// Lateral spreads below this (mm) are dropped from robust evaluation: a micrometre is a
 /// hundredth of a grid cell and far below the crater model's own error, while any spread
 /// at all makes every candidate cost `robust_samples` evaluations.
@@ -143,56 +110,48 @@ pub const NEGLIGIBLE_LATERAL_SD_MM: f64 = 1e-3;
 /// Relative energy (and shape) spreads below this are dropped, for the same reason.
 pub const NEGLIGIBLE_REL_SD: f64 = 1e-3;
 
-/// The perturbation spread of robust evaluation under the rig model `plant` and the
-/// estimates `est`. An ideal plant gives the nominal model (no spread), also after the
+/// The perturbation spread of robust evaluation under the rig model `rig` and the
+/// estimates `est`. An exact rig gives the nominal model (no spread), also after the
 /// loop has fitted its estimates (whose sds are then only the fit's rounding, well under
 /// [`NEGLIGIBLE_LATERAL_SD_MM`] and [`NEGLIGIBLE_REL_SD`]).
-pub fn robustness(plant: &PlantParams, laser: &Laser, est: &RigEstimate) -> Robustness {
+pub fn robustness(rig: &RigModel, laser: &Laser, est: &RigEstimate) -> Robustness {
     let keep = |v: f64, floor: f64| if v < floor { 0.0 } else { v };
-    let jitter = plant.pointing_jitter_mm;
+    let jitter = rig.pointing_jitter_mm;
     let (ring, ring_sd, offset_sd) = match est.offset_sd_mm {
-        None => (plant.pointing_mm[0], plant.pointing_mm[1], 0.0),
+        None => (rig.pointing_mm[0], rig.pointing_mm[1], 0.0),
         Some(sd) => (0.0, 0.0, sd),
     };
-    let has_offset = plant.pointing_mm != [0.0, 0.0];
+    let has_offset = rig.pointing_mm != [0.0, 0.0];
     let lateral = (jitter * jitter + offset_sd * offset_sd * has_offset as u8 as f64 + est.frame_sd_mm.powi(2)).sqrt();
-    let shot_noise = if plant.energy_noise { shot_noise_rel(laser) } else { 0.0 };
+    let shot_noise = rig.shot_noise_rel(laser);
     // How far the estimate moved from the rig model's own value counts as uncertainty too:
     // the fit reads a crater family unlike the model's as an energy scale (the default
     // plant's: ~0.8 against a true ~0.93 on subsurface_sphere), and a near-threshold
     // shot's depth hangs on it (`A (s E − φ)`), so the formal sd alone let such shots cut
     // 0.07–0.09 mm deeper than planned.
-    let gap = (est.energy_scale / mean_transmission(plant)).ln().abs();
+    let gap = (est.energy_scale / rig.mean_transmission()).ln().abs();
     // Power drift: bounded at `drift_max_pct`, taken as that bound's third as an sd (the
     // worst of the samples reaches about 3 sd).
-    let drift = if plant.drift_sd_pct_per_min > 0.0 {
-        plant.drift_max_pct / 300.0
-    } else {
-        0.0
-    };
+    let drift = rig.drift_max_pct / 300.0;
     let energy =
-        (est.energy_scale_sd.powi(2) + gap * gap + shot_noise.powi(2) + debris_cycle_sd(plant).powi(2) + drift * drift)
+        (est.energy_scale_sd.powi(2) + gap * gap + shot_noise.powi(2) + rig.debris_cycle_sd().powi(2) + drift * drift)
             .sqrt();
     let lti = &laser.lti;
-    let (a, s, p) = if plant.shape_spread {
-        (
-            plant.shape_sd[0] / lti.a_mm_per_j,
-            plant.shape_sd[1] / lti.sigma_mm,
-            plant.shape_sd[2],
-        )
-    } else {
-        (0.0, 0.0, 0.0)
-    };
+    let (a, s, p) = (
+        rig.shape_sd[0] / lti.a_mm_per_j,
+        rig.shape_sd[1] / lti.sigma_mm,
+        rig.shape_sd[2],
+    );
     // The learned depth and width scales' own uncertainty adds to the per-shot spread.
     // The learned shape gains' own sd adds to the per-shot spread; so does heat build-up,
-    // which deepens a crater by up to `heat_bound` (a share of A), taken as 3 sd like the
+    // which deepens a crater by up to `heat_depth_max` (a share of A), taken as 3 sd like the
     // drift: the worst-case allowance covered both, the samples must too.
     // P's spread is the rig model's relative one (Table II's sd over its P) about the
     // model's P: a learned P far below the nominal one (the tapered craters of the default
     // plant read P ≈ 0.8 against 12.7) must not be spread by the nominal P's sd (7.5), which
     // made every other sample a flat-topped crater of the full radius.
     let sd = est.shape_scale_sd;
-    let heat = plant.heat_bound() / 3.0;
+    let heat = rig.heat_depth_max / 3.0;
     let p_model = lti.p * est.shape_scale[2];
     let (a, s, p) = (
         a.hypot(sd[0]).hypot(heat),
@@ -223,8 +182,8 @@ mod tests {
     }
 
     #[test]
-    fn an_ideal_plant_gives_the_nominal_model_and_the_default_one_a_spread() {
-        let ideal = PlantParams::ideal();
+    fn an_exact_rig_gives_the_nominal_model_and_the_default_rig_model_a_spread() {
+        let ideal = RigModel::exact();
         assert!(robustness(&ideal, &laser(), &RigEstimate::prior(&ideal)).is_nominal());
         // After a fit on an ideal plant the estimates carry only the fit's rounding (seen
         // on subsurface_sphere --ideal: offset sd 2.4e-4 mm, energy scale sd 1.1e-4).
@@ -241,13 +200,14 @@ mod tests {
             ..fitted
         };
         assert_eq!(robustness(&ideal, &laser(), &unsure).energy_sd_rel, 0.02);
-        let p = PlantParams::default();
+        let p = RigModel::default();
         let r = robustness(&p, &laser(), &RigEstimate::prior(&p));
         assert!(!r.is_nominal());
         // Before the first estimate the offset is on a ring of the pointing magnitude.
         assert_eq!((r.ring_mm, r.ring_sd_mm), (0.161, 0.031));
-        // Debris 3 %/shot, cleaned every 5 shots: transmission 1 … 0.885, sd ≈ 4.3 %.
-        assert!((debris_cycle_sd(&p) - 0.043).abs() < 0.002, "{}", debris_cycle_sd(&p));
+        // Debris at its 5 %/shot bound, cleaned every 5 shots: transmission 1 … 0.815,
+        // sd ≈ 7.25 % of the mean 0.905.
+        assert!((p.debris_cycle_sd() - 0.0725).abs() < 0.001, "{}", p.debris_cycle_sd());
         let learned = RigEstimate {
             offset_sd_mm: Some(0.01),
             ..RigEstimate::prior(&p)
@@ -265,7 +225,7 @@ mod tests {
     /// model may be where the data are thin (near threshold).
     #[test]
     fn an_estimate_far_from_the_rig_model_widens_the_energy_spread_by_the_gap() {
-        let p = PlantParams::default();
+        let p = RigModel::default();
         let prior = RigEstimate::prior(&p);
         let at_prior = RigEstimate {
             energy_scale_sd: 1e-3,
@@ -288,7 +248,7 @@ mod tests {
     /// other sample of a P ≈ 0.8 model a flat-topped crater of the full radius).
     #[test]
     fn the_spread_of_p_follows_the_learned_p() {
-        let p = PlantParams::default();
+        let p = RigModel::default();
         let prior = RigEstimate::prior(&p);
         let nominal = robustness(&p, &laser(), &prior).p_sd as f64;
         assert!((nominal - p.shape_sd[2]).abs() < 1e-4, "{nominal}");

@@ -102,7 +102,9 @@ pub fn start_sim_with(
         rats_engine::rng::derive_seed(seed, "plant", 0),
     );
     rig.laser.exposure_s = sc.laser().exposure_s;
-    rig.laser.window_cleaning_every = sc.file.plant.clean_every as u32;
+    // The lab's procedure, as the rig model states it (the plant's window follows its own
+    // `[plant] clean_every`).
+    rig.laser.window_cleaning_every = sc.file.rig_model.clean_every as u32;
     let mut state = SimState::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
     state.structures = sc.structures(&scene.z0)?;
     let sim = SimRig::start_with(

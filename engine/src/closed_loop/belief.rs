@@ -75,6 +75,16 @@ impl Belief {
         self.below = below_of(&self.surface, &self.low);
     }
 
+    /// The scan's blind cells (`world::Scan::blind`) moved into the estimated truth frame
+    /// like the belief.
+    pub fn blind(&self, cfg: &LoopConfig, cal: &SelfCal, scan: &Scan) -> Vec<bool> {
+        let w: Vec<f32> = scan.blind.iter().map(|&b| b as u8 as f32).collect();
+        frame::values_to_truth(&cfg.grid, &w, cfg.latest_scan_position(cal))
+            .iter()
+            .map(|&v| v > 0.0)
+            .collect()
+    }
+
     /// Cuts the model's prediction of `shot` into the surface and the lower bound;
     /// returns the surface's heights before it.
     pub fn apply_shot(&mut self, g: &GridInfo, model: &Model, shot: &KernelShot) -> Vec<f32> {
@@ -128,7 +138,7 @@ mod tests {
             learn_rig: true,
         };
         let cfg = LoopConfig::new(&sc, *scene.grid(), opts);
-        let cal = SelfCal::new(&cfg.plant);
+        let cal = SelfCal::new(&cfg.rig);
         (cfg, cal, scene.z0)
     }
 

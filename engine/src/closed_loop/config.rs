@@ -5,7 +5,7 @@ use crate::heightfield::Grid;
 use crate::lti::Laser;
 use crate::oct::SegmentParams;
 use crate::planner::PlannerParams;
-use crate::plant::PlantParams;
+use crate::rig_model::RigModel;
 use crate::rng::derive_seed;
 use crate::scenario::{Mode, Scenario};
 use crate::selfcal::SelfCal;
@@ -21,9 +21,8 @@ pub struct LoopConfig {
     pub grid: Grid,
     /// The laser as commanded (Table I, the nominal crater model).
     pub laser: Laser,
-    /// The rig model the loop plans against: the scenario's `[plant]` (effective), or the
-    /// ideal plant.
-    pub plant: PlantParams,
+    /// The rig model the loop plans against ([`RunOptions::rig_model`]); never the plant.
+    pub rig: RigModel,
     /// The planner's settings.
     pub planner: PlannerParams,
     /// Self-calibration (`run.self_calibrate`): estimate the beam's offset, the energy
@@ -46,6 +45,10 @@ pub struct LoopConfig {
     pub max_shots: usize,
     /// Segment every later OCT scan too (`scan.resegment`).
     pub resegment: bool,
+    /// A learning loop keeps the allowance until its first calibrated rescan.
+    pub allowance_until_calibrated: bool,
+    /// Stop on a step the robust samples did not cover (`run.stop_on_model_mismatch`).
+    pub stop_on_model_mismatch: bool,
     /// Segmentation settings, but for the seed (see [`LoopConfig::segment_params`]).
     segment: SegmentParams,
 }
@@ -54,7 +57,7 @@ impl LoopConfig {
     /// The configuration of a run of `scenario` on `grid` with `opts`.
     pub fn new(scenario: &Scenario, grid: Grid, opts: RunOptions) -> Self {
         let f = &scenario.file;
-        let plant = opts.plant_params(scenario);
+        let rig = opts.rig_model(scenario);
         let self_calibrate = f.run.self_calibrate;
         let learns =
             opts.mode == Mode::Feedback && self_calibrate && f.planner.robust_samples > 1 && opts.learn_rig;
@@ -69,7 +72,7 @@ impl LoopConfig {
         let lateral_allowance_mm = if learns {
             0.0
         } else {
-            plant.reposition_mm[0] + 3.0 * plant.reposition_mm[1]
+            rig.reposition_mm[0] + 3.0 * rig.reposition_mm[1]
         };
         let horizon = match opts.mode {
             Mode::Feedforward => f.planner.horizon,
@@ -87,13 +90,17 @@ impl LoopConfig {
             stop_uc_pct: f.run.stop_uc_pct,
             max_shots: f.run.max_shots,
             resegment: f.scan.resegment,
+            allowance_until_calibrated: f.constraint.allowance_until_calibrated
+                && f.constraint.plant_allowance != Some(false)
+                && !opts.ideal,
+            stop_on_model_mismatch: f.run.stop_on_model_mismatch,
             segment: SegmentParams {
                 margin_mm: f.constraint.margin_mm,
                 lateral_allowance_mm,
                 shadow_bound: f.scan.shadow_bound,
                 ..Default::default()
             },
-            plant,
+            rig,
             opts,
         }
     }
@@ -101,6 +108,13 @@ impl LoopConfig {
     /// Feedback mode.
     pub fn feedback(&self) -> bool {
         self.opts.mode == Mode::Feedback
+    }
+
+    /// Whether the planner plans against the worst case now: always where the loop does
+    /// not learn the rig (unless the scenario says otherwise), and before its first
+    /// calibrated rescan where it does.
+    pub fn allowance_now(&self, cal: &SelfCal) -> bool {
+        self.allowance || (self.learns && self.allowance_until_calibrated && !cal.calibrated())
     }
 
     /// The settings that segment scan `k` (0: the first scan).
@@ -117,7 +131,7 @@ impl LoopConfig {
         if self.self_calibrate {
             cal.estimate()
         } else {
-            RigEstimate::prior(&self.plant)
+            RigEstimate::prior(&self.rig)
         }
     }
 
@@ -127,7 +141,11 @@ impl LoopConfig {
     pub fn knowledge(&self, cal: &SelfCal) -> (RigEstimate, Laser, Robustness) {
         let est = self.estimate(cal);
         let model_laser = est.laser(&self.laser, self.self_calibrate);
-        let robust = uncertainty::robustness(&self.plant, &self.laser, &est);
+        let robust = Robustness {
+            samples: self.planner.robust_samples as u32,
+            inflation: self.planner.robust_inflation as f32,
+            ..uncertainty::robustness(&self.rig, &self.laser, &est)
+        };
         (est, model_laser, robust)
     }
 

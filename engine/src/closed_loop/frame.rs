@@ -84,7 +84,7 @@ impl PlanningFrame {
             },
             later: Vec::new(),
             source,
-            noise_mm: cfg.plant.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 }),
+            noise_mm: cfg.rig.speckle_sd_mm.max(if from_scan { 0.01 } else { 0.0 }),
         })
     }
 
@@ -134,8 +134,8 @@ impl PlanningFrame {
             }
             a = a.max(s.allowance_mm as f32);
         }
-        let mut c = if cfg.allowance {
-            worst_case_constraint(grid, &base, &belief.surface.z_mm, &cfg.plant, &cfg.laser)
+        let mut c = if cfg.allowance_now(cal) {
+            worst_case_constraint(grid, &base, &belief.surface.z_mm, &cfg.rig, &cfg.laser)
         } else {
             base
         };
@@ -182,7 +182,7 @@ mod tests {
             f.event(),
             LoopEvent::Constraint { protected_cells, source: "declared structures on the first scan" } if protected_cells > 0
         ));
-        let cal = SelfCal::new(&cfg.plant);
+        let cal = SelfCal::new(&cfg.rig);
         let belief = Belief::from_first_scan(&cfg, &cal, &scan);
         let s = f.scene(&cfg, &cal, &belief);
         let g = scene.grid();
@@ -212,7 +212,7 @@ mod tests {
             constraint: later,
             allowance_mm: 0.04,
         });
-        let cal = SelfCal::new(&cfg.plant);
+        let cal = SelfCal::new(&cfg.rig);
         let mut belief = Belief::from_first_scan(&cfg, &cal, &scan);
         belief.below = vec![0.03; g.len()];
         let s = f.scene(&cfg, &cal, &belief);

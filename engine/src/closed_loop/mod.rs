@@ -28,7 +28,10 @@
 
 pub mod belief;
 pub mod config;
+#[cfg(test)]
+mod leak_tests;
 pub mod frame;
+pub mod mismatch;
 pub mod result;
 pub mod stats;
 
@@ -36,10 +39,11 @@ pub use result::{HistoryRow, RunResult, METRICS_SCHEMA};
 
 use crate::error::Result;
 use crate::heightfield::Heightfield;
-use crate::kernels::{GridInfo, KernelShot, Model};
+use crate::kernels::{GridInfo, KernelShot, Model, Robustness};
 use crate::metrics;
 use crate::planner::{Evaluator, Plan, Planner};
 use crate::plant::{Delivery, PlantParams};
+use crate::rig_model::RigModel;
 use crate::plant_world::PlantWorld;
 use crate::scenario::{Mode, Scenario};
 use crate::scene::Scene;
@@ -65,6 +69,9 @@ pub enum StopReason {
     NoImprovingShot,
     /// The shot budget was spent.
     ShotBudget,
+    /// A rescan showed the tissue cut clearly deeper than every robust sample of the
+    /// step's shots allowed: the rig is outside its model ([`mismatch`]).
+    ModelMismatch,
 }
 
 impl std::fmt::Display for StopReason {
@@ -73,6 +80,7 @@ impl std::fmt::Display for StopReason {
             StopReason::TargetReached => "target_reached",
             StopReason::NoImprovingShot => "no_improving_shot",
             StopReason::ShotBudget => "shot_budget",
+            StopReason::ModelMismatch => "model_mismatch",
         })
     }
 }
@@ -95,6 +103,16 @@ pub struct RunOptions {
 }
 
 impl RunOptions {
+    /// The rig model the loop plans against: the scenario's `[rig_model]`, or an exact rig
+    /// with `ideal` (the plant is then the planner's model, and the planner is told so).
+    pub fn rig_model(&self, sc: &Scenario) -> RigModel {
+        if self.ideal {
+            RigModel::exact()
+        } else {
+            sc.file.rig_model.clone()
+        }
+    }
+
     /// The options of a simulated run: the loop may learn the rig.
     pub fn simulation(mode: Mode, ideal: bool, seed: u64) -> Self {
         RunOptions {
@@ -173,8 +191,11 @@ pub fn run<W: World>(
     let stop_reason = loop {
         if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping) {
             let scan = world.scan(&cfg.grid)?;
-            st.rescan(&cfg, &scan)?;
+            let check = st.rescan(&cfg, &scan)?;
             (since_scan, rescan_before_stopping) = (0, false);
+            if cfg.stop_on_model_mismatch && check.mismatch() {
+                break StopReason::ModelMismatch;
+            }
         }
         let (est, model_laser, robust) = cfg.knowledge(&st.cal);
         let planner = Planner::new(&st.plan_scene, &model_laser, &cfg.planner, evaluator).with_robustness(robust);
@@ -211,7 +232,7 @@ pub fn run<W: World>(
             let commanded = est.commanded(shot);
             let delivery = world.fire(st.log.shots.len(), &commanded)?;
             let truth = world.truth();
-            st.record_shot(&cfg, scene, shot, &model_laser, commanded, delivery, truth.as_ref())?;
+            st.record_shot(&cfg, scene, (shot, &model_laser, robust), commanded, delivery, truth.as_ref())?;
             since_scan += 1;
             progress(st.progress(&cfg, uc, k_in_plan == 0, delivery.as_ref(), truth.as_ref()));
         }
@@ -248,6 +269,12 @@ struct State {
     plan_scene: Scene,
     stats: PlanStats,
     log: Executed,
+    /// The belief the current step (shots since the last scan) started from, and its
+    /// shots as planned: what the next rescan is checked against.
+    step_start: Heightfield,
+    step_shots: Vec<mismatch::PlannedShot>,
+    /// Every rescan's check.
+    checks: Vec<mismatch::StepCheck>,
 }
 
 /// What the loop executed: the shots, what reached the tissue, the volumes after each.
@@ -266,7 +293,7 @@ struct Executed {
 impl State {
     /// The state after the first scan.
     fn new(cfg: &LoopConfig, scenario: &Scenario, scene: &Scene, first: &Scan, truth: Option<&Heightfield>) -> Result<Self> {
-        let cal = SelfCal::new(&cfg.plant);
+        let cal = SelfCal::new(&cfg.rig);
         let frame = PlanningFrame::from_first_scan(cfg, scenario, first)?;
         let belief = Belief::from_first_scan(cfg, &cal, first);
         let plan_scene = frame.scene(cfg, &cal, &belief);
@@ -278,18 +305,22 @@ impl State {
             violated: vec![false; belief.surface.z_mm.len()],
         };
         Ok(State {
+            step_start: belief.surface.clone(),
             cal,
             frame,
             belief,
             plan_scene,
             stats: PlanStats::default(),
             log,
+            step_shots: Vec::new(),
+            checks: Vec::new(),
         })
     }
 
     /// A rescan: the self-calibration learns from it, later OCT scans are segmented, the
-    /// belief and the planning scene follow it.
-    fn rescan(&mut self, cfg: &LoopConfig, scan: &Scan) -> Result<()> {
+    /// belief and the planning scene follow it; returns how it compares with what the
+    /// step's robust samples allowed.
+    fn rescan(&mut self, cfg: &LoopConfig, scan: &Scan) -> Result<mismatch::StepCheck> {
         if cfg.self_calibrate {
             self.cal
                 .update(&self.belief.raw, &scan.surface, &self.log.since_scan, &cfg.laser, self.frame.noise_mm);
@@ -299,24 +330,42 @@ impl State {
         self.belief.rescan(cfg, &self.cal, scan);
         self.plan_scene = self.frame.scene(cfg, &self.cal, &self.belief);
         self.log.since_scan.clear();
-        Ok(())
+        let blind = self.belief.blind(cfg, &self.cal, scan);
+        let check = mismatch::check_step(
+            &self.step_start,
+            &self.belief.surface,
+            &blind,
+            &self.step_shots,
+            self.frame.noise_mm,
+        );
+        self.checks.push(check);
+        self.step_start = self.belief.surface.clone();
+        self.step_shots.clear();
+        Ok(check)
     }
 
-    /// Records `shot` (planned, with the planner's `model_laser`), fired as `commanded`:
-    /// the belief follows the model's prediction of it.
-    #[allow(clippy::too_many_arguments)]
+    /// Records `planned` (the shot, the laser as the planner modelled it and the robust
+    /// spread it was accepted under), fired as `commanded`: the belief follows the model's
+    /// prediction of it.
     fn record_shot(
         &mut self,
         cfg: &LoopConfig,
         scene: &Scene,
-        shot: &Shot,
-        model_laser: &Laser,
+        planned: (&Shot, &Laser, Robustness),
         commanded: Shot,
         delivery: Option<Delivery>,
         truth: Option<&Heightfield>,
     ) -> Result<()> {
+        let (shot, model_laser, robust) = planned;
         let (g, model) = (GridInfo::from(&cfg.grid), Model::from(&model_laser.lti));
-        let before = self.belief.apply_shot(&g, &model, &KernelShot::of(shot, model_laser)?);
+        let kshot = KernelShot::of(shot, model_laser)?;
+        self.step_shots.push(mismatch::PlannedShot {
+            shot: kshot,
+            model,
+            robust,
+            index: self.log.shots.len() as u32,
+        });
+        let before = self.belief.apply_shot(&g, &model, &kshot);
         let after = &self.belief.surface.z_mm;
         for (i, ((&b, &a), &c)) in before.iter().zip(after).zip(&self.plan_scene.constraint).enumerate() {
             if a < b && a < c {
@@ -366,7 +415,7 @@ impl State {
     ) -> RunResult {
         let estimate = cfg.estimate(&self.cal);
         let predicted = metrics::compute(scene, &self.belief.surface.z_mm);
-        let robust = uncertainty::robustness(&cfg.plant, &cfg.laser, &estimate);
+        let robust = uncertainty::robustness(&cfg.rig, &cfg.laser, &estimate);
         let lateral_mm = uncertainty::lateral_reach_mm(&robust);
         let lti = &cfg.laser.lti;
         let r_tool_mm =
@@ -397,6 +446,7 @@ impl State {
             estimate,
             rig_truth,
             calibration_steps: self.cal.steps,
+            step_checks: self.checks,
             iou_ceiling: metrics::iou_ceiling(scene, r_tool_mm, lateral_mm),
             final_lateral_uncertainty_mm: lateral_mm,
         }

@@ -85,6 +85,8 @@ pub struct RunResult {
     pub iou_ceiling: f64,
     /// That lateral uncertainty (mm).
     pub final_lateral_uncertainty_mm: f64,
+    /// Every rescan compared with what its step's robust samples allowed.
+    pub step_checks: Vec<crate::closed_loop::mismatch::StepCheck>,
 }
 
 impl RunResult {
@@ -141,6 +143,9 @@ impl RunResult {
             "calibration_steps": self.calibration_steps.len(),
             "iou_ceiling": self.iou_ceiling,
             "final_lateral_uncertainty_mm": self.final_lateral_uncertainty_mm,
+            "mismatched_steps": self.step_checks.iter().filter(|c| c.mismatch()).count(),
+            "worst_excess_mm": self.step_checks.iter().map(|c| c.worst_mm).fold(0.0, f64::max),
+            "worst_beyond_share": self.step_checks.iter().map(|c| c.beyond_cells as f64 / c.cut_cells.max(1) as f64).fold(0.0, f64::max),
             "evaluations": self.evaluations,
             "sample_evaluations": self.sample_evaluations,
             "rejected_candidates": self.rejected,

@@ -107,9 +107,9 @@ mod kernels {
         }
     }
 
-    /// The default plant's spread before any estimate, `samples` per candidate.
+    /// The default rig model's spread before any estimate, `samples` per candidate.
     pub(super) fn default_spread(samples: u32) -> Robustness {
-        let plant = crate::plant::PlantParams::default();
+        let plant = crate::rig_model::RigModel::default();
         let laser = crate::lti::Laser {
             lti: LtiParams::default(),
             exposure_s: 1.5,

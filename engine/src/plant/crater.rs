@@ -1,10 +1,11 @@
 //! The plant's crater shapes: one shot's crater as a function of the cross-beam offset.
 //!
 //! The default family, [`CraterFamily::Tapered`], is not the planner's super-Gaussian. At
-//! beam energy `E` (threshold `phi`), with `s = (phi/E)^2`:
+//! beam energy `E`, with the tissue's threshold `phi` (`plant.threshold_j`) and
+//! `s = (phi/E)^2`:
 //!
 //! ```text
-//! R(E) = R_hi (1 - s)                 radius where the depth reaches 0
+//! R(E) = R_hi (ln(E/phi) / ln(E_max/phi))^(1/(2 P_b))   edge: the beam's fluence = phi
 //! w(E) = w_hi + (1 - w_hi) s          share of R taken by the wall
 //! rho  = r_e / R(E)                   r_e: elliptical cross-beam radius, axes 1 ± e
 //! S    = (1 - f rho^2) * T(rho)       f: floor bowing (crater_floor)
@@ -14,15 +15,23 @@
 //! ```
 //!
 //! `E_cell` is the energy reaching that surface element (the beam's, less the incidence
-//! loss). The raised cosine rounds both the rim and the foot of the wall; the wall slopes
-//! over `w R`; at low energy (`s → 1`) the crater narrows and turns into a bowl, at high
-//! energy it is a wide flat floor with steep walls. This follows Table II: the fits at 30 %
-//! duty give P ≈ 3 and sigma ≈ 0.40 mm, at 50–90 % P ≈ 9–24 and sigma ≈ 0.49–0.54 mm; the
-//! shipped `R_hi, w_hi, f, A` were chosen so that super-Gaussian fits of these craters
-//! (with `fit::fit_crater`, as the paper fitted its own) land in those ranges; a test in
-//! `super::tests` checks it.
+//! loss). The raised cosine rounds both the rim and the foot of the wall; at low energy
+//! (`s → 1`) the crater turns into a bowl, at high energy it is a wide floor with steep
+//! walls. The radius is where a multimode beam's fluence profile (a super-Gaussian of
+//! sharpness `P_b`) falls to the threshold, so it narrows near threshold only slowly; the
+//! earlier law `R_hi (1 - s)` (`crater_radius_law = "quadratic"`) went to 0 there.
+//!
+//! Calibration (SPEC §3): the paper fitted its craters with P fixed at 12.727 and phi at
+//! 1.939 J (Table II's A and sigma columns). The shipped `R_hi = 0.74 mm, w_hi = 0.05,
+//! f = 0.25, A = 0.32 mm/J, P_b = 3, phi = 1.5 J` were chosen by a grid search over these
+//! six, fitting each nominal crater that way at 30, 50, 70 and 90 % duty and minimising
+//! the worst deviation from Table II's per-duty means in units of its sds (0.048 mm/J,
+//! 0.054 mm): the worst is 0.73 sd (A at 70 %, whose Table II mean 0.272 is the lowest).
+//! `phi = 1.5 J` is an assumption: the paper's 20 % duty shots (1.91 J) cut, so the
+//! tissue's threshold lies below them. `super::tests::
+//! fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts` checks all of it.
 
-use super::params::CraterFamily;
+use super::params::{CraterFamily, CraterRadiusLaw};
 use crate::lti::LtiParams;
 
 /// One shot's crater: the family and its (per-shot drawn) parameters.
@@ -38,6 +47,12 @@ pub struct CraterShape {
     pub wall: f64,
     /// `tapered`: floor bowing `f`.
     pub floor: f64,
+    /// `tapered`: how `R` grows with energy.
+    pub radius_law: CraterRadiusLaw,
+    /// `tapered`, `fluence` law: the beam profile's sharpness `P_b`.
+    pub edge_sharpness: f64,
+    /// `tapered`, `fluence` law: the energy at which `R = R_hi` (the laser's largest, J).
+    pub e_hi_j: f64,
     /// `model`: the super-Gaussian's parameters (phi included, for both families).
     pub lti: LtiParams,
     /// Footprint ellipticity `e` (axes `1 + e`, `1 - e`).
@@ -52,11 +67,29 @@ impl CraterShape {
         (e_j > self.lti.phi_j).then(|| (self.lti.phi_j / e_j).powi(2))
     }
 
+    /// `tapered`: the radius `R(E)` where the depth reaches 0 (mm), given `s = (phi/E)^2`.
+    ///
+    /// `fluence`: a multimode beam's fluence across the spot is close to a super-Gaussian
+    /// `F(r) = F0 exp(-(r/w)^(2 P_b))`; an element is cut where its fluence exceeds the
+    /// threshold, so the edge is at `F(R) = phi`: `R = w ln(E/phi)^(1/(2 P_b))`, written
+    /// with `R(E_max) = R_hi`. It narrows near threshold only as a power `1/(2 P_b)` of
+    /// `ln(E/phi)`, as the paper's 20 % duty shots, which cut, require.
+    fn radius_mm(&self, e_j: f64, s: f64) -> f64 {
+        match self.radius_law {
+            CraterRadiusLaw::Quadratic => self.radius_hi_mm * (1.0 - s),
+            CraterRadiusLaw::Fluence => {
+                let phi = self.lti.phi_j;
+                let hi = (self.e_hi_j.max(phi * 1.01) / phi).ln();
+                self.radius_hi_mm * ((e_j / phi).ln() / hi).powf(0.5 / self.edge_sharpness.max(0.1))
+            }
+        }
+    }
+
     /// The largest cross-beam distance (mm) at which a shot of beam energy `e_j` cuts.
     pub fn reach_mm(&self, e_j: f64) -> f64 {
         let Some(s) = self.s(e_j) else { return 0.0 };
         let r = match self.family {
-            CraterFamily::Tapered => self.radius_hi_mm * (1.0 - s),
+            CraterFamily::Tapered => self.radius_mm(e_j, s),
             CraterFamily::Model => self.lti.radius_mm(e_j),
         };
         r * (1.0 + self.ellipticity)
@@ -81,7 +114,7 @@ impl CraterShape {
         let phi = self.lti.phi_j;
         match self.family {
             CraterFamily::Tapered => {
-                let big_r = self.radius_hi_mm * (1.0 - s);
+                let big_r = self.radius_mm(e_beam_j, s);
                 let rho = r2.sqrt() / big_r;
                 if rho >= 1.0 {
                     return 0.0;
@@ -114,6 +147,9 @@ mod tests {
             radius_hi_mm: 0.75,
             wall: 0.2,
             floor: 0.1,
+            radius_law: CraterRadiusLaw::Quadratic,
+            edge_sharpness: 3.0,
+            e_hi_j: 11.05,
             lti: LtiParams::default(),
             ellipticity: 0.0,
             ellipse_angle_rad: 0.0,

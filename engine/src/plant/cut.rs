@@ -12,10 +12,30 @@
 //! overhanging rim is not represented: the column keeps its top, as an OCT would see it.
 //!
 //! With `incidence`, the energy reaching a surface element is the beam's times
-//! `|v · n|`, `n` the element's normal from central differences of the surface before
+//! `|v · n|` (`n` its unit normal): the fluence per unit *surface* area of a beam that
+//! crosses the element at that angle.
+//!
+//! **`normal_recession` (the default).** Steady-state ablation removes material along the
+//! element's normal, `d_n = A S (E |v·n| − φ)` (`S` the crater's profile). Moving every
+//! point of a locally planar surface by `d_n` along `n` gives the same plane as moving it
+//! by `d_n / |v·n|` along the beam, so the cut along the beam is
+//! `A S (E − φ / |v·n|)`: a vertical beam on a slope of angle θ lowers the heightfield by
+//! `A S (E − φ / cos θ)`, not `A S (E cos θ − φ)` — on a slope only the threshold's share
+//! is lost. The slope is the surface's own at the grid's resolution (one cell, the scan's
+//! lateral sampling): a wall does not tilt the floor beside it. One-sided differences are
+//! chosen per axis as the upwind (Godunov) scheme of the receding front chooses them: at a
+//! valley (backward slope below forward) the side that cuts less — a pit's bottom recedes
+//! no faster than its walls allow, so near-threshold shots do not drill one-cell pits —
+//! and at a ridge the slope in between that cuts most (the one facing the beam, if the
+//! ridge spans it). This is the level-set scheme for a front moving along its normal
+//! (Osher & Sethian 1988), taken dimension by dimension.
+//!
+//! **`cos_fluence` (earlier, kept for comparison).** The height falls by
+//! `A S (E |v·n| − φ)` along the beam, `n` from central differences of the surface before
 //! the shot over ±[`INCIDENCE_SCALE_MM`].
 
 use super::crater::CraterShape;
+use super::params::IncidenceLaw;
 use crate::heightfield::Heightfield;
 
 /// One shot as it reaches the tissue.
@@ -38,10 +58,12 @@ pub struct CutEffects {
     pub tilt_shift: bool,
     /// Energy falling with the cosine of the incidence angle.
     pub incidence: bool,
+    /// How the incidence cuts.
+    pub law: IncidenceLaw,
 }
 
-/// Half-width (mm) of the central differences that give a surface element's normal for
-/// the incidence loss: the radius of the 0.9 mm spot (SPEC §3). The heat of a 1.5 s
+/// `cos_fluence` only: half-width (mm) of the central differences that give a surface
+/// element's normal for the incidence loss: the radius of the 0.9 mm spot (SPEC §3). The heat of a 1.5 s
 /// exposure spreads over the thermal diffusion length `sqrt(4 α t)` ≈ 0.9 mm (soft tissue,
 /// α ≈ 1.4e-7 m²/s), so a feature much narrower than the spot neither gains nor loses
 /// energy by its own walls. Differences over one grid cell made one-cell pits drill
@@ -100,7 +122,23 @@ pub fn cut(surface: &mut Heightfield, beam: &Beam, shape: &CraterShape, fx: CutE
         v[0] * e1[1] - v[1] * e1[0],
     ];
     let hn = INCIDENCE_SCALE_MM.max(g.spacing_mm);
+    let h1 = g.spacing_mm;
     let sample = |x: f64, y: f64| before.sample(x, y) as f64;
+    // The beam-facing slope per axis (where n is along -v) and the upwind slope.
+    let facing = [v[0] / -vz, v[1] / -vz];
+    let upwind = |back: f64, fwd: f64, star: f64| {
+        if back <= fwd {
+            // Valley: the endpoint farther from the beam-facing slope (cuts less).
+            if (back - star).abs() >= (fwd - star).abs() {
+                back
+            } else {
+                fwd
+            }
+        } else {
+            // Ridge: the slope in [fwd, back] nearest the beam-facing one (cuts most).
+            star.clamp(fwd, back)
+        }
+    };
     // Depth along the beam of the original surface point above (x, y), at height z.
     let depth_at = |x: f64, y: f64, z: f64| {
         let w = [x - beam.aim_mm[0], y - beam.aim_mm[1], z - beam.aim_mm[2]];
@@ -109,15 +147,29 @@ pub fn cut(surface: &mut Heightfield, beam: &Beam, shape: &CraterShape, fx: CutE
         if ca * ca + cb * cb >= reach * reach {
             return 0.0;
         }
-        let cos_i = if fx.incidence {
-            let gx = (sample(x + hn, y) - sample(x - hn, y)) / (2.0 * hn);
-            let gy = (sample(x, y + hn) - sample(x, y - hn)) / (2.0 * hn);
-            let dot = (-v[0] * gx - v[1] * gy + v[2]) / (1.0 + gx * gx + gy * gy).sqrt();
-            dot.abs()
-        } else {
-            1.0
+        let (gx, gy) = match (fx.incidence, fx.law) {
+            (false, _) => return shape.depth_mm(ca, cb, e, e) * beam.depth_gain,
+            (true, IncidenceLaw::CosFluence) => (
+                (sample(x + hn, y) - sample(x - hn, y)) / (2.0 * hn),
+                (sample(x, y + hn) - sample(x, y - hn)) / (2.0 * hn),
+            ),
+            (true, IncidenceLaw::NormalRecession) => {
+                let c = sample(x, y);
+                (
+                    upwind((c - sample(x - h1, y)) / h1, (sample(x + h1, y) - c) / h1, facing[0]),
+                    upwind((c - sample(x, y - h1)) / h1, (sample(x, y + h1) - c) / h1, facing[1]),
+                )
+            }
         };
-        shape.depth_mm(ca, cb, e, e * cos_i) * beam.depth_gain
+        let cos_i = ((-v[0] * gx - v[1] * gy + v[2]) / (1.0 + gx * gx + gy * gy).sqrt()).abs();
+        match fx.law {
+            IncidenceLaw::CosFluence => shape.depth_mm(ca, cb, e, e * cos_i) * beam.depth_gain,
+            // Along the normal d_n; along the beam d_n / |v·n| (bounded: d_n is 0 unless
+            // E |v·n| > φ, so the quotient is below A S E).
+            IncidenceLaw::NormalRecession => {
+                shape.depth_mm(ca, cb, e, e * cos_i) / cos_i.max(1e-6) * beam.depth_gain
+            }
+        }
     };
     let mut changed = 0;
     for iy in iy0..=iy1.max(iy0) {

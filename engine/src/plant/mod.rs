@@ -53,11 +53,11 @@ pub mod cut;
 pub mod draws;
 mod params;
 
-pub use params::{Bias, CraterFamily, PlantParams};
+pub use params::{Bias, CraterFamily, CraterRadiusLaw, IncidenceLaw, PlantParams};
 
 use crate::error::Result;
 use crate::heightfield::Heightfield;
-use crate::lti::Laser;
+use crate::lti::{Laser, LtiParams};
 use crate::shot::Shot;
 use crater::CraterShape;
 use cut::{Beam, CutEffects};
@@ -187,10 +187,22 @@ impl Plant {
             radius_hi_mm: p.crater_radius_mm,
             wall: p.crater_wall,
             floor: p.crater_floor,
-            lti: self.laser.lti,
+            radius_law: p.crater_radius_law,
+            edge_sharpness: p.crater_edge_sharpness,
+            e_hi_j: self.laser.lti.e_max_j,
+            lti: match p.crater {
+                // The tissue's own threshold; the model family is the planner's.
+                CraterFamily::Tapered => LtiParams {
+                    phi_j: p.threshold_j,
+                    ..self.laser.lti
+                },
+                CraterFamily::Model => self.laser.lti,
+            },
             ellipticity: self.ellipse.0,
             ellipse_angle_rad: self.ellipse.1,
         };
+        s.radius_hi_mm *= p.crater_width_scale;
+        s.lti.sigma_mm *= p.crater_width_scale;
         if !p.shape_spread {
             return s;
         }
@@ -245,9 +257,9 @@ impl Plant {
         let duty = shot.duty_pct.clamp(0.0, 100.0);
         let mut e = if p.energy_noise {
             let mut d = Draws::new(self.seed, Stream::ShotEnergy, k);
-            (nominal_j + self.laser.energy_sd_j(duty) * d.normal()).max(0.0)
+            (nominal_j * p.energy_scale + self.laser.energy_sd_j(duty) * d.normal()).max(0.0)
         } else {
-            nominal_j
+            nominal_j * p.energy_scale
         };
         let mut d = Draws::new(self.seed, Stream::ShotPointing, k);
         let j = p.pointing_jitter_mm;
@@ -283,6 +295,7 @@ impl Plant {
         let fx = CutEffects {
             tilt_shift: p.tilt_shift,
             incidence: p.incidence,
+            law: p.incidence_law,
         };
         cut::cut(&mut self.surface, &beam, &shape, fx);
         if p.heat_gain > 0.0 {

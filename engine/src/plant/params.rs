@@ -31,6 +31,34 @@ pub enum CraterFamily {
     Model,
 }
 
+/// How the energy reaching a sloped surface element cuts it (`plant.incidence_law`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IncidenceLaw {
+    /// Steady-state ablation along the surface normal: the fluence per unit surface area
+    /// is `F |v·n|`, the element recedes along `n` by `A (E |v·n| − φ)`, which is
+    /// `A (E − φ / |v·n|)` along the beam; the slope is the surface's own at the grid's
+    /// resolution, with the upwind choice of a receding front (see [`super::cut`]).
+    #[default]
+    NormalRecession,
+    /// The earlier law, kept for comparison: the height falls by `A (E cos θ − φ)` along
+    /// the beam, the normal from central differences over ±0.45 mm.
+    CosFluence,
+}
+
+/// How the tapered crater's radius grows with energy (`plant.crater_radius_law`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CraterRadiusLaw {
+    /// The edge is where the beam's own fluence profile, a super-Gaussian of sharpness
+    /// `crater_edge_sharpness`, falls to the threshold:
+    /// `R(E) = R_hi (ln(E/φ) / ln(E_max/φ))^(1 / (2 P_b))`.
+    #[default]
+    Fluence,
+    /// The earlier law, kept for comparison: `R(E) = R_hi (1 − (φ/E)²)`.
+    Quadratic,
+}
+
 /// Plant settings (scenario table `[plant]`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -45,8 +73,8 @@ pub struct PlantParams {
     pub shape_spread: bool,
     /// Shape sd `[A (mm/J), sigma (mm), P]` of the `model` family (Table II).
     pub shape_sd: [f64; 3],
-    /// `tapered`: the radius at high energy, `R_hi` (mm); the radius at energy `E` is
-    /// `R_hi (1 - (phi/E)^2)`.
+    /// `tapered`: the radius at the laser's largest energy, `R_hi` (mm) (see
+    /// `crater_radius_law`).
     pub crater_radius_mm: f64,
     /// `tapered`: the wall's share of the radius at high energy, `w_hi`; at energy `E` it
     /// is `w_hi + (1 - w_hi) (phi/E)^2`.
@@ -56,6 +84,14 @@ pub struct PlantParams {
     pub crater_floor: f64,
     /// `tapered`: A (mm/J): the axis depth is `A (E - phi)`.
     pub crater_a_mm_per_j: f64,
+    /// `tapered`: how the radius grows with energy (`fluence` or `quadratic`).
+    pub crater_radius_law: CraterRadiusLaw,
+    /// `tapered`, `fluence` radius law: sharpness `P_b` of the beam's fluence profile.
+    pub crater_edge_sharpness: f64,
+    /// `tapered`: the tissue's true ablation threshold (J). The planner's model has the
+    /// paper's 1.939 J; the paper's 20 % duty shots (1.91 ± 0.016 J) cut, so the true one
+    /// lies below them.
+    pub threshold_j: f64,
     /// `tapered`: per-shot sd of `[A (mm/J), R_hi (share), w_hi]`.
     pub crater_sd: [f64; 3],
     /// Sd of the session's footprint ellipticity `e` (axes `1 ± e`, random orientation).
@@ -70,6 +106,14 @@ pub struct PlantParams {
     /// Fluence falls with the cosine of the angle between the beam and the local surface
     /// normal.
     pub incidence: bool,
+    /// How the incidence cuts: `normal_recession` (default) or `cos_fluence` (earlier).
+    pub incidence_law: IncidenceLaw,
+    /// Every shot delivers this times its duty cycle's Table I energy (a power meter off
+    /// by this factor; a mis-specification case, 1 by default).
+    pub energy_scale: f64,
+    /// Every crater is this times as wide (R_hi of `tapered`, sigma of `model`; a
+    /// mis-specification case, 1 by default).
+    pub crater_width_scale: f64,
     /// Rayleigh range z_R (mm); 0 turns defocus off.
     pub rayleigh_range_mm: f64,
     /// Height of the focal plane (mm).
@@ -109,16 +153,22 @@ impl Default for PlantParams {
             crater: CraterFamily::Tapered,
             shape_spread: true,
             shape_sd: [0.048, 0.054, 7.52],
-            crater_radius_mm: 0.80,
-            crater_wall: 0.08,
-            crater_floor: 0.08,
-            crater_a_mm_per_j: 0.338,
+            crater_radius_mm: 0.74,
+            crater_wall: 0.05,
+            crater_floor: 0.25,
+            crater_a_mm_per_j: 0.32,
+            crater_radius_law: CraterRadiusLaw::Fluence,
+            crater_edge_sharpness: 3.0,
+            threshold_j: 1.5,
             crater_sd: [0.04, 0.06, 0.08],
             crater_ellipticity_sd: 0.04,
             pointing_mm: [0.161, 0.031],
             pointing_jitter_mm: 0.015,
             tilt_shift: true,
             incidence: true,
+            incidence_law: IncidenceLaw::NormalRecession,
+            energy_scale: 1.0,
+            crater_width_scale: 1.0,
             rayleigh_range_mm: 13.5,
             focus_z_mm: 0.0,
             debris_loss_per_shot: 0.03,
@@ -179,6 +229,8 @@ impl PlantParams {
                 debris_loss_per_shot: 0.0,
                 heat_gain: 0.0,
                 drift_sd_pct_per_min: 0.0,
+                energy_scale: 1.0,
+                crater_width_scale: 1.0,
                 ..self.clone()
             },
         }
@@ -218,7 +270,11 @@ impl PlantParams {
                 );
             }
         }
-        let ranges: [(&str, f64, f64, f64); 12] = [
+        let ranges: [(&str, f64, f64, f64); 16] = [
+            ("crater_edge_sharpness", self.crater_edge_sharpness, 0.5, 50.0),
+            ("threshold_j", self.threshold_j, 0.1, 10.0),
+            ("energy_scale", self.energy_scale, 0.1, 10.0),
+            ("crater_width_scale", self.crater_width_scale, 0.1, 10.0),
             ("crater_radius_mm", self.crater_radius_mm, 0.05, 5.0),
             ("crater_wall", self.crater_wall, 0.02, 1.0),
             ("crater_floor", self.crater_floor, 0.0, 0.5),

@@ -95,9 +95,9 @@ fn ideal_plant_cuts_what_the_planners_kernel_predicts() {
 
 #[test]
 fn the_default_plant_is_not_the_planner() {
-    // Same shot, default plant without noise: the crater differs from the model's both
-    // ways — less than 0.9 of its volume at low energy (a narrower bowl), more than 1.05 at
-    // high energy (a wider crater).
+    // Same shot, default plant without noise: the crater differs from the model's — by
+    // more than 0.1 mm somewhere at 30 % and at 90 % duty (a bowed floor, a sloped wall, a
+    // different radius law), and at 20 % duty (below the model's threshold) it cuts.
     let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
     let quiet = PlantParams {
         energy_noise: false,
@@ -111,22 +111,25 @@ fn the_default_plant_is_not_the_planner() {
         drift_sd_pct_per_min: 0.0,
         ..PlantParams::default()
     };
-    let volume = |p: &PlantParams, duty: f64| {
-        let z0 = Heightfield::flat(g, 0.0);
-        let mut plant = Plant::new(z0.clone(), p.clone(), laser(), 3);
+    let crater = |p: &PlantParams, duty: f64| {
+        let mut plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 3);
         plant
             .fire(&Shot {
                 duty_pct: duty,
                 ..shot(0.0)
             })
             .unwrap();
-        removed(&z0, &plant.surface)
+        plant.surface
     };
     let ideal = PlantParams::ideal();
-    let (lo_p, lo_m) = (volume(&quiet, 30.0), volume(&ideal, 30.0));
-    let (hi_p, hi_m) = (volume(&quiet, 90.0), volume(&ideal, 90.0));
-    assert!(lo_p < 0.9 * lo_m, "30 %: plant {lo_p} vs model {lo_m}");
-    assert!(hi_p > 1.05 * hi_m, "90 %: plant {hi_p} vs model {hi_m}");
+    for duty in [30.0, 90.0] {
+        let (a, b) = (crater(&quiet, duty), crater(&ideal, duty));
+        let worst = a.z_mm.iter().zip(&b.z_mm).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst > 0.1, "{duty} %: the plant's crater is within {worst} mm of the model's");
+    }
+    let flat = Heightfield::flat(g, 0.0);
+    assert!(removed(&flat, &crater(&quiet, 20.0)) > 0.01);
+    assert_eq!(removed(&flat, &crater(&ideal, 20.0)), 0.0);
 }
 
 #[test]
@@ -136,8 +139,15 @@ fn a_tilted_beam_shifts_the_crater_along_its_direction() {
     // D sin(10°) (the trailing wall becomes a ramp); the floor moved under the -x rim is
     // hidden beneath the overhang, so the heightfield's -x edge stays near the rim.
     let g = Grid::centered(80, 60, 0.025, [0.0, 0.0]);
+    // The geometry, not the calibration: a flat-floored tapered crater.
     let base = PlantParams {
         crater: CraterFamily::Tapered,
+        crater_radius_law: CraterRadiusLaw::Quadratic,
+        crater_radius_mm: 0.80,
+        crater_wall: 0.08,
+        crater_floor: 0.08,
+        crater_a_mm_per_j: 0.338,
+        threshold_j: 1.939,
         ..PlantParams::ideal()
     };
     let tilt = 10f64.to_radians();
@@ -175,12 +185,15 @@ fn a_tilted_beam_shifts_the_crater_along_its_direction() {
 
 #[test]
 fn fluence_falls_with_incidence_on_a_sloped_surface() {
+    // A vertical beam on a 30° slope. Recession along the normal: the height falls by
+    // A (E − φ / cos θ); the earlier law: A (E cos θ − φ). Both against no incidence.
     let g = Grid::centered(60, 60, 0.05, [0.0, 0.0]);
     let slope = 30f64.to_radians().tan();
     let z0 = Heightfield::from_fn(g, |x, _| (slope * x) as f32);
-    let depth_at_axis = |incidence: bool| {
+    let depth_at_axis = |incidence: bool, law: IncidenceLaw| {
         let p = PlantParams {
             incidence,
+            incidence_law: law,
             ..PlantParams::ideal()
         };
         let mut plant = Plant::new(z0.clone(), p, laser(), 1);
@@ -192,10 +205,45 @@ fn fluence_falls_with_incidence_on_a_sloped_surface() {
             .unwrap();
         (z0.sample(0.0, 0.0) - plant.surface.sample(0.0, 0.0)) as f64
     };
-    let (on, off) = (depth_at_axis(true), depth_at_axis(false));
-    let e = 8.29;
-    let want = (e * 30f64.to_radians().cos() - 1.939) / (e - 1.939);
-    assert!((on / off - want).abs() < 0.03, "{} vs {want}", on / off);
+    let off = depth_at_axis(false, IncidenceLaw::NormalRecession);
+    let (e, phi, c) = (8.29, 1.939, 30f64.to_radians().cos());
+    let normal = depth_at_axis(true, IncidenceLaw::NormalRecession) / off;
+    let want = (e - phi / c) / (e - phi);
+    assert!((normal - want).abs() < 0.01, "{normal} vs {want}");
+    let cos = depth_at_axis(true, IncidenceLaw::CosFluence) / off;
+    let want = (e * c - phi) / (e - phi);
+    assert!((cos - want).abs() < 0.03, "{cos} vs {want}");
+}
+
+/// The slope is the surface's own under the beam: a floor cell two cells from a wall is cut
+/// as a flat floor (the earlier ±0.45 mm stencil read it as part of the wall).
+#[test]
+fn a_floor_beside_a_wall_is_cut_as_a_floor() {
+    let g = Grid::centered(80, 40, 0.05, [0.0, 0.0]);
+    // A floor at z = -1 for x < 0.2 mm, a 60° wall up to z = 0 beyond it.
+    let wall = 60f64.to_radians().tan();
+    let z0 = Heightfield::from_fn(g, |x, _| (-1.0 + (wall * (x - 0.2)).clamp(0.0, 1.0)) as f32);
+    let cut_at = |law: IncidenceLaw, x: f64| {
+        let p = PlantParams {
+            incidence_law: law,
+            ..PlantParams::ideal()
+        };
+        let p = PlantParams { incidence: true, ..p };
+        let mut plant = Plant::new(z0.clone(), p, laser(), 1);
+        plant.fire(&Shot { duty_pct: 90.0, z_mm: -1.0, ..shot(0.0) }).unwrap();
+        (z0.sample(x, 0.0) - plant.surface.sample(x, 0.0)) as f64
+    };
+    let flat = {
+        let p = PlantParams::ideal();
+        let mut plant = Plant::new(z0.clone(), p, laser(), 1);
+        plant.fire(&Shot { duty_pct: 90.0, z_mm: -1.0, ..shot(0.0) }).unwrap();
+        (z0.sample(0.1, 0.0) - plant.surface.sample(0.1, 0.0)) as f64
+    };
+    // x = 0.1 mm: two cells from the wall's foot.
+    let normal = cut_at(IncidenceLaw::NormalRecession, 0.1);
+    assert!((normal - flat).abs() < 1e-3 * flat.max(1.0), "{normal} vs {flat}");
+    let cos = cut_at(IncidenceLaw::CosFluence, 0.1);
+    assert!(cos < 0.95 * flat, "the wide stencil reads the floor as a slope: {cos} vs {flat}");
 }
 
 #[test]
@@ -380,78 +428,6 @@ fn scan_adds_speckle_of_the_set_size_and_shifts_the_surface() {
     assert_ne!(plant.scan(), s, "every scan has its own noise");
 }
 
-/// The fitted super-Gaussian parameters of the default plant's craters (P free, as the
-/// paper fitted), at Table II's duty cycles with Table II's three trials each — repeated
-/// over 4 sessions: `(duty, A, sigma, P)`.
-fn fitted_table_ii() -> Vec<(f64, f64, f64, f64)> {
-    fitted_table_ii_with(PlantParams::default())
-}
-
-fn fitted_table_ii_with(base: PlantParams) -> Vec<(f64, f64, f64, f64)> {
-    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
-    let p = PlantParams {
-        energy_noise: false,
-        pointing_mm: [0.0, 0.0],
-        pointing_jitter_mm: 0.0,
-        rayleigh_range_mm: 0.0,
-        debris_loss_per_shot: 0.0,
-        heat_gain: 0.0,
-        drift_sd_pct_per_min: 0.0,
-        ..base
-    };
-    let mut out = Vec::new();
-    for session in 0..4u64 {
-        for (k, duty) in [30.0, 50.0, 70.0, 90.0].into_iter().enumerate() {
-            for trial in 0..3u64 {
-                let z0 = Heightfield::flat(g, 0.0);
-                let mut plant = Plant::new(z0, p.clone(), laser(), 100 + session);
-                plant.shots = (k as u64) * 3 + trial; // the trial's own shape draw
-                plant
-                    .fire(&Shot {
-                        duty_pct: duty,
-                        ..shot(0.0)
-                    })
-                    .unwrap();
-                let pts: Vec<[f64; 3]> = (0..g.len())
-                    .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
-                    .collect();
-                let e = laser().energy_from_duty(duty).unwrap();
-                let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Free, "plant").unwrap();
-                out.push((duty, f.a_mm_per_j, f.sigma_mm, f.p));
-            }
-        }
-    }
-    out
-}
-
-#[test]
-fn super_gaussian_fits_of_the_plants_craters_look_like_table_ii() {
-    let rows = fitted_table_ii();
-    let stats = |v: Vec<f64>| {
-        let n = v.len() as f64;
-        let m = v.iter().sum::<f64>() / n;
-        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
-    };
-    let col = |f: &dyn Fn(&(f64, f64, f64, f64)) -> f64, duty: Option<f64>| {
-        stats(rows.iter().filter(|r| duty.is_none_or(|d| r.0 == d)).map(f).collect())
-    };
-    let (a, a_sd) = col(&|r| r.1, None);
-    let (s, s_sd) = col(&|r| r.2, None);
-    let (p, p_sd) = col(&|r| r.3, None);
-    let (s30, _) = col(&|r| r.2, Some(30.0));
-    let (p30, _) = col(&|r| r.3, Some(30.0));
-    let (p_hi, _) = stats(rows.iter().filter(|r| r.0 > 40.0).map(|r| r.3).collect());
-    let msg = format!("A {a:.3}±{a_sd:.3} sigma {s:.3}±{s_sd:.3} P {p:.2}±{p_sd:.2}; 30 %: sigma {s30:.3} P {p30:.2}; 50-90 %: P {p_hi:.2}");
-    eprintln!("{msg}");
-    // Table II: A 0.334 ± 0.048, sigma 0.473 ± 0.054, P 12.73 ± 7.52; at 30 % sigma 0.40,
-    // P 3.0; at 50–90 % P 9–24.
-    assert!((a - 0.334).abs() < 0.03 && (s - 0.473).abs() < 0.03, "{msg}");
-    assert!((0.5 * 0.048..2.0 * 0.048).contains(&a_sd), "{msg}");
-    assert!((0.5 * 0.054..2.0 * 0.054).contains(&s_sd), "{msg}");
-    assert!((6.0..20.0).contains(&p) && p_sd > 3.0, "{msg}");
-    assert!(s30 < 0.45 && p30 < 6.0 && p_hi > 8.0, "{msg}");
-}
-
 /// Near-threshold shots (where the cut is most sensitive to the incidence) on an uneven
 /// surface: the incidence loss leaves no one-cell pit much deeper than the plant's own
 /// crater family does without it (the normal is taken over the spot, not over one cell).
@@ -504,4 +480,109 @@ fn incidence_does_not_drill_one_cell_pits() {
         on < off + 0.1,
         "incidence drills pits {on} mm deep (without it {off} mm)"
     );
+}
+
+/// Fits of the nominal crater (no spread) with P held at 12.727, as Table II's A and sigma
+/// were fitted: `(duty, A, sigma)` at 30, 50, 70, 90 % duty.
+fn fitted_p_fixed(base: PlantParams) -> Vec<(f64, f64, f64)> {
+    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
+    let p = PlantParams {
+        energy_noise: false,
+        shape_spread: false,
+        crater_ellipticity_sd: 0.0,
+        pointing_mm: [0.0, 0.0],
+        pointing_jitter_mm: 0.0,
+        rayleigh_range_mm: 0.0,
+        debris_loss_per_shot: 0.0,
+        heat_gain: 0.0,
+        drift_sd_pct_per_min: 0.0,
+        ..base
+    };
+    [30.0, 50.0, 70.0, 90.0]
+        .into_iter()
+        .map(|duty| {
+            let mut plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 1);
+            plant.fire(&Shot { duty_pct: duty, ..shot(0.0) }).unwrap();
+            let pts: Vec<[f64; 3]> = (0..g.len())
+                .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
+                .collect();
+            let e = laser().energy_from_duty(duty).unwrap();
+            let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Fixed(12.72661), "plant").unwrap();
+            (duty, f.a_mm_per_j, f.sigma_mm)
+        })
+        .collect()
+}
+
+/// Table II's per-duty means (three trials each) of A (mm/J) and sigma (mm), and the sds
+/// of its A and sigma columns.
+const TABLE_II: [(f64, f64, f64); 4] = [(30.0, 0.371, 0.400), (50.0, 0.360, 0.511), (70.0, 0.272, 0.509), (90.0, 0.332, 0.512)];
+const TABLE_II_SD: (f64, f64) = (0.048, 0.054);
+
+#[test]
+fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
+    // The nominal crater, fitted as the paper fitted (P held at 12.727, phi = 1.939 J).
+    for ((duty, a, s), (_, wa, ws)) in fitted_p_fixed(PlantParams::default()).into_iter().zip(TABLE_II) {
+        assert!((a - wa).abs() < TABLE_II_SD.0, "{duty} %: A {a:.3} vs Table II {wa}");
+        assert!((s - ws).abs() < TABLE_II_SD.1, "{duty} %: sigma {s:.3} vs Table II {ws}");
+    }
+    // With the per-shot spread, over 4 sessions × Table II's 3 trials: the per-duty means
+    // stay within the sds, and the spread of the fits is Table II's to within a factor 2.
+    let g = Grid::centered(40, 40, 0.05, [0.0, 0.0]);
+    let mut all = (Vec::new(), Vec::new());
+    for (duty, wa, ws) in TABLE_II {
+        let (mut a_sum, mut s_sum) = (0.0, 0.0);
+        for session in 0..4u64 {
+            for trial in 0..3u64 {
+                let p = PlantParams {
+                    energy_noise: false,
+                    pointing_mm: [0.0, 0.0],
+                    pointing_jitter_mm: 0.0,
+                    rayleigh_range_mm: 0.0,
+                    debris_loss_per_shot: 0.0,
+                    heat_gain: 0.0,
+                    drift_sd_pct_per_min: 0.0,
+                    ..PlantParams::default()
+                };
+                let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 100 + session);
+                plant.shots = (duty as u64 / 20) * 3 + trial;
+                plant.fire(&Shot { duty_pct: duty, ..shot(0.0) }).unwrap();
+                let pts: Vec<[f64; 3]> = (0..g.len())
+                    .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
+                    .collect();
+                let e = laser().energy_from_duty(duty).unwrap();
+                let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Fixed(12.72661), "plant").unwrap();
+                a_sum += f.a_mm_per_j / 12.0;
+                s_sum += f.sigma_mm / 12.0;
+                all.0.push(f.a_mm_per_j);
+                all.1.push(f.sigma_mm);
+            }
+        }
+        assert!((a_sum - wa).abs() < TABLE_II_SD.0, "{duty} %: mean A {a_sum:.3} vs {wa}");
+        assert!((s_sum - ws).abs() < TABLE_II_SD.1, "{duty} %: mean sigma {s_sum:.3} vs {ws}");
+    }
+    let sd = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+    };
+    let (a_sd, s_sd) = (sd(&all.0), sd(&all.1));
+    assert!((0.5 * TABLE_II_SD.0..2.0 * TABLE_II_SD.0).contains(&a_sd), "sd of A {a_sd:.3}");
+    assert!((0.5 * TABLE_II_SD.1..2.0 * TABLE_II_SD.1).contains(&s_sd), "sd of sigma {s_sd:.3}");
+    // 20 % duty (1.91 J, below the paper's phi = 1.939 J) cut in the paper: it cuts here.
+    let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::default(), laser(), 1);
+    plant.fire(&Shot { duty_pct: 20.0, ..shot(0.0) }).unwrap();
+    let deepest = plant.surface.z_mm.iter().fold(0.0f32, |m, z| m.min(*z));
+    assert!(deepest < -0.05, "20 % duty cut {deepest} mm");
+    // The earlier radius law narrows to nothing near threshold; the fluence law does not.
+    let quad = PlantParams {
+        crater_radius_law: CraterRadiusLaw::Quadratic,
+        crater_radius_mm: 0.80,
+        threshold_j: 1.939,
+        ..PlantParams::default()
+    };
+    let reach = |p: &PlantParams, e: f64| {
+        let plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 1);
+        plant.shape(0).reach_mm(e) / (1.0 + plant.ellipse.0)
+    };
+    assert!(reach(&PlantParams::default(), 2.2) > 0.45, "{}", reach(&PlantParams::default(), 2.2));
+    assert!(reach(&quad, 2.2) < 0.5 * reach(&PlantParams::default(), 2.2));
 }

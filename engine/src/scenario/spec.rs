@@ -4,6 +4,7 @@
 use crate::lti::LtiParams;
 use crate::planner::PlannerParams;
 use crate::plant::PlantParams;
+use crate::rig_model::RigModel;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -118,12 +119,18 @@ pub struct ConstraintSpec {
     /// (see `allowance::worst_case_constraint`). Metrics always use the true constraint.
     /// Unset: [`ConstraintSpec::allowance`] decides.
     pub plant_allowance: Option<bool>,
+    /// A loop that learns the rig keeps the worst-case allowance until its first
+    /// calibrated rescan: before it, nothing it has seen bounds how far the rig departs
+    /// from its model, so it cuts no closer to a structure than the rig model's worst case
+    /// allows.
+    pub allowance_until_calibrated: bool,
 }
 impl Default for ConstraintSpec {
     fn default() -> Self {
         ConstraintSpec {
             margin_mm: 0.2,
             plant_allowance: None,
+            allowance_until_calibrated: true,
         }
     }
 }
@@ -275,6 +282,9 @@ pub struct RunSpec {
     /// Learn the rig from the loop's own scans (`selfcal`): the beam's offset, the energy
     /// scale, every scan's placement; the planner then models the rig with the estimates.
     pub self_calibrate: bool,
+    /// Stop when a rescan shows the tissue cut clearly deeper than every robust sample of
+    /// the step's shots allowed (`stop_reason = "model_mismatch"`, `closed_loop::mismatch`).
+    pub stop_on_model_mismatch: bool,
 }
 impl Default for RunSpec {
     fn default() -> Self {
@@ -284,6 +294,7 @@ impl Default for RunSpec {
             stop_uc_pct: 15.0,
             max_shots: 200,
             self_calibrate: true,
+            stop_on_model_mismatch: true,
         }
     }
 }
@@ -321,9 +332,13 @@ pub struct ScenarioFile {
     /// `[planner]`.
     #[serde(default)]
     pub planner: PlannerParams,
-    /// `[plant]`.
+    /// `[plant]`: the simulation's truth; nothing but the plant and the metrics reads it.
     #[serde(default)]
     pub plant: PlantParams,
+    /// `[rig_model]`: what the planner, the allowance and the self-calibration assume of
+    /// the rig.
+    #[serde(default)]
+    pub rig_model: RigModel,
     /// `[run]`.
     #[serde(default)]
     pub run: RunSpec,

@@ -130,6 +130,9 @@ impl Scenario {
         f.plant
             .validate()
             .map_err(|(fld, v, why)| self.invalid(&format!("plant.{fld}"), v, &why))?;
+        f.rig_model
+            .validate()
+            .map_err(|(fld, v, why)| self.invalid(&format!("rig_model.{fld}"), v, &why))?;
         let sc = &f.scan;
         if sc.ascans_per_cell == 0 || sc.ascans_per_cell > 8 {
             return Err(self.invalid("scan.ascans_per_cell", sc.ascans_per_cell, "must be in [1, 8]"));

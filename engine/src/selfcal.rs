@@ -694,10 +694,10 @@ mod tests {
         let mut errs = Vec::new();
         for seeds in [[2, 2], [2, 3], [3, 4], [5, 6], [7, 8], [9, 1]] {
             let (e, err, s_true) = calibrated_any(params.clone(), seeds, Some(|i| 20.5 + 0.9 * (i % 6) as f64));
-            // The tissue's threshold (1.5 J) is below the model's 1.939 J: with A held,
-            // only the energy scale can carry the deeper near-threshold cuts, so it reads
-            // high (1.17 against a true 0.95 at seeds [2, 2]). A threshold or an
-            // energy-dependent crater in the fit would separate them.
+            // The tissue's threshold (1.88 J) is below the model's 1.939 J and its depth
+            // per joule higher at low energy: with A held, only the energy scale can carry
+            // the deeper near-threshold cuts, so it reads high. A threshold or an
+            // energy-dependent crater in the fit (issue 31) would separate them.
             assert!(e.delivered_energy_scale > s_true, "{seeds:?}: {} vs {s_true}", e.delivered_energy_scale);
             // Near threshold the bowl is far from the model's flat top: P comes down.
             assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);

@@ -25,6 +25,7 @@ const CHANGED: &[(&str, &str)] = &[
     ("crater_radius_law", "\"quadratic\""),
     ("crater_edge_sharpness", "6.0"),
     ("threshold_j", "1.6"),
+    ("crater_shielding_j", "10.0"),
     ("crater_sd", "[0.1, 0.1, 0.1]"),
     ("crater_ellipticity_sd", "0.15"),
     ("pointing_mm", "[0.32, 0.06]"),

@@ -21,15 +21,22 @@
 //! sharpness `P_b`) falls to the threshold, so it narrows near threshold only slowly; the
 //! earlier law `R_hi (1 - s)` (`crater_radius_law = "quadratic"`) went to 0 there.
 //!
+//! The depth per joule falls with energy by plume shielding, `A(E) = A / (1 + E / E_s)`:
+//! the ablation plume absorbs a share of the exposure that grows with its energy (Vogel &
+//! Venugopalan 2003, §5). Without it no threshold near the paper's lets Table II's fits
+//! (A 0.371 at 30 % duty, 0.272 at 70 %) be met by one constant A.
+//!
 //! Calibration (SPEC §3): the paper fitted its craters with P fixed at 12.727 and phi at
-//! 1.939 J (Table II's A and sigma columns). The shipped `R_hi = 0.74 mm, w_hi = 0.05,
-//! f = 0.25, A = 0.32 mm/J, P_b = 3, phi = 1.5 J` were chosen by a grid search over these
-//! six, fitting each nominal crater that way at 30, 50, 70 and 90 % duty and minimising
-//! the worst deviation from Table II's per-duty means in units of its sds (0.048 mm/J,
-//! 0.054 mm): the worst is 0.73 sd (A at 70 %, whose Table II mean 0.272 is the lowest).
-//! `phi = 1.5 J` is an assumption: the paper's 20 % duty shots (1.91 J) cut, so the
-//! tissue's threshold lies below them. `super::tests::
-//! fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts` checks all of it.
+//! 1.939 J (Table II's A and sigma columns). The shipped `R_hi = 0.75 mm, w_hi = 0.06,
+//! f = 0.10, A = 0.42 mm/J, P_b = 3, E_s = 25 J` (threshold 1.88 J, fixed first: see
+//! `PlantParams::threshold_j`) were chosen by a grid search over these six, fitting each
+//! nominal crater that way at 30, 50, 70 and 90 % duty and minimising the worst deviation
+//! from Table II's per-duty means in units of its sds (0.048 mm/J, 0.054 mm): the fits give
+//! A 0.338 / 0.325 / 0.310 / 0.296 and sigma 0.378 / 0.485 / 0.501 / 0.513, the worst
+//! 0.79 sd (A at 70 %, whose Table II mean 0.272 is the lowest). Against the planner's
+//! model the nominal crater is 14–40 % deeper on the axis at 2.2–3.5 J and 10 % shallower
+//! at 10 J. `super::tests::fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts`
+//! checks all of it.
 
 use super::params::{CraterFamily, CraterRadiusLaw};
 use crate::lti::LtiParams;
@@ -53,6 +60,9 @@ pub struct CraterShape {
     pub edge_sharpness: f64,
     /// `tapered`, `fluence` law: the energy at which `R = R_hi` (the laser's largest, J).
     pub e_hi_j: f64,
+    /// `tapered`: plume shielding energy `E_s` (J): the depth per joule is
+    /// `A / (1 + E / E_s)`; 0 = none.
+    pub shielding_j: f64,
     /// `model`: the super-Gaussian's parameters (phi included, for both families).
     pub lti: LtiParams,
     /// Footprint ellipticity `e` (axes `1 + e`, `1 - e`).
@@ -95,10 +105,20 @@ impl CraterShape {
         r * (1.0 + self.ellipticity)
     }
 
+    /// `tapered`: depth per joule above threshold at beam energy `e_j` (mm/J), less the
+    /// plume's shielding.
+    fn a_at(&self, e_j: f64) -> f64 {
+        if self.shielding_j > 0.0 {
+            self.a_mm_per_j / (1.0 + e_j / self.shielding_j)
+        } else {
+            self.a_mm_per_j
+        }
+    }
+
     /// The largest depth (mm) a shot of beam energy `e_j` cuts along the beam.
     pub fn max_depth_mm(&self, e_j: f64) -> f64 {
         match self.family {
-            CraterFamily::Tapered => self.a_mm_per_j * (e_j - self.lti.phi_j).max(0.0),
+            CraterFamily::Tapered => self.a_at(e_j) * (e_j - self.lti.phi_j).max(0.0),
             CraterFamily::Model => self.lti.center_depth_mm(e_j),
         }
     }
@@ -125,7 +145,7 @@ impl CraterShape {
                 } else {
                     0.5 * (1.0 + (std::f64::consts::PI * (rho - 1.0 + w) / w).cos())
                 };
-                (1.0 - self.floor * rho * rho) * taper * self.a_mm_per_j * (e_cell_j - phi).max(0.0)
+                (1.0 - self.floor * rho * rho) * taper * self.a_at(e_beam_j) * (e_cell_j - phi).max(0.0)
             }
             CraterFamily::Model => {
                 let l = &self.lti;
@@ -150,6 +170,7 @@ mod tests {
             radius_law: CraterRadiusLaw::Quadratic,
             edge_sharpness: 3.0,
             e_hi_j: 11.05,
+            shielding_j: 0.0,
             lti: LtiParams::default(),
             ellipticity: 0.0,
             ellipse_angle_rad: 0.0,

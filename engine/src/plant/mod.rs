@@ -190,6 +190,7 @@ impl Plant {
             radius_law: p.crater_radius_law,
             edge_sharpness: p.crater_edge_sharpness,
             e_hi_j: self.laser.lti.e_max_j,
+            shielding_j: p.crater_shielding_j,
             lti: match p.crater {
                 // The tissue's own threshold; the model family is the planner's.
                 CraterFamily::Tapered => LtiParams {

@@ -90,8 +90,12 @@ pub struct PlantParams {
     pub crater_edge_sharpness: f64,
     /// `tapered`: the tissue's true ablation threshold (J). The planner's model has the
     /// paper's 1.939 J; the paper's 20 % duty shots (1.91 ± 0.016 J) cut, so the true one
-    /// lies below them.
+    /// lies below them: 1.88 J is ~2 sd below their mean (about 97 % of them cut), the
+    /// threshold nearest the paper's that lets them.
     pub threshold_j: f64,
+    /// `tapered`: plume shielding `E_s` (J): the depth per joule above threshold is
+    /// `A / (1 + E / E_s)` (0 = none).
+    pub crater_shielding_j: f64,
     /// `tapered`: per-shot sd of `[A (mm/J), R_hi (share), w_hi]`.
     pub crater_sd: [f64; 3],
     /// Sd of the session's footprint ellipticity `e` (axes `1 ± e`, random orientation).
@@ -153,13 +157,14 @@ impl Default for PlantParams {
             crater: CraterFamily::Tapered,
             shape_spread: true,
             shape_sd: [0.048, 0.054, 7.52],
-            crater_radius_mm: 0.74,
-            crater_wall: 0.05,
-            crater_floor: 0.25,
-            crater_a_mm_per_j: 0.32,
+            crater_radius_mm: 0.75,
+            crater_wall: 0.06,
+            crater_floor: 0.10,
+            crater_a_mm_per_j: 0.42,
             crater_radius_law: CraterRadiusLaw::Fluence,
             crater_edge_sharpness: 3.0,
-            threshold_j: 1.5,
+            threshold_j: 1.88,
+            crater_shielding_j: 25.0,
             crater_sd: [0.04, 0.06, 0.08],
             crater_ellipticity_sd: 0.04,
             pointing_mm: [0.161, 0.031],
@@ -270,9 +275,10 @@ impl PlantParams {
                 );
             }
         }
-        let ranges: [(&str, f64, f64, f64); 16] = [
+        let ranges: [(&str, f64, f64, f64); 17] = [
             ("crater_edge_sharpness", self.crater_edge_sharpness, 0.5, 50.0),
             ("threshold_j", self.threshold_j, 0.1, 10.0),
+            ("crater_shielding_j", self.crater_shielding_j, 0.0, 1000.0),
             ("energy_scale", self.energy_scale, 0.1, 10.0),
             ("crater_width_scale", self.crater_width_scale, 0.1, 10.0),
             ("crater_radius_mm", self.crater_radius_mm, 0.05, 5.0),

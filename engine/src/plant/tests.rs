@@ -128,7 +128,7 @@ fn the_default_plant_is_not_the_planner() {
         assert!(worst > 0.1, "{duty} %: the plant's crater is within {worst} mm of the model's");
     }
     let flat = Heightfield::flat(g, 0.0);
-    assert!(removed(&flat, &crater(&quiet, 20.0)) > 0.01);
+    assert!(removed(&flat, &crater(&quiet, 20.0)) > 1e-3);
     assert_eq!(removed(&flat, &crater(&ideal, 20.0)), 0.0);
 }
 
@@ -148,6 +148,7 @@ fn a_tilted_beam_shifts_the_crater_along_its_direction() {
         crater_floor: 0.08,
         crater_a_mm_per_j: 0.338,
         threshold_j: 1.939,
+        crater_shielding_j: 0.0,
         ..PlantParams::ideal()
     };
     let tilt = 10f64.to_radians();
@@ -568,10 +569,15 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
     assert!((0.5 * TABLE_II_SD.0..2.0 * TABLE_II_SD.0).contains(&a_sd), "sd of A {a_sd:.3}");
     assert!((0.5 * TABLE_II_SD.1..2.0 * TABLE_II_SD.1).contains(&s_sd), "sd of sigma {s_sd:.3}");
     // 20 % duty (1.91 J, below the paper's phi = 1.939 J) cut in the paper: it cuts here.
-    let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::default(), laser(), 1);
-    plant.fire(&Shot { duty_pct: 20.0, ..shot(0.0) }).unwrap();
-    let deepest = plant.surface.z_mm.iter().fold(0.0f32, |m, z| m.min(*z));
-    assert!(deepest < -0.05, "20 % duty cut {deepest} mm");
+    // With Table I's energy noise, at least 15 of 20 such shots cut.
+    let cuts = (0..20u64)
+        .filter(|&seed| {
+            let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::default(), laser(), seed);
+            plant.fire(&Shot { duty_pct: 20.0, ..shot(0.0) }).unwrap();
+            plant.surface.z_mm.iter().any(|z| *z < -1e-3)
+        })
+        .count();
+    assert!(cuts >= 15, "{cuts} of 20 shots at 20 % duty cut");
     // The earlier radius law narrows to nothing near threshold; the fluence law does not.
     let quad = PlantParams {
         crater_radius_law: CraterRadiusLaw::Quadratic,
@@ -586,3 +592,4 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
     assert!(reach(&PlantParams::default(), 2.2) > 0.45, "{}", reach(&PlantParams::default(), 2.2));
     assert!(reach(&quad, 2.2) < 0.5 * reach(&PlantParams::default(), 2.2));
 }
+

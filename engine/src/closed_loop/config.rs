@@ -140,7 +140,17 @@ impl LoopConfig {
     /// robust samples.
     pub fn knowledge(&self, cal: &SelfCal) -> (RigEstimate, Laser, Robustness) {
         let est = self.estimate(cal);
-        let model_laser = est.laser(&self.laser, self.self_calibrate);
+        // The planner's fit has no incidence: where much of a step's cut lies on slopes it
+        // reads their loss as a weak laser (0.69 against a delivered 0.98–1.03 and a true
+        // 0.92–0.94 on vessel_mesh), and a model at that scale predicts no cut at all for
+        // near-threshold shots that cut 0.2 mm (one cell past the margin on an unseen
+        // scene). The model the planner plans with never cuts shallower than the
+        // delivered-energy fit (with incidence) says.
+        let modelled = RigEstimate {
+            energy_scale: est.energy_scale.max(est.delivered_energy_scale),
+            ..est.clone()
+        };
+        let model_laser = modelled.laser(&self.laser, self.self_calibrate);
         let robust = Robustness {
             samples: self.planner.robust_samples as u32,
             inflation: self.planner.robust_inflation as f32,

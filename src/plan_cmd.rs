@@ -54,6 +54,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
             &scene.z0.z_mm,
             &opts.rig_model(&sc),
             &laser,
+            false,
         );
     }
     let planner = Planner::new(&plan_scene, &laser, &sc.file.planner, evaluator);

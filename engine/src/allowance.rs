@@ -26,12 +26,27 @@ use crate::rig_model::RigModel;
 ///   to `c'` from the scanned `z` keeps a `(1+δ)`-deep cut above `c` when
 ///   `c' = c + δ/(1+δ)·(z − c)`; recomputed from every new scan, the allowance shrinks as
 ///   the surface nears `c`.
+/// - **Uncalibrated energy**: until the loop has measured the delivered energy
+///   (`calibrated` false: feedforward, an open-loop plan, a loop before its first
+///   calibrated rescan), it may be off by `u` (`uncalibrated_energy_error`). A shot of
+///   energy `E` then cuts `A (E (1 + u) − φ)`: its nominal depth times `1 + u` plus `u A φ`
+///   — near threshold a 25 % stronger beam cuts 5× the modelled depth. The deepest nominal
+///   cut from `z` whose worst case stays above `c` is `(z − c − u A φ) / (1 + δ + u)`
+///   (none where that is negative), and `c'` sits that far below `z`. (The loop's robust
+///   samples also spread the energy by `u` until then, which covers shots that stack.)
 /// - **Scan**: not here — the loop raises every planning constraint by the scan's own
 ///   error (`world::Scan::below_mm`).
 ///
 /// An exact rig model ([`RigModel::exact`]) gives `constraint` unchanged. `-inf` stays
 /// `-inf`.
-pub fn worst_case_constraint(grid: &Grid, constraint: &[f32], surface: &[f32], rig: &RigModel, laser: &Laser) -> Vec<f32> {
+pub fn worst_case_constraint(
+    grid: &Grid,
+    constraint: &[f32],
+    surface: &[f32],
+    rig: &RigModel,
+    laser: &Laser,
+    calibrated: bool,
+) -> Vec<f32> {
     let lti = &laser.lti;
     let e = lti.e_max_j.max(lti.phi_j * 1.0001);
     let model_reach = lti.radius_mm(e);
@@ -62,13 +77,19 @@ pub fn worst_case_constraint(grid: &Grid, constraint: &[f32], surface: &[f32], r
     let r_lat = rig.pointing_mm[0] + rig.reposition_mm[0] + 3.0 * var_lat.sqrt() + tilt_extra;
     let delta = 3.0 * var_depth.sqrt() + rig.heat_depth_max + rig.drift_max_pct / 100.0;
     let grown = oct::segment::dilate(grid, constraint, r_lat);
-    let share = delta / (1.0 + delta);
+    // Uncalibrated energy: a shot of energy E at (1 + u) E cuts A (E (1 + u) − φ), its
+    // nominal depth times (1 + u) plus u A φ.
+    let u = if calibrated { 0.0 } else { rig.uncalibrated_energy_error };
+    let floor_mm = u * lti.a_mm_per_j * lti.phi_j;
     grown
         .iter()
         .zip(surface)
         .map(|(&c, &z)| {
             if c.is_finite() {
-                (c as f64 + share * (z as f64 - c as f64).max(0.0)) as f32
+                let above = (z as f64 - c as f64).max(0.0);
+                // The deepest nominal cut from z whose worst case stays above c.
+                let nominal = (above - floor_mm).max(0.0) / (1.0 + delta + u);
+                (c as f64 + (above - nominal)) as f32
             } else {
                 c
             }
@@ -88,8 +109,8 @@ mod tests {
         c[g.index(10, 10)] = -0.5;
         let z = vec![0.0f32; g.len()];
         let laser = test_scenario("").laser();
-        assert_eq!(worst_case_constraint(&g, &c, &z, &RigModel::exact(), &laser), c);
-        let w = worst_case_constraint(&g, &c, &z, &RigModel::default(), &laser);
+        assert_eq!(worst_case_constraint(&g, &c, &z, &RigModel::exact(), &laser, false), c);
+        let w = worst_case_constraint(&g, &c, &z, &RigModel::default(), &laser, true);
         // Raised at the structure by δ/(1+δ) of the 0.5 mm above it.
         let up = w[g.index(10, 10)] + 0.5;
         assert!(up > 0.05 && up < 0.5, "{up}");
@@ -101,7 +122,22 @@ mod tests {
             heat_depth_max: 0.5,
             ..RigModel::default()
         };
-        let w2 = worst_case_constraint(&g, &c, &z, &hot, &laser);
+        let w2 = worst_case_constraint(&g, &c, &z, &hot, &laser, true);
         assert!(w2[g.index(10, 10)] > w[g.index(10, 10)]);
+        // Before the energy is measured: a nominal cut d from z, at 1.3 times the energy,
+        // cuts d (1 + 0.3) + 0.3 A φ; with the relative bound, the worst case of the
+        // deepest allowed cut lands exactly on the constraint.
+        let before = worst_case_constraint(&g, &c, &z, &RigModel::default(), &laser, false);
+        let d = -before[g.index(10, 10)] as f64;
+        let rig = RigModel::default();
+        let lti = laser.lti;
+        let delta = {
+            let share = (w[g.index(10, 10)] as f64 + 0.5) / 0.5;
+            share / (1.0 - share)
+        };
+        let worst = d * (1.0 + delta + rig.uncalibrated_energy_error)
+            + rig.uncalibrated_energy_error * lti.a_mm_per_j * lti.phi_j;
+        assert!((worst - 0.5).abs() < 1e-3, "{worst}");
+        assert!(before[g.index(10, 10)] > w[g.index(10, 10)], "shallower before calibration");
     }
 }

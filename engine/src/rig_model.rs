@@ -18,6 +18,7 @@
 //! | `debris_loss_max_per_shot` | 0.05 | **bound, assumption**: the window loses at most 5 % of its transmission per shot between cleanings |
 //! | `heat_depth_max` | 0.10 | **bound, assumption**: heat left by earlier shots deepens a crater by at most 10 % |
 //! | `drift_max_pct` | 5 | **bound, assumption**: the laser's power drifts by at most 5 % over a session |
+//! | `uncalibrated_energy_error` | 0.3 | **bound, assumption**: before the loop has measured it, the delivered energy may be off Table I by up to 30 % (power meter, coupling, window) |
 //! | `tilt_shift`, `incidence` | on | physics: a tilted beam moves the ablated surface along itself; fluence per unit area falls with the incidence angle |
 //!
 //! The loop learns the rest (the session's offset, the delivered energy's scale, the craters'
@@ -54,6 +55,9 @@ pub struct RigModel {
     pub heat_depth_max: f64,
     /// Bound: the laser's power drifts by at most this (%).
     pub drift_max_pct: f64,
+    /// Bound: until the loop has measured it, the delivered energy may be off Table I by
+    /// up to this share (a power meter's calibration, the fibre's coupling, the window).
+    pub uncalibrated_energy_error: f64,
     /// A tilted beam moves the ablated surface along the beam.
     pub tilt_shift: bool,
     /// Fluence falls with the cosine of the incidence angle.
@@ -74,6 +78,7 @@ impl Default for RigModel {
             debris_loss_max_per_shot: 0.05,
             heat_depth_max: 0.10,
             drift_max_pct: 5.0,
+            uncalibrated_energy_error: 0.3,
             tilt_shift: true,
             incidence: true,
         }
@@ -96,6 +101,7 @@ impl RigModel {
             debris_loss_max_per_shot: 0.0,
             heat_depth_max: 0.0,
             drift_max_pct: 0.0,
+            uncalibrated_energy_error: 0.0,
             tilt_shift: false,
             incidence: false,
         }
@@ -178,7 +184,8 @@ impl RigModel {
                 }
             }
         }
-        let ranges: [(&str, f64, f64, f64); 6] = [
+        let ranges: [(&str, f64, f64, f64); 7] = [
+            ("uncalibrated_energy_error", self.uncalibrated_energy_error, 0.0, 1.0),
             ("pointing_jitter_mm", self.pointing_jitter_mm, 0.0, 1.0),
             ("speckle_sd_mm", self.speckle_sd_mm, 0.0, 1.0),
             ("rayleigh_range_mm", self.rayleigh_range_mm, 0.0, 1e4),

@@ -151,11 +151,19 @@ impl LoopConfig {
             ..est.clone()
         };
         let model_laser = modelled.laser(&self.laser, self.self_calibrate);
-        let robust = Robustness {
+        let mut robust = Robustness {
             samples: self.planner.robust_samples as u32,
             inflation: self.planner.robust_inflation as f32,
             ..uncertainty::robustness(&self.rig, &self.laser, &est)
         };
+        // Until the loop has measured the delivered energy it may be off Table I by up to
+        // `uncalibrated_energy_error` (a bound of the rig model): the samples spread it so
+        // that their largest of K (about +1.8 sd at K = 16) reaches it. Only feasibility
+        // reads the samples; the cost stays the nominal model's.
+        if !(self.self_calibrate && cal.calibrated()) {
+            let u = (self.rig.uncalibrated_energy_error / 1.8) as f32;
+            robust.energy_sd_rel = robust.energy_sd_rel.max(u);
+        }
         (est, model_laser, robust)
     }
 

@@ -135,7 +135,14 @@ impl PlanningFrame {
             a = a.max(s.allowance_mm as f32);
         }
         let mut c = if cfg.allowance_now(cal) {
-            worst_case_constraint(grid, &base, &belief.surface.z_mm, &cfg.rig, &cfg.laser)
+            worst_case_constraint(
+                grid,
+                &base,
+                &belief.surface.z_mm,
+                &cfg.rig,
+                &cfg.laser,
+                cfg.self_calibrate && cal.calibrated(),
+            )
         } else {
             base
         };

@@ -177,3 +177,74 @@ fn the_closed_loop_logic_is_written_once() {
         assert!(hits[0].starts_with(ws.join("engine/src/closed_loop")), "{:?}", hits[0]);
     }
 }
+
+/// The paths the README's layout table names: first-column backticked paths; the names
+/// after the first are relative to the folder holding the first; `{a,b}` expands.
+fn layout_paths(readme: &str) -> Vec<String> {
+    let table = readme
+        .split("### Layout")
+        .nth(1)
+        .and_then(|t| t.split("\n### ").next())
+        .expect("the README has a ### Layout section");
+    let mut out = Vec::new();
+    for row in table.lines().filter(|l| l.starts_with("| `")) {
+        let first = row.split(" | ").next().unwrap_or("");
+        let names: Vec<&str> = first.split('`').skip(1).step_by(2).collect();
+        let Some(head) = names.first() else { continue };
+        // The folder that holds the first path (for a folder, its parent).
+        let trimmed = head.trim_end_matches('/');
+        let dir = trimmed.rfind('/').map(|i| &trimmed[..=i]).unwrap_or("").to_string();
+        for (k, n) in names.iter().enumerate() {
+            let path = if k == 0 { n.to_string() } else { format!("{dir}{n}") };
+            match (path.find('{'), path.find('}')) {
+                (Some(a), Some(b)) if a < b => {
+                    for alt in path[a + 1..b].split(',') {
+                        out.push(format!("{}{}{}", &path[..a], alt, &path[b + 1..]));
+                    }
+                }
+                _ => out.push(path),
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_readmes_layout_table_matches_the_tree() {
+    let ws = workspace();
+    let readme = std::fs::read_to_string(ws.join("README.md")).expect("README.md");
+    let named = layout_paths(&readme);
+    let layout = readme.split("### Layout").nth(1).and_then(|t| t.split("\n### ").next()).unwrap_or("");
+    for p in &named {
+        assert!(ws.join(p).exists(), "the README's layout table names {p}, which does not exist");
+    }
+    // Every source folder is named, itself or through a file or folder inside it.
+    let mut folders = vec![];
+    for top in ["engine/src", "hardware/src", "src", "python", "shaders", "scenarios", "tests", "scripts", "docs"] {
+        folders.push(top.to_string());
+        if let Ok(rd) = std::fs::read_dir(ws.join(top)) {
+            for e in rd.flatten() {
+                if e.path().is_dir() && top.ends_with("src") {
+                    folders.push(format!("{top}/{}", e.file_name().to_string_lossy()));
+                }
+            }
+        }
+    }
+    for f in folders {
+        // Named itself, or through a path inside it, or (a crate's inner folder) by its
+        // name in the table's description column.
+        let covered = named.iter().any(|p| p.trim_end_matches('/') == f || p.starts_with(&format!("{f}/")));
+        let mentioned = layout.contains(&format!("`{}/`", f.rsplit('/').next().unwrap_or(&f)));
+        assert!(covered || mentioned, "the README's layout table misses the folder {f}");
+    }
+}
+
+#[test]
+fn the_layout_check_catches_a_missing_path() {
+    let fake = "### Layout\n\n| path | what |\n|---|---|\n| `engine/src/shot.rs`, `no_such.rs` | x |\n\n### Next\n";
+    let named = layout_paths(fake);
+    assert_eq!(named, ["engine/src/shot.rs", "engine/src/no_such.rs"]);
+    assert!(!workspace().join(&named[1]).exists());
+    let braces = layout_paths("### Layout\n| `src/{run,plan}_cmd.rs` | x |\n");
+    assert_eq!(braces, ["src/run_cmd.rs", "src/plan_cmd.rs"]);
+}

@@ -197,7 +197,7 @@ pub fn run<W: World>(
                 break StopReason::ModelMismatch;
             }
         }
-        let (est, model_laser, robust) = cfg.knowledge(&st.cal);
+        let (est, model_laser, robust) = cfg.knowledge(&st.cal, &st.plan_scene);
         let planner = Planner::new(&st.plan_scene, &model_laser, &cfg.planner, evaluator).with_robustness(robust);
         let uc = metrics::compute(&st.plan_scene, &st.belief.surface.z_mm).undercut_pct;
         let plan = if uc <= cfg.stop_uc_pct {

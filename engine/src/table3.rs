@@ -106,7 +106,8 @@ pub fn rows(summary: &[BTreeMap<String, String>]) -> Option<Vec<Row>> {
             for stop in STOPS {
                 let r = summary.iter().find(|r| {
                     r.get("mode").map(String::as_str) == Some(mode)
-                        && r.get("case").map(String::as_str) == Some(case)
+                        // summary.csv writes a cell's commas as semicolons.
+                        && r.get("case").map(String::as_str) == Some(case.replace(',', ";").as_str())
                         && r.get("run.stop_uc_pct").and_then(|v| v.parse::<f64>().ok()) == Some(stop)
                 })?;
                 let pick = |suffix: &str| {
@@ -307,7 +308,8 @@ mod tests {
     fn summary_row(case: &str, mode: &str, stop: f64, iou: f64) -> BTreeMap<String, String> {
         let mut r = BTreeMap::new();
         r.insert("mode".into(), mode.into());
-        r.insert("case".into(), case.into());
+        // As summary.csv writes it: commas as semicolons.
+        r.insert("case".into(), case.replace(',', ";"));
         r.insert("run.stop_uc_pct".into(), format!("{stop:.1}"));
         r.insert("runs".into(), "3".into());
         for (k, v) in [

@@ -193,7 +193,9 @@ pub fn run<W: World>(
             let scan = world.scan(&cfg.grid)?;
             let check = st.rescan(&cfg, &scan)?;
             (since_scan, rescan_before_stopping) = (0, false);
-            if cfg.stop_on_model_mismatch && check.mismatch() {
+            // Only where there is a structure the mismatch could endanger.
+            let protects = st.plan_scene.constraint.iter().any(|c| c.is_finite());
+            if cfg.stop_on_model_mismatch && protects && check.mismatch() {
                 break StopReason::ModelMismatch;
             }
         }

@@ -23,7 +23,9 @@ pub fn parse_set(s: &str) -> Result<Override, String> {
         .ok_or_else(|| format!("{s:?}: expected TABLE.FIELD=VALUE, e.g. plant.heat_gain=1.0"))?;
     let field = field.trim();
     if field.is_empty() || field.split('.').any(|p| p.trim().is_empty()) {
-        return Err(format!("{s:?}: the field must be a dotted path such as plant.heat_gain"));
+        return Err(format!(
+            "{s:?}: the field must be a dotted path such as plant.heat_gain"
+        ));
     }
     let value = value.trim();
     if value.is_empty() {
@@ -42,9 +44,15 @@ mod tests {
 
     #[test]
     fn values_are_toml_and_bare_words_are_strings() {
-        assert_eq!(parse_set("plant.heat_gain=1.0").unwrap(), ("plant.heat_gain".into(), toml::Value::Float(1.0)));
+        assert_eq!(
+            parse_set("plant.heat_gain=1.0").unwrap(),
+            ("plant.heat_gain".into(), toml::Value::Float(1.0))
+        );
         assert_eq!(parse_set("run.max_shots = 24").unwrap().1, toml::Value::Integer(24));
-        assert_eq!(parse_set("plant.incidence=false").unwrap().1, toml::Value::Boolean(false));
+        assert_eq!(
+            parse_set("plant.incidence=false").unwrap().1,
+            toml::Value::Boolean(false)
+        );
         assert_eq!(
             parse_set("plant.incidence_law=cos_fluence").unwrap().1,
             toml::Value::String("cos_fluence".into())

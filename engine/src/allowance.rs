@@ -138,6 +138,9 @@ mod tests {
         let worst = d * (1.0 + delta + rig.uncalibrated_energy_error)
             + rig.uncalibrated_energy_error * lti.a_mm_per_j * lti.phi_j;
         assert!((worst - 0.5).abs() < 1e-3, "{worst}");
-        assert!(before[g.index(10, 10)] > w[g.index(10, 10)], "shallower before calibration");
+        assert!(
+            before[g.index(10, 10)] > w[g.index(10, 10)],
+            "shallower before calibration"
+        );
     }
 }

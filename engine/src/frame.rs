@@ -21,7 +21,8 @@ pub fn to_truth(grid: &Grid, field: &[f32], d: [f64; 2], how: Resample) -> Vec<f
     let mut out = vec![0f32; grid.len()];
     for iy in 0..grid.ny {
         for ix in 0..grid.nx {
-            out[grid.index(ix, iy)] = oct::to_tissue::sample(grid, field, grid.x_mm(ix) - d[0], grid.y_mm(iy) - d[1], how);
+            out[grid.index(ix, iy)] =
+                oct::to_tissue::sample(grid, field, grid.x_mm(ix) - d[0], grid.y_mm(iy) - d[1], how);
         }
     }
     out
@@ -76,7 +77,10 @@ mod tests {
         // Half a cell: the structure's cell is a neighbour of two target cells.
         let moved = constraint_to_truth(&g, &c, [0.05, 0.0]);
         let finite: Vec<usize> = (0..g.len()).filter(|&i| moved[i].is_finite()).collect();
-        assert!(finite.contains(&g.index(5, 5)) && finite.contains(&g.index(6, 5)), "{finite:?}");
+        assert!(
+            finite.contains(&g.index(5, 5)) && finite.contains(&g.index(6, 5)),
+            "{finite:?}"
+        );
         assert!(finite.iter().all(|&i| moved[i] == -0.5));
         // A bilinear move of the same field would smear -inf over the cells around it.
         let v = values_to_truth(&g, &[1.0; 121], [0.05, 0.05]);

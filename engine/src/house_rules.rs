@@ -214,13 +214,30 @@ fn the_readmes_layout_table_matches_the_tree() {
     let ws = workspace();
     let readme = std::fs::read_to_string(ws.join("README.md")).expect("README.md");
     let named = layout_paths(&readme);
-    let layout = readme.split("### Layout").nth(1).and_then(|t| t.split("\n### ").next()).unwrap_or("");
+    let layout = readme
+        .split("### Layout")
+        .nth(1)
+        .and_then(|t| t.split("\n### ").next())
+        .unwrap_or("");
     for p in &named {
-        assert!(ws.join(p).exists(), "the README's layout table names {p}, which does not exist");
+        assert!(
+            ws.join(p).exists(),
+            "the README's layout table names {p}, which does not exist"
+        );
     }
     // Every source folder is named, itself or through a file or folder inside it.
     let mut folders = vec![];
-    for top in ["engine/src", "hardware/src", "src", "python", "shaders", "scenarios", "tests", "scripts", "docs"] {
+    for top in [
+        "engine/src",
+        "hardware/src",
+        "src",
+        "python",
+        "shaders",
+        "scenarios",
+        "tests",
+        "scripts",
+        "docs",
+    ] {
         folders.push(top.to_string());
         if let Ok(rd) = std::fs::read_dir(ws.join(top)) {
             for e in rd.flatten() {
@@ -233,7 +250,9 @@ fn the_readmes_layout_table_matches_the_tree() {
     for f in folders {
         // Named itself, or through a path inside it, or (a crate's inner folder) by its
         // name in the table's description column.
-        let covered = named.iter().any(|p| p.trim_end_matches('/') == f || p.starts_with(&format!("{f}/")));
+        let covered = named
+            .iter()
+            .any(|p| p.trim_end_matches('/') == f || p.starts_with(&format!("{f}/")));
         let mentioned = layout.contains(&format!("`{}/`", f.rsplit('/').next().unwrap_or(&f)));
         assert!(covered || mentioned, "the README's layout table misses the folder {f}");
     }

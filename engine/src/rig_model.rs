@@ -109,7 +109,10 @@ impl RigModel {
 
     /// Whether anything but the commanded energy moves the delivered energy.
     pub fn energy_effects(&self) -> bool {
-        self.energy_noise || self.debris_loss_max_per_shot > 0.0 || self.rayleigh_range_mm > 0.0 || self.drift_max_pct > 0.0
+        self.energy_noise
+            || self.debris_loss_max_per_shot > 0.0
+            || self.rayleigh_range_mm > 0.0
+            || self.drift_max_pct > 0.0
     }
 
     /// The debris loss per shot the planner expects: the middle of `[0, bound]`.
@@ -174,7 +177,11 @@ impl RigModel {
         let fine = |v: f64, lo: f64, hi: f64| v.is_finite() && (lo..=hi).contains(&v);
         for (k, (v, hi)) in self.shape_sd.iter().zip([1.0, 1.0, 50.0]).enumerate() {
             if !fine(*v, 0.0, hi) {
-                return err(&format!("shape_sd[{k}]"), v.to_string(), &format!("must be in [0, {hi}]"));
+                return err(
+                    &format!("shape_sd[{k}]"),
+                    v.to_string(),
+                    &format!("must be in [0, {hi}]"),
+                );
             }
         }
         for (name, pair) in [("pointing_mm", self.pointing_mm), ("reposition_mm", self.reposition_mm)] {
@@ -217,7 +224,11 @@ mod tests {
     fn the_expected_window_sits_midway_to_the_bound_and_its_cycle_spread_at_the_bound() {
         let m = RigModel::default();
         // 2.5 % per shot, cleaned every 5 shots: (1 + .975 + .951 + .927 + .904) / 5.
-        assert!((m.mean_transmission() - 0.9512).abs() < 1e-3, "{}", m.mean_transmission());
+        assert!(
+            (m.mean_transmission() - 0.9512).abs() < 1e-3,
+            "{}",
+            m.mean_transmission()
+        );
         // At the 5 % bound: transmission 1 … 0.815.
         assert!((m.debris_cycle_sd() - 0.0725).abs() < 0.001, "{}", m.debris_cycle_sd());
         assert_eq!(RigModel::exact().mean_transmission(), 1.0);

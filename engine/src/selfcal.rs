@@ -444,7 +444,10 @@ fn apply_with_incidence(g: &crate::heightfield::Grid, m: &Model, z: &mut [f32], 
     // upwind scheme of a receding front chooses them (the law SPEC §3 states, which the
     // plant's `cut` also follows): at a valley the side that cuts less, at a ridge the
     // slope in between that faces the beam most.
-    let facing = [v[0] as f64 / -(v[2] as f64).min(-1e-3), v[1] as f64 / -(v[2] as f64).min(-1e-3)];
+    let facing = [
+        v[0] as f64 / -(v[2] as f64).min(-1e-3),
+        v[1] as f64 / -(v[2] as f64).min(-1e-3),
+    ];
     let h = g.spacing_mm;
     let upwind = |i: usize, n: usize, at: &dyn Fn(usize) -> f32, star: f64| {
         let c = at(i) as f64;
@@ -698,7 +701,11 @@ mod tests {
             // per joule higher at low energy: with A held, only the energy scale can carry
             // the deeper near-threshold cuts, so it reads high. A threshold or an
             // energy-dependent crater in the fit (issue 31) would separate them.
-            assert!(e.delivered_energy_scale > s_true, "{seeds:?}: {} vs {s_true}", e.delivered_energy_scale);
+            assert!(
+                e.delivered_energy_scale > s_true,
+                "{seeds:?}: {} vs {s_true}",
+                e.delivered_energy_scale
+            );
             // Near threshold the bowl is far from the model's flat top: P comes down.
             assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);
             assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");

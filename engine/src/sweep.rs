@@ -185,7 +185,13 @@ impl Sweep {
                     "give `scenario` or `scenarios`, not both".into(),
                 ))
             }
-            (None, true) => return Err(invalid("scenario", "(none)".into(), "a sweep needs `scenario` or `scenarios`".into())),
+            (None, true) => {
+                return Err(invalid(
+                    "scenario",
+                    "(none)".into(),
+                    "a sweep needs `scenario` or `scenarios`".into(),
+                ))
+            }
         };
         let mut bases = Vec::new();
         for (field, name) in &names {
@@ -586,17 +592,16 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
             row.insert(format!("{m}_sd"), format!("{sd:.6}"));
         }
         // Safety at a glance: the worst run's violated cells and how the runs ended.
-        let worst = rs
-            .iter()
-            .filter_map(|r| r["true_constraint_violations"].as_u64())
-            .max();
+        let worst = rs.iter().filter_map(|r| r["true_constraint_violations"].as_u64()).max();
         row.insert(
             "true_constraint_violations_max".into(),
             worst.map(|w| w.to_string()).unwrap_or_default(),
         );
         let mut stops: BTreeMap<String, usize> = BTreeMap::new();
         for r in rs {
-            *stops.entry(r["stop_reason"].as_str().unwrap_or("?").to_string()).or_default() += 1;
+            *stops
+                .entry(r["stop_reason"].as_str().unwrap_or("?").to_string())
+                .or_default() += 1;
         }
         let stops: Vec<String> = stops.iter().map(|(k, n)| format!("{k}:{n}")).collect();
         row.insert("stop_reasons".into(), stops.join(" "));
@@ -690,17 +695,35 @@ mod tests {
         let s = Sweep::from_path(&p).unwrap();
         assert_eq!((s.configs.len(), s.runs().len()), (2 * 3, 12));
         let c = &s.configs[1];
-        assert_eq!((c.scenario.file.name.as_str(), c.case.as_deref()), ("square_well", Some("heat 2x")));
+        assert_eq!(
+            (c.scenario.file.name.as_str(), c.case.as_deref()),
+            ("square_well", Some("heat 2x"))
+        );
         assert_eq!(c.scenario.file.plant.heat_gain, 1.0);
         let last = s.configs.last().unwrap();
         assert_eq!(last.scenario.file.name, "subsurface_sphere");
-        assert_eq!((last.scenario.file.plant.debris_loss_per_shot, last.scenario.file.plant.drift_sd_pct_per_min), (0.0, 0.0));
-        assert_eq!(s.configs[3].scenario.file.plant.heat_gain, crate::plant::PlantParams::default().heat_gain);
+        assert_eq!(
+            (
+                last.scenario.file.plant.debris_loss_per_shot,
+                last.scenario.file.plant.drift_sd_pct_per_min
+            ),
+            (0.0, 0.0)
+        );
+        assert_eq!(
+            s.configs[3].scenario.file.plant.heat_gain,
+            crate::plant::PlantParams::default().heat_gain
+        );
         // Two cases of one name, or both `scenario` and `scenarios`, are errors naming the field.
-        let dup = write(&dir, "scenario = \"square_well\"\nseeds = [1]\n[[cases]]\nname = \"a\"\n[[cases]]\nname = \"a\"\n");
+        let dup = write(
+            &dir,
+            "scenario = \"square_well\"\nseeds = [1]\n[[cases]]\nname = \"a\"\n[[cases]]\nname = \"a\"\n",
+        );
         let e = Sweep::from_path(&dup).unwrap_err().to_string();
         assert!(e.contains("cases[1].name"), "{e}");
-        let both = write(&dir, "scenario = \"square_well\"\nscenarios = [\"square_well\"]\nseeds = [1]\n");
+        let both = write(
+            &dir,
+            "scenario = \"square_well\"\nscenarios = [\"square_well\"]\nseeds = [1]\n",
+        );
         let e = Sweep::from_path(&both).unwrap_err().to_string();
         assert!(e.contains("scenarios"), "{e}");
         std::fs::remove_dir_all(&dir).ok();

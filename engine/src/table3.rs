@@ -24,9 +24,15 @@ use std::path::Path;
 /// The paper's Table III (SPEC §11): condition, RMSE (mm), MAE (mm), %OC, %UC, IoU %. Its
 /// simulation rows ran the model as the plant and stopped at 25 % residual.
 pub const PAPER: [(&str, [f64; 5]); 4] = [
-    ("paper: feedforward, simulation (model as plant, 25 %)", [0.798, 0.554, 15.0, 24.7, 62.3]),
+    (
+        "paper: feedforward, simulation (model as plant, 25 %)",
+        [0.798, 0.554, 15.0, 24.7, 62.3],
+    ),
     ("paper: feedforward, real", [1.007, 0.797, 9.8, 47.3, 21.1]),
-    ("paper: feedback, simulation (model as plant, 25 %)", [1.199, 0.842, 37.1, 23.3, 60.0]),
+    (
+        "paper: feedback, simulation (model as plant, 25 %)",
+        [1.199, 0.842, 37.1, 23.3, 60.0],
+    ),
     ("paper: feedback, real", [0.842, 0.630, 19.3, 25.8, 60.0]),
 ];
 
@@ -349,7 +355,10 @@ mod tests {
             .iter()
             .flat_map(|(c, ..)| {
                 STOPS.iter().flat_map(move |&stop| {
-                    [summary_row(c, "feedforward", stop, 0.6), summary_row(c, "feedback", stop, 0.75)]
+                    [
+                        summary_row(c, "feedforward", stop, 0.6),
+                        summary_row(c, "feedback", stop, 0.75),
+                    ]
                 })
             })
             .collect();
@@ -358,7 +367,10 @@ mod tests {
         assert_eq!(rows[2].condition, "engine, default preset, ideal plant: feedback");
         assert_eq!(rows[2].stop_pct, Some(15.0));
         assert!((rows[2].mean[4] - 75.0).abs() < 1e-9 && (rows[2].sd[4] - 7.5).abs() < 1e-9);
-        assert_eq!(rows[16].condition, "paper: feedforward, simulation (model as plant, 25 %)");
+        assert_eq!(
+            rows[16].condition,
+            "paper: feedforward, simulation (model as plant, 25 %)"
+        );
         let md = markdown(&rows);
         assert!(
             md.contains("| paper: feedback, real | — | — | 0.842 | 0.630 | 19.3 | 25.8 | 60.0 |"),

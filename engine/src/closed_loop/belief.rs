@@ -178,8 +178,14 @@ mod tests {
         rescan.surface.z_mm[other] += 0.3;
         rescan.blind[pit] = true;
         b.rescan(&cfg, &cal, &rescan);
-        assert!((b.surface.z_mm[pit] - (z0.z_mm[pit] - 1.0)).abs() < 1e-6, "blind: the model");
-        assert!((b.surface.z_mm[other] - (z0.z_mm[other] + 0.3)).abs() < 1e-6, "seen: the scan");
+        assert!(
+            (b.surface.z_mm[pit] - (z0.z_mm[pit] - 1.0)).abs() < 1e-6,
+            "blind: the model"
+        );
+        assert!(
+            (b.surface.z_mm[other] - (z0.z_mm[other] + 0.3)).abs() < 1e-6,
+            "seen: the scan"
+        );
         // The lower bound is the lower of the scan's bound and the prediction.
         assert!((b.low[other] - z0.z_mm[other]).abs() < 1e-6);
         assert!((b.below[g.index(0, 0)] - 0.02).abs() < 1e-6);

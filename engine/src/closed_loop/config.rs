@@ -2,6 +2,7 @@
 
 use super::RunOptions;
 use crate::heightfield::Grid;
+use crate::kernels::Robustness;
 use crate::lti::Laser;
 use crate::oct::SegmentParams;
 use crate::planner::PlannerParams;
@@ -9,7 +10,6 @@ use crate::rig_model::RigModel;
 use crate::rng::derive_seed;
 use crate::scenario::{Mode, Scenario};
 use crate::selfcal::SelfCal;
-use crate::kernels::Robustness;
 use crate::uncertainty::{self, RigEstimate};
 
 /// What one run of the loop does, decided before its first scan.
@@ -59,8 +59,7 @@ impl LoopConfig {
         let f = &scenario.file;
         let rig = opts.rig_model(scenario);
         let self_calibrate = f.run.self_calibrate;
-        let learns =
-            opts.mode == Mode::Feedback && self_calibrate && f.planner.robust_samples > 1 && opts.learn_rig;
+        let learns = opts.mode == Mode::Feedback && self_calibrate && f.planner.robust_samples > 1 && opts.learn_rig;
         // The segmented constraint is grown laterally by the scan's repositioning error
         // unless the loop learns the rig: there every scan is placed by registration and the
         // beam's offset is learned against the first scan's frame, so where a shot lands
@@ -196,11 +195,7 @@ impl LoopConfig {
     /// The planning tree's seed for replan `replan` (`retry`: the larger tree regrown when
     /// the first found no improving shot).
     pub fn plan_seed(&self, replan: usize, retry: bool) -> u64 {
-        derive_seed(
-            self.opts.seed,
-            if retry { "plan-retry" } else { "plan" },
-            replan as u64,
-        )
+        derive_seed(self.opts.seed, if retry { "plan-retry" } else { "plan" }, replan as u64)
     }
 }
 

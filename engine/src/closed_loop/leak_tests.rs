@@ -64,9 +64,15 @@ fn scenario(extra: &str, plant: &str) -> Scenario {
 
 fn shots(sc: &Scenario, mode: Mode) -> Vec<Shot> {
     let scene = sc.build_scene(3).expect("scene");
-    simulate(sc, &scene, RunOptions::simulation(mode, false, 3), &CpuEvaluator, &mut |_| {})
-        .expect("run")
-        .shots
+    simulate(
+        sc,
+        &scene,
+        RunOptions::simulation(mode, false, 3),
+        &CpuEvaluator,
+        &mut |_| {},
+    )
+    .expect("run")
+    .shots
 }
 
 #[test]
@@ -80,7 +86,10 @@ fn every_plant_field_is_in_the_table() {
         );
     }
     for (k, _) in CHANGED {
-        assert!(fields.iter().any(|f| f == k), "the table names {k}, which [plant] no longer has");
+        assert!(
+            fields.iter().any(|f| f == k),
+            "the table names {k}, which [plant] no longer has"
+        );
     }
 }
 
@@ -88,13 +97,19 @@ fn every_plant_field_is_in_the_table() {
 fn nothing_planned_before_the_first_rescan_depends_on_the_plant() {
     for (extra, what) in [
         ("", "plant scans"),
-        ("[scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 2.2\n", "OCT scans"),
+        (
+            "[scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 2.2\n",
+            "OCT scans",
+        ),
     ] {
         let reference: Vec<Vec<Shot>> = [Mode::Feedforward, Mode::Feedback]
             .iter()
             .map(|&m| shots(&scenario(extra, ""), m))
             .collect();
-        assert!(reference.iter().all(|s| s.len() == 4), "{what}: both runs fire their 4 shots");
+        assert!(
+            reference.iter().all(|s| s.len() == 4),
+            "{what}: both runs fire their 4 shots"
+        );
         for (field, value) in CHANGED {
             if CHANGE_THE_SCAN.contains(field) {
                 continue;

@@ -61,7 +61,13 @@ impl StepCheck {
 /// Compares the rescan's belief `after` (blind cells excluded) with the envelope of
 /// `shots` cut into `before` (both in the estimated truth frame), for scan noise
 /// `noise_mm`.
-pub fn check_step(before: &Heightfield, after: &Heightfield, blind: &[bool], shots: &[PlannedShot], noise_mm: f64) -> StepCheck {
+pub fn check_step(
+    before: &Heightfield,
+    after: &Heightfield,
+    blind: &[bool],
+    shots: &[PlannedShot],
+    noise_mm: f64,
+) -> StepCheck {
     if shots.is_empty() {
         return StepCheck::default();
     }

@@ -28,9 +28,9 @@
 
 pub mod belief;
 pub mod config;
+pub mod frame;
 #[cfg(test)]
 mod leak_tests;
-pub mod frame;
 pub mod mismatch;
 pub mod result;
 pub mod stats;
@@ -40,17 +40,17 @@ pub use result::{HistoryRow, RunResult, METRICS_SCHEMA};
 use crate::error::Result;
 use crate::heightfield::Heightfield;
 use crate::kernels::{GridInfo, KernelShot, Model, Robustness};
+use crate::lti::Laser;
 use crate::metrics;
 use crate::planner::{Evaluator, Plan, Planner};
 use crate::plant::{Delivery, PlantParams};
-use crate::rig_model::RigModel;
 use crate::plant_world::PlantWorld;
+use crate::rig_model::RigModel;
 use crate::scenario::{Mode, Scenario};
 use crate::scene::Scene;
 use crate::selfcal::SelfCal;
 use crate::shot::Shot;
 use crate::uncertainty;
-use crate::lti::Laser;
 use crate::world::{LoopEvent, Scan, World};
 use belief::Belief;
 use config::LoopConfig;
@@ -227,14 +227,24 @@ pub fn run<W: World>(
                 StopReason::NoImprovingShot
             };
         };
-        let k = cfg.horizon.min(plan.shots.len()).min(cfg.max_shots - st.log.shots.len());
+        let k = cfg
+            .horizon
+            .min(plan.shots.len())
+            .min(cfg.max_shots - st.log.shots.len());
         for (k_in_plan, shot) in plan.shots[..k].iter().enumerate() {
             // The planner chose where the beam should land; the rig is commanded that
             // point less the estimated offset.
             let commanded = est.commanded(shot);
             let delivery = world.fire(st.log.shots.len(), &commanded)?;
             let truth = world.truth();
-            st.record_shot(&cfg, scene, (shot, &model_laser, robust), commanded, delivery, truth.as_ref())?;
+            st.record_shot(
+                &cfg,
+                scene,
+                (shot, &model_laser, robust),
+                commanded,
+                delivery,
+                truth.as_ref(),
+            )?;
             since_scan += 1;
             progress(st.progress(&cfg, uc, k_in_plan == 0, delivery.as_ref(), truth.as_ref()));
         }
@@ -294,7 +304,13 @@ struct Executed {
 
 impl State {
     /// The state after the first scan.
-    fn new(cfg: &LoopConfig, scenario: &Scenario, scene: &Scene, first: &Scan, truth: Option<&Heightfield>) -> Result<Self> {
+    fn new(
+        cfg: &LoopConfig,
+        scenario: &Scenario,
+        scene: &Scene,
+        first: &Scan,
+        truth: Option<&Heightfield>,
+    ) -> Result<Self> {
         let cal = SelfCal::new(&cfg.rig);
         let frame = PlanningFrame::from_first_scan(cfg, scenario, first)?;
         let belief = Belief::from_first_scan(cfg, &cal, first);
@@ -324,8 +340,13 @@ impl State {
     /// step's robust samples allowed.
     fn rescan(&mut self, cfg: &LoopConfig, scan: &Scan) -> Result<mismatch::StepCheck> {
         if cfg.self_calibrate {
-            self.cal
-                .update(&self.belief.raw, &scan.surface, &self.log.since_scan, &cfg.laser, self.frame.noise_mm);
+            self.cal.update(
+                &self.belief.raw,
+                &scan.surface,
+                &self.log.since_scan,
+                &cfg.laser,
+                self.frame.noise_mm,
+            );
         }
         self.stats.rescans += 1;
         self.frame.add_scan(cfg, self.stats.rescans, scan)?;
@@ -475,7 +496,14 @@ mod tests {
     use crate::scenario::test_scenario;
 
     fn quiet_run(sc: &Scenario, scene: &Scene, mode: Mode, ideal: bool, seed: u64) -> RunResult {
-        simulate(sc, scene, RunOptions::simulation(mode, ideal, seed), &CpuEvaluator, &mut |_| {}).unwrap()
+        simulate(
+            sc,
+            scene,
+            RunOptions::simulation(mode, ideal, seed),
+            &CpuEvaluator,
+            &mut |_| {},
+        )
+        .unwrap()
     }
 
     #[test]

@@ -2,9 +2,9 @@
 //! `engine/schema/metrics.schema.json` (a test checks that the two agree).
 
 use super::StopReason;
+use crate::heightfield::Heightfield;
 use crate::metrics::Metrics;
 use crate::plant::Delivery;
-use crate::heightfield::Heightfield;
 use crate::scenario::Mode;
 use crate::scene::Scene;
 use crate::selfcal::StepFit;
@@ -156,7 +156,6 @@ impl RunResult {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,8 +192,14 @@ mod tests {
         let m = r.metrics_json("t", Mode::Feedback, 1, false, "cpu", scene.grid());
         let written: Vec<&str> = m.as_object().unwrap().keys().map(String::as_str).collect();
         for k in &written {
-            assert!(props.contains_key(*k), "metrics.json writes `{k}`, which its schema does not document");
-            assert!(required.contains(k), "`{k}` is always written, so the schema must require it");
+            assert!(
+                props.contains_key(*k),
+                "metrics.json writes `{k}`, which its schema does not document"
+            );
+            assert!(
+                required.contains(k),
+                "`{k}` is always written, so the schema must require it"
+            );
         }
         for k in props.keys() {
             assert!(

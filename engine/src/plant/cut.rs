@@ -166,9 +166,7 @@ pub fn cut(surface: &mut Heightfield, beam: &Beam, shape: &CraterShape, fx: CutE
             IncidenceLaw::CosFluence => shape.depth_mm(ca, cb, e, e * cos_i) * beam.depth_gain,
             // Along the normal d_n; along the beam d_n / |v·n| (bounded: d_n is 0 unless
             // E |v·n| > φ, so the quotient is below A S E).
-            IncidenceLaw::NormalRecession => {
-                shape.depth_mm(ca, cb, e, e * cos_i) / cos_i.max(1e-6) * beam.depth_gain
-            }
+            IncidenceLaw::NormalRecession => shape.depth_mm(ca, cb, e, e * cos_i) / cos_i.max(1e-6) * beam.depth_gain,
         }
     };
     let mut changed = 0;

@@ -124,8 +124,16 @@ fn the_default_plant_is_not_the_planner() {
     let ideal = PlantParams::ideal();
     for duty in [30.0, 90.0] {
         let (a, b) = (crater(&quiet, duty), crater(&ideal, duty));
-        let worst = a.z_mm.iter().zip(&b.z_mm).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(worst > 0.1, "{duty} %: the plant's crater is within {worst} mm of the model's");
+        let worst = a
+            .z_mm
+            .iter()
+            .zip(&b.z_mm)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst > 0.1,
+            "{duty} %: the plant's crater is within {worst} mm of the model's"
+        );
     }
     let flat = Heightfield::flat(g, 0.0);
     assert!(removed(&flat, &crater(&quiet, 20.0)) > 1e-3);
@@ -231,20 +239,35 @@ fn a_floor_beside_a_wall_is_cut_as_a_floor() {
         };
         let p = PlantParams { incidence: true, ..p };
         let mut plant = Plant::new(z0.clone(), p, laser(), 1);
-        plant.fire(&Shot { duty_pct: 90.0, z_mm: -1.0, ..shot(0.0) }).unwrap();
+        plant
+            .fire(&Shot {
+                duty_pct: 90.0,
+                z_mm: -1.0,
+                ..shot(0.0)
+            })
+            .unwrap();
         (z0.sample(x, 0.0) - plant.surface.sample(x, 0.0)) as f64
     };
     let flat = {
         let p = PlantParams::ideal();
         let mut plant = Plant::new(z0.clone(), p, laser(), 1);
-        plant.fire(&Shot { duty_pct: 90.0, z_mm: -1.0, ..shot(0.0) }).unwrap();
+        plant
+            .fire(&Shot {
+                duty_pct: 90.0,
+                z_mm: -1.0,
+                ..shot(0.0)
+            })
+            .unwrap();
         (z0.sample(0.1, 0.0) - plant.surface.sample(0.1, 0.0)) as f64
     };
     // x = 0.1 mm: two cells from the wall's foot.
     let normal = cut_at(IncidenceLaw::NormalRecession, 0.1);
     assert!((normal - flat).abs() < 1e-3 * flat.max(1.0), "{normal} vs {flat}");
     let cos = cut_at(IncidenceLaw::CosFluence, 0.1);
-    assert!(cos < 0.95 * flat, "the wide stencil reads the floor as a slope: {cos} vs {flat}");
+    assert!(
+        cos < 0.95 * flat,
+        "the wide stencil reads the floor as a slope: {cos} vs {flat}"
+    );
 }
 
 #[test]
@@ -503,7 +526,12 @@ fn fitted_p_fixed(base: PlantParams) -> Vec<(f64, f64, f64)> {
         .into_iter()
         .map(|duty| {
             let mut plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 1);
-            plant.fire(&Shot { duty_pct: duty, ..shot(0.0) }).unwrap();
+            plant
+                .fire(&Shot {
+                    duty_pct: duty,
+                    ..shot(0.0)
+                })
+                .unwrap();
             let pts: Vec<[f64; 3]> = (0..g.len())
                 .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
                 .collect();
@@ -516,7 +544,12 @@ fn fitted_p_fixed(base: PlantParams) -> Vec<(f64, f64, f64)> {
 
 /// Table II's per-duty means (three trials each) of A (mm/J) and sigma (mm), and the sds
 /// of its A and sigma columns.
-const TABLE_II: [(f64, f64, f64); 4] = [(30.0, 0.371, 0.400), (50.0, 0.360, 0.511), (70.0, 0.272, 0.509), (90.0, 0.332, 0.512)];
+const TABLE_II: [(f64, f64, f64); 4] = [
+    (30.0, 0.371, 0.400),
+    (50.0, 0.360, 0.511),
+    (70.0, 0.272, 0.509),
+    (90.0, 0.332, 0.512),
+];
 const TABLE_II_SD: (f64, f64) = (0.048, 0.054);
 
 #[test]
@@ -524,7 +557,10 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
     // The nominal crater, fitted as the paper fitted (P held at 12.727, phi = 1.939 J).
     for ((duty, a, s), (_, wa, ws)) in fitted_p_fixed(PlantParams::default()).into_iter().zip(TABLE_II) {
         assert!((a - wa).abs() < TABLE_II_SD.0, "{duty} %: A {a:.3} vs Table II {wa}");
-        assert!((s - ws).abs() < TABLE_II_SD.1, "{duty} %: sigma {s:.3} vs Table II {ws}");
+        assert!(
+            (s - ws).abs() < TABLE_II_SD.1,
+            "{duty} %: sigma {s:.3} vs Table II {ws}"
+        );
     }
     // With the per-shot spread, over 4 sessions × Table II's 3 trials: the per-duty means
     // stay within the sds, and the spread of the fits is Table II's to within a factor 2.
@@ -546,7 +582,12 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
                 };
                 let mut plant = Plant::new(Heightfield::flat(g, 0.0), p, laser(), 100 + session);
                 plant.shots = (duty as u64 / 20) * 3 + trial;
-                plant.fire(&Shot { duty_pct: duty, ..shot(0.0) }).unwrap();
+                plant
+                    .fire(&Shot {
+                        duty_pct: duty,
+                        ..shot(0.0)
+                    })
+                    .unwrap();
                 let pts: Vec<[f64; 3]> = (0..g.len())
                     .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
                     .collect();
@@ -558,22 +599,39 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
                 all.1.push(f.sigma_mm);
             }
         }
-        assert!((a_sum - wa).abs() < TABLE_II_SD.0, "{duty} %: mean A {a_sum:.3} vs {wa}");
-        assert!((s_sum - ws).abs() < TABLE_II_SD.1, "{duty} %: mean sigma {s_sum:.3} vs {ws}");
+        assert!(
+            (a_sum - wa).abs() < TABLE_II_SD.0,
+            "{duty} %: mean A {a_sum:.3} vs {wa}"
+        );
+        assert!(
+            (s_sum - ws).abs() < TABLE_II_SD.1,
+            "{duty} %: mean sigma {s_sum:.3} vs {ws}"
+        );
     }
     let sd = |v: &[f64]| {
         let m = v.iter().sum::<f64>() / v.len() as f64;
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
     };
     let (a_sd, s_sd) = (sd(&all.0), sd(&all.1));
-    assert!((0.5 * TABLE_II_SD.0..2.0 * TABLE_II_SD.0).contains(&a_sd), "sd of A {a_sd:.3}");
-    assert!((0.5 * TABLE_II_SD.1..2.0 * TABLE_II_SD.1).contains(&s_sd), "sd of sigma {s_sd:.3}");
+    assert!(
+        (0.5 * TABLE_II_SD.0..2.0 * TABLE_II_SD.0).contains(&a_sd),
+        "sd of A {a_sd:.3}"
+    );
+    assert!(
+        (0.5 * TABLE_II_SD.1..2.0 * TABLE_II_SD.1).contains(&s_sd),
+        "sd of sigma {s_sd:.3}"
+    );
     // 20 % duty (1.91 J, below the paper's phi = 1.939 J) cut in the paper: it cuts here.
     // With Table I's energy noise, at least 15 of 20 such shots cut.
     let cuts = (0..20u64)
         .filter(|&seed| {
             let mut plant = Plant::new(Heightfield::flat(g, 0.0), PlantParams::default(), laser(), seed);
-            plant.fire(&Shot { duty_pct: 20.0, ..shot(0.0) }).unwrap();
+            plant
+                .fire(&Shot {
+                    duty_pct: 20.0,
+                    ..shot(0.0)
+                })
+                .unwrap();
             plant.surface.z_mm.iter().any(|z| *z < -1e-3)
         })
         .count();
@@ -589,7 +647,10 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
         let plant = Plant::new(Heightfield::flat(g, 0.0), p.clone(), laser(), 1);
         plant.shape(0).reach_mm(e) / (1.0 + plant.ellipse.0)
     };
-    assert!(reach(&PlantParams::default(), 2.2) > 0.45, "{}", reach(&PlantParams::default(), 2.2));
+    assert!(
+        reach(&PlantParams::default(), 2.2) > 0.45,
+        "{}",
+        reach(&PlantParams::default(), 2.2)
+    );
     assert!(reach(&quad, 2.2) < 0.5 * reach(&PlantParams::default(), 2.2));
 }
-

@@ -7,7 +7,10 @@
 //!   depth image (`tissue/depth`) after every shot, on the `shot` timeline;
 //! - `shots/beam`: each shot's beam as an arrow into its aim point, `shots/crater` its
 //!   nominal crater outline;
-//! - `metrics/*`: IoU, predicted IoU and removed volume as time series.
+//! - `tissue/violations`: after every shot, the cells the surface has put below the true
+//!   constraint, as large yellow points on the surface (empty while there are none);
+//! - `metrics/*`: IoU, predicted IoU and removed volume as time series, and with a
+//!   constraint the clearance `min(z - c)` (negative for a violation), as in `metrics.json`.
 //!
 //! On a real rig (no truth) the surface entities show the planner's belief.
 //!
@@ -45,6 +48,8 @@ pub mod path {
     pub const SURFACE: &str = "tissue/surface";
     /// The surface's depth after every shot (depth image, mm below z = 0).
     pub const DEPTH: &str = "tissue/depth";
+    /// Cells below the true constraint after each shot (points).
+    pub const VIOLATIONS: &str = "tissue/violations";
     /// Each shot's beam (arrow).
     pub const BEAM: &str = "shots/beam";
     /// Each shot's nominal crater outline (line strip).
@@ -55,6 +60,8 @@ pub mod path {
     pub const PREDICTED_IOU: &str = "metrics/predicted_iou";
     /// Removed volume, mm³ (scalar).
     pub const REMOVED_VOLUME: &str = "metrics/removed_volume_mm3";
+    /// The surface's smallest height above the true constraint, mm (scalar).
+    pub const MIN_CLEARANCE: &str = "metrics/min_clearance_mm";
 }
 
 #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
@@ -85,8 +92,8 @@ pub struct ViewSpec {
 
 #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
 /// The layout the recording sends: the 3-D scene on the left (two thirds of the width),
-/// on the right the depth image above the IoU and removed-volume time series.
-pub const LAYOUT: [ViewSpec; 4] = [
+/// on the right the depth image above the IoU, removed-volume and clearance time series.
+pub const LAYOUT: [ViewSpec; 5] = [
     ViewSpec {
         kind: ViewKind::Spatial3D,
         name: "Tissue, beams and craters (mm)",
@@ -109,6 +116,12 @@ pub const LAYOUT: [ViewSpec; 4] = [
         kind: ViewKind::TimeSeries,
         name: "Removed volume (mm³)",
         contents: &["+ /metrics/removed_volume_mm3"],
+        column: 1,
+    },
+    ViewSpec {
+        kind: ViewKind::TimeSeries,
+        name: "Clearance above the constraint (mm; < 0: violated)",
+        contents: &["+ /metrics/min_clearance_mm"],
         column: 1,
     },
 ];
@@ -183,6 +196,8 @@ impl Recording {
 pub struct Recording {
     rec: rerun::RecordingStream,
     laser: Laser,
+    /// The true constraint (`-inf` where none).
+    constraint: Vec<f32>,
 }
 
 #[cfg(feature = "rerun")]
@@ -238,7 +253,11 @@ impl Recording {
                 &mesh(&scene.z0, &scene.constraint, [220, 40, 40], true),
             )?;
         }
-        Ok(Recording { rec, laser })
+        Ok(Recording {
+            rec,
+            laser,
+            constraint: scene.constraint.clone(),
+        })
     }
 
     /// Logs one executed shot.
@@ -289,6 +308,16 @@ impl Recording {
         if let Some(v) = p.history.removed_volume_mm3 {
             rec.log(path::REMOVED_VOLUME, &rerun::Scalars::single(v))?;
         }
+        if let Some((_, d)) = rats_engine::metrics::closest_approach(&self.constraint, &surface.z_mm) {
+            rec.log(path::MIN_CLEARANCE, &rerun::Scalars::single(d))?;
+            let crossed = violated_cells(&self.constraint, surface);
+            rec.log(
+                path::VIOLATIONS,
+                &rerun::Points3D::new(crossed)
+                    .with_radii([rerun::Radius::new_scene_units(0.6 * g.spacing_mm as f32)])
+                    .with_colors([rerun::Color::from_rgb(255, 225, 0)]),
+            )?;
+        }
         Ok(())
     }
 
@@ -299,9 +328,36 @@ impl Recording {
     }
 }
 
+/// The cells of `surface` below `constraint`, as points on the surface (tissue frame, mm).
+#[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+fn violated_cells(constraint: &[f32], surface: &rats_engine::heightfield::Heightfield) -> Vec<[f32; 3]> {
+    let g = surface.grid;
+    (0..g.len())
+        .filter(|&i| surface.z_mm[i] < constraint[i])
+        .map(|i| [g.x_mm(i % g.nx) as f32, g.y_mm(i / g.nx) as f32, surface.z_mm[i]])
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_violation_layer_holds_exactly_the_cells_below_the_constraint() {
+        use rats_engine::heightfield::{Grid, Heightfield};
+        let g = Grid::centered(3, 2, 0.5, [0.0, 0.0]);
+        let surface = Heightfield {
+            grid: g,
+            z_mm: vec![0.0, -1.0, -0.2, 0.0, -0.6, 0.0],
+        };
+        let n = f32::NEG_INFINITY;
+        let c = [n, -0.5, -0.2, n, -0.5, n];
+        // Cell 1 is below, cell 2 touches (not a violation), cell 4 is below.
+        let pts = violated_cells(&c, &surface);
+        assert_eq!(pts.len(), 2);
+        assert_eq!(pts[0], [g.x_mm(1) as f32, g.y_mm(0) as f32, -1.0]);
+        assert_eq!(pts[1], [g.x_mm(1) as f32, g.y_mm(1) as f32, -0.6]);
+    }
 
     /// Whether a view's queries show `entity` (the last matching rule wins, as in rerun).
     fn shows(v: &ViewSpec, entity: &str) -> bool {
@@ -332,6 +388,7 @@ mod tests {
             path::OBJECTIVE,
             path::CONSTRAINT,
             path::SURFACE,
+            path::VIOLATIONS,
             path::BEAM,
             path::CRATER,
         ] {
@@ -342,7 +399,12 @@ mod tests {
             [ViewKind::Spatial2D],
             "the depth image only in the 2-D view"
         );
-        for e in [path::IOU, path::PREDICTED_IOU, path::REMOVED_VOLUME] {
+        for e in [
+            path::IOU,
+            path::PREDICTED_IOU,
+            path::REMOVED_VOLUME,
+            path::MIN_CLEARANCE,
+        ] {
             assert_eq!(views(e), [ViewKind::TimeSeries], "{e}");
         }
         let series: Vec<&ViewSpec> = LAYOUT.iter().filter(|v| v.kind == ViewKind::TimeSeries).collect();
@@ -351,6 +413,13 @@ mod tests {
             "IoU and its prediction share a plot"
         );
         assert!(!shows(series[0], path::REMOVED_VOLUME), "mm³ is not on the IoU axis");
+        assert!(
+            LAYOUT
+                .iter()
+                .filter(|v| shows(v, path::MIN_CLEARANCE))
+                .all(|v| !shows(v, path::IOU) && !shows(v, path::REMOVED_VOLUME)),
+            "the clearance has its own axis"
+        );
         assert_eq!(
             LAYOUT.iter().filter(|v| v.column == 0).count(),
             1,

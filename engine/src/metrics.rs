@@ -8,7 +8,9 @@
 //! Beyond the ROI (the whole grid, since a tilted or misplaced shot can cut outside it):
 //! `collateral_mm3 = Σ max(0, t - z) · cell area`, the healthy tissue removed below the
 //! objective (where nothing is to be removed `t = z0`, so every cut there counts), and
-//! `max_overcut_mm = max(0, max(t - z))`, the deepest cut below the objective.
+//! `max_overcut_mm = max(0, max(t - z))`, the deepest cut below the objective, and
+//! `min_clearance_mm = min(z - c)` over the cells with a constraint (negative where the
+//! surface crossed it; `None` where the scene has no constraint).
 
 use crate::scene::Scene;
 use serde::Serialize;
@@ -36,6 +38,9 @@ pub struct Metrics {
     pub collateral_mm3: f64,
     /// Deepest cut below the objective anywhere on the grid (mm, ≥ 0).
     pub max_overcut_mm: f64,
+    /// Smallest height of the surface above the constraint over the cells that have one
+    /// (mm; negative for a violation); `None` where the scene has no constraint.
+    pub min_clearance_mm: Option<f64>,
 }
 
 /// Computes the metrics of surface `z` (row-major, the scene's grid).
@@ -80,7 +85,45 @@ pub fn compute(scene: &Scene, z: &[f32]) -> Metrics {
         constraint_violations: violations(scene, z),
         collateral_mm3: collateral * area,
         max_overcut_mm: max_over,
+        min_clearance_mm: closest_approach(&scene.constraint, z).map(|(_, d)| d),
     }
+}
+
+/// How far the planning constraint `plan` lies above the true one `truth`: the smallest
+/// `plan - truth` over the cells where both are finite (mm; negative where the planner
+/// let the surface go lower than the truth allows; `None` where they share no cell), and
+/// the cells with a true constraint the planner had none for (it did not see the
+/// structure there).
+pub fn constraint_gap(truth: &[f32], plan: &[f32]) -> (Option<f64>, usize) {
+    let (mut gap, mut uncovered) = (None::<f64>, 0);
+    for (&t, &p) in truth.iter().zip(plan) {
+        if !t.is_finite() {
+            continue;
+        }
+        if p.is_finite() {
+            let d = p as f64 - t as f64;
+            gap = Some(gap.map_or(d, |g| g.min(d)));
+        } else {
+            uncovered += 1;
+        }
+    }
+    (gap, uncovered)
+}
+
+/// The cell where surface `z` comes closest to constraint `c` (or crosses it deepest) and
+/// its clearance `z - c` (mm, computed in f64 from the f32 heights), over the cells with a
+/// finite constraint; `None` where there is none. Ties go to the first cell in row-major
+/// order.
+pub fn closest_approach(c: &[f32], z: &[f32]) -> Option<(usize, f64)> {
+    c.iter()
+        .zip(z)
+        .enumerate()
+        .filter(|(_, (c, _))| c.is_finite())
+        .map(|(i, (&c, &z))| (i, z as f64 - c as f64))
+        .fold(None, |best: Option<(usize, f64)>, (i, d)| match best {
+            Some((_, b)) if b <= d => best,
+            _ => Some((i, d)),
+        })
 }
 
 /// The IoU ceiling of a flat-topped tool: the most a tool of radius `r_tool_mm` can remove
@@ -283,5 +326,33 @@ mod tests {
         s.constraint[2] = 1.0;
         let z = vec![0.0, -1.0, 0.5, 0.0, 0.0, 0.0];
         assert_eq!(compute(&s, &z).constraint_violations, 2);
+        assert_eq!(compute(&s, &z).min_clearance_mm, Some(-0.5));
+        assert_eq!(
+            closest_approach(&s.constraint, &z),
+            Some((1, -0.5)),
+            "ties: the first cell"
+        );
+        s.constraint[2] = 0.25;
+        assert_eq!(closest_approach(&s.constraint, &z), Some((1, -0.5)));
+        s.constraint[1] = -1.5;
+        assert_eq!(
+            closest_approach(&s.constraint, &z),
+            Some((2, 0.25)),
+            "the smallest clearance, not a violation"
+        );
+        assert_eq!(
+            compute(&scene(), &z).min_clearance_mm,
+            None,
+            "no constraint, no clearance"
+        );
+    }
+
+    #[test]
+    fn the_constraint_gap_is_the_lowest_planning_height_above_the_truth() {
+        let ninf = f32::NEG_INFINITY;
+        let truth = [ninf, -1.0, -1.0, -0.5, -2.0];
+        let plan = [0.0, -0.75, -1.25, ninf, -1.0];
+        assert_eq!(constraint_gap(&truth, &plan), (Some(-0.25), 1));
+        assert_eq!(constraint_gap(&[ninf; 2], &[0.0, ninf]), (None, 0), "no truth, no gap");
     }
 }

@@ -3,6 +3,7 @@ CLI writes, with and without a structure, and the Python package's metrics."""
 
 import json
 
+import numpy as np
 import rats
 from conftest import need, run_cli
 
@@ -41,3 +42,32 @@ def test_the_python_packages_metrics_follow_the_schema_too(repo, tiny):
     assert not errors, errors
     # A field the schema does not know is an error: the schema is closed.
     assert list(validator(repo).iter_errors({**m, "not_a_metric": 1}))
+
+
+def test_min_clearance_is_the_smallest_final_minus_constraint(rats_bin, tiny, tmp_path):
+    """`min_clearance_mm` against numpy on the run folder's own arrays: a run that keeps
+    clear of a structure, one made to cross it, and one without a structure (null)."""
+    with_sphere = tmp_path / "sphere.toml"
+    with_sphere.write_text(tiny.read_text().replace('name = "tiny"', 'name = "tiny_sphere"') + SPHERE)
+    crossing = ["--mode", "feedforward", "--set", "constraint.plant_allowance=false", "--set", "plant.energy_scale=1.6"]
+    seen_negative = False
+    for name, scenario, extra in [("clear", with_sphere, []), ("crossed", with_sphere, crossing), ("none", tiny, [])]:
+        out = tmp_path / name
+        run_cli(rats_bin, "run", scenario, "--seed", 1, "--backend", "cpu", "--out", out, *extra)
+        m = json.loads((out / "metrics.json").read_text())
+        final = np.load(out / "final_surface.npy").astype(np.float64)
+        c = np.load(out / "constraint.npy").astype(np.float64)
+        plan = np.load(out / "plan_constraint.npy").astype(np.float64)
+        has = np.isfinite(c)
+        if not has.any():
+            assert m["min_clearance_mm"] is None, name
+            continue
+        clearance = float((final[has] - c[has]).min())
+        assert m["min_clearance_mm"] == clearance, name
+        assert (m["min_clearance_mm"] < 0) == (m["true_constraint_violations"] > 0), name
+        assert m["true_constraint_violations"] == int((final < c).sum()), name
+        both = has & np.isfinite(plan)
+        assert m["plan_constraint_above_true_mm"] == float((plan[both] - c[both]).min()), name
+        assert m["plan_constraint_uncovered_cells"] == int((has & ~np.isfinite(plan)).sum()), name
+        seen_negative |= clearance < 0
+    assert seen_negative, "the crossing run must cross, or the negative case goes untested"

@@ -104,6 +104,11 @@ impl LoopConfig {
         }
     }
 
+    /// The clearance margin the constraint adds to a structure's top (`constraint.margin_mm`).
+    pub fn clearance_margin_mm(&self) -> f64 {
+        self.segment.margin_mm
+    }
+
     /// Feedback mode.
     pub fn feedback(&self) -> bool {
         self.opts.mode == Mode::Feedback

@@ -444,7 +444,12 @@ impl State {
         let r_tool_mm =
             lti.radius_mm(lti.phi_j + (cfg.laser.energy_ceiling_j() - lti.phi_j) / cfg.planner.energy_steps as f64);
         let (s, log) = (self.stats, self.log);
+        let (plan_constraint_gap_mm, plan_constraint_uncovered) =
+            metrics::constraint_gap(&scene.constraint, &self.plan_scene.constraint);
         RunResult {
+            clearance_margin_mm: cfg.clearance_margin_mm(),
+            plan_constraint_gap_mm,
+            plan_constraint_uncovered,
             metrics: final_surface
                 .as_ref()
                 .map(|t| metrics::compute(scene, &t.z_mm))

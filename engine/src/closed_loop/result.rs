@@ -87,6 +87,13 @@ pub struct RunResult {
     pub final_lateral_uncertainty_mm: f64,
     /// Every rescan compared with what its step's robust samples allowed.
     pub step_checks: Vec<crate::closed_loop::mismatch::StepCheck>,
+    /// The clearance margin the constraint adds to a structure's top (mm).
+    pub clearance_margin_mm: f64,
+    /// The planning constraint's height above the true one where it is smallest (mm;
+    /// [`crate::metrics::constraint_gap`]); `None` where they share no cell.
+    pub plan_constraint_gap_mm: Option<f64>,
+    /// Cells with a true constraint where the planner had none.
+    pub plan_constraint_uncovered: usize,
 }
 
 impl RunResult {
@@ -128,6 +135,10 @@ impl RunResult {
             "removed_volume_mm3": m.removed_volume_mm3,
             "collateral_mm3": m.collateral_mm3,
             "max_overcut_mm": m.max_overcut_mm,
+            "min_clearance_mm": m.min_clearance_mm,
+            "clearance_margin_mm": self.clearance_margin_mm,
+            "plan_constraint_above_true_mm": self.plan_constraint_gap_mm,
+            "plan_constraint_uncovered_cells": self.plan_constraint_uncovered,
             "predicted_iou": self.predicted.iou,
             "predicted_constraint_violations": self.predicted_violations,
             "true_constraint_violations": if self.metrics_from_truth { serde_json::json!(m.constraint_violations) } else { serde_json::Value::Null },

@@ -194,11 +194,95 @@ fn bench_reports_its_keys() {
     ] {
         assert!(v.get(key).is_some(), "{key}: {v}");
     }
-    // Which CPU kernel copies produced the figures.
+    // Which CPU and kernel copy produced the figures, chosen how, and the measurement.
     let kernels = v["cpu_kernels"].as_str().unwrap_or_default();
     assert!(kernels.contains("-cell windows"), "cpu_kernels: {v}");
+    assert!(!v["cpu"].as_str().unwrap_or_default().is_empty(), "cpu: {v}");
+    let copy = v["kernel_copy"].as_str().unwrap_or_default();
+    assert!(["baseline", "avx2", "avx512"].contains(&copy), "kernel_copy: {v}");
+    assert_eq!(v["kernel_copy_how"].as_str(), Some("measured"), "{v}");
+    assert!(v["kernel_copy_ns_per_shot"][copy].as_f64().unwrap_or(0.0) > 0.0, "{v}");
+    assert_eq!(v["tree_ms_spread"]["n"].as_u64(), Some(1), "one repeat: {v}");
     assert_eq!(v["nodes"].as_u64(), Some(400));
     assert!(v["evaluations"].as_u64().unwrap() >= 399 && v["peak_rss_mib"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn a_requested_kernel_copy_runs_and_plans_the_same_bits() {
+    let plan = |copy: &str| {
+        let o = rats_env(
+            &["plan", "small_well", "--json", "--backend", "cpu"],
+            &[("RATS_KERNEL_COPY", copy)],
+        );
+        assert!(o.status.success(), "{copy}: {}", stderr(&o));
+        let mut v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v.as_object_mut()
+            .unwrap()
+            .retain(|k, _| !["tree_ms", "evaluations_per_s", "wall_s"].contains(&k.as_str()));
+        v
+    };
+    let base = plan("baseline");
+    assert_eq!(base, plan("avx2"), "the copies plan the same bits");
+    assert_eq!(base, plan("avx512"));
+    let o = rats_env(
+        &["bench", "--nodes", "50", "--repeat", "1", "--json"],
+        &[("RATS_KERNEL_COPY", "baseline")],
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (v["kernel_copy"].as_str(), v["kernel_copy_how"].as_str()),
+        (Some("baseline"), Some("RATS_KERNEL_COPY"))
+    );
+    let o = rats_env(
+        &["bench", "--nodes", "50", "--repeat", "1", "--json"],
+        &[("RATS_KERNEL_COPY", "sse9")],
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(
+        v["kernel_copy_how"].as_str().unwrap_or_default().contains("refused"),
+        "{v}"
+    );
+}
+
+#[test]
+fn bench_times_the_replans_of_a_scenarios_first_rescans() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = scenario(dir.path(), &SMALL.replace("nodes = 1200", "nodes = 200"));
+    let o = rats(&[
+        "bench",
+        "--scenario",
+        sc.to_str().unwrap(),
+        "--rescans",
+        "2",
+        "--seeds",
+        "1,2",
+        "--repeat",
+        "1",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let per_seed = v["per_seed"].as_array().unwrap();
+    assert_eq!(per_seed.len(), 2, "{v}");
+    let counted: u64 = per_seed.iter().map(|s| s["replan_ms"]["count"].as_u64().unwrap()).sum();
+    assert_eq!(
+        v["replan_ms"]["count"].as_u64(),
+        Some(counted),
+        "the pooled figure holds every seed's replans"
+    );
+    assert!(counted >= 2 * 3, "the first plan and one per rescan, at least: {v}");
+    let l = &v["replan_ms"];
+    let (med, p95, max) = (
+        l["median"].as_f64().unwrap(),
+        l["p95"].as_f64().unwrap(),
+        l["max"].as_f64().unwrap(),
+    );
+    assert!(0.0 < med && med <= p95 && p95 <= max, "{v}");
+    assert!(v["cpu"].is_string() && v["kernel_copy"].is_string(), "{v}");
+    // A scenario that is none is a clear error.
+    let o = rats(&["bench", "--scenario", "no_such_scene"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("no_such_scene"), "{}", stderr(&o));
 }
 
 #[test]
@@ -340,6 +424,24 @@ fn run_writes_a_report_png_and_rats_report_redraws_it() {
     std::fs::remove_file(out.join("report.png")).unwrap();
     let o = rats(&["report", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out.join("report.png").exists());
+    // A folder written before the constraint layers (no constraint files, no clearance in
+    // metrics.json) is redrawn too.
+    for f in ["constraint.npy", "plan_constraint.npy", "report.png"] {
+        std::fs::remove_file(out.join(f)).unwrap();
+    }
+    let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    for k in [
+        "min_clearance_mm",
+        "clearance_margin_mm",
+        "plan_constraint_above_true_mm",
+        "replan_ms",
+    ] {
+        m.as_object_mut().unwrap().remove(k);
+    }
+    std::fs::write(out.join("metrics.json"), m.to_string()).unwrap();
+    let o = rats(&["report", out.to_str().unwrap()]);
+    assert!(o.status.success(), "an old run folder: {}", stderr(&o));
     assert!(out.join("report.png").exists());
     // A folder that is not a run is a clear error.
     let o = rats(&["report", dir.path().to_str().unwrap()]);

@@ -1,10 +1,11 @@
 //! Criterion benches of the CPU kernel twins (`evaluate_shot`, `apply_shot`), one tree
 //! round and a whole planner tree, on the problem of `rats bench`
-//! ([`rats_engine::bench::BatchBench`]). Results and ratios: README, "Performance".
+//! ([`rats_engine::bench::BatchBench`]), and one constrained robust tree on the scenes with
+//! a structure ([`rats_engine::bench::RobustTreeBench`]). Results and ratios: README, "Performance".
 //! `cargo bench -p rats-engine --bench kernels`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use rats_engine::bench::BatchBench;
+use rats_engine::bench::{BatchBench, RobustTreeBench};
 use rats_engine::kernels::{apply_shot, evaluate_shot, Robustness};
 use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
 use rats_engine::tree::{grow_tree_cpu_from, initial_state};
@@ -117,6 +118,27 @@ fn bench(c: &mut Criterion) {
             planner.plan_tree(&scene.z0, 10_000, seed)
         })
     });
+    group.finish();
+    // One constrained robust tree: the first tree of a feedback run of each scene with a
+    // structure, its scenario's node count and K robust samples (what a surgeon waits for
+    // near a vessel).
+    let mut group = c.benchmark_group("tree_constrained_robust");
+    group.sample_size(10);
+    for name in ["subsurface_sphere", "scenarios/vessel_mesh.toml"] {
+        let path = format!("{}/../{name}", env!("CARGO_MANIFEST_DIR"));
+        let b = RobustTreeBench::new(if name.ends_with(".toml") { &path } else { name })
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let planner = b.planner(&CpuEvaluator);
+        let nodes = b.scenario.file.planner.nodes;
+        let id = format!("{}_{}k_nodes_k{}", b.scenario.file.name, nodes / 1000, b.robust.samples);
+        group.bench_function(id, |bch| {
+            let mut seed = 0;
+            bch.iter(|| {
+                seed += 1;
+                planner.plan_tree(&b.scene.z0, nodes, seed)
+            })
+        });
+    }
     group.finish();
 }
 

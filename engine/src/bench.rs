@@ -114,6 +114,46 @@ impl BatchBench {
     }
 }
 
+/// The first tree of a feedback run on a scene with a structure, as the loop plans it: the
+/// planning constraint (the scene's), the model laser and the robust samples of
+/// [`crate::closed_loop::config::LoopConfig::knowledge`] before any rescan (the default
+/// rig model, uncalibrated: K samples, the energy spread by the uncalibrated bound).
+pub struct RobustTreeBench {
+    /// The scenario.
+    pub scenario: Scenario,
+    /// Its scene (seed 1).
+    pub scene: Scene,
+    /// The laser as the planner models it.
+    pub laser: crate::lti::Laser,
+    /// The robust samples.
+    pub robust: Robustness,
+}
+
+impl RobustTreeBench {
+    /// The problem of scenario `name` (a file or a built-in name).
+    pub fn new(name: &str) -> Result<Self> {
+        use crate::closed_loop::{config::LoopConfig, RunOptions};
+        let scenario = Scenario::resolve(name)?;
+        let scene = scenario.build_scene(1)?;
+        let opts = RunOptions::simulation(crate::scenario::Mode::Feedback, false, 1);
+        let cfg = LoopConfig::new(&scenario, *scene.grid(), opts);
+        let cal = crate::selfcal::SelfCal::new(&cfg.rig);
+        let (_, laser, robust) = cfg.knowledge(&cal, &scene);
+        Ok(RobustTreeBench {
+            scenario,
+            scene,
+            laser,
+            robust,
+        })
+    }
+
+    /// The planner of the first tree on `evaluator`.
+    pub fn planner<'a>(&'a self, evaluator: &'a dyn crate::planner::Evaluator) -> crate::planner::Planner<'a> {
+        crate::planner::Planner::new(&self.scene, &self.laser, &self.scenario.file.planner, evaluator)
+            .with_robustness(self.robust)
+    }
+}
+
 /// Peak resident memory of this process (MiB), from `/proc/self/status` (NaN elsewhere).
 pub fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -125,6 +165,38 @@ pub fn peak_rss_mib() -> f64 {
         })
         .map(|kib| kib / 1024.0)
         .unwrap_or(f64::NAN)
+}
+
+/// The CPU's model as the OS names it (`/proc/cpuinfo`'s `model name`, with family and
+/// model numbers, which tell apart CPUs a hypervisor names alike), else the architecture.
+pub fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |k: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().map(str::trim) == Some(k))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    match field("model name") {
+        Some(name) => match (field("cpu family"), field("model")) {
+            (Some(f), Some(m)) => format!("{name} (family {f}, model {m})"),
+            _ => name,
+        },
+        None => std::env::consts::ARCH.to_string(),
+    }
+}
+
+/// Smallest, quartiles and largest of `v` (for the spread of repeated timings); NaNs for
+/// an empty `v`.
+pub fn spread(v: &[f64]) -> serde_json::Value {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let q = |f: f64| {
+        s.get(((s.len().max(1) - 1) as f64 * f).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    serde_json::json!({"min": q(0.0), "q1": q(0.25), "median": q(0.5), "q3": q(0.75), "max": q(1.0), "n": s.len()})
 }
 
 /// The median of `v` (sorted in place); NaN when empty.

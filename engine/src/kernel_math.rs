@@ -189,16 +189,53 @@ pub(crate) fn avx2() -> bool {
     }
 }
 
-/// Which copies of the CPU kernels this machine runs, for benchmark reports (a figure
-/// says what produced it): `"avx512, 16-cell windows, packed profile"` (`evaluate_shot`
-/// in `kernels/avx512.rs`), `"avx2+fma, 16-cell windows"` or `"baseline, 4-cell windows"`.
-pub fn cpu_kernels() -> &'static str {
-    if avx512() {
-        "avx512, 16-cell windows, packed profile"
-    } else if avx2() {
-        "avx2+fma, 16-cell windows"
-    } else {
-        "baseline, 4-cell windows"
+/// A copy of the CPU kernels ([`crate::kernels::evaluate_shot`], [`crate::kernels::apply_shot`]).
+/// Every copy computes the same bits (`kernels::exactness`), so which one runs changes
+/// speed, never a plan; [`crate::kernels::copy`] chooses one by measuring them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum KernelCopy {
+    /// Portable code, 4-cell windows.
+    Baseline,
+    /// AVX2 + FMA, 16-cell windows.
+    Avx2,
+    /// AVX-512 (F, BW, DQ, VL), 16-cell windows, `evaluate_shot` with a packed profile.
+    Avx512,
+}
+
+impl KernelCopy {
+    /// Every copy, narrowest first.
+    pub const ALL: [KernelCopy; 3] = [KernelCopy::Baseline, KernelCopy::Avx2, KernelCopy::Avx512];
+
+    /// Its short name (`RATS_KERNEL_COPY`, `rats bench --json`'s `kernel_copy`).
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelCopy::Baseline => "baseline",
+            KernelCopy::Avx2 => "avx2",
+            KernelCopy::Avx512 => "avx512",
+        }
+    }
+
+    /// What it is, for reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            KernelCopy::Baseline => "baseline, 4-cell windows",
+            KernelCopy::Avx2 => "avx2+fma, 16-cell windows",
+            KernelCopy::Avx512 => "avx512, 16-cell windows, packed profile",
+        }
+    }
+
+    /// The copy of short name `s`.
+    pub fn parse(s: &str) -> Option<KernelCopy> {
+        KernelCopy::ALL.into_iter().find(|c| c.name() == s.trim())
+    }
+
+    /// Whether this CPU can run it.
+    pub fn runs_here(self) -> bool {
+        match self {
+            KernelCopy::Baseline => true,
+            KernelCopy::Avx2 => avx2(),
+            KernelCopy::Avx512 => avx512(),
+        }
     }
 }
 

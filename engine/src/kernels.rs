@@ -14,7 +14,7 @@
 //! drops by `d(r) * |dir.z|` (the lateral shift, at most `d * sin(tilt)`, is ignored).
 
 use crate::heightfield::Grid;
-use crate::kernel_math::{avx2, avx512, profile, reduce_slots, window, LANES, LANES_AVX2, SLOTS};
+use crate::kernel_math::{avx2, avx512, profile, reduce_slots, window, KernelCopy, LANES, LANES_AVX2, SLOTS};
 pub use crate::kernel_math::{ceil_f32, floor_f32};
 #[cfg(target_arch = "x86_64")]
 use crate::kernel_math::{with_avx2, with_avx512, LANES_AVX512};
@@ -23,6 +23,7 @@ use crate::shot::Shot;
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+pub mod copy;
 mod footprint;
 mod robust;
 pub use footprint::Footprint;
@@ -365,16 +366,56 @@ pub fn evaluate_shot(
     z_hi: f32,
     lambda: f32,
 ) -> Eval {
+    evaluate_shot_with(
+        copy::kernel_copy(),
+        g,
+        m,
+        parent,
+        target,
+        constraint,
+        roi,
+        s,
+        z_lo,
+        z_hi,
+        lambda,
+    )
+}
+
+/// [`evaluate_shot`] in copy `c` (the baseline where this CPU cannot run `c`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn evaluate_shot_with(
+    c: KernelCopy,
+    g: &GridInfo,
+    m: &Model,
+    parent: &[f32],
+    target: &[f32],
+    constraint: &[f32],
+    roi: &[f32],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+    lambda: f32,
+) -> Eval {
     #[cfg(target_arch = "x86_64")]
-    if avx512() {
-        // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
-        return unsafe { avx512::evaluate_shot_avx512(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda) };
-    } else if avx2() {
-        // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
-        return unsafe {
-            with_avx2(|| evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda))
-        };
+    match c {
+        KernelCopy::Avx512 if avx512() => {
+            // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
+            return unsafe {
+                avx512::evaluate_shot_avx512(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+            };
+        }
+        KernelCopy::Avx2 if avx2() => {
+            // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
+            return unsafe {
+                with_avx2(|| {
+                    evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+                })
+            };
+        }
+        _ => {}
     }
+    let _ = c;
     evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
 }
 
@@ -481,14 +522,33 @@ impl<const L: usize> Lanes<L> {
 /// changed). A cell outside the crater is written back unchanged (its new height is its
 /// height, bit for bit), which keeps the row loop branch-free.
 pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
+    apply_shot_with(copy::kernel_copy(), g, m, z, s, z_lo, z_hi)
+}
+
+/// [`apply_shot`] in copy `c` (the baseline where this CPU cannot run `c`).
+#[inline(always)]
+pub(crate) fn apply_shot_with(
+    c: KernelCopy,
+    g: &GridInfo,
+    m: &Model,
+    z: &mut [f32],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if avx512() {
-        // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
-        return unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(g, m, z, s, z_lo, z_hi)) };
-    } else if avx2() {
-        // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
-        return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)) };
+    match c {
+        KernelCopy::Avx512 if avx512() => {
+            // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
+            return unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(g, m, z, s, z_lo, z_hi)) };
+        }
+        KernelCopy::Avx2 if avx2() => {
+            // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
+            return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)) };
+        }
+        _ => {}
     }
+    let _ = c;
     apply_shot_in::<LANES>(g, m, z, s, z_lo, z_hi)
 }
 

@@ -482,6 +482,21 @@ impl Sweep {
     }
 }
 
+/// `replan_ms: {median, p95, max, count}` as the columns `replan_ms_median`, `replan_ms_p95`
+/// and `replan_ms_max` of `results.csv` (absent for a run that planned nothing).
+fn flatten_replan_ms(mut v: serde_json::Value) -> serde_json::Value {
+    if let Some(o) = v.as_object_mut() {
+        if let Some(serde_json::Value::Object(l)) = o.remove("replan_ms") {
+            for k in ["median", "p95", "max"] {
+                if let Some(x) = l.get(k) {
+                    o.insert(format!("replan_ms_{k}"), x.clone());
+                }
+            }
+        }
+    }
+    v
+}
+
 fn write_atomic(path: &Path, text: &str) -> Result<()> {
     // A temporary name of this process and call: the batches of one sweep on a cluster
     // (`rats.cluster.sweep_on_dask`) write the same `design.json` at once, and with one
@@ -500,7 +515,14 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 }
 
 /// Columns of `results.csv` that depend on the machine, not on the design and seed.
-pub const TIMING_COLUMNS: [&str; 3] = ["wall_s", "evaluations_per_s", "backend"];
+pub const TIMING_COLUMNS: [&str; 6] = [
+    "wall_s",
+    "evaluations_per_s",
+    "backend",
+    "replan_ms_median",
+    "replan_ms_p95",
+    "replan_ms_max",
+];
 
 /// Collects every `runs/*/metrics.json` under `out` into `results.csv` (one row per run,
 /// in run order), `summary.csv` (mean ± sd per configuration) and, when both modes ran,
@@ -521,7 +543,7 @@ pub fn summarize(out: &Path) -> Result<Vec<BTreeMap<String, String>>> {
                 path: p.clone(),
                 message: e.to_string(),
             })?;
-            rows.push(v);
+            rows.push(flatten_replan_ms(v));
         }
     }
     rows.sort_by_key(|r| r["run"].as_u64().unwrap_or(u64::MAX));

@@ -11,7 +11,7 @@ import rats
 from conftest import run_cli
 
 # Fields of metrics.json that time the run, or say where it ran.
-TIMING = {"wall_s", "evaluations_per_s", "adapter"}
+TIMING = {"wall_s", "evaluations_per_s", "replan_ms", "adapter"}
 
 
 def test_run_returns_metrics_surfaces_on_the_grid_and_shots(tiny):

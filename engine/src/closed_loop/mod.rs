@@ -189,8 +189,11 @@ pub fn run<W: World>(
     world.note(&st.frame.event())?;
     let (mut since_scan, mut rescan_before_stopping) = (0usize, false);
     let stop_reason = loop {
+        // A replan's latency runs from here, or from the rescan's arrival.
+        let mut step_t0 = Instant::now();
         if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping) {
             let scan = world.scan(&cfg.grid)?;
+            step_t0 = Instant::now();
             let check = st.rescan(&cfg, &scan)?;
             (since_scan, rescan_before_stopping) = (0, false);
             // Only where there is a structure the mismatch could endanger.
@@ -208,6 +211,7 @@ pub fn run<W: World>(
             break StopReason::ShotBudget;
         } else {
             let plan = plan_with_retry(&cfg, &planner, &st.belief.surface, &mut st.stats);
+            st.stats.replan_s.push(step_t0.elapsed().as_secs_f64());
             world.note(&LoopEvent::Planned {
                 replan: st.stats.replans,
                 shots: plan.shots.len(),
@@ -468,6 +472,7 @@ impl State {
             sample_evaluations: s.sample_evaluations,
             rejected: s.rejected,
             plan_s: s.plan_s,
+            replan_s: s.replan_s,
             wall_s: t0.elapsed().as_secs_f64(),
             final_surface,
             belief: self.belief.surface,

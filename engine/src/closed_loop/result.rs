@@ -68,6 +68,8 @@ pub struct RunResult {
     pub rejected: u64,
     /// Seconds spent planning.
     pub plan_s: f64,
+    /// Each replan's latency (s; [`crate::closed_loop::stats::PlanStats::replan_s`]).
+    pub replan_s: Vec<f64>,
     /// Seconds of the whole run.
     pub wall_s: f64,
     /// The true final surface, when the world knows it.
@@ -161,6 +163,7 @@ impl RunResult {
             "sample_evaluations": self.sample_evaluations,
             "rejected_candidates": self.rejected,
             "evaluations_per_s": self.evaluations as f64 / self.plan_s.max(1e-9),
+            "replan_ms": crate::closed_loop::stats::Latency::of(&self.replan_s),
             "wall_s": self.wall_s,
             "grid": grid,
         })

@@ -224,6 +224,13 @@ impl ReportInput {
         // From the surfaces, so that folders older than `min_clearance_mm` show it too.
         if let Some((_, d)) = crate::metrics::closest_approach(&input.constraint, input.final_or_belief()) {
             input.title.push_str(&format!(" | min clearance {d:.3} mm"));
+            if let Some(p) = &input.plan_constraint {
+                if let (Some(gap), _) = crate::metrics::constraint_gap(&input.constraint, p) {
+                    input
+                        .title
+                        .push_str(&format!(" | planning − true constraint ≥ {gap:.3} mm"));
+                }
+            }
         }
         Ok(input)
     }

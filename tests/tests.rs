@@ -3,6 +3,7 @@
 
 mod bad_input;
 mod hardware;
+mod house_rules;
 mod rig;
 mod run;
 mod see;

@@ -202,8 +202,11 @@ pub fn bilinear(grid: &Grid, z: &[f32], x_mm: f32, y_mm: f32) -> f32 {
     let s = grid.spacing_mm as f32;
     let fx = ((x_mm - grid.origin_mm[0] as f32) / s).clamp(0.0, (grid.nx - 1) as f32);
     let fy = ((y_mm - grid.origin_mm[1] as f32) / s).clamp(0.0, (grid.ny - 1) as f32);
-    let ix = (fx.floor() as usize).min(grid.nx - 2);
-    let iy = (fy.floor() as usize).min(grid.ny - 2);
+    // `fx, fy ≥ 0` after the clamp (or NaN, which both forms take to 0), so truncation is
+    // the floor: the same cell as `floor()`, without a libm call per sample (`floorf` was
+    // 7 % of a square_well run, most of it in self-calibration's residuals).
+    let ix = (fx as usize).min(grid.nx - 2);
+    let iy = (fy as usize).min(grid.ny - 2);
     let tx = fx - ix as f32;
     let ty = fy - iy as f32;
     let i = iy * grid.nx + ix;

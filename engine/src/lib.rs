@@ -78,9 +78,6 @@ pub mod tree;
 pub mod uncertainty;
 pub mod world;
 
-#[cfg(test)]
-mod house_rules;
-
 pub use error::{EngineError, Result};
 pub use heightfield::{Grid, Heightfield};
 pub use lti::{Laser, LtiParams};

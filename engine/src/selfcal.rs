@@ -407,15 +407,26 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
     fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U8>> {
+        use rayon::prelude::*;
         let n = self.weights.len() + NP;
         let mut j = nalgebra::OMatrix::<f64, Dyn, U8>::zeros(n);
-        for k in 0..NP {
-            let h = if k >= 4 { 1e-4 } else { 2e-4 };
-            let (mut a, mut b) = (self.x, self.x);
-            a[k] += h;
-            b[k] -= h;
-            let col = (self.residuals_at(&a) - self.residuals_at(&b)) / (2.0 * h);
-            j.set_column(k, &col);
+        // Central differences; the 2 NP residual vectors are independent, so they are
+        // computed in parallel (each column's arithmetic is the same on any thread count).
+        // This is most of a rescan's cost: ~0.4 s of square_well's 0.4 s replans after a
+        // rescan, against 10 ms for its tree.
+        let cols: Vec<DVector<f64>> = (0..NP)
+            .into_par_iter()
+            .map(|k| {
+                let h = if k >= 4 { 1e-4 } else { 2e-4 };
+                let (mut a, mut b) = (self.x, self.x);
+                a[k] += h;
+                b[k] -= h;
+                let (ra, rb) = rayon::join(|| self.residuals_at(&a), || self.residuals_at(&b));
+                (ra - rb) / (2.0 * h)
+            })
+            .collect();
+        for (k, col) in cols.iter().enumerate() {
+            j.set_column(k, col);
         }
         j.iter().all(|v| v.is_finite()).then_some(j)
     }

@@ -5,8 +5,7 @@
 //! codec promises.
 //!
 //! Case counts are set here (CI runs them as they are); `PROPTEST_CASES` overrides them all.
-//! The mutation strategy has a twin in `rats-engine`'s `proptests.rs` (test code is not
-//! shared between the crates).
+//! The mutation strategy ([`mutated`]) is `rats-testkit`'s, shared with `rats-engine`.
 
 use crate::error::HwError;
 use crate::laser_proto::{Reply, Request};
@@ -18,68 +17,8 @@ use crate::urscript::Script;
 use proptest::prelude::*;
 use proptest::sample::Index;
 use rats_engine::shot::Shot;
+use rats_testkit::{config, mutated};
 use std::sync::OnceLock;
-
-/// `cases`, or `PROPTEST_CASES` when it is set.
-fn config(cases: u32) -> ProptestConfig {
-    let cases = std::env::var("PROPTEST_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(cases);
-    ProptestConfig {
-        cases,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
-}
-
-#[derive(Clone, Debug)]
-enum Edit {
-    Flip(Index, u8),
-    Truncate(Index),
-    Extend(Vec<u8>),
-    Insert(Index, Vec<u8>),
-    Smear(Index, u8, u8),
-}
-
-fn edit() -> impl Strategy<Value = Edit> {
-    prop_oneof![
-        4 => (any::<Index>(), 1..=255u8).prop_map(|(i, m)| Edit::Flip(i, m)),
-        2 => any::<Index>().prop_map(Edit::Truncate),
-        1 => prop::collection::vec(any::<u8>(), 1..64).prop_map(Edit::Extend),
-        1 => (any::<Index>(), prop::collection::vec(any::<u8>(), 1..16)).prop_map(|(i, b)| Edit::Insert(i, b)),
-        1 => (any::<Index>(), any::<u8>(), 1..32u8).prop_map(|(i, v, n)| Edit::Smear(i, v, n)),
-    ]
-}
-
-fn apply(mut b: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
-    for e in edits {
-        match e {
-            Edit::Flip(i, m) if !b.is_empty() => {
-                let k = i.index(b.len());
-                b[k] ^= m;
-            }
-            Edit::Truncate(i) => b.truncate(i.index(b.len() + 1)),
-            Edit::Extend(x) => b.extend_from_slice(x),
-            Edit::Insert(i, x) => {
-                let k = i.index(b.len() + 1);
-                b.splice(k..k, x.iter().copied());
-            }
-            Edit::Smear(i, v, n) if !b.is_empty() => {
-                let k = i.index(b.len());
-                let end = (k + *n as usize).min(b.len());
-                b[k..end].fill(*v);
-            }
-            _ => {}
-        }
-    }
-    b
-}
-
-/// `valid` with 1 to 6 edits.
-fn mutated(valid: Vec<u8>) -> impl Strategy<Value = Vec<u8>> {
-    prop::collection::vec(edit(), 1..6).prop_map(move |e| apply(valid.clone(), &e))
-}
 
 /// Strings of `alphabet`'s characters, `len` long (proptest's regex strategies are not
 /// built: its `regex-syntax` feature is off to keep the build short).

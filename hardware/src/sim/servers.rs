@@ -11,6 +11,7 @@ use rats_engine::oct::Volume;
 use rats_engine::rig::RigConfig;
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -398,18 +399,46 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
 
 fn script_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBool) {
     s.set_read_timeout(Some(Duration::from_millis(20))).ok();
+    serve_lines(&mut s, shutdown, OnIdle::Close, |_, l| {
+        if let Ok(cmd) = Script::decode(&l) {
+            lock(w).script(cmd);
+        }
+        ControlFlow::Continue(())
+    });
+}
+
+/// What a session does when its stream reads nothing or fails.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum OnIdle {
+    /// A TCP peer: end of stream or an error ends the session.
+    Close,
+    /// A pty with no peer yet, or between peers: wait and read again.
+    Wait,
+}
+
+/// The line loop every text session shares: read what arrives (a read timeout lets it
+/// notice `shutdown`), split it into lines ([`LineBuffer`], which drops over-long ones)
+/// and hand each to `line` with the stream, for replies; `line` breaks to end the session.
+fn serve_lines<S: Read>(
+    s: &mut S,
+    shutdown: &AtomicBool,
+    idle: OnIdle,
+    mut line: impl FnMut(&mut S, String) -> ControlFlow<()>,
+) {
     let mut lines = LineBuffer::default();
     let mut buf = [0u8; 1024];
     while !shutdown.load(Ordering::Relaxed) {
         match s.read(&mut buf) {
-            Ok(0) => return,
+            Ok(0) if idle == OnIdle::Close => return,
+            Ok(0) => std::thread::sleep(Duration::from_millis(5)),
             Ok(n) => lines.push(&buf[..n]),
             Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
-            Err(_) => return,
+            Err(_) if idle == OnIdle::Close => return,
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
         while let Ok(Some(l)) = lines.next_line() {
-            if let Ok(cmd) = Script::decode(&l) {
-                lock(w).script(cmd);
+            if line(s, l).is_break() {
+                return;
             }
         }
     }
@@ -424,52 +453,43 @@ fn dashboard_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &Atom
     {
         return;
     }
-    let mut lines = LineBuffer::default();
-    let mut buf = [0u8; 1024];
-    while !shutdown.load(Ordering::Relaxed) {
-        match s.read(&mut buf) {
-            Ok(0) => return,
-            Ok(n) => lines.push(&buf[..n]),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
-            Err(_) => return,
-        }
-        while let Ok(Some(l)) = lines.next_line() {
-            let reply = {
-                let mut g = lock(w);
-                g.update();
-                let safety = match g.safety_status {
-                    rtde::SAFETY_NORMAL => "NORMAL",
-                    rtde::SAFETY_PROTECTIVE_STOP => "PROTECTIVE_STOP",
-                    _ => "FAULT",
-                };
-                let moving = g.arm_moving();
-                match l.trim() {
-                    "is in remote control" => g.remote_control.to_string(),
-                    "robotmode" => "Robotmode: RUNNING".into(),
-                    "safetystatus" => format!("Safetystatus: {safety}"),
-                    "safetymode" => format!("Safetymode: {safety}"),
-                    "programState" => if moving {
-                        "PLAYING <unnamed>"
-                    } else {
-                        "STOPPED <unnamed>"
-                    }
-                    .into(),
-                    "running" => format!("Program running: {moving}"),
-                    "PolyscopeVersion" => "URSoftware 5.11.0.108249 (Mar 15 2022)".into(),
-                    "get robot model" => "UR5".into(),
-                    "stop" => "Stopped".into(),
-                    "quit" => {
-                        let _ = s.write_all(b"Disconnected\n");
-                        return;
-                    }
-                    other => format!("could not understand: '{other}'"),
-                }
+    serve_lines(&mut s, shutdown, OnIdle::Close, |s, l| {
+        let reply = {
+            let mut g = lock(w);
+            g.update();
+            let safety = match g.safety_status {
+                rtde::SAFETY_NORMAL => "NORMAL",
+                rtde::SAFETY_PROTECTIVE_STOP => "PROTECTIVE_STOP",
+                _ => "FAULT",
             };
-            if s.write_all(format!("{reply}\n").as_bytes()).is_err() {
-                return;
+            let moving = g.arm_moving();
+            match l.trim() {
+                "is in remote control" => g.remote_control.to_string(),
+                "robotmode" => "Robotmode: RUNNING".into(),
+                "safetystatus" => format!("Safetystatus: {safety}"),
+                "safetymode" => format!("Safetymode: {safety}"),
+                "programState" => if moving {
+                    "PLAYING <unnamed>"
+                } else {
+                    "STOPPED <unnamed>"
+                }
+                .into(),
+                "running" => format!("Program running: {moving}"),
+                "PolyscopeVersion" => "URSoftware 5.11.0.108249 (Mar 15 2022)".into(),
+                "get robot model" => "UR5".into(),
+                "stop" => "Stopped".into(),
+                "quit" => {
+                    let _ = s.write_all(b"Disconnected\n");
+                    return ControlFlow::Break(());
+                }
+                other => format!("could not understand: '{other}'"),
             }
+        };
+        match s.write_all(format!("{reply}\n").as_bytes()) {
+            Ok(()) => ControlFlow::Continue(()),
+            Err(_) => ControlFlow::Break(()),
         }
-    }
+    });
 }
 
 fn lumedica_device(
@@ -482,61 +502,53 @@ fn lumedica_device(
 ) {
     use serialport::SerialPort;
     port.set_timeout(Duration::from_millis(20)).ok();
-    let mut lines = LineBuffer::default();
-    let mut buf = [0u8; 256];
     let mut sample = "sample".to_string();
     let mut captured: Option<Volume> = None;
-    while !shutdown.load(Ordering::Relaxed) {
-        match port.read(&mut buf) {
-            Ok(0) => std::thread::sleep(Duration::from_millis(5)),
-            Ok(n) => lines.push(&buf[..n]),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
-            Err(_) => std::thread::sleep(Duration::from_millis(20)),
-        }
-        while let Ok(Some(l)) = lines.next_line() {
-            let Ok(cmd) = Command::decode(&l) else { continue };
-            match cmd {
-                Command::SetSampleName(n) => sample = n,
-                Command::SetScanOffsets(..) => {}
-                Command::StartCaptureVolume => {
-                    let (timeout, garbage, scale) = {
-                        let mut g = lock(w);
-                        g.captures += 1;
-                        let n = g.captures;
-                        let t = g.faults.oct_capture_timeout_at == Some(n);
-                        if t {
-                            g.faults.oct_capture_timeout_at = None;
-                        }
-                        let garbage = g.faults.oct_garbage_at == Some(n);
-                        if garbage {
-                            g.faults.oct_garbage_at = None;
-                        }
-                        (t, garbage, g.time_scale)
-                    };
-                    if timeout {
-                        continue;
+    serve_lines(&mut port, shutdown, OnIdle::Wait, |port, l| {
+        let Ok(cmd) = Command::decode(&l) else {
+            return ControlFlow::Continue(());
+        };
+        match cmd {
+            Command::SetSampleName(n) => sample = n,
+            Command::SetScanOffsets(..) => {}
+            Command::StartCaptureVolume => {
+                let (timeout, garbage, scale) = {
+                    let mut g = lock(w);
+                    g.captures += 1;
+                    let n = g.captures;
+                    let t = g.faults.oct_capture_timeout_at == Some(n);
+                    if t {
+                        g.faults.oct_capture_timeout_at = None;
                     }
+                    let garbage = g.faults.oct_garbage_at == Some(n);
                     if garbage {
-                        let _ = port.write_all(b"\x07Capt\xffureComp\n");
-                        continue;
+                        g.faults.oct_garbage_at = None;
                     }
-                    // time_scale is a SimState field: clamp it into what a Duration holds.
-                    let wait = (0.5 * scale).clamp(0.0, 60.0);
-                    std::thread::sleep(Duration::try_from_secs_f64(wait).unwrap_or_default());
-                    captured = Some(lock(w).render(size[0], size[1], size[2], spacing));
-                    let _ = port.write_all(Event::CaptureComplete.encode());
+                    (t, garbage, g.time_scale)
+                };
+                if timeout {
+                    return ControlFlow::Continue(());
                 }
-                Command::SaveQueueImages => {
-                    if let Some(v) = captured.take() {
-                        let dir = save_dir.join(&sample);
-                        // Like the vendor software: images only (no spacing sidecar).
-                        if v.save_bscans(&dir, &sample).is_ok() && std::fs::remove_file(dir.join("volume.toml")).is_ok()
-                        {
-                            let _ = port.write_all(Event::SaveComplete.encode());
-                        }
+                if garbage {
+                    let _ = port.write_all(b"\x07Capt\xffureComp\n");
+                    return ControlFlow::Continue(());
+                }
+                // time_scale is a SimState field: clamp it into what a Duration holds.
+                let wait = (0.5 * scale).clamp(0.0, 60.0);
+                std::thread::sleep(Duration::try_from_secs_f64(wait).unwrap_or_default());
+                captured = Some(lock(w).render(size[0], size[1], size[2], spacing));
+                let _ = port.write_all(Event::CaptureComplete.encode());
+            }
+            Command::SaveQueueImages => {
+                if let Some(v) = captured.take() {
+                    let dir = save_dir.join(&sample);
+                    // Like the vendor software: images only (no spacing sidecar).
+                    if v.save_bscans(&dir, &sample).is_ok() && std::fs::remove_file(dir.join("volume.toml")).is_ok() {
+                        let _ = port.write_all(Event::SaveComplete.encode());
                     }
                 }
             }
         }
-    }
+        ControlFlow::Continue(())
+    });
 }

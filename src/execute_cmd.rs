@@ -10,11 +10,11 @@ use rats_engine::rig::RigConfig;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;
-use rats_hardware::closed_loop::{
-    connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim,
-};
 use rats_hardware::executor::Options;
 use rats_hardware::plan::Plan;
+use rats_hardware::sessions::{
+    connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim,
+};
 use rats_hardware::sim::SimRig;
 use serde_json::json;
 use std::collections::BTreeSet;

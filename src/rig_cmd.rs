@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use rats_engine::rig::RigConfig;
 use rats_engine::scenario::Scenario;
-use rats_hardware::closed_loop::start_sim_with;
+use rats_hardware::sessions::start_sim_with;
 use rats_hardware::sim::SimPorts;
 use serialport::SerialPort;
 use std::path::PathBuf;

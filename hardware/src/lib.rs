@@ -10,7 +10,7 @@
 //! - [`kinematics`]: UR5e FK and analytical IK; [`chain`]: shot → flange pose through
 //!   `rig.toml` and the checks that refuse a pose before anything moves.
 //! - [`executor`]: shot by shot, move → settle → fire → confirm → log, with the interlocks;
-//!   [`closed_loop`]: scan → plan → cut → rescan through the devices.
+//!   [`sessions`]: scan → plan → cut → rescan through the devices.
 //! - [`plan`]: the executable plan file; [`log`]: the MCAP session log, written with the
 //!   `mcap` crate and read back by [`mcap_read`], a reader that survives damaged files;
 //!   [`foxglove`]: the log's Foxglove channels (schemas and messages).
@@ -18,7 +18,6 @@
 
 pub mod bscan;
 pub mod chain;
-pub mod closed_loop;
 pub mod dashboard;
 pub mod devices;
 pub mod error;
@@ -34,6 +33,7 @@ pub mod plan;
 #[cfg(test)]
 mod proptests;
 pub mod rtde;
+pub mod sessions;
 pub mod sim;
 pub mod urscript;
 

@@ -382,7 +382,7 @@ mod tests {
             e.contains("bad.mcap") && e.contains("damaged from byte 8") && e.contains("opcode 0xff"),
             "{e}"
         );
-        let e = crate::closed_loop::resume_info(&p).unwrap_err().to_string();
+        let e = crate::sessions::resume_info(&p).unwrap_err().to_string();
         assert!(e.contains("bad.mcap") && e.contains("damaged from byte 8"), "{e}");
     }
 

@@ -5,10 +5,10 @@ use rats_engine::rig::RigConfig;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;
-use rats_hardware::closed_loop::{connect_sim, execute_plan, resume_info, start_sim};
 use rats_hardware::executor::Options;
 use rats_hardware::log::read_log;
 use rats_hardware::plan::Plan;
+use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim};
 use rats_hardware::sim::{Faults, SimRig};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -81,7 +81,7 @@ fn run(
     log: &Path,
     o: Options,
     fired: &BTreeSet<usize>,
-) -> rats_hardware::Result<rats_hardware::closed_loop::ExecReport> {
+) -> rats_hardware::Result<rats_hardware::sessions::ExecReport> {
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
     execute_plan(p, "plan.json", dev, &s.rig, log, o, fired, None, None)
 }
@@ -473,7 +473,7 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
         let dev = connect_sim(&mut sim, &rig).unwrap();
         let log = dir.path().join("loop.mcap");
         let mut seen = 0;
-        let r = rats_hardware::closed_loop::run_closed_loop_session(
+        let r = rats_hardware::sessions::run_closed_loop_session(
             &sc,
             &scene,
             opts(seed),

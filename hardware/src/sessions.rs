@@ -286,15 +286,9 @@ pub fn execute_plan(
         }
         check_resume_rig(src, rig)?;
     }
-    let mut log = SessionLog::create(log_path)?;
-    log.write(
-        "/session",
-        &json!({"kind": "start", "plan_file": source, "plan_fingerprint": plan.fingerprint(), "dry_run": opts.dry_run,
-                "time_scale": opts.time_scale, "rig": rig, "resumed_from": resumed_from.map(|p| p.display().to_string()),
-                "already_fired": already_fired}),
-    )?;
-    log.write("/plan", &serde_json::to_value(plan).expect("plain data"))?;
-    log.flush()?;
+    let start = json!({"kind": "start", "plan_file": source, "plan_fingerprint": plan.fingerprint(), "dry_run": opts.dry_run,
+                       "time_scale": opts.time_scale, "rig": rig, "resumed_from": resumed_from.map(|p| p.display().to_string()),
+                       "already_fired": already_fired});
     let todo: Vec<(usize, Shot)> = plan
         .shots
         .iter()
@@ -304,10 +298,17 @@ pub fn execute_plan(
         .collect();
     let skipped = plan.shots.len() - todo.len();
     let dry = opts.dry_run;
-    let result = {
-        let mut ex = Executor::new(dev, rig, &mut log, opts);
-        let r = guarded(&mut ex, |ex| {
-            ex.begin()?;
+    let bracket = Bracket {
+        log_path,
+        start,
+        preamble: Some(("/plan", serde_json::to_value(plan).expect("plain data"))),
+        dev,
+        rig,
+        opts,
+    };
+    bracket.run(
+        |_| {},
+        |ex| {
             let targets = ex.prepare(&todo, source)?;
             for ((i, s), t) in todo.iter().zip(&targets) {
                 ex.execute_shot(*i, s, t)?;
@@ -322,22 +323,59 @@ pub fn execute_plan(
                 "/metrics",
                 &json!({"fired": fired, "skipped": skipped, "log_syncs": syncs}),
             )?;
-            Ok(scan)
-        });
-        let fired = ex.fired;
-        r.map(|scan| ExecReport {
-            fired,
-            skipped,
-            final_scan: scan,
-        })
-    };
-    let outcome = match &result {
-        Ok(_) => json!({"kind": "end", "outcome": "ok"}),
-        Err(e) => json!({"kind": "end", "outcome": "error", "error": e.to_string()}),
-    };
-    log.write("/session", &outcome)?;
-    log.finish()?;
-    result
+            Ok(ExecReport {
+                fired,
+                skipped,
+                final_scan: scan,
+            })
+        },
+        |_| json!({"kind": "end", "outcome": "ok"}),
+    )
+}
+
+/// One logged session on the rig, the bracket every session shares: the log is created
+/// and opened with `start` (and `preamble`, flushed before anything moves), the executor
+/// built on the devices and begun, `body` run [`guarded`] (on any error the laser is
+/// stopped first, then the arm), and the log closed with an `end` record — `end(result)`
+/// on success, the error otherwise — and finished either way.
+struct Bracket<'a> {
+    log_path: &'a Path,
+    start: serde_json::Value,
+    preamble: Option<(&'a str, serde_json::Value)>,
+    dev: Devices,
+    rig: &'a RigConfig,
+    opts: Options,
+}
+
+impl Bracket<'_> {
+    fn run<T>(
+        self,
+        setup: impl FnOnce(&mut Executor),
+        body: impl FnOnce(&mut Executor) -> Result<T>,
+        end: impl FnOnce(&T) -> serde_json::Value,
+    ) -> Result<T> {
+        let mut log = SessionLog::create(self.log_path)?;
+        log.write("/session", &self.start)?;
+        if let Some((topic, v)) = &self.preamble {
+            log.write(topic, v)?;
+            log.flush()?;
+        }
+        let result = {
+            let mut ex = Executor::new(self.dev, self.rig, &mut log, self.opts);
+            setup(&mut ex);
+            guarded(&mut ex, |ex| {
+                ex.begin()?;
+                body(ex)
+            })
+        };
+        let outcome = match &result {
+            Ok(r) => end(r),
+            Err(e) => json!({"kind": "end", "outcome": "error", "error": e.to_string()}),
+        };
+        log.write("/session", &outcome)?;
+        log.finish()?;
+        result
+    }
 }
 
 /// The rig as a world of the engine's closed loop: every scan and shot goes through the
@@ -399,16 +437,17 @@ pub fn run_closed_loop_session(
     truth: Option<std::sync::Arc<std::sync::Mutex<SimState>>>,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunResult> {
-    let mut log = SessionLog::create(log_path)?;
-    log.write(
-        "/session",
-        &json!({"kind": "start", "scenario": sc.file.name, "mode": opts.mode.to_string(), "seed": opts.seed, "time_scale": exec.time_scale, "rig": rig, "already_fired": []}),
-    )?;
-    let result = {
-        let mut ex = Executor::new(dev, rig, &mut log, exec);
-        ex.set_crater_model(sc.laser());
-        guarded(&mut ex, |ex| {
-            ex.begin()?;
+    let bracket = Bracket {
+        log_path,
+        start: json!({"kind": "start", "scenario": sc.file.name, "mode": opts.mode.to_string(), "seed": opts.seed, "time_scale": exec.time_scale, "rig": rig, "already_fired": []}),
+        preamble: None,
+        dev,
+        rig,
+        opts: exec,
+    };
+    bracket.run(
+        |ex| ex.set_crater_model(sc.laser()),
+        |ex| {
             let mut world = RigWorld { ex, truth };
             let r = closed_loop::run(&mut world, sc, scene, opts, evaluator, progress)?;
             world.ex.log().write(
@@ -417,17 +456,9 @@ pub fn run_closed_loop_session(
                         "metrics": r.metrics, "predicted": r.predicted, "shots": r.shots.len()}),
             )?;
             Ok(r)
-        })
-    };
-    let outcome = match &result {
-        Ok(r) => {
-            json!({"kind": "end", "outcome": "ok", "shots": r.shots.len(), "stop_reason": r.stop_reason.to_string()})
-        }
-        Err(e) => json!({"kind": "end", "outcome": "error", "error": e.to_string()}),
-    };
-    log.write("/session", &outcome)?;
-    log.finish()?;
-    result
+        },
+        |r| json!({"kind": "end", "outcome": "ok", "shots": r.shots.len(), "stop_reason": r.stop_reason.to_string()}),
+    )
 }
 
 /// A default log path next to the plan: `PLAN-session.mcap`, or `-resume.mcap` for a resume.

@@ -13,7 +13,8 @@ use rats_engine::shot::Shot;
 use rats_hardware::executor::Options;
 use rats_hardware::plan::Plan;
 use rats_hardware::sessions::{
-    connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim,
+    connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim, LoopJob,
+    PlanJob, Session,
 };
 use rats_hardware::sim::SimRig;
 use serde_json::json;
@@ -169,7 +170,21 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
                 connect_lab(&rig)?
             };
             (
-                execute_plan(&plan, &source, dev, &rig, &log, opts, &fired, a.resume.as_deref(), None),
+                execute_plan(
+                    PlanJob {
+                        plan: &plan,
+                        source: &source,
+                        already_fired: &fired,
+                        resumed_from: a.resume.as_deref(),
+                        final_scan_grid: None,
+                    },
+                    dev,
+                    Session {
+                        rig: &rig,
+                        log_path: &log,
+                        opts,
+                    },
+                ),
                 None,
             )
         }
@@ -186,15 +201,19 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
             let dev = connect_sim(&mut sim, &rig)?;
             let grid = *scene.grid();
             let r = execute_plan(
-                &plan,
-                &source,
+                PlanJob {
+                    plan: &plan,
+                    source: &source,
+                    already_fired: &fired,
+                    resumed_from: a.resume.as_deref(),
+                    final_scan_grid: a.final_scan.then_some(&grid),
+                },
                 dev,
-                &rig,
-                &log,
-                opts,
-                &fired,
-                a.resume.as_deref(),
-                a.final_scan.then_some(&grid),
+                Session {
+                    rig: &rig,
+                    log_path: &log,
+                    opts,
+                },
             );
             if r.is_ok() {
                 let m = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
@@ -304,7 +323,23 @@ impl RigRun {
             RigKind::Lab => {
                 let rig = load_rig(self.config.as_deref())?;
                 let dev = connect_lab(&rig)?;
-                run_closed_loop_session(sc, scene, opts, evaluator, dev, &rig, log, exec, None, progress)
+                let job = LoopJob {
+                    scenario: sc,
+                    scene,
+                    opts,
+                    evaluator,
+                    truth: None,
+                };
+                run_closed_loop_session(
+                    job,
+                    dev,
+                    Session {
+                        rig: &rig,
+                        log_path: log,
+                        opts: exec,
+                    },
+                    progress,
+                )
             }
             RigKind::Sim => {
                 let (mut sim, rig) = start_sim(
@@ -317,7 +352,23 @@ impl RigRun {
                 )?;
                 let dev = connect_sim(&mut sim, &rig)?;
                 let truth = Some(sim.state.clone());
-                let r = run_closed_loop_session(sc, scene, opts, evaluator, dev, &rig, log, exec, truth, progress);
+                let job = LoopJob {
+                    scenario: sc,
+                    scene,
+                    opts,
+                    evaluator,
+                    truth,
+                };
+                let r = run_closed_loop_session(
+                    job,
+                    dev,
+                    Session {
+                        rig: &rig,
+                        log_path: log,
+                        opts: exec,
+                    },
+                    progress,
+                );
                 sim_report(&sim);
                 r
             }

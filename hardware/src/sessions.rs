@@ -261,20 +261,44 @@ pub fn check_resume_rig(log_path: &Path, rig: &RigConfig) -> Result<()> {
     }
 }
 
-/// Executes `plan` (skipping `already_fired`) and logs the session into `log_path`.
-/// On any error the laser is stopped first, then the arm; the log is finished either way.
-#[allow(clippy::too_many_arguments)]
-pub fn execute_plan(
-    plan: &Plan,
-    source: &str,
-    dev: Devices,
-    rig: &RigConfig,
-    log_path: &Path,
-    opts: Options,
-    already_fired: &BTreeSet<usize>,
-    resumed_from: Option<&Path>,
-    final_scan_grid: Option<&Grid>,
-) -> Result<ExecReport> {
+/// Where a session runs and is logged: the rig, the session log, the executor's options.
+#[derive(Clone)]
+pub struct Session<'a> {
+    /// The rig's configuration.
+    pub rig: &'a RigConfig,
+    /// The MCAP session log to create.
+    pub log_path: &'a Path,
+    /// The executor's options (dry run, time scale, …).
+    pub opts: Options,
+}
+
+/// A plan file to execute.
+#[derive(Clone, Copy)]
+pub struct PlanJob<'a> {
+    /// The plan.
+    pub plan: &'a Plan,
+    /// Where it came from (logged).
+    pub source: &'a str,
+    /// Shots of the plan already fired (a resume): skipped.
+    pub already_fired: &'a BTreeSet<usize>,
+    /// The session log a resume continues.
+    pub resumed_from: Option<&'a Path>,
+    /// Scan this grid after the last shot (not in a dry run).
+    pub final_scan_grid: Option<&'a Grid>,
+}
+
+/// Executes `job.plan` (skipping `already_fired`) and logs the session into
+/// `session.log_path`. On any error the laser is stopped first, then the arm; the log is
+/// finished either way.
+pub fn execute_plan(job: PlanJob, dev: Devices, session: Session) -> Result<ExecReport> {
+    let PlanJob {
+        plan,
+        source,
+        already_fired,
+        resumed_from,
+        final_scan_grid,
+    } = job;
+    let Session { rig, log_path, opts } = session;
     if let Some(src) = resumed_from {
         // Creating the new log would truncate the one being resumed.
         let same = src == log_path || matches!((src.canonicalize(), log_path.canonicalize()), (Ok(a), Ok(b)) if a == b);
@@ -422,21 +446,40 @@ impl World for RigWorld<'_, '_> {
     }
 }
 
+/// The engine's closed loop to run on the rig.
+pub struct LoopJob<'a> {
+    /// The scenario.
+    pub scenario: &'a Scenario,
+    /// Its scene.
+    pub scene: &'a Scene,
+    /// The run's options.
+    pub opts: RunOptions,
+    /// The planner's backend.
+    pub evaluator: &'a dyn Evaluator,
+    /// The simulated rig's state, for metrics only; `None` on the lab rig.
+    pub truth: Option<std::sync::Arc<std::sync::Mutex<SimState>>>,
+}
+
 /// Runs the engine's closed loop on the rig with a session log; on error the laser is
-/// stopped first and the log finished. `truth`: the simulated rig's state (metrics only).
-#[allow(clippy::too_many_arguments)]
+/// stopped first and the log finished.
 pub fn run_closed_loop_session(
-    sc: &Scenario,
-    scene: &Scene,
-    opts: RunOptions,
-    evaluator: &dyn Evaluator,
+    job: LoopJob,
     dev: Devices,
-    rig: &RigConfig,
-    log_path: &Path,
-    exec: Options,
-    truth: Option<std::sync::Arc<std::sync::Mutex<SimState>>>,
+    session: Session,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunResult> {
+    let LoopJob {
+        scenario: sc,
+        scene,
+        opts,
+        evaluator,
+        truth,
+    } = job;
+    let Session {
+        rig,
+        log_path,
+        opts: exec,
+    } = session;
     let bracket = Bracket {
         log_path,
         start: json!({"kind": "start", "scenario": sc.file.name, "mode": opts.mode.to_string(), "seed": opts.seed, "time_scale": exec.time_scale, "rig": rig, "already_fired": []}),

@@ -8,7 +8,7 @@ use rats_engine::shot::Shot;
 use rats_hardware::executor::Options;
 use rats_hardware::log::read_log;
 use rats_hardware::plan::Plan;
-use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim};
+use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim, PlanJob, Session};
 use rats_hardware::sim::{Faults, SimRig};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -75,6 +75,30 @@ fn opts_exec() -> Options {
     opts()
 }
 
+/// A plan file's job as the tests run it (source `plan.json`, not a resume).
+fn job<'a>(
+    p: &'a Plan,
+    fired: &'a BTreeSet<usize>,
+    final_scan: Option<&'a rats_engine::heightfield::Grid>,
+) -> PlanJob<'a> {
+    PlanJob {
+        plan: p,
+        source: "plan.json",
+        already_fired: fired,
+        resumed_from: None,
+        final_scan_grid: final_scan,
+    }
+}
+
+/// A session on `rig` logged to `log`.
+fn session<'a>(rig: &'a RigConfig, log: &'a Path, o: Options) -> Session<'a> {
+    Session {
+        rig,
+        log_path: log,
+        opts: o,
+    }
+}
+
 fn run(
     s: &mut Setup,
     p: &Plan,
@@ -83,7 +107,7 @@ fn run(
     fired: &BTreeSet<usize>,
 ) -> rats_hardware::Result<rats_hardware::sessions::ExecReport> {
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
-    execute_plan(p, "plan.json", dev, &s.rig, log, o, fired, None, None)
+    execute_plan(job(p, fired, None), dev, session(&s.rig, log, o))
 }
 
 /// The state every fault must end in: laser off (the Pi's own state), arm still, no
@@ -252,34 +276,14 @@ fn oct_capture_timeout_is_an_error_and_resume_fires_nothing_again() {
     let p = plan(4);
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
     let grid = *s.scene.grid();
-    let e = execute_plan(
-        &p,
-        "plan.json",
-        dev,
-        &s.rig,
-        &log,
-        opts(),
-        &BTreeSet::new(),
-        None,
-        Some(&grid),
-    )
-    .unwrap_err();
+    let none = BTreeSet::new();
+    let e = execute_plan(job(&p, &none, Some(&grid)), dev, session(&s.rig, &log, opts())).unwrap_err();
     assert_safe_end(&s, &log, "CaptureComplete", &e);
     let (p2, fired) = resume_info(&log).unwrap();
     assert_eq!(fired.len(), 4);
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
-    let r = execute_plan(
-        &p2,
-        "plan.json",
-        dev,
-        &s.rig,
-        &s.dir.path().join("r.mcap"),
-        opts(),
-        &fired,
-        None,
-        Some(&grid),
-    )
-    .unwrap();
+    let r_log = s.dir.path().join("r.mcap");
+    let r = execute_plan(job(&p2, &fired, Some(&grid)), dev, session(&s.rig, &r_log, opts())).unwrap();
     assert_eq!((r.fired, r.skipped), (0, 4));
     assert_eq!(s.sim.state().emissions.len(), 4);
     // The rescan through B-scans sees the cut: the surface is below the initial one.
@@ -473,19 +477,18 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
         let dev = connect_sim(&mut sim, &rig).unwrap();
         let log = dir.path().join("loop.mcap");
         let mut seen = 0;
-        let r = rats_hardware::sessions::run_closed_loop_session(
-            &sc,
-            &scene,
-            opts(seed),
-            &CpuEvaluator,
-            dev,
-            &rig,
-            &log,
-            opts_exec(),
-            Some(sim.state.clone()),
-            &mut |p| seen = p.shots,
-        )
-        .unwrap();
+        let job = rats_hardware::sessions::LoopJob {
+            scenario: &sc,
+            scene: &scene,
+            opts: opts(seed),
+            evaluator: &CpuEvaluator,
+            truth: Some(sim.state.clone()),
+        };
+        let r =
+            rats_hardware::sessions::run_closed_loop_session(job, dev, session(&rig, &log, opts_exec()), &mut |p| {
+                seen = p.shots
+            })
+            .unwrap();
         assert!(r.metrics_from_truth, "the simulated rig's truth gives the metrics");
         assert_eq!(seen, r.shots.len(), "progress reported every shot");
         let truth = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
@@ -569,18 +572,8 @@ fn a_garbage_line_from_the_oct_is_a_protocol_error_with_the_laser_off() {
     let log = log_path(&s);
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
     let grid = *s.scene.grid();
-    let e = execute_plan(
-        &plan(2),
-        "plan.json",
-        dev,
-        &s.rig,
-        &log,
-        opts(),
-        &BTreeSet::new(),
-        None,
-        Some(&grid),
-    )
-    .unwrap_err();
+    let (p, none) = (plan(2), BTreeSet::new());
+    let e = execute_plan(job(&p, &none, Some(&grid)), dev, session(&s.rig, &log, opts())).unwrap_err();
     assert_safe_end(&s, &log, "OCT (Lumedica): protocol error", &e);
 }
 
@@ -918,18 +911,23 @@ fn resume_refuses_the_same_file_and_another_rig() {
     let (p2, fired) = resume_info(&log).unwrap();
     assert!(!fired.is_empty());
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
-    let err = execute_plan(&p2, "r", dev, &s.rig, &log, opts(), &fired, Some(&log), None).unwrap_err();
+    let resume = PlanJob {
+        source: "r",
+        resumed_from: Some(&log),
+        ..job(&p2, &fired, None)
+    };
+    let err = execute_plan(resume, dev, session(&s.rig, &log, opts())).unwrap_err();
     assert!(err.to_string().contains("is the log being resumed"), "{err}");
     assert_eq!(std::fs::read(&log).unwrap(), before, "the source log is untouched");
     let mut other = s.rig.clone();
     other.robot.tcp_offset = [0.0, 0.0, 0.01, 0.0, 0.0, 0.0];
     let dev = connect_sim(&mut s.sim, &other).unwrap();
     let log2 = s.dir.path().join("r.mcap");
-    let err = execute_plan(&p2, "r", dev, &other, &log2, opts(), &fired, Some(&log), None).unwrap_err();
+    let err = execute_plan(resume, dev, session(&other, &log2, opts())).unwrap_err();
     assert!(err.to_string().contains("robot.tcp_offset"), "{err}");
     // The same rig resumes.
     let dev = connect_sim(&mut s.sim, &s.rig).unwrap();
-    let r = execute_plan(&p2, "r", dev, &s.rig, &log2, opts(), &fired, Some(&log), None).unwrap();
+    let r = execute_plan(resume, dev, session(&s.rig, &log2, opts())).unwrap();
     assert_eq!(r.fired + r.skipped, 4);
 }
 

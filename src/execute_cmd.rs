@@ -319,27 +319,23 @@ impl RigRun {
             stall_during_exposure: None,
         };
         let log = &self.log;
+        let job = |truth| LoopJob {
+            scenario: sc,
+            scene,
+            opts,
+            evaluator,
+            truth,
+        };
+        let session = |rig| Session {
+            rig,
+            log_path: log,
+            opts: exec.clone(),
+        };
         let r = match self.kind {
             RigKind::Lab => {
                 let rig = load_rig(self.config.as_deref())?;
                 let dev = connect_lab(&rig)?;
-                let job = LoopJob {
-                    scenario: sc,
-                    scene,
-                    opts,
-                    evaluator,
-                    truth: None,
-                };
-                run_closed_loop_session(
-                    job,
-                    dev,
-                    Session {
-                        rig: &rig,
-                        log_path: log,
-                        opts: exec,
-                    },
-                    progress,
-                )
+                run_closed_loop_session(job(None), dev, session(&rig), progress)
             }
             RigKind::Sim => {
                 let (mut sim, rig) = start_sim(
@@ -351,24 +347,7 @@ impl RigRun {
                     &log.with_extension("oct"),
                 )?;
                 let dev = connect_sim(&mut sim, &rig)?;
-                let truth = Some(sim.state.clone());
-                let job = LoopJob {
-                    scenario: sc,
-                    scene,
-                    opts,
-                    evaluator,
-                    truth,
-                };
-                let r = run_closed_loop_session(
-                    job,
-                    dev,
-                    Session {
-                        rig: &rig,
-                        log_path: log,
-                        opts: exec,
-                    },
-                    progress,
-                );
+                let r = run_closed_loop_session(job(Some(sim.state.clone())), dev, session(&rig), progress);
                 sim_report(&sim);
                 r
             }

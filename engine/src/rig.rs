@@ -267,6 +267,22 @@ pub struct LaserConfig {
     pub focal_plane_z_mm: f64,
     /// The highest duty cycle a shot may ask for (%); the laser daemon has its own.
     pub duty_max_pct: f64,
+    /// The key the laser daemon's `start`/`set_pwm` must prove (64 hex digits, the same
+    /// as the Pi's key file); without it a daemon that requires one refuses to fire.
+    /// Never logged: session logs carry its fingerprint ([`RigConfig::for_log`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub key: Option<LaserKey>,
+}
+
+/// The laser daemon's shared key as rig.toml holds it (64 hex digits); `Debug` hides it.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct LaserKey(pub String);
+
+impl std::fmt::Debug for LaserKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("LaserKey(<hidden>)")
+    }
 }
 
 impl Default for LaserConfig {
@@ -283,6 +299,7 @@ impl Default for LaserConfig {
             watchdog_margin_s: 1.0,
             focal_plane_z_mm: 0.0,
             duty_max_pct: 100.0,
+            key: None,
         }
     }
 }
@@ -365,6 +382,16 @@ impl RigConfig {
         Self::from_toml(&text, &path.display().to_string())
     }
 
+    /// The settings as a session log records them: `laser.key` replaced by
+    /// `"(set: 64 hex digits, not logged)"`, so a log never carries the laser's key.
+    pub fn for_log(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("plain data");
+        if let Some(k) = v.get_mut("laser").and_then(|l| l.get_mut("key")) {
+            *k = serde_json::Value::String("(set: 64 hex digits, not logged)".into());
+        }
+        v
+    }
+
     /// Writes the file atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<()> {
         let text = toml::to_string_pretty(self).map_err(|e| EngineError::Array {
@@ -436,6 +463,16 @@ impl RigConfig {
         ] {
             if v > MAX_WAIT_S {
                 return Err(bad(f, v.to_string(), "must be at most 86400 s (a day)"));
+            }
+        }
+        if let Some(k) = &self.laser.key {
+            let t = k.0.trim();
+            if t.len() != 64 || !t.chars().all(|c| c.is_ascii_hexdigit()) {
+                return Err(bad(
+                    "laser.key",
+                    format!("({} characters, not shown)", t.len()),
+                    "must be 64 hex digits (the laser daemon's 32-byte key)",
+                ));
             }
         }
         if !(self.laser.arm_delay_s.is_finite() && self.laser.arm_delay_s >= 0.0) {

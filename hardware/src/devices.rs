@@ -21,6 +21,15 @@ pub trait Arm: Send {
     fn move_linear(&mut self, pose: [f64; 6], speed_m_s: f64, accel_m_s2: f64) -> Result<String>;
     /// Decelerates to a stop.
     fn stop(&mut self) -> Result<String>;
+    /// Every state the controller reported with a controller timestamp after
+    /// `after_ts_s`, oldest first, waiting up to `wait` for the first; empty when none
+    /// came. An error when the stream is lost or a state is not finite. The default reads
+    /// the latest state once.
+    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<RobotState>> {
+        let _ = wait;
+        let s = self.state()?;
+        Ok(if s.timestamp_s > after_ts_s { vec![s] } else { vec![] })
+    }
     /// Whether the controller will run the scripts this client sends (the dashboard's
     /// remote control, safety status, robot mode, no program playing); `Ok` for an arm
     /// without a dashboard.
@@ -37,6 +46,24 @@ pub trait Laser: Send {
     /// `None` for a Pi that knows only the SPEC's four actions (degraded mode).
     fn daemon(&self) -> Option<crate::laser_proto::DaemonInfo> {
         None
+    }
+    /// Writes a keepalive on the held connection without waiting for its reply (daemon
+    /// mode). The default sends it as a request and waits.
+    fn keepalive_send(&mut self) -> Result<()> {
+        self.request(&Request::Keepalive).map(|_| ())
+    }
+    /// The reply to an owed keepalive, if it has fully arrived; never waits. An error
+    /// when its time ran out or it was not a reply.
+    fn keepalive_poll(&mut self) -> Result<Option<Reply>> {
+        Ok(None)
+    }
+    /// Whether a keepalive's reply is still owed.
+    fn keepalive_owed(&self) -> bool {
+        false
+    }
+    /// Whether this client holds the daemon's key.
+    fn has_key(&self) -> bool {
+        false
     }
 }
 
@@ -63,13 +90,31 @@ fn resolve(device: &'static str, host: &str, port: u16) -> Result<SocketAddr> {
 
 struct Shared {
     latest: Option<(RobotState, Instant)>,
+    /// The last [`RECENT`] states, for a watch that must see every one.
+    recent: std::collections::VecDeque<RobotState>,
     error: Option<String>,
+}
+
+/// How many recent states the client keeps (0.5 s at 500 Hz).
+const RECENT: usize = 256;
+
+fn finite(s: &RobotState) -> Result<()> {
+    if s.tcp_pose.iter().chain(&s.q).any(|v| !v.is_finite()) {
+        return Err(HwError::Protocol {
+            device: UR,
+            message: format!(
+                "non-finite pose reported: actual_TCP_pose {:?}, actual_q {:?}",
+                s.tcp_pose, s.q
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// UR5e client: an RTDE v2 subscription (a reader thread keeps the latest state) and the
 /// URScript port for motion.
 pub struct UrClient {
-    shared: Arc<Mutex<Shared>>,
+    shared: Arc<(Mutex<Shared>, std::sync::Condvar)>,
     script_addr: SocketAddr,
     script: Option<TcpStream>,
     state_timeout: Duration,
@@ -160,10 +205,14 @@ impl UrClient {
         s.set_read_timeout(Some(io_timeout))
             .map_err(|e| HwError::io(UR, &a, e))?;
         // Data may already stream after the start reply; the reader thread takes over.
-        let shared = Arc::new(Mutex::new(Shared {
-            latest: None,
-            error: None,
-        }));
+        let shared = Arc::new((
+            Mutex::new(Shared {
+                latest: None,
+                recent: Default::default(),
+                error: None,
+            }),
+            std::sync::Condvar::new(),
+        ));
         let stop_flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
         {
             let shared = shared.clone();
@@ -187,7 +236,14 @@ impl UrClient {
                         }
                         Packet::Data { recipe: id, payload } if id == recipe.id => {
                             let st = RobotState::from_values(&recipe.unpack(&payload)?)?;
-                            shared.lock().expect("state lock").latest = Some((st, Instant::now()));
+                            let mut g = shared.0.lock().expect("state lock");
+                            g.latest = Some((st, Instant::now()));
+                            if g.recent.len() == RECENT {
+                                g.recent.pop_front();
+                            }
+                            g.recent.push_back(st);
+                            drop(g);
+                            shared.1.notify_all();
                         }
                         Packet::Text { message, level, .. } if level <= 1 => {
                             return Err(HwError::Device {
@@ -200,7 +256,8 @@ impl UrClient {
                     let _ = started;
                 })();
                 if let Err(e) = r {
-                    shared.lock().expect("state lock").error = Some(e.to_string());
+                    shared.0.lock().expect("state lock").error = Some(e.to_string());
+                    shared.1.notify_all();
                 }
             });
         }
@@ -217,7 +274,7 @@ impl UrClient {
         let t0 = Instant::now();
         loop {
             {
-                let g = client.shared.lock().expect("state lock");
+                let g = client.shared.0.lock().expect("state lock");
                 if let Some(e) = &g.error {
                     return Err(HwError::Device {
                         device: UR,
@@ -293,7 +350,7 @@ impl Arm for UrClient {
     }
 
     fn state(&mut self) -> Result<RobotState> {
-        let g = self.shared.lock().expect("state lock");
+        let g = self.shared.0.lock().expect("state lock");
         if let Some(e) = &g.error {
             return Err(HwError::Device {
                 device: UR,
@@ -311,16 +368,30 @@ impl Arm for UrClient {
                 after_s: at.elapsed().as_secs_f64(),
             });
         }
-        if s.tcp_pose.iter().chain(&s.q).any(|v| !v.is_finite()) {
-            return Err(HwError::Protocol {
-                device: UR,
-                message: format!(
-                    "non-finite pose reported: actual_TCP_pose {:?}, actual_q {:?}",
-                    s.tcp_pose, s.q
-                ),
-            });
-        }
+        finite(&s)?;
         Ok(s)
+    }
+
+    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<RobotState>> {
+        let (lock, cv) = &*self.shared;
+        let deadline = Instant::now() + wait;
+        let mut g = lock.lock().expect("state lock");
+        loop {
+            if let Some(e) = &g.error {
+                return Err(HwError::Device {
+                    device: UR,
+                    message: format!("RTDE stream lost: {e}"),
+                });
+            }
+            let new: Vec<RobotState> = g.recent.iter().filter(|s| s.timestamp_s > after_ts_s).copied().collect();
+            let left = deadline.saturating_duration_since(Instant::now());
+            if !new.is_empty() || left.is_zero() {
+                drop(g);
+                new.iter().try_for_each(finite)?;
+                return Ok(new);
+            }
+            g = cv.wait_timeout(g, left).expect("state lock").0;
+        }
     }
 
     fn move_linear(&mut self, pose: [f64; 6], speed_m_s: f64, accel_m_s2: f64) -> Result<String> {
@@ -343,23 +414,132 @@ impl Arm for UrClient {
 /// Two modes, told apart by the Pi's `status` reply ([`Reply::daemon_info`]):
 /// - **daemon** (this project's `rats-laserd`): one connection held for the session; the
 ///   executor sends keepalives on it through every exposure, so the daemon's deadman ends
-///   the emission if this process dies, hangs or loses the network.
+///   the emission if this process dies, hangs or loses the network. With a key
+///   ([`PiLaser::with_key`]) `start`, `set_pwm` and `ack` carry the daemon's proof over
+///   the connection's nonce ([`crate::laserd::auth`]).
 /// - **degraded** (a Pi that knows only the four SPEC actions): one connection per
 ///   request, as the reference client does; only this process's watchdog guards the
 ///   exposure.
 ///
-/// Every reply is awaited within `timeout` as a whole (a Pi that trickles bytes times out
-/// as one that is silent does). After any error on the held connection it is dropped (a
-/// late reply must never answer the next request); dropping it while the laser is on is
-/// itself a stop for the daemon.
+/// Requests on the held connection are pipelined: a keepalive is written without waiting
+/// for its reply ([`Laser::keepalive_send`], read later by [`Laser::keepalive_poll`]), and
+/// a request sent behind it goes out at once, its reply read after the keepalive's. Every
+/// reply is awaited within `timeout` as a whole (a Pi that trickles bytes times out as one
+/// that is silent does). After any error on the held connection it is dropped (a late
+/// reply must never answer the next request); dropping it while the laser is on is itself
+/// a stop for the daemon.
 pub struct PiLaser {
     addr: SocketAddr,
     timeout: Duration,
-    conn: Option<TcpStream>,
+    conn: Option<Held>,
     daemon: Option<crate::laser_proto::DaemonInfo>,
+    key: Option<crate::laserd::auth::Key>,
 }
 
 const PI: &str = "laser (Pi)";
+
+/// A connection to the Pi with the replies it still owes, in order.
+struct Held {
+    s: TcpStream,
+    a: String,
+    buf: Vec<u8>,
+    nonce: Option<String>,
+    owed: std::collections::VecDeque<(Request, Instant)>,
+}
+
+impl Held {
+    fn connect(addr: SocketAddr, timeout: Duration) -> Result<Held> {
+        let a = addr.to_string();
+        let s = TcpStream::connect_timeout(&addr, timeout).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_write_timeout(Some(timeout)).map_err(|e| HwError::io(PI, &a, e))?;
+        s.set_nodelay(true).ok();
+        Ok(Held {
+            s,
+            a,
+            buf: Vec::new(),
+            nonce: None,
+            owed: Default::default(),
+        })
+    }
+
+    fn send(&mut self, r: &Request, bytes: &[u8]) -> Result<()> {
+        self.s.write_all(bytes).map_err(|e| HwError::io(PI, &self.a, e))?;
+        self.owed.push_back((r.clone(), Instant::now()));
+        Ok(())
+    }
+
+    /// One whole JSON value from the front of the buffer, if one is there; an error
+    /// when the bytes can never become one.
+    fn take_value(&mut self, r: &Request, t0: Instant) -> Result<Option<Vec<u8>>> {
+        let start = self.buf.iter().position(|b| !b.is_ascii_whitespace()).unwrap_or(self.buf.len());
+        self.buf.drain(..start);
+        if self.buf.is_empty() {
+            return Ok(None);
+        }
+        let mut it = serde_json::Deserializer::from_slice(&self.buf).into_iter::<serde_json::Value>();
+        match it.next() {
+            Some(Ok(_)) => {
+                let n = it.byte_offset();
+                Ok(Some(self.buf.drain(..n).collect()))
+            }
+            Some(Err(e)) if e.is_eof() && self.buf.len() < MAX_REPLY => Ok(None),
+            Some(Err(e)) if e.is_eof() => Err(incomplete_or_timeout(r, &self.buf, t0)),
+            // Not JSON at all: the reply decoder names it.
+            _ => Ok(Some(std::mem::take(&mut self.buf))),
+        }
+    }
+
+    /// The next owed reply, waiting until `timeout` after its request was sent; with
+    /// `wait` false, `None` at once when it has not fully arrived.
+    fn reply(&mut self, timeout: Duration, wait: bool) -> Result<Option<(Request, Reply)>> {
+        let (r, sent) = self.owed.front().cloned().ok_or_else(|| HwError::Protocol {
+            device: PI,
+            message: "no reply is owed".into(),
+        })?;
+        let mut chunk = [0u8; MAX_REPLY];
+        loop {
+            if let Some(bytes) = self.take_value(&r, sent)? {
+                self.owed.pop_front();
+                let rep = Reply::decode(&bytes, &r)?;
+                if let Some(n) = &rep.nonce {
+                    self.nonce = Some(n.clone());
+                }
+                return Ok(Some((r, rep)));
+            }
+            let left = timeout.saturating_sub(sent.elapsed());
+            if left.is_zero() {
+                return Err(incomplete_or_timeout(&r, &self.buf, sent));
+            }
+            let io = |e| HwError::io(PI, &self.a, e);
+            if wait {
+                self.s.set_read_timeout(Some(left)).map_err(io)?;
+            } else {
+                self.s.set_nonblocking(true).map_err(io)?;
+            }
+            let got = self.s.read(&mut chunk);
+            if !wait {
+                self.s.set_nonblocking(false).map_err(|e| HwError::io(PI, &self.a, e))?;
+            }
+            match got {
+                Ok(0) if self.buf.is_empty() => {
+                    return Err(HwError::Protocol {
+                        device: PI,
+                        message: format!("connection closed with no reply to `{}`", r.action()),
+                    })
+                }
+                Ok(0) => return Err(incomplete_or_timeout(&r, &self.buf, sent)),
+                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    if !wait {
+                        return Ok(None);
+                    }
+                    return Err(incomplete_or_timeout(&r, &self.buf, sent));
+                }
+                Err(e) => return Err(HwError::io(PI, &self.a, e)),
+            }
+        }
+    }
+}
 
 impl PiLaser {
     /// A client for the Pi at `host:port` with a per-request timeout.
@@ -369,7 +549,14 @@ impl PiLaser {
             timeout,
             conn: None,
             daemon: None,
+            key: None,
         })
+    }
+
+    /// Proves `start`, `set_pwm` and `ack` with `key` (rig.toml `laser.key`).
+    pub fn with_key(mut self, key: Option<crate::laserd::auth::Key>) -> Self {
+        self.key = key;
+        self
     }
 
     /// A function that stops the laser on fresh connections and confirms with `status`
@@ -390,66 +577,48 @@ impl PiLaser {
         }
     }
 
-    fn connect(addr: SocketAddr, timeout: Duration) -> Result<TcpStream> {
-        let a = addr.to_string();
-        let s = TcpStream::connect_timeout(&addr, timeout).map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_write_timeout(Some(timeout)).map_err(|e| HwError::io(PI, &a, e))?;
-        s.set_nodelay(true).ok();
-        Ok(s)
+    /// Sends `r` on the held connection (pipelined behind any owed keepalive) and reads
+    /// the replies up to its own.
+    fn on_held(&mut self, r: &Request) -> Result<Reply> {
+        if self.conn.is_none() {
+            self.conn = Some(Held::connect(self.addr, self.timeout)?);
+        }
+        let authed = self.key.is_some() && r.needs_auth();
+        if authed && self.conn.as_ref().is_some_and(|c| c.nonce.is_none()) {
+            self.on_held(&Request::Status)?;
+        }
+        let bytes = match (&self.key, authed) {
+            (Some(key), true) => {
+                let c = self.conn.as_ref().expect("connected above");
+                let nonce = c.nonce.as_deref().ok_or_else(|| HwError::Protocol {
+                    device: PI,
+                    message: "the laser daemon's status reply carried no nonce: cannot authenticate".into(),
+                })?;
+                r.encode_authenticated(key, nonce)?
+            }
+            _ => r.encode()?,
+        };
+        let c = self.conn.as_mut().expect("connected above");
+        c.send(r, &bytes)?;
+        loop {
+            let (req, rep) = c.reply(self.timeout, true)?.expect("a waited reply");
+            if c.owed.is_empty() {
+                return Ok(rep);
+            }
+            let _ = req; // an owed keepalive's reply: its news is in the reply to `r`
+        }
     }
 }
 
 fn one_shot(addr: SocketAddr, timeout: Duration, r: &Request) -> Result<Reply> {
     let bytes = r.encode()?;
-    let mut s = PiLaser::connect(addr, timeout)?;
-    exchange(&mut s, &addr.to_string(), timeout, r, &bytes)
-}
-
-/// Sends one request on `s` and reads its reply within `timeout`.
-fn exchange(s: &mut TcpStream, a: &str, timeout: Duration, r: &Request, bytes: &[u8]) -> Result<Reply> {
-    s.write_all(bytes).map_err(|e| HwError::io(PI, a, e))?;
-    let t0 = Instant::now();
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; MAX_REPLY];
-    loop {
-        // A complete JSON value ends the reply.
-        if !buf.is_empty() && serde_json::from_slice::<serde_json::Value>(&buf).is_ok() {
-            break;
-        }
-        if buf.len() >= MAX_REPLY {
-            break;
-        }
-        // The timeout holds for the whole reply: a Pi that trickles bytes (each read
-        // succeeding) times out as one that is silent does.
-        // Past it, the same errors as a read that times out: incomplete (bytes came)
-        // or a timeout (none did).
-        let left = timeout.saturating_sub(t0.elapsed());
-        if left.is_zero() {
-            return Err(incomplete_or_timeout(r, &buf, t0));
-        }
-        s.set_read_timeout(Some(left)).map_err(|e| HwError::io(PI, a, e))?;
-        match s.read(&mut chunk[..MAX_REPLY - buf.len()]) {
-            Ok(0) => break,
-            Ok(n) => buf.extend_from_slice(&chunk[..n]),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
-                return Err(incomplete_or_timeout(r, &buf, t0))
-            }
-            Err(e) => return Err(HwError::io(PI, a, e)),
-        }
-    }
-    if buf.is_empty() {
-        return Err(HwError::Protocol {
-            device: PI,
-            message: format!("connection closed with no reply to `{}`", r.action()),
-        });
-    }
-    Reply::decode(&buf, r)
+    let mut c = Held::connect(addr, timeout)?;
+    c.send(r, &bytes)?;
+    Ok(c.reply(timeout, true)?.expect("a waited reply").1)
 }
 
 impl Laser for PiLaser {
     fn request(&mut self, r: &Request) -> Result<Reply> {
-        let bytes = r.encode()?;
-        let a = self.addr.to_string();
         let reply = if self.daemon.is_none() {
             one_shot(self.addr, self.timeout, r)
         } else {
@@ -459,17 +628,7 @@ impl Laser for PiLaser {
             let retry = matches!(r, Request::Start { .. } | Request::Stop | Request::Status);
             let mut out = None;
             for attempt in 0..2 {
-                if self.conn.is_none() {
-                    match PiLaser::connect(self.addr, self.timeout) {
-                        Ok(c) => self.conn = Some(c),
-                        Err(e) => {
-                            out = Some(Err(e));
-                            break;
-                        }
-                    }
-                }
-                let c = self.conn.as_mut().expect("connected above");
-                match exchange(c, &a, self.timeout, r, &bytes) {
+                match self.on_held(r) {
                     Ok(rep) => {
                         out = Some(Ok(rep));
                         break;
@@ -497,8 +656,43 @@ impl Laser for PiLaser {
         reply
     }
 
+    fn keepalive_send(&mut self) -> Result<()> {
+        let bytes = Request::Keepalive.encode()?;
+        let c = self.conn.as_mut().ok_or_else(|| HwError::Device {
+            device: PI,
+            message: "keepalive with no connection held to the laser daemon".into(),
+        })?;
+        let r = c.send(&Request::Keepalive, &bytes);
+        if r.is_err() {
+            self.conn = None;
+        }
+        r
+    }
+
+    fn keepalive_poll(&mut self) -> Result<Option<Reply>> {
+        let Some(c) = self.conn.as_mut() else { return Ok(None) };
+        if c.owed.is_empty() {
+            return Ok(None);
+        }
+        match c.reply(self.timeout, false) {
+            Ok(got) => Ok(got.map(|(_, rep)| rep)),
+            Err(e) => {
+                self.conn = None;
+                Err(e)
+            }
+        }
+    }
+
+    fn keepalive_owed(&self) -> bool {
+        self.conn.as_ref().is_some_and(|c| !c.owed.is_empty())
+    }
+
     fn daemon(&self) -> Option<crate::laser_proto::DaemonInfo> {
         self.daemon.clone()
+    }
+
+    fn has_key(&self) -> bool {
+        self.key.is_some()
     }
 }
 

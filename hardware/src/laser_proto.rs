@@ -20,6 +20,11 @@
 //!   the emission started, whatever the client does.
 //! - `{"action":"keepalive"}`: any request is a sign of life for the daemon's deadman;
 //!   this one changes nothing and is answered like `status`.
+//! - `{"action":"ack"}`: the owner of a cut-off emission has read its `off_reason`; the
+//!   daemon keeps reporting it until then (a `start` does not clear it).
+//! - every reply carries `"nonce"`, and status replies `"auth"` (`"hmac-sha256"` when the
+//!   daemon has a key, `"none"` when not): with a key, `start`, `set_pwm` and `ack` carry
+//!   `"auth"`, the proof of [`crate::laserd::auth`].
 
 use crate::error::{HwError, Result};
 use serde::{Deserialize, Serialize};
@@ -53,10 +58,12 @@ pub enum Request {
     Status,
     /// A sign of life for the daemon's deadman (daemon only); answered like `status`.
     Keepalive,
+    /// The daemon's last cut-off has been read: clear `off_reason` (daemon only).
+    Ack,
 }
 
 /// The protocol name the laser daemon announces in its `status` replies.
-pub const DAEMON_PROTOCOL: &str = "rats-laserd/1";
+pub const DAEMON_PROTOCOL: &str = "rats-laserd/2";
 
 impl Request {
     /// A request with duty 0 at `frequency`, for tests and the `start` of a shot.
@@ -78,7 +85,7 @@ impl Request {
                 frequency,
                 max_on_s,
             } => [duty_cycle, frequency].into_iter().chain(max_on_s).collect(),
-            Request::Stop | Request::Status | Request::Keepalive => vec![],
+            Request::Stop | Request::Status | Request::Keepalive | Request::Ack => vec![],
         };
         if let Some(v) = nums.iter().find(|v| !v.is_finite()) {
             return Err(HwError::Refused(format!(
@@ -87,6 +94,20 @@ impl Request {
             )));
         }
         Ok(serde_json::to_vec(self).expect("plain data serialises"))
+    }
+
+    /// The request's bytes with the daemon's proof (`"auth"`) under `key` and the
+    /// connection's `nonce` ([`crate::laserd::auth`]).
+    pub fn encode_authenticated(&self, key: &crate::laserd::auth::Key, nonce: &str) -> Result<Vec<u8>> {
+        let mut v: serde_json::Value = serde_json::from_slice(&self.encode()?).expect("our own JSON");
+        let tag = key.mac(nonce, &v);
+        v["auth"] = serde_json::Value::String(tag);
+        Ok(serde_json::to_vec(&v).expect("plain data serialises"))
+    }
+
+    /// Whether the daemon asks a key holder to prove this request.
+    pub fn needs_auth(&self) -> bool {
+        matches!(self, Request::Start { .. } | Request::SetPwm { .. } | Request::Ack)
     }
 
     /// Parses a request (the simulated Pi's side).
@@ -105,6 +126,7 @@ impl Request {
             Request::Stop => "stop",
             Request::Status => "status",
             Request::Keepalive => "keepalive",
+            Request::Ack => "ack",
         }
     }
 }
@@ -139,9 +161,16 @@ pub struct Reply {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duty_max_pct: Option<f64>,
     /// Why the daemon last switched the output off on its own (deadman, on-time limit,
-    /// owner connection closed), until the next `start`.
+    /// owner connection closed, an output that failed to switch off), until its owner
+    /// sends `ack`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub off_reason: Option<String>,
+    /// The connection's nonce for the next authenticated request (daemon only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nonce: Option<String>,
+    /// What the daemon requires of `start`/`set_pwm`/`ack`: `"hmac-sha256"` or `"none"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub auth: Option<String>,
 }
 
 /// What the laser daemon announced about itself in a `status` reply.
@@ -156,6 +185,8 @@ pub struct DaemonInfo {
     pub max_on_s: f64,
     /// Duty ceiling (%).
     pub duty_max_pct: f64,
+    /// Whether `start`/`set_pwm`/`ack` must carry a proof under the shared key.
+    pub auth_required: bool,
 }
 
 impl Reply {
@@ -172,6 +203,8 @@ impl Reply {
             max_on_s: None,
             duty_max_pct: None,
             off_reason: None,
+            nonce: None,
+            auth: None,
         }
     }
 
@@ -195,6 +228,7 @@ impl Reply {
                 deadman_s: d,
                 max_on_s: m,
                 duty_max_pct: c,
+                auth_required: self.auth.as_deref() == Some("hmac-sha256"),
             })
     }
 
@@ -233,7 +267,7 @@ impl Reply {
                 })
             }
         }
-        if matches!(request, Request::Status | Request::Keepalive) {
+        if matches!(request, Request::Status | Request::Keepalive | Request::Ack) {
             match (r.running, r.duty_cycle) {
                 (Some(_), Some(d)) if d.is_finite() => {}
                 _ => {
@@ -311,7 +345,7 @@ mod tests {
         let plain = Reply::decode(br#"{"status":"ok","running":false,"duty_cycle":0}"#, &st).unwrap();
         assert_eq!(plain.daemon_info(), None);
         let d = Reply::decode(
-            br#"{"status":"ok","running":false,"duty_cycle":0,"daemon":"rats-laserd/1","deadman_s":0.25,"max_on_s":2,"duty_max_pct":100}"#,
+            br#"{"status":"ok","running":false,"duty_cycle":0,"daemon":"rats-laserd/2","deadman_s":0.25,"max_on_s":2,"duty_max_pct":100}"#,
             &st,
         )
         .unwrap();

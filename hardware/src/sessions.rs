@@ -107,14 +107,17 @@ pub fn start_sim_with(
     rig.laser.window_cleaning_every = sc.file.rig_model.clean_every as u32;
     let mut state = SimState::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
     state.structures = sc.structures(&scene.z0)?;
-    let sim = SimRig::start_with(
-        state,
-        &rig,
-        save_dir.to_path_buf(),
-        &crate::laserd::Config::default(),
-        ports,
-    )
-    .map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
+    // The daemon as the lab runs it: a key only this rig.toml holds, its off time on
+    // the simulation's clock.
+    let key = crate::laserd::auth::Key::generate();
+    let laserd = crate::laserd::Config {
+        key: Some(key.clone()),
+        min_off_s: crate::laserd::Config::default().min_off_s * time_scale,
+        ..crate::laserd::Config::default()
+    };
+    rig.laser.key = Some(rats_engine::rig::LaserKey(key.to_hex()));
+    let sim = SimRig::start_with(state, &rig, save_dir.to_path_buf(), &laserd, ports)
+        .map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
     rig.robot.host = "127.0.0.1".into();
     rig.laser.host = "127.0.0.1".into();
     rig.robot.rtde_port = sim.rtde.port();
@@ -202,7 +205,7 @@ fn resume_relevant(rig: &serde_json::Value) -> serde_json::Value {
     let mut v = rig.clone();
     for (table, keys) in [
         ("robot", &["host", "rtde_port", "script_port", "dashboard_port"][..]),
-        ("laser", &["host", "port"][..]),
+        ("laser", &["host", "port", "key"][..]),
         ("oct", &["serial_port", "save_dir"][..]),
     ] {
         if let Some(t) = v.get_mut(table).and_then(|t| t.as_object_mut()) {
@@ -230,7 +233,7 @@ pub fn check_resume_rig(log_path: &Path, rig: &RigConfig) -> Result<()> {
         .map(|s| s["rig"].clone())
         .filter(|r| r.is_object())
         .ok_or_else(|| bad("no /session start record with the rig's settings: cannot check the rig matches".into()))?;
-    let now = serde_json::to_value(rig).expect("plain data");
+    let now = rig.for_log();
     let (a, b) = (resume_relevant(&logged), resume_relevant(&now));
     let mut diffs = Vec::new();
     if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
@@ -311,7 +314,7 @@ pub fn execute_plan(job: PlanJob, dev: Devices, session: Session) -> Result<Exec
         check_resume_rig(src, rig)?;
     }
     let start = json!({"kind": "start", "plan_file": source, "plan_fingerprint": plan.fingerprint(), "dry_run": opts.dry_run,
-                       "time_scale": opts.time_scale, "rig": rig, "resumed_from": resumed_from.map(|p| p.display().to_string()),
+                       "time_scale": opts.time_scale, "rig": rig.for_log(), "resumed_from": resumed_from.map(|p| p.display().to_string()),
                        "already_fired": already_fired});
     let todo: Vec<(usize, Shot)> = plan
         .shots
@@ -482,7 +485,7 @@ pub fn run_closed_loop_session(
     } = session;
     let bracket = Bracket {
         log_path,
-        start: json!({"kind": "start", "scenario": sc.file.name, "mode": opts.mode.to_string(), "seed": opts.seed, "time_scale": exec.time_scale, "rig": rig, "already_fired": []}),
+        start: json!({"kind": "start", "scenario": sc.file.name, "mode": opts.mode.to_string(), "seed": opts.seed, "time_scale": exec.time_scale, "rig": rig.for_log(), "already_fired": []}),
         preamble: None,
         dev,
         rig,

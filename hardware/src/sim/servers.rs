@@ -225,8 +225,11 @@ impl SimRig {
             TcpListener::bind(("127.0.0.1", ports.laser))?,
             laserd_config.clone(),
             Box::new(SimOutput(world.clone())),
-            Arc::new(|_: &crate::laserd::Event| {}),
-            Some(laser_hook(world.clone())),
+            crate::laserd::Hooks {
+                events: Arc::new(|_: &crate::laserd::Event| {}),
+                request: Some(laser_hook(world.clone())),
+                tick: None,
+            },
         )?;
         let pi = laserd.addr();
         let mut sim = SimRig {

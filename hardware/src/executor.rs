@@ -49,7 +49,10 @@ pub const MOVED_MM_DEG: (f64, f64) = (0.02, 0.01);
 /// A function that stops the laser on its own connection (error paths, watchdog).
 pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
 
+mod exposure;
 mod scan;
+
+pub use exposure::STALE_PERIODS;
 
 /// The connected devices.
 pub struct Devices {
@@ -125,7 +128,8 @@ impl<'a> Executor<'a> {
             let stop = dev.laser_stop.clone();
             let limit = Duration::from_secs_f64(rig.laser.watchdog_margin_s);
             std::thread::spawn(move || {
-                while !quit.load(Ordering::Relaxed) {
+                // Told to quit, it still stays while the laser is not known to be off.
+                while !(quit.load(Ordering::SeqCst) && !on.load(Ordering::SeqCst)) {
                     let stale = hb.lock().map(|t| t.elapsed() > limit).unwrap_or(true);
                     if on.load(Ordering::SeqCst) && stale {
                         tr.store(true, Ordering::SeqCst);
@@ -213,26 +217,7 @@ impl<'a> Executor<'a> {
 
     fn state(&mut self) -> Result<RobotState> {
         let s = self.dev.arm.state()?;
-        if s.robot_mode != ROBOT_MODE_RUNNING {
-            return Err(HwError::Device {
-                device: "robot (RTDE)",
-                message: format!("robot_mode = {} (not running)", s.robot_mode),
-            });
-        }
-        if s.safety_status != SAFETY_NORMAL {
-            return Err(HwError::Device {
-                device: "robot (RTDE)",
-                message: format!(
-                    "safety_status = {}{}",
-                    s.safety_status,
-                    if s.safety_status == crate::rtde::SAFETY_PROTECTIVE_STOP {
-                        " (protective stop)"
-                    } else {
-                        ""
-                    }
-                ),
-            });
-        }
+        check_running(&s)?;
         Ok(s)
     }
 
@@ -292,6 +277,26 @@ impl<'a> Executor<'a> {
                 &json!({"kind": "laser_mode", "mode": if daemon.is_some() { "daemon" } else { "degraded" }, "daemon": daemon}),
             )?;
             if let Some(d) = &daemon {
+                let at = format!("{}:{}", self.rig.laser.host, self.rig.laser.port);
+                if d.auth_required && !self.dev.laser.has_key() {
+                    return Err(HwError::Refused(format!(
+                        "the laser daemon at {at} authenticates start/set_pwm and rig.toml has no laser.key: set laser.key to the key in the Pi's key file"
+                    )));
+                }
+                if !d.auth_required {
+                    let msg = format!("the laser daemon at {at} has no key: anyone who can reach it can switch the laser on (give it --key-file and set laser.key)");
+                    eprintln!("warning: {msg}");
+                    self.log.write("/event", &json!({"kind": "warning", "message": msg}))?;
+                }
+                // A cut-off from before this session: logged, then acknowledged, so that
+                // every off_reason seen later is this session's.
+                if let Some(reason) = st.off_reason.as_deref() {
+                    self.log.write(
+                        "/event",
+                        &json!({"kind": "laser_cutoff_before_session", "reason": reason}),
+                    )?;
+                    self.laser_request(Request::Ack)?;
+                }
                 let need = Self::max_on_s(self.scaled(self.rig.laser.exposure_s));
                 if need > d.max_on_s {
                     return Err(HwError::Refused(format!(
@@ -440,18 +445,25 @@ impl<'a> Executor<'a> {
 
     /// The arm has not moved since `settled`: the focal point within the settle tolerance
     /// and the beam within the angular one (a rotation about the flange moves the focal
-    /// point though the flange stays put).
-    fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<()> {
+    /// point though the flange stays put). Returns the state it checked.
+    fn assert_still(&mut self, settled: &RobotState, what: &str) -> Result<RobotState> {
         let s = self.state()?;
+        self.still_at(settled, &s, what)?;
+        Ok(s)
+    }
+
+    /// [`Executor::assert_still`] for one state `s`.
+    fn still_at(&self, settled: &RobotState, s: &RobotState, what: &str) -> Result<()> {
         let (d, a) = self
             .chain
-            .aim_error(&self.chain.flange(&s), &self.chain.flange(settled));
+            .aim_error(&self.chain.flange(s), &self.chain.flange(settled));
         if d > self.rig.robot.settle_tolerance_mm || a.to_degrees() > self.rig.robot.settle_tolerance_deg {
             return Err(HwError::Device {
                 device: "robot (RTDE)",
                 message: format!(
-                    "{what}: the arm moved while the laser was armed: the focal point by {d:.3} mm, the beam by {:.4}°",
-                    a.to_degrees()
+                    "{what}: the arm moved while the laser was armed: the focal point by {d:.3} mm, the beam by {:.4}° (controller time {:.4} s)",
+                    a.to_degrees(),
+                    s.timestamp_s
                 ),
             });
         }
@@ -499,7 +511,7 @@ impl<'a> Executor<'a> {
         self.kick();
         self.laser_request(Request::Start { duty_cycle: 0.0 })?;
         self.wait(self.scaled(l.arm_delay_s))?;
-        self.assert_still(&settled, &label)?;
+        let checked = self.assert_still(&settled, &label)?;
         let exposure = self.scaled(l.exposure_s);
         self.laser_request(Request::SetPwm {
             duty_cycle: shot.duty_pct,
@@ -507,42 +519,7 @@ impl<'a> Executor<'a> {
             max_on_s: daemon.as_ref().map(|_| Self::max_on_s(exposure)),
         })?;
         let t0 = Instant::now();
-        // Keepalives on the held connection, four per deadman interval: the daemon ends
-        // the emission if this process stops sending them.
-        let every = daemon
-            .as_ref()
-            .map(|d| Duration::from_secs_f64(d.deadman_s / 4.0).max(Duration::from_millis(5)));
-        let mut last_keepalive = Instant::now();
-        let mut keepalives = 0usize;
-        if let Some(stall) = self.opts.stall_during_exposure.take() {
-            std::thread::sleep(stall); // no check-in, no keepalive: the watchdogs must act
-        }
-        while t0.elapsed() < exposure {
-            self.kick();
-            self.check_cancel()?;
-            if self.tripped.load(Ordering::SeqCst) {
-                break;
-            }
-            self.assert_still(&settled, &label)?;
-            if let Some(every) = every {
-                if last_keepalive.elapsed() >= every {
-                    last_keepalive = Instant::now();
-                    keepalives += 1;
-                    let r = self.dev.laser.request(&Request::Keepalive)?;
-                    if !r.emitting() {
-                        return Err(HwError::Device {
-                            device: "laser (Pi daemon)",
-                            message: format!(
-                                "{label}: the daemon switched the laser off {:.3} s into the exposure: {}",
-                                t0.elapsed().as_secs_f64(),
-                                r.off_reason.as_deref().unwrap_or("(no reason given)")
-                            ),
-                        });
-                    }
-                }
-            }
-            std::thread::sleep(POLL.min(exposure.saturating_sub(t0.elapsed())));
-        }
+        let keepalives = self.watch_exposure(&label, &settled, checked.timestamp_s, exposure, daemon.as_ref(), t0)?;
         let on_s = t0.elapsed().as_secs_f64();
         self.laser_request(Request::Stop)?;
         self.laser_on.store(false, Ordering::SeqCst);
@@ -587,16 +564,24 @@ impl<'a> Executor<'a> {
     /// the watchdog keeps retrying (`laser_on` stays set) and the error says so — the
     /// session must not end as an ordinary error.
     pub fn safe_stop(&mut self, why: &str) -> Result<()> {
+        // One laser stop, then the arm at once, then the laser's retries: a Pi that does
+        // not answer must not keep the arm moving for the retries' timeouts.
         let mut laser = Err(HwError::Interrupted("not tried".into()));
         let mut tries = 0;
         if !self.opts.dry_run {
-            for _ in 0..3 {
+            tries += 1;
+            laser = (self.dev.laser_stop)();
+        }
+        let arm = if self.opts.dry_run {
+            Ok(String::new())
+        } else {
+            self.dev.arm.stop()
+        };
+        if !self.opts.dry_run {
+            while laser.is_err() && tries < 3 {
+                std::thread::sleep(Duration::from_millis(20));
                 tries += 1;
                 laser = (self.dev.laser_stop)();
-                if laser.is_ok() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(20));
             }
             if laser.is_ok() {
                 self.laser_on.store(false, Ordering::SeqCst);
@@ -606,11 +591,6 @@ impl<'a> Executor<'a> {
                 self.kick_stale();
             }
         }
-        let arm = if self.opts.dry_run {
-            Ok(String::new())
-        } else {
-            self.dev.arm.stop()
-        };
         let _ = self.log.write(
             "/event",
             &json!({"kind": "stop", "why": why, "laser_stop": laser.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string()),
@@ -663,11 +643,14 @@ impl<'a> Executor<'a> {
 }
 
 impl Drop for Executor<'_> {
+    /// A laser not known to be off is stopped once more; when that fails too, the
+    /// watchdog thread outlives the executor and retries until the stop is confirmed.
     fn drop(&mut self) {
-        if self.laser_on.load(Ordering::SeqCst) {
-            let _ = (self.dev.laser_stop)();
+        if self.laser_on.load(Ordering::SeqCst) && (self.dev.laser_stop)().is_ok() {
+            self.laser_on.store(false, Ordering::SeqCst);
         }
-        self.wd_quit.store(true, Ordering::Relaxed);
+        self.kick_stale();
+        self.wd_quit.store(true, Ordering::SeqCst);
     }
 }
 
@@ -694,6 +677,31 @@ pub fn check_shot(shot: &Shot, rig: &RigConfig, what: &str) -> Result<()> {
             "{what}: duty_pct {} exceeds rig.toml laser.duty_max_pct = {}",
             shot.duty_pct, rig.laser.duty_max_pct
         )));
+    }
+    Ok(())
+}
+
+/// A state the executor may act on: the robot running with normal safety.
+fn check_running(s: &RobotState) -> Result<()> {
+    if s.robot_mode != ROBOT_MODE_RUNNING {
+        return Err(HwError::Device {
+            device: "robot (RTDE)",
+            message: format!("robot_mode = {} (not running)", s.robot_mode),
+        });
+    }
+    if s.safety_status != SAFETY_NORMAL {
+        return Err(HwError::Device {
+            device: "robot (RTDE)",
+            message: format!(
+                "safety_status = {}{}",
+                s.safety_status,
+                if s.safety_status == crate::rtde::SAFETY_PROTECTIVE_STOP {
+                    " (protective stop)"
+                } else {
+                    ""
+                }
+            ),
+        });
     }
     Ok(())
 }

@@ -222,7 +222,7 @@ proptest! {
         let nums = |r: &Request| match *r {
             Request::Start { duty_cycle } => vec![duty_cycle],
             Request::SetPwm { duty_cycle, frequency, .. } => vec![duty_cycle, frequency],
-            Request::Stop | Request::Status | Request::Keepalive => vec![],
+            Request::Stop | Request::Status | Request::Keepalive | Request::Ack => vec![],
         };
         prop_assert_eq!(back.action(), r.action());
         for (a, b) in nums(&back).iter().zip(nums(&r)) {

@@ -109,7 +109,11 @@ pub fn start_sim_with(
     state.structures = sc.structures(&scene.z0)?;
     // The daemon as the lab runs it: a key only this rig.toml holds, its off time on
     // the simulation's clock.
-    let key = crate::laserd::auth::Key::generate();
+    // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.
+    let key = match &rig.laser.key {
+        Some(k) => crate::laserd::auth::Key::from_hex(&k.0).map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?,
+        None => crate::laserd::auth::Key::generate(),
+    };
     let laserd = crate::laserd::Config {
         key: Some(key.clone()),
         min_off_s: crate::laserd::Config::default().min_off_s * time_scale,
@@ -138,11 +142,19 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
         Duration::from_secs_f64(r.state_timeout_s),
     )?
     .with_dashboard(&r.host, r.dashboard_port)?;
+    let key = rig
+        .laser
+        .key
+        .as_ref()
+        .map(|k| crate::laserd::auth::Key::from_hex(&k.0))
+        .transpose()
+        .map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?;
     let pi = PiLaser::new(
         &rig.laser.host,
         rig.laser.port,
         Duration::from_secs_f64(rig.laser.reply_timeout_s),
-    )?;
+    )?
+    .with_key(key);
     let stopper = pi.stopper();
     Ok(Devices {
         arm: Box::new(arm),

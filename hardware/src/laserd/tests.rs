@@ -320,7 +320,7 @@ fn a_blocked_event_sink_holds_neither_a_stop_nor_the_on_time_limit() {
     drop(held);
 }
 
-fn authed(d: &Daemon, key: &auth::Key) -> (TcpStream, String) {
+fn authed(d: &Daemon) -> (TcpStream, String) {
     let mut s = raw(d.addr());
     let st = ask(&mut s, r#"{"action":"status"}"#);
     assert_eq!(st["auth"], "hmac-sha256", "{st}");
@@ -341,7 +341,7 @@ fn only_the_key_holder_fires_and_a_replayed_request_is_refused() {
     let key = auth::Key::generate();
     let (d, out, ev) = daemon(Config {
         key: Some(key.clone()),
-        max_on_s: 0.3,
+        max_on_s: 0.1,
         ..Config::default()
     });
     // No proof, or a wrong one, from loopback: refused and logged.
@@ -355,7 +355,7 @@ fn only_the_key_holder_fires_and_a_replayed_request_is_refused() {
     assert!(r["message"].as_str().unwrap().contains("not authenticated"), "{r}");
     wait_event(&ev, |e| e.kind == "refused" && e.detail.contains("not authenticated"));
     // With the key: armed and on.
-    let (mut a, mut nonce) = authed(&d, &key);
+    let (mut a, mut nonce) = authed(&d);
     let (start_bytes, r) = send_authed(&mut a, &key, &mut nonce, &Request::Start { duty_cycle: 0.0 });
     assert_eq!(r["status"], "ok", "{r}");
     let (pwm_bytes, r) = send_authed(&mut a, &key, &mut nonce, &Request::pwm(40.0, 100.0));
@@ -368,7 +368,7 @@ fn only_the_key_holder_fires_and_a_replayed_request_is_refused() {
     assert!(r["message"].as_str().unwrap().contains("not authenticated"), "replayed elsewhere: {r}");
     // The on-time limit cuts it; the reason stays for the owner until it acknowledges.
     wait_off(&out, Duration::from_secs(1)).unwrap();
-    let (mut b, mut nb) = authed(&d, &key);
+    let (mut b, mut nb) = authed(&d);
     send_authed(&mut b, &key, &mut nb, &Request::Start { duty_cycle: 0.0 });
     let st = ask(&mut a, r#"{"action":"status"}"#);
     assert!(st["off_reason"].as_str().unwrap().contains("on-time"), "another start hid it: {st}");
@@ -447,7 +447,12 @@ fn idle_clients_never_starve_stop_and_whitespace_is_idle() {
     }
     let mut b = [0u8; 8];
     ws.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
-    assert!(matches!(ws.read(&mut b), Ok(0) | Err(_)), "whitespace kept it open for {:?}", t0.elapsed());
+    let r = ws.read(&mut b);
+    assert!(
+        matches!(&r, Ok(0)) || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset),
+        "whitespace kept it open for {:?}: {r:?}",
+        t0.elapsed()
+    );
 }
 
 /// Before the fix a panic ended the supervisor silently: the deadman and the on-time

@@ -93,6 +93,23 @@ pub fn start_sim_with(
     base: Option<RigConfig>,
     ports: SimPorts,
 ) -> Result<(SimRig, RigConfig)> {
+    start_sim_daemon(sc, scene, seed, ideal, time_scale, save_dir, base, ports, None)
+}
+
+/// [`start_sim_with`] with the laser daemon's limits (`None`: the Pi's defaults, its off
+/// time on the simulation's clock); the daemon always has a key, rig.toml's or a new one.
+#[allow(clippy::too_many_arguments)]
+pub fn start_sim_daemon(
+    sc: &Scenario,
+    scene: &Scene,
+    seed: u64,
+    ideal: bool,
+    time_scale: f64,
+    save_dir: &Path,
+    base: Option<RigConfig>,
+    ports: SimPorts,
+    daemon: Option<crate::laserd::Config>,
+) -> Result<(SimRig, RigConfig)> {
     let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell));
     let opts = RunOptions::simulation(sc.file.run.mode, ideal, seed);
     let plant = Plant::new(
@@ -116,8 +133,10 @@ pub fn start_sim_with(
     };
     let laserd = crate::laserd::Config {
         key: Some(key.clone()),
-        min_off_s: crate::laserd::Config::default().min_off_s * time_scale,
-        ..crate::laserd::Config::default()
+        ..daemon.unwrap_or_else(|| crate::laserd::Config {
+            min_off_s: crate::laserd::Config::default().min_off_s * time_scale,
+            ..crate::laserd::Config::default()
+        })
     };
     rig.laser.key = Some(rats_engine::rig::LaserKey(key.to_hex()));
     let sim = SimRig::start_with(state, &rig, save_dir.to_path_buf(), &laserd, ports)

@@ -121,9 +121,11 @@ fn assert_safe_end(s: &Setup, log: &Path, want_error: &str, err: &rats_hardware:
         !s.sim.state().laser_emitting(),
         "the laser daemon's output is on when the session returned: {msg}"
     );
-    // The arm decelerates on `stopl`: still within 30 ms.
+    // The arm decelerates on `stopl`: still within 30 ms. (Still whether or not the
+    // arm was stopped, once a move ends: `stopl` itself must have arrived.)
     std::thread::sleep(Duration::from_millis(30));
     let mut w = s.sim.state();
+    assert!(w.stops >= 1, "no stopl was sent after: {msg}");
     assert!(!w.arm_moving(), "the arm still moves after: {msg}");
     assert_eq!(w.interlock_violations, 0);
     drop(w);
@@ -363,38 +365,158 @@ fn ctrl_c_mid_shot_stops_the_laser_and_the_shot_is_not_repeated() {
     resume_completes_without_repeats(&mut s, &log, 6);
 }
 
+/// A setup whose exposure is 0.75 s (time scale 0.5) and whose daemon has the limits
+/// `daemon`: long enough that keepalives run and that the daemon's on-time limit cannot
+/// end a shot before the watchdog or the deadman has to.
+fn long_exposure_setup(faults: Faults, daemon: rats_hardware::laserd::Config) -> Setup {
+    let sc = scenario();
+    let scene = sc.build_scene(1).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (sim, rig) = rats_hardware::sessions::start_sim_daemon(
+        &sc,
+        &scene,
+        1,
+        false,
+        LONG_SCALE,
+        &dir.path().join("oct"),
+        None,
+        Default::default(),
+        Some(daemon),
+    )
+    .unwrap();
+    sim.state().faults = faults;
+    Setup {
+        sim,
+        rig,
+        _sc: sc,
+        scene,
+        dir,
+    }
+}
+
+const LONG_SCALE: f64 = 0.5;
+
+/// The daemon's events so far.
+fn laser_events(s: &Setup) -> Vec<rats_hardware::laserd::Event> {
+    s.sim.state().laser_events.iter().cloned().collect()
+}
+
+/// The executor stalls mid-exposure for 1.5 s: its watchdog (0.2 s) stops the laser on
+/// a fresh connection. The daemon's deadman (1 s here) and on-time limit (0.875 s) come
+/// later, so only the watchdog can have ended it: the daemon records a `stop` request,
+/// no cut-off of its own. Before, the exposure was 15 ms: the on-time limit ended it
+/// first and the test passed with the watchdog broken.
 #[test]
 fn watchdog_stops_the_laser_when_the_executor_stalls() {
-    let mut s = setup(Faults::default());
+    let mut s = long_exposure_setup(
+        Faults::default(),
+        rats_hardware::laserd::Config {
+            deadman_s: 1.0,
+            min_off_s: 0.0,
+            ..Default::default()
+        },
+    );
     s.rig.laser.watchdog_margin_s = 0.2;
     let log = log_path(&s);
     let o = Options {
-        time_scale: SCALE,
+        time_scale: LONG_SCALE,
         stall_during_exposure: Some(Duration::from_millis(1500)),
         ..Options::default()
     };
-    let world = s.sim.state.clone();
-    let watcher = std::thread::spawn(move || {
-        // Wait for the laser to open, then for the watchdog to close it.
-        let t0 = std::time::Instant::now();
-        while !world.lock().unwrap().laser_emitting() {
-            std::thread::sleep(Duration::from_millis(1));
-            assert!(t0.elapsed() < Duration::from_secs(10));
-        }
-        let on_at = std::time::Instant::now();
-        while world.lock().unwrap().laser_emitting() {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        on_at.elapsed()
-    });
-    let e = run(&mut s, &plan(3), &log, o, &BTreeSet::new()).unwrap_err();
-    let on_for = watcher.join().unwrap();
-    assert!(
-        on_for < Duration::from_millis(1000),
-        "the watchdog acted after {on_for:?}, during the 1.5 s stall"
-    );
+    let e = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
     assert_safe_end(&s, &log, "watchdog", &e);
-    resume_completes_without_repeats(&mut s, &log, 3);
+    let ev = laser_events(&s);
+    assert!(
+        ev.iter().any(|e| e.kind == "stop" && e.detail.contains("after")),
+        "no stop request ended the emission: {ev:?}"
+    );
+    assert!(
+        !ev.iter().any(|e| e.kind == "off"),
+        "the daemon cut it off itself, so the watchdog did not act: {ev:?}"
+    );
+    resume_completes_without_repeats(&mut s, &log, 1);
+}
+
+/// The executor stalls with its watchdog at its slowest (2 s): the daemon's deadman
+/// (0.25 s without a keepalive) ends the emission, and the executor reports the daemon's
+/// reason when it wakes. The next session sees the cut-off at its start, logs it and
+/// acknowledges it.
+#[test]
+fn the_daemons_deadman_ends_the_shot_of_a_stalled_executor() {
+    let mut s = long_exposure_setup(Faults::default(), Default::default());
+    s.rig.laser.watchdog_margin_s = 2.0;
+    let log = log_path(&s);
+    let o = Options {
+        time_scale: LONG_SCALE,
+        stall_during_exposure: Some(Duration::from_millis(1200)),
+        ..Options::default()
+    };
+    let e = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "deadman", &e);
+    let ev = laser_events(&s);
+    assert!(ev.iter().any(|e| e.kind == "off" && e.detail.contains("deadman")), "{ev:?}");
+    std::thread::sleep(Duration::from_millis(150)); // the daemon's minimum off time
+    resume_completes_without_repeats(&mut s, &log, 1);
+    let c = read_log(&s.dir.path().join("resume.mcap")).unwrap();
+    assert!(
+        c.events
+            .iter()
+            .any(|e| e["kind"] == "laser_cutoff_before_session" && e["reason"].as_str().unwrap().contains("deadman")),
+        "{:?}",
+        c.events
+    );
+}
+
+/// Keepalives run during a 0.75 s exposure (four per 0.25 s deadman interval), written
+/// without waiting for their replies; the shot ends by the executor's stop. Before, every
+/// test exposure was shorter than the first keepalive's interval.
+#[test]
+fn keepalives_hold_a_long_exposure_and_the_executor_ends_it() {
+    let mut s = long_exposure_setup(Faults::default(), Default::default());
+    let log = log_path(&s);
+    let o = Options {
+        time_scale: LONG_SCALE,
+        ..Options::default()
+    };
+    run(&mut s, &plan(2), &log, o, &BTreeSet::new()).unwrap();
+    assert_eq!(read_log(&log).unwrap().done.len(), 2);
+    let w = s.sim.state();
+    // Keepalives the daemon received between each set_pwm and the stop after it.
+    let mut per_shot = Vec::new();
+    let mut n: Option<usize> = None;
+    for a in &w.laser_requests {
+        match a.as_str() {
+            "set_pwm" => n = Some(0),
+            "keepalive" => n = n.map(|k| k + 1),
+            "stop" => per_shot.extend(n.take()),
+            _ => {}
+        }
+    }
+    assert_eq!(per_shot.len(), 2, "{:?}", w.laser_requests);
+    assert!(per_shot.iter().all(|k| *k >= 6), "keepalives per 0.75 s exposure: {per_shot:?}");
+    let ev: Vec<_> = w.laser_events.iter().collect();
+    assert!(!ev.iter().any(|e| e.kind == "off"), "the daemon cut a shot: {ev:?}");
+    assert_eq!(ev.iter().filter(|e| e.kind == "stop").count(), 2, "{ev:?}");
+}
+
+/// RTDE goes silent while the laser is on (the connection stays open): the executor
+/// stops the laser once no newer sample came for 3 periods. Before, a sample 0.5 s old
+/// passed the watch. Asserted on events: no sample was sent while the laser was on, and
+/// the error names the last sample's controller time.
+#[test]
+fn rtde_stalled_while_emitting_stops_the_laser() {
+    let mut s = setup(Faults {
+        rtde_stall_when_on: true,
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let e = run(&mut s, &plan(2), &log, opts(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "an RTDE sample newer than controller time", &e);
+    let w = s.sim.state();
+    assert_eq!(w.emissions.len(), 1);
+    assert_eq!(w.trace.on_at_sample, w.trace.off_at_sample, "samples were sent while on");
+    let last = format!("{:.4}", w.trace.last_sample_ts_at_off);
+    assert!(e.to_string().contains(&last), "{e} should name the last sample, t = {last} s");
 }
 
 #[test]
@@ -787,15 +909,31 @@ mod hostile {
 /// off. Before the fix `safe_stop` gave up silently and the session ended with the
 /// ordinary error (the RTDE drop); now the error says the laser state is unknown and
 /// the log records the failed stop.
+/// Every `stop` goes unanswered from the moment the laser is on (the Pi applies them;
+/// its replies are lost). The session says the laser state is unknown; `stopl` goes out
+/// after the first fresh-connection stop, not after all three tries (before: after ~24 s
+/// of retries on a real rig); after the session returned, the watchdog keeps retrying
+/// until a stop is confirmed (before: dropping the executor ended its retries). Before,
+/// this test silenced `begin()`'s stop, so the laser was never on.
 #[test]
 fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
-    let mut s = setup(Faults {
-        rtde_disconnect_at_move: Some(2),
-        laser_stop_silent: 1000,
-        ..Faults::default()
-    });
+    let mut s = setup(Faults::default());
+    // The watchdog at its slowest, so that the only stops before `stopl` are the
+    // executor's own.
+    s.rig.laser.watchdog_margin_s = 2.0;
     let log = s.dir.path().join("s.mcap");
+    let world = s.sim.state.clone();
+    let watcher = std::thread::spawn(move || loop {
+        let mut w = world.lock().unwrap();
+        if w.laser_emitting() {
+            w.faults.laser_stop_silent = 1000;
+            return;
+        }
+        drop(w);
+        std::thread::sleep(Duration::from_micros(200));
+    });
     let err = run(&mut s, &plan(3), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    watcher.join().unwrap();
     let msg = err.to_string();
     assert!(msg.contains("LASER STATE UNKNOWN") && msg.contains("3 times"), "{msg}");
     let c = read_log(&log).unwrap();
@@ -805,14 +943,30 @@ fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
         "{:?}",
         c.events
     );
-    let w = s.sim.state();
-    // The executor's three tries, then the watchdog's retries while laser_on stayed set.
-    let stops = w.laser_requests.iter().filter(|a| *a == "stop").count();
-    assert!(stops >= 3, "{stops} stop requests");
-    assert!(
-        !w.laser_emitting(),
-        "the stops were applied (only their replies were lost)"
-    );
+    let stops_then = {
+        let w = s.sim.state();
+        assert_eq!(w.emissions.len(), 1, "the laser was on");
+        assert!(!w.laser_emitting(), "the stops were applied (only their replies were lost)");
+        // The held connection's stop, then the first fresh one; then `stopl`.
+        let k = *w.trace.stopl_after_laser_requests.first().expect("stopl sent");
+        let on = w.laser_requests.iter().position(|a| a == "set_pwm").unwrap();
+        let before = w.laser_requests[on..k].iter().filter(|a| *a == "stop").count();
+        let total = w.laser_requests.iter().filter(|a| *a == "stop").count();
+        assert_eq!(before, 2, "stopl after {before} laser stops ({total} in all): {:?}", w.laser_requests);
+        assert!(total >= 4, "{total} stop requests");
+        total
+    };
+    // The Pi answers again: the executor is gone, its watchdog retries and confirms.
+    s.sim.state().faults.laser_stop_silent = 0;
+    let t0 = std::time::Instant::now();
+    loop {
+        let n = s.sim.state().laser_requests.iter().filter(|a| *a == "stop").count();
+        if n > stops_then {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5), "no stop retried after the session returned");
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 /// The controller's TCP is 150 mm below the flange. With the same `robot.tcp_offset` in
@@ -1261,6 +1415,11 @@ fn every_fire_and_done_record_is_synced_to_disk() {
 /// the focal point moves ~0.8 mm. The "arm still" check during the exposure compares
 /// the focal point and the beam, so the exposure is cut short; before, it compared the
 /// flange's position only and saw nothing.
+/// A rotation of the flange when the laser comes on: the focal point moves, the
+/// flange does not. Asserted on events: the executor's error names the controller time
+/// of the first sample that showed the rotation (it checks every sample, not the latest
+/// when it happens to look), and only the shot that was on was fired. Before, the test
+/// asserted a wall-clock fraction of a 15 ms exposure and failed under load.
 #[test]
 fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
     let mut s = setup(Faults {
@@ -1269,13 +1428,12 @@ fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
     });
     let log = log_path(&s);
     let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
-    assert!(err.to_string().contains("moved while the laser was armed"), "{err}");
     assert_safe_end(&s, &log, "moved while the laser was armed", &err);
     let w = s.sim.state();
     assert_eq!(w.emissions.len(), 1, "only the shot that was on");
+    let first = w.trace.first_rotated_sample_ts.expect("a sample showed the rotation");
     assert!(
-        w.emissions[0].exposure_fraction < 0.9,
-        "cut short: {}",
-        w.emissions[0].exposure_fraction
+        err.to_string().contains(&format!("controller time {first:.4} s")),
+        "{err}: the first rotated sample was t = {first:.4} s"
     );
 }

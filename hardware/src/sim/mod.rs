@@ -71,6 +71,36 @@ pub struct Faults {
     /// When the laser comes on, rotate the flange about its own x axis by this much
     /// (deg): the flange stays where it was, the focal point 150 mm away moves.
     pub rotate_when_on_deg: f64,
+    /// RTDE sends no sample while the laser is on (the connection stays open): a
+    /// controller, or a network, that stalls mid-exposure.
+    pub rtde_stall_when_on: bool,
+}
+
+/// How many of the laser daemon's events the world keeps.
+pub const LASER_EVENTS_KEPT: usize = 1000;
+
+/// What the simulated RTDE stream and laser did, in the controller's samples: for tests
+/// that assert on events rather than on wall-clock time.
+#[derive(Clone, Debug, Default)]
+pub struct Trace {
+    /// Samples sent on the RTDE stream.
+    pub samples_sent: u64,
+    /// The controller time of the first sample that showed the fault's rotation.
+    pub first_rotated_sample_ts: Option<f64>,
+    /// `samples_sent` when the laser last went on, and when it last went off.
+    pub on_at_sample: Option<u64>,
+    /// See `on_at_sample`.
+    pub off_at_sample: Option<u64>,
+    /// The controller time of the last sample sent.
+    pub last_sample_ts: f64,
+    /// The controller time of the last sample sent before the laser last went off.
+    pub last_sample_ts_at_off: f64,
+    /// The number of laser requests received when each `stopl` arrived.
+    pub stopl_after_laser_requests: Vec<usize>,
+    /// When the laser last went off (real time), and the last sample before it.
+    pub off_at: Option<Instant>,
+    /// When the last sample was sent (real time).
+    pub last_sample_at: Option<Instant>,
 }
 
 /// One laser emission as the simulated world saw it.
@@ -123,7 +153,7 @@ pub struct SimState {
     pub settle_rotation_deg: f64,
     /// `movel` commands received.
     pub moves: usize,
-    /// `stopl` commands received.
+    /// `stopl` commands received (obeyed or not).
     pub stops: usize,
     /// Every laser request received, in order (action names).
     pub laser_requests: Vec<String>,
@@ -142,6 +172,11 @@ pub struct SimState {
     /// The true subsurface structures (tissue frame) the OCT renders.
     pub structures: Vec<Structure>,
     nan_until: Option<Instant>,
+    /// What the stream and the laser did, in samples.
+    pub trace: Trace,
+    /// The laser daemon's events (the last [`LASER_EVENTS_KEPT`]).
+    pub laser_events: std::collections::VecDeque<crate::laserd::Event>,
+    rotated: bool,
 }
 
 impl SimState {
@@ -173,6 +208,24 @@ impl SimState {
             seed,
             structures: Vec::new(),
             nan_until: None,
+            trace: Trace::default(),
+            laser_events: Default::default(),
+            rotated: false,
+        }
+    }
+
+    /// Whether the RTDE server sends nothing now (the `rtde_stall_when_on` fault).
+    pub(crate) fn rtde_stalled(&self) -> bool {
+        self.faults.rtde_stall_when_on && self.laser_emitting()
+    }
+
+    /// Counts a sample the RTDE server sent.
+    pub(crate) fn sample_sent(&mut self, st: &RobotState) {
+        self.trace.samples_sent += 1;
+        self.trace.last_sample_ts = st.timestamp_s;
+        self.trace.last_sample_at = Some(Instant::now());
+        if self.rotated && self.trace.first_rotated_sample_ts.is_none() {
+            self.trace.first_rotated_sample_ts = Some(st.timestamp_s);
         }
     }
 
@@ -258,6 +311,11 @@ impl SimState {
 
     fn script(&mut self, s: Script) {
         self.update();
+        if matches!(s, Script::Stopl(_)) {
+            // Received (counted) whether or not the controller obeys it.
+            self.stops += 1;
+            self.trace.stopl_after_laser_requests.push(self.laser_requests.len());
+        }
         if !self.remote_control || self.faults.scripts_ignored {
             return; // local mode: the controller refuses scripts from the network
         }
@@ -305,7 +363,6 @@ impl SimState {
                 });
             }
             Script::Stopl(_) => {
-                self.stops += 1;
                 self.motion = None;
             }
         }
@@ -313,6 +370,9 @@ impl SimState {
 
     fn end_emission(&mut self) {
         let Some((t_on, pose_on)) = self.on.take() else { return };
+        self.trace.off_at_sample = Some(self.trace.samples_sent);
+        self.trace.last_sample_ts_at_off = self.trace.last_sample_ts;
+        self.trace.off_at = Some(Instant::now());
         let on_s = t_on.elapsed().as_secs_f64();
         let now = self.arm_pose();
         let moved = kinematics::pose_distance(&now, &pose_on).0 > 1e-6;
@@ -360,7 +420,9 @@ impl SimState {
             if self.faults.rotate_when_on_deg != 0.0 {
                 self.pose *= DAffine3::from_rotation_x(self.faults.rotate_when_on_deg.to_radians());
                 self.faults.rotate_when_on_deg = 0.0;
+                self.rotated = true;
             }
+            self.trace.on_at_sample = Some(self.trace.samples_sent);
             let p = self.arm_pose();
             self.on = Some((Instant::now(), p));
         }

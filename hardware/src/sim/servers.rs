@@ -226,7 +226,16 @@ impl SimRig {
             laserd_config.clone(),
             Box::new(SimOutput(world.clone())),
             crate::laserd::Hooks {
-                events: Arc::new(|_: &crate::laserd::Event| {}),
+                events: {
+                    let w = world.clone();
+                    Arc::new(move |e: &crate::laserd::Event| {
+                        let mut g = lock(&w);
+                        if g.laser_events.len() == super::LASER_EVENTS_KEPT {
+                            g.laser_events.pop_front();
+                        }
+                        g.laser_events.push_back(e.clone());
+                    })
+                },
                 request: Some(laser_hook(world.clone())),
                 tick: None,
             },
@@ -290,8 +299,25 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
     let mut recipe_id = 0u8;
     let mut recipe: Vec<String> = Vec::new();
     let mut next = Instant::now();
+    // Reads never block: the stream keeps its period on the clock (`thread::sleep` is
+    // precise; a socket read timeout is rounded up to the kernel's tick, 4–10 ms).
+    // Writes block as a controller's do.
     while !shutdown.load(Ordering::Relaxed) {
-        match s.read(&mut buf) {
+        let now = Instant::now();
+        let wake = if streaming {
+            next.min(now + Duration::from_millis(1))
+        } else {
+            now + Duration::from_millis(1)
+        };
+        std::thread::sleep(wake.saturating_duration_since(now));
+        if s.set_nonblocking(true).is_err() {
+            return;
+        }
+        let got = s.read(&mut buf);
+        if s.set_nonblocking(false).is_err() {
+            return;
+        }
+        match got {
             Ok(0) => return,
             Ok(n) => codec.push(&buf[..n]),
             Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
@@ -349,7 +375,8 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
             }
         }
         if streaming && Instant::now() >= next {
-            next = Instant::now() + period;
+            // On the period's grid; after a stall (a descheduled thread) from now on.
+            next = (next + period).max(Instant::now());
             let garbage = {
                 let mut g = lock(w);
                 match g.faults.rtde_garbage_at_move {
@@ -369,7 +396,11 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
             }
             let (state, drop_now) = {
                 let mut g = lock(w);
+                if g.rtde_stalled() {
+                    continue;
+                }
                 let st = g.robot_state();
+                g.sample_sent(&st);
                 let drop_now = match g.faults.rtde_disconnect_at_move {
                     // The first sample after the N-th move command: the arm is moving
                     // or settling.

@@ -1437,3 +1437,20 @@ fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
         "{err}: the first rotated sample was t = {first:.4} s"
     );
 }
+
+/// One RTDE sample during the exposure shows the flange rotated (the arm itself does not
+/// move): the executor, which checks every sample the controller sends, stops at that
+/// sample. A watch that reads only the latest state every poll misses most such samples.
+#[test]
+fn one_bad_sample_during_the_exposure_is_caught() {
+    let mut s = setup(Faults {
+        glitch_when_on_deg: 0.3,
+        ..Faults::default()
+    });
+    let log = log_path(&s);
+    let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
+    let w = s.sim.state();
+    let t = w.trace.first_rotated_sample_ts.expect("the bad sample was sent");
+    assert!(err.to_string().contains(&format!("controller time {t:.4} s")), "{err}: the bad sample was t = {t:.4} s");
+}

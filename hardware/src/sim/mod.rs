@@ -71,6 +71,10 @@ pub struct Faults {
     /// When the laser comes on, rotate the flange about its own x axis by this much
     /// (deg): the flange stays where it was, the focal point 150 mm away moves.
     pub rotate_when_on_deg: f64,
+    /// The first RTDE sample after the laser came on reports the flange rotated by this
+    /// much (deg, about its x axis); the arm itself does not move: one bad sample, which
+    /// a watch that reads only the latest state can miss.
+    pub glitch_when_on_deg: f64,
     /// RTDE sends no sample while the laser is on (the connection stays open): a
     /// controller, or a network, that stalls mid-exposure.
     pub rtde_stall_when_on: bool,
@@ -217,6 +221,19 @@ impl SimState {
     /// Whether the RTDE server sends nothing now (the `rtde_stall_when_on` fault).
     pub(crate) fn rtde_stalled(&self) -> bool {
         self.faults.rtde_stall_when_on && self.laser_emitting()
+    }
+
+    /// The `glitch_when_on_deg` fault: this one sample shows the flange rotated.
+    pub(crate) fn glitch(&mut self, st: &mut RobotState) -> bool {
+        let deg = self.faults.glitch_when_on_deg;
+        if deg == 0.0 || !self.laser_emitting() {
+            return false;
+        }
+        let pose = self.pose * DAffine3::from_rotation_x(deg.to_radians());
+        st.tcp_pose = affine_mm_to_ur_pose(&(pose * ur_pose_to_affine_mm(&self.tcp_offset)));
+        self.faults.glitch_when_on_deg = 0.0;
+        self.rotated = true;
+        true
     }
 
     /// Counts a sample the RTDE server sent.

@@ -394,13 +394,22 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
                 let _ = s.write_all(&junk);
                 continue;
             }
-            let (state, drop_now) = {
+            let (states, drop_now) = {
                 let mut g = lock(w);
                 if g.rtde_stalled() {
                     continue;
                 }
-                let st = g.robot_state();
-                g.sample_sent(&st);
+                let mut st = g.robot_state();
+                let mut states = vec![st];
+                if g.glitch(&mut st) {
+                    // The bad sample, then at once a good one (two samples in one read,
+                    // as a loaded network delivers them): only a watch of every sample
+                    // sees the bad one.
+                    let mut good = states[0];
+                    good.timestamp_s += 1e-4;
+                    states = vec![st, good];
+                }
+                states.iter().for_each(|st| g.sample_sent(st));
                 let drop_now = match g.faults.rtde_disconnect_at_move {
                     // The first sample after the N-th move command: the arm is moving
                     // or settling.
@@ -410,21 +419,25 @@ fn rtde_session(mut s: TcpStream, w: &Arc<Mutex<SimState>>, shutdown: &AtomicBoo
                     }
                     _ => false,
                 };
-                (st, drop_now)
+                (states, drop_now)
             };
             if drop_now {
                 s.shutdown(Shutdown::Both).ok();
                 return;
             }
-            let pkt = Packet::Data {
-                recipe: recipe_id,
-                payload: {
-                    let mut p = Vec::new();
-                    recipe.iter().for_each(|n| rtde_vars::pack_output(&mut p, n, &state));
-                    p
-                },
-            };
-            if s.write_all(&pkt.encode()).is_err() {
+            let mut bytes = Vec::new();
+            for state in &states {
+                let pkt = Packet::Data {
+                    recipe: recipe_id,
+                    payload: {
+                        let mut p = Vec::new();
+                        recipe.iter().for_each(|n| rtde_vars::pack_output(&mut p, n, state));
+                        p
+                    },
+                };
+                bytes.extend(pkt.encode());
+            }
+            if s.write_all(&bytes).is_err() {
                 return;
             }
         }

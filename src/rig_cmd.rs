@@ -85,7 +85,7 @@ fn serve(a: ServeArgs) -> Result<()> {
         rig.save(p)?;
     }
     println!(
-        "rats rig serve --sim: scenario {} (seed {})\n  RTDE       {}\n  URScript   {}\n  dashboard  {}\n  laser      {} (rats-laserd, simulated output)\n  OCT        {} (115200 8N1)\n  B-scans    {}",
+        "rats rig serve --sim: scenario {} (seed {})\n  RTDE       {}\n  URScript   {}\n  dashboard  {}\n  laser      {} (rats-laserd, simulated output; key in rig.toml laser.key)\n  OCT        {} (115200 8N1)\n  B-scans    {}",
         a.scenario,
         a.seed,
         sim.rtde,
@@ -107,6 +107,12 @@ fn serve(a: ServeArgs) -> Result<()> {
     ctrlc::set_handler(move || q.store(true, Ordering::SeqCst)).context("signal handler")?;
     while !quit.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(20));
+        // The laser daemon's events (refused requests, cut-offs), as the Pi's journal
+        // would show them.
+        let events: Vec<_> = sim.state().laser_events.drain(..).collect();
+        for e in events {
+            eprintln!("laser daemon: {}", e.to_json());
+        }
     }
     sim.laserd.shutdown("rats rig serve: signal");
     drop(oct);

@@ -250,6 +250,41 @@ fn sigterm_and_sighup_end_the_session_with_the_laser_off_and_the_log_closed() {
     }
 }
 
+/// The daemon of `rats rig serve --sim` has a key, and rig.toml holds it: a client in
+/// Python's standard library (`scripts/laser_auth_check.py`, its own HMAC) is refused
+/// without the proof, accepted with it, and refused when it replays a request. Before,
+/// any client's `start` + `set_pwm` was answered ok.
+#[test]
+fn the_simulated_daemon_fires_only_for_the_holder_of_rig_toml_s_key() {
+    let srv = Served::start(&[]);
+    let key = srv
+        .rig
+        .laser
+        .key
+        .as_ref()
+        .expect("rig.toml holds the daemon's key")
+        .0
+        .clone();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/laser_auth_check.py");
+    let o = Command::new(python())
+        .arg(&script)
+        .args(["127.0.0.1", &srv.rig.laser.port.to_string(), &key])
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["status"]["auth"], "hmac-sha256", "{v}");
+    let msg = |k: &str| v[k]["message"].as_str().unwrap_or("").to_string();
+    assert!(msg("plain_start").contains("not authenticated"), "{v}");
+    assert_eq!(v["signed_start"]["status"], "ok", "{v}");
+    assert_eq!(v["signed_set_pwm"]["status"], "ok", "{v}");
+    assert!(msg("replayed_set_pwm").contains("not authenticated"), "{v}");
+    assert_eq!(v["stop"]["status"], "ok", "{v}");
+    let printed = std::fs::read_to_string(&srv.config).unwrap();
+    assert!(printed.contains(&key), "the key is in the rig.toml written");
+}
+
 /// The interpreter the Python checks run with: `$PYTHON` (CI's venv), else `python3`.
 fn python() -> String {
     std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())

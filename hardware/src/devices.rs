@@ -383,7 +383,12 @@ impl Arm for UrClient {
                     message: format!("RTDE stream lost: {e}"),
                 });
             }
-            let new: Vec<RobotState> = g.recent.iter().filter(|s| s.timestamp_s > after_ts_s).copied().collect();
+            let new: Vec<RobotState> = g
+                .recent
+                .iter()
+                .filter(|s| s.timestamp_s > after_ts_s)
+                .copied()
+                .collect();
             let left = deadline.saturating_duration_since(Instant::now());
             if !new.is_empty() || left.is_zero() {
                 drop(g);
@@ -471,7 +476,11 @@ impl Held {
     /// One whole JSON value from the front of the buffer, if one is there; an error
     /// when the bytes can never become one.
     fn take_value(&mut self, r: &Request, t0: Instant) -> Result<Option<Vec<u8>>> {
-        let start = self.buf.iter().position(|b| !b.is_ascii_whitespace()).unwrap_or(self.buf.len());
+        let start = self
+            .buf
+            .iter()
+            .position(|b| !b.is_ascii_whitespace())
+            .unwrap_or(self.buf.len());
         self.buf.drain(..start);
         if self.buf.is_empty() {
             return Ok(None);

@@ -454,9 +454,7 @@ impl<'a> Executor<'a> {
 
     /// [`Executor::assert_still`] for one state `s`.
     fn still_at(&self, settled: &RobotState, s: &RobotState, what: &str) -> Result<()> {
-        let (d, a) = self
-            .chain
-            .aim_error(&self.chain.flange(s), &self.chain.flange(settled));
+        let (d, a) = self.chain.aim_error(&self.chain.flange(s), &self.chain.flange(settled));
         if d > self.rig.robot.settle_tolerance_mm || a.to_degrees() > self.rig.robot.settle_tolerance_deg {
             return Err(HwError::Device {
                 device: "robot (RTDE)",

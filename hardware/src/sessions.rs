@@ -128,7 +128,8 @@ pub fn start_sim_daemon(
     // the simulation's clock.
     // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.
     let key = match &rig.laser.key {
-        Some(k) => crate::laserd::auth::Key::from_hex(&k.0).map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?,
+        Some(k) => crate::laserd::auth::Key::from_hex(&k.0)
+            .map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?,
         None => crate::laserd::auth::Key::generate(),
     };
     let laserd = crate::laserd::Config {

@@ -454,7 +454,10 @@ fn the_daemons_deadman_ends_the_shot_of_a_stalled_executor() {
     let e = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
     assert_safe_end(&s, &log, "deadman", &e);
     let ev = laser_events(&s);
-    assert!(ev.iter().any(|e| e.kind == "off" && e.detail.contains("deadman")), "{ev:?}");
+    assert!(
+        ev.iter().any(|e| e.kind == "off" && e.detail.contains("deadman")),
+        "{ev:?}"
+    );
     std::thread::sleep(Duration::from_millis(150)); // the daemon's minimum off time
     resume_completes_without_repeats(&mut s, &log, 1);
     let c = read_log(&s.dir.path().join("resume.mcap")).unwrap();
@@ -493,7 +496,10 @@ fn keepalives_hold_a_long_exposure_and_the_executor_ends_it() {
         }
     }
     assert_eq!(per_shot.len(), 2, "{:?}", w.laser_requests);
-    assert!(per_shot.iter().all(|k| *k >= 6), "keepalives per 0.75 s exposure: {per_shot:?}");
+    assert!(
+        per_shot.iter().all(|k| *k >= 6),
+        "keepalives per 0.75 s exposure: {per_shot:?}"
+    );
     let ev: Vec<_> = w.laser_events.iter().collect();
     assert!(!ev.iter().any(|e| e.kind == "off"), "the daemon cut a shot: {ev:?}");
     assert_eq!(ev.iter().filter(|e| e.kind == "stop").count(), 2, "{ev:?}");
@@ -514,9 +520,15 @@ fn rtde_stalled_while_emitting_stops_the_laser() {
     assert_safe_end(&s, &log, "an RTDE sample newer than controller time", &e);
     let w = s.sim.state();
     assert_eq!(w.emissions.len(), 1);
-    assert_eq!(w.trace.on_at_sample, w.trace.off_at_sample, "samples were sent while on");
+    assert_eq!(
+        w.trace.on_at_sample, w.trace.off_at_sample,
+        "samples were sent while on"
+    );
     let last = format!("{:.4}", w.trace.last_sample_ts_at_off);
-    assert!(e.to_string().contains(&last), "{e} should name the last sample, t = {last} s");
+    assert!(
+        e.to_string().contains(&last),
+        "{e} should name the last sample, t = {last} s"
+    );
 }
 
 #[test]
@@ -946,13 +958,20 @@ fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
     let stops_then = {
         let w = s.sim.state();
         assert_eq!(w.emissions.len(), 1, "the laser was on");
-        assert!(!w.laser_emitting(), "the stops were applied (only their replies were lost)");
+        assert!(
+            !w.laser_emitting(),
+            "the stops were applied (only their replies were lost)"
+        );
         // The held connection's stop, then the first fresh one; then `stopl`.
         let k = *w.trace.stopl_after_laser_requests.first().expect("stopl sent");
         let on = w.laser_requests.iter().position(|a| a == "set_pwm").unwrap();
         let before = w.laser_requests[on..k].iter().filter(|a| *a == "stop").count();
         let total = w.laser_requests.iter().filter(|a| *a == "stop").count();
-        assert_eq!(before, 2, "stopl after {before} laser stops ({total} in all): {:?}", w.laser_requests);
+        assert_eq!(
+            before, 2,
+            "stopl after {before} laser stops ({total} in all): {:?}",
+            w.laser_requests
+        );
         assert!(total >= 4, "{total} stop requests");
         total
     };
@@ -964,7 +983,10 @@ fn a_laser_stop_that_never_confirms_is_reported_not_swallowed() {
         if n > stops_then {
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(5), "no stop retried after the session returned");
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "no stop retried after the session returned"
+        );
         std::thread::sleep(Duration::from_millis(10));
     }
 }
@@ -1197,11 +1219,14 @@ mod laserd_binary {
         }
     }
 
-    /// SIGINT, SIGTERM, SIGHUP and SIGQUIT while emitting: the daemon switches the
-    /// output off, says so, and exits 0.
+    /// Every signal that ends a process and can be caught, while emitting: the daemon
+    /// switches the output off, says so, and exits 0. Before, USR1, USR2 and ALRM (and
+    /// the rest beyond INT, TERM, HUP, QUIT) ended it with the output as it was.
     #[test]
     fn every_catchable_signal_switches_the_output_off_and_exits() {
-        for sig in ["INT", "TERM", "HUP", "QUIT"] {
+        for sig in [
+            "INT", "TERM", "HUP", "QUIT", "USR1", "USR2", "ALRM", "VTALRM", "PROF", "PWR", "IO",
+        ] {
             let (mut c, rx, port) = spawn(&[]);
             let _s = switch_on(port);
             assert_eq!(next_event(&rx, "on")["event"], "on");
@@ -1218,6 +1243,58 @@ mod laserd_binary {
             );
             assert_eq!(c.wait().unwrap().code(), Some(0), "SIG{sig}");
         }
+    }
+
+    /// A fatal signal (ABRT, SEGV: what a panic, or systemd's watchdog, ends in) while
+    /// emitting: the handler writes "0" to the output's emergency file (the PWM's sysfs
+    /// `enable` on the Pi; a plain file here) and the process dies of the signal.
+    #[test]
+    fn a_fatal_signal_disables_the_output_through_its_emergency_file() {
+        for sig in ["ABRT", "SEGV"] {
+            let dir = tempfile::tempdir().unwrap();
+            let enable = dir.path().join("enable");
+            std::fs::write(&enable, "1").unwrap();
+            let (mut c, rx, port) = spawn(&["--emergency-off-file", enable.to_str().unwrap()]);
+            let _s = switch_on(port);
+            next_event(&rx, "on");
+            assert!(Command::new("kill")
+                .args([&format!("-{sig}"), &c.id().to_string()])
+                .status()
+                .unwrap()
+                .success());
+            next_event(&rx, "fatal");
+            let st = c.wait().unwrap();
+            use std::os::unix::process::ExitStatusExt;
+            assert!(st.signal().is_some(), "SIG{sig}: died of the signal, not {st:?}");
+            assert_eq!(std::fs::read_to_string(&enable).unwrap().trim(), "0", "SIG{sig}");
+        }
+    }
+
+    /// Under systemd (`NOTIFY_SOCKET`) the daemon says READY once it serves and feeds the
+    /// watchdog from its supervisor, about every 100 ms.
+    #[test]
+    fn the_daemon_tells_systemd_it_is_ready_and_feeds_the_watchdog() {
+        let dir = tempfile::tempdir().unwrap();
+        let sock_path = dir.path().join("notify");
+        let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+        sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut c = Command::new(env!("CARGO_BIN_EXE_rats-laserd"))
+            .args(["--output", "sim", "--listen", "127.0.0.1:0"])
+            .env("NOTIFY_SOCKET", &sock_path)
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut got = Vec::new();
+        let t0 = Instant::now();
+        let mut b = [0u8; 256];
+        while got.iter().filter(|m: &&String| m.as_str() == "WATCHDOG=1").count() < 5 {
+            let n = sock.recv(&mut b).expect("a notification");
+            got.push(String::from_utf8_lossy(&b[..n]).to_string());
+            assert!(t0.elapsed() < Duration::from_secs(5), "{got:?}");
+        }
+        assert!(got.contains(&"READY=1".to_string()), "{got:?}");
+        c.kill().unwrap();
+        c.wait().unwrap();
     }
 
     /// The owner goes silent (the connection stays open: a hung PC): the deadman ends
@@ -1452,5 +1529,8 @@ fn one_bad_sample_during_the_exposure_is_caught() {
     assert_safe_end(&s, &log, "moved while the laser was armed", &err);
     let w = s.sim.state();
     let t = w.trace.first_rotated_sample_ts.expect("the bad sample was sent");
-    assert!(err.to_string().contains(&format!("controller time {t:.4} s")), "{err}: the bad sample was t = {t:.4} s");
+    assert!(
+        err.to_string().contains(&format!("controller time {t:.4} s")),
+        "{err}: the bad sample was t = {t:.4} s"
+    );
 }

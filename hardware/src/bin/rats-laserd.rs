@@ -142,7 +142,8 @@ fn emergency_off() {
         if fd >= 0 {
             libc::write(fd, b"0\n".as_ptr().cast(), 2);
         }
-        let line = b"{\"event\":\"fatal\",\"detail\":\"fatal signal or panic: output disabled through its emergency file\"}\n";
+        let line =
+            b"{\"event\":\"fatal\",\"detail\":\"fatal signal or panic: output disabled through its emergency file\"}\n";
         libc::write(1, line.as_ptr().cast(), line.len());
     }
 }
@@ -224,7 +225,11 @@ fn read_key(path: &std::path::Path) -> Result<Key, String> {
     use std::os::unix::fs::PermissionsExt;
     let meta = std::fs::metadata(path).map_err(|e| format!("--key-file {}: {e}", path.display()))?;
     if meta.len() > 4096 {
-        return Err(format!("--key-file {}: {} bytes, not a key", path.display(), meta.len()));
+        return Err(format!(
+            "--key-file {}: {} bytes, not a key",
+            path.display(),
+            meta.len()
+        ));
     }
     let mode = meta.permissions().mode();
     if mode & 0o077 != 0 {
@@ -276,7 +281,9 @@ fn run(a: Args) -> Result<(), String> {
     }
     if let Some(p) = a.emergency_off_file.clone().or_else(|| out.emergency_off_file()) {
         if let Err(e) = open_emergency(&p) {
-            eprintln!("rats-laserd: warning: {e}: a fatal signal cannot switch the output off (ExecStopPost still does)");
+            eprintln!(
+                "rats-laserd: warning: {e}: a fatal signal cannot switch the output off (ExecStopPost still does)"
+            );
         }
     }
     let listen: SocketAddr = a
@@ -302,9 +309,8 @@ fn run(a: Args) -> Result<(), String> {
     // Off before the port opens: a Pi rebooted mid-emission starts dark.
     out.off()
         .map_err(|e| format!("switching the output off at start: {e}"))?;
-    let listener = TcpListener::bind(listen).map_err(|e| {
-        format!("listen on {listen}: {e} (is this the Pi's address on the rig link? --listen sets it)")
-    })?;
+    let listener = TcpListener::bind(listen)
+        .map_err(|e| format!("listen on {listen}: {e} (is this the Pi's address on the rig link? --listen sets it)"))?;
     let notify = notifier().map(Arc::new);
     // The service watchdog, fed from the supervisor's tick at most every 100 ms.
     let tick: Option<Arc<dyn Fn() + Send + Sync>> = notify.clone().map(|n| {

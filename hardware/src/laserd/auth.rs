@@ -141,7 +141,11 @@ mod tests {
         assert!(k.verify("00ff", &req, &tag));
         assert!(!k.verify("00fe", &req, &tag), "another nonce");
         assert!(
-            !k.verify("00ff", &json!({"action": "set_pwm", "duty_cycle": 41.0, "frequency": 100}), &tag),
+            !k.verify(
+                "00ff",
+                &json!({"action": "set_pwm", "duty_cycle": 41.0, "frequency": 100}),
+                &tag
+            ),
             "another request"
         );
         assert!(!Key::generate().verify("00ff", &req, &tag), "another key");

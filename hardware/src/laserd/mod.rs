@@ -42,9 +42,9 @@ mod conn;
 mod output;
 
 pub use conn::RESTRICTED_IDLE;
-pub use output::{MemoryOutput, PwmOutput};
 #[cfg(all(feature = "gpio", target_os = "linux"))]
 pub use output::gpio;
+pub use output::{MemoryOutput, PwmOutput};
 
 use crate::laser_proto::{Reply, Request, DAEMON_PROTOCOL};
 use std::collections::HashMap;
@@ -378,16 +378,13 @@ impl Inner {
         let is_cut_owner = st.cutoff.as_ref().is_some_and(|c| c.owner == Some(id));
         if r.needs_auth() && !(matches!(r, Request::Ack) && is_cut_owner) {
             if let Some(key) = &self.cfg.key {
-                let proved = raw
-                    .get("auth")
-                    .and_then(|a| a.as_str())
-                    .is_some_and(|tag| {
-                        let mut bare = raw.clone();
-                        if let Some(m) = bare.as_object_mut() {
-                            m.remove("auth");
-                        }
-                        key.verify(nonce, &bare, tag)
-                    });
+                let proved = raw.get("auth").and_then(|a| a.as_str()).is_some_and(|tag| {
+                    let mut bare = raw.clone();
+                    if let Some(m) = bare.as_object_mut() {
+                        m.remove("auth");
+                    }
+                    key.verify(nonce, &bare, tag)
+                });
                 if !proved {
                     return refuse(format!(
                         "not authenticated: `{}` must carry \"auth\", the HMAC-SHA256 of this connection's nonce and the request under the rig's laser key (rig.toml laser.key)",
@@ -482,7 +479,11 @@ impl Inner {
                     Some(e) => (e.since, e.until.min(e.since + secs(limit))),
                     None => (now, now + secs(limit)),
                 };
-                st.emission = Some(Emission { owner: id, since, until });
+                st.emission = Some(Emission {
+                    owner: id,
+                    since,
+                    until,
+                });
                 st.duty = duty_cycle;
                 st.freq = frequency;
                 self.event(
@@ -591,7 +592,12 @@ pub struct Daemon {
 
 impl Daemon {
     /// Switches `out` off, then serves `listener` with the limits of `cfg`.
-    pub fn start(listener: TcpListener, cfg: Config, mut out: Box<dyn PwmOutput>, hooks: Hooks) -> std::io::Result<Daemon> {
+    pub fn start(
+        listener: TcpListener,
+        cfg: Config,
+        mut out: Box<dyn PwmOutput>,
+        hooks: Hooks,
+    ) -> std::io::Result<Daemon> {
         cfg.validate().map_err(std::io::Error::other)?;
         out.off()?;
         let addr = listener.local_addr()?;
@@ -733,7 +739,9 @@ impl Daemon {
     pub fn shutdown(&mut self, why: &str) {
         if !self.inner.quit.swap(true, Ordering::SeqCst) {
             let mut st = self.inner.lock();
-            let _ = self.inner.off(&mut st, "shutdown", Some(format!("daemon shut down: {why}")));
+            let _ = self
+                .inner
+                .off(&mut st, "shutdown", Some(format!("daemon shut down: {why}")));
         } else {
             // Already quitting (a fatal error): the output off once more all the same.
             let _ = self.inner.lock().out.off();

@@ -86,4 +86,3 @@ pub mod gpio {
         }
     }
 }
-

@@ -45,7 +45,11 @@ fn wait_event(ev: &Arc<Mutex<Vec<Event>>>, f: impl Fn(&Event) -> bool) -> Event 
         if let Some(e) = ev.lock().unwrap().iter().find(|e| f(e)) {
             return e.clone();
         }
-        assert!(t0.elapsed() < Duration::from_secs(2), "no such event in {:?}", ev.lock().unwrap());
+        assert!(
+            t0.elapsed() < Duration::from_secs(2),
+            "no such event in {:?}",
+            ev.lock().unwrap()
+        );
         std::thread::sleep(Duration::from_millis(2));
     }
 }
@@ -260,7 +264,13 @@ impl PwmOutput for Faulty {
 
 fn faulty_daemon(cfg: Config, hooks: Hooks) -> (Daemon, Faulty) {
     let out = Faulty::default();
-    let d = Daemon::start(TcpListener::bind("127.0.0.1:0").unwrap(), cfg, Box::new(out.clone()), hooks).unwrap();
+    let d = Daemon::start(
+        TcpListener::bind("127.0.0.1:0").unwrap(),
+        cfg,
+        Box::new(out.clone()),
+        hooks,
+    )
+    .unwrap();
     (d, out)
 }
 
@@ -280,15 +290,26 @@ fn an_output_that_fails_to_switch_off_is_not_reported_as_off() {
     assert_eq!(r["status"], "error", "{r}");
     assert!(r["message"].as_str().unwrap().contains("may still be on"), "{r}");
     let st = ask(&mut s, r#"{"action":"status"}"#);
-    assert_eq!((st["running"].as_bool(), st["duty_cycle"].as_f64()), (Some(true), Some(40.0)), "{st}");
-    assert!(st["off_reason"].as_str().unwrap().contains("sysfs write failed"), "{st}");
+    assert_eq!(
+        (st["running"].as_bool(), st["duty_cycle"].as_f64()),
+        (Some(true), Some(40.0)),
+        "{st}"
+    );
+    assert!(
+        st["off_reason"].as_str().unwrap().contains("sysfs write failed"),
+        "{st}"
+    );
     let r = ask(&mut s, r#"{"action":"start","duty_cycle":0}"#);
     assert!(r["message"].as_str().unwrap().contains("not switched off"), "{r}");
     // The supervisor retries every tick: once the output obeys, it reads off.
     out.fail_off.store(false, Ordering::SeqCst);
     wait_off(&out.mem, Duration::from_secs(1)).expect("the retry switched it off");
     let st = ask(&mut s, r#"{"action":"status"}"#);
-    assert_eq!((st["running"].as_bool(), st["duty_cycle"].as_f64()), (Some(false), Some(0.0)), "{st}");
+    assert_eq!(
+        (st["running"].as_bool(), st["duty_cycle"].as_f64()),
+        (Some(false), Some(0.0)),
+        "{st}"
+    );
 }
 
 /// Before the fix every event was written under the state lock: a sink that blocks (a
@@ -315,7 +336,10 @@ fn a_blocked_event_sink_holds_neither_a_stop_nor_the_on_time_limit() {
     // The supervisor too: the on-time limit ends an emission while the sink is blocked.
     std::thread::sleep(Duration::from_millis(120)); // the minimum off time
     ask(&mut a, r#"{"action":"start","duty_cycle":0}"#);
-    ask(&mut a, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.05}"#);
+    ask(
+        &mut a,
+        r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.05}"#,
+    );
     wait_off(&out, Duration::from_secs(1)).expect("the on-time limit ended it");
     drop(held);
 }
@@ -362,20 +386,33 @@ fn only_the_key_holder_fires_and_a_replayed_request_is_refused() {
     assert_eq!((r["status"].as_str(), duty(&out)), (Some("ok"), 40.0), "{r}");
     // The same bytes again, on the same connection or another: refused.
     let r = ask(&mut a, std::str::from_utf8(&pwm_bytes).unwrap());
-    assert!(r["message"].as_str().unwrap().contains("not authenticated"), "replayed: {r}");
+    assert!(
+        r["message"].as_str().unwrap().contains("not authenticated"),
+        "replayed: {r}"
+    );
     let mut other = raw(d.addr());
     let r = ask(&mut other, std::str::from_utf8(&start_bytes).unwrap());
-    assert!(r["message"].as_str().unwrap().contains("not authenticated"), "replayed elsewhere: {r}");
+    assert!(
+        r["message"].as_str().unwrap().contains("not authenticated"),
+        "replayed elsewhere: {r}"
+    );
     // The on-time limit cuts it; the reason stays for the owner until it acknowledges.
     wait_off(&out, Duration::from_secs(1)).unwrap();
     let (mut b, mut nb) = authed(&d);
     send_authed(&mut b, &key, &mut nb, &Request::Start { duty_cycle: 0.0 });
     let st = ask(&mut a, r#"{"action":"status"}"#);
-    assert!(st["off_reason"].as_str().unwrap().contains("on-time"), "another start hid it: {st}");
+    assert!(
+        st["off_reason"].as_str().unwrap().contains("on-time"),
+        "another start hid it: {st}"
+    );
     let r = ask(&mut other, r#"{"action":"ack"}"#);
     assert!(r["message"].as_str().unwrap().contains("not authenticated"), "{r}");
     let r = ask(&mut a, r#"{"action":"ack"}"#);
-    assert_eq!((r["status"].as_str(), r.get("off_reason")), (Some("ok"), None), "the owner acks: {r}");
+    assert_eq!(
+        (r["status"].as_str(), r.get("off_reason")),
+        (Some("ok"), None),
+        "the owner acks: {r}"
+    );
 }
 
 #[test]
@@ -433,7 +470,10 @@ fn idle_clients_never_starve_stop_and_whitespace_is_idle() {
     assert_eq!((r["status"].as_str(), duty(&out)), (Some("ok"), 0.0), "{r}");
     // A restricted connection serves stop and status only.
     let r = ask(&mut raw(d.addr()), r#"{"action":"start","duty_cycle":0}"#);
-    assert!(r["message"].as_str().unwrap().contains("only send stop or status"), "{r}");
+    assert!(
+        r["message"].as_str().unwrap().contains("only send stop or status"),
+        "{r}"
+    );
     drop(idle);
     // Whitespace every 20 ms is no request: closed at the idle timeout.
     let mut ws = raw(d.addr());
@@ -449,7 +489,9 @@ fn idle_clients_never_starve_stop_and_whitespace_is_idle() {
     ws.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
     let r = ws.read(&mut b);
     assert!(
-        matches!(&r, Ok(0)) || r.as_ref().is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset),
+        matches!(&r, Ok(0))
+            || r.as_ref()
+                .is_err_and(|e| e.kind() == std::io::ErrorKind::ConnectionReset),
         "whitespace kept it open for {:?}: {r:?}",
         t0.elapsed()
     );
@@ -472,7 +514,10 @@ fn a_supervisor_that_panics_switches_off_and_stops_serving() {
     );
     let mut s = raw(d.addr());
     ask(&mut s, r#"{"action":"start","duty_cycle":0}"#);
-    ask(&mut s, r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.05}"#);
+    ask(
+        &mut s,
+        r#"{"action":"set_pwm","duty_cycle":40,"frequency":100,"max_on_s":0.05}"#,
+    );
     out.panic_off.store(true, Ordering::SeqCst);
     let t0 = Instant::now();
     while d.fatal().is_none() {

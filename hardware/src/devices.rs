@@ -22,13 +22,17 @@ pub trait Arm: Send {
     /// Decelerates to a stop.
     fn stop(&mut self) -> Result<String>;
     /// Every state the controller reported with a controller timestamp after
-    /// `after_ts_s`, oldest first, waiting up to `wait` for the first; empty when none
-    /// came. An error when the stream is lost or a state is not finite. The default reads
-    /// the latest state once.
-    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<RobotState>> {
+    /// `after_ts_s`, oldest first, with when each arrived, waiting up to `wait` for the
+    /// first; empty when none came. An error when the stream is lost or a state is not
+    /// finite. The default reads the latest state once.
+    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<(RobotState, Instant)>> {
         let _ = wait;
         let s = self.state()?;
-        Ok(if s.timestamp_s > after_ts_s { vec![s] } else { vec![] })
+        Ok(if s.timestamp_s > after_ts_s {
+            vec![(s, Instant::now())]
+        } else {
+            vec![]
+        })
     }
     /// Whether the controller will run the scripts this client sends (the dashboard's
     /// remote control, safety status, robot mode, no program playing); `Ok` for an arm
@@ -90,8 +94,9 @@ fn resolve(device: &'static str, host: &str, port: u16) -> Result<SocketAddr> {
 
 struct Shared {
     latest: Option<(RobotState, Instant)>,
-    /// The last [`RECENT`] states, for a watch that must see every one.
-    recent: std::collections::VecDeque<RobotState>,
+    /// The last [`RECENT`] states and when each arrived, for a watch that must see every
+    /// one.
+    recent: std::collections::VecDeque<(RobotState, Instant)>,
     error: Option<String>,
 }
 
@@ -237,11 +242,12 @@ impl UrClient {
                         Packet::Data { recipe: id, payload } if id == recipe.id => {
                             let st = RobotState::from_values(&recipe.unpack(&payload)?)?;
                             let mut g = shared.0.lock().expect("state lock");
-                            g.latest = Some((st, Instant::now()));
+                            let now = Instant::now();
+                            g.latest = Some((st, now));
                             if g.recent.len() == RECENT {
                                 g.recent.pop_front();
                             }
-                            g.recent.push_back(st);
+                            g.recent.push_back((st, now));
                             drop(g);
                             shared.1.notify_all();
                         }
@@ -372,7 +378,7 @@ impl Arm for UrClient {
         Ok(s)
     }
 
-    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<RobotState>> {
+    fn states_after(&mut self, after_ts_s: f64, wait: Duration) -> Result<Vec<(RobotState, Instant)>> {
         let (lock, cv) = &*self.shared;
         let deadline = Instant::now() + wait;
         let mut g = lock.lock().expect("state lock");
@@ -383,16 +389,16 @@ impl Arm for UrClient {
                     message: format!("RTDE stream lost: {e}"),
                 });
             }
-            let new: Vec<RobotState> = g
+            let new: Vec<(RobotState, Instant)> = g
                 .recent
                 .iter()
-                .filter(|s| s.timestamp_s > after_ts_s)
+                .filter(|s| s.0.timestamp_s > after_ts_s)
                 .copied()
                 .collect();
             let left = deadline.saturating_duration_since(Instant::now());
             if !new.is_empty() || left.is_zero() {
                 drop(g);
-                new.iter().try_for_each(finite)?;
+                new.iter().try_for_each(|s| finite(&s.0))?;
                 return Ok(new);
             }
             g = cv.wait_timeout(g, left).expect("state lock").0;

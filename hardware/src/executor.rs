@@ -510,6 +510,13 @@ impl<'a> Executor<'a> {
         self.laser_request(Request::Start { duty_cycle: 0.0 })?;
         self.wait(self.scaled(l.arm_delay_s))?;
         let checked = self.assert_still(&settled, &label)?;
+        // When that sample arrived: the freshness window starts there.
+        let checked_at = self
+            .dev
+            .arm
+            .states_after(checked.timestamp_s - 1e-9, Duration::ZERO)?
+            .first()
+            .map_or_else(Instant::now, |s| s.1);
         let exposure = self.scaled(l.exposure_s);
         self.laser_request(Request::SetPwm {
             duty_cycle: shot.duty_pct,
@@ -517,7 +524,14 @@ impl<'a> Executor<'a> {
             max_on_s: daemon.as_ref().map(|_| Self::max_on_s(exposure)),
         })?;
         let t0 = Instant::now();
-        let keepalives = self.watch_exposure(&label, &settled, checked.timestamp_s, exposure, daemon.as_ref(), t0)?;
+        let keepalives = self.watch_exposure(
+            &label,
+            &settled,
+            (checked.timestamp_s, checked_at),
+            exposure,
+            daemon.as_ref(),
+            t0,
+        )?;
         let on_s = t0.elapsed().as_secs_f64();
         self.laser_request(Request::Stop)?;
         self.laser_on.store(false, Ordering::SeqCst);

@@ -196,6 +196,9 @@ pub struct LogContents {
     pub fired: BTreeSet<usize>,
     /// Indices of shots confirmed done.
     pub done: BTreeSet<usize>,
+    /// Each confirmed shot's on-time as the executor measured it (s) and the keepalives
+    /// sent during it, in log order.
+    pub exposures: Vec<(f64, u64)>,
     /// `/event` records of kind `error`.
     pub errors: Vec<String>,
     /// Every `/event` record (window cleanings, stops, the closed loop's events).
@@ -261,6 +264,9 @@ pub fn read_log(path: &Path) -> Result<LogContents> {
                     }
                     (Some("done"), Some(i)) => {
                         c.done.insert(i);
+                        if let Some(e) = v["exposure_s"].as_f64() {
+                            c.exposures.push((e, v["keepalives"].as_u64().unwrap_or(0)));
+                        }
                     }
                     _ => {}
                 }
@@ -315,6 +321,17 @@ pub fn summary(path: &Path) -> Result<String> {
         c.fired.len(),
         c.done.len()
     );
+    if !c.exposures.is_empty() {
+        let mut on: Vec<f64> = c.exposures.iter().map(|e| e.0 * 1e3).collect();
+        on.sort_by(f64::total_cmp);
+        let keepalives: u64 = c.exposures.iter().map(|e| e.1).sum();
+        s += &format!(
+            "  exposures: {} ended by the executor, on {:.2} ms median, {:.2} ms at most; {keepalives} keepalives\n",
+            on.len(),
+            on[on.len() / 2],
+            on[on.len() - 1]
+        );
+    }
     let unconfirmed = c.unconfirmed();
     if !unconfirmed.is_empty() {
         s += &format!(

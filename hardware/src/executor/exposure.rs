@@ -13,16 +13,16 @@ pub const STALE_PERIODS: u32 = 3;
 
 impl Executor<'_> {
     /// Watches the arm from `set_pwm` until `exposure` has passed since `t0`: every
-    /// sample newer than `from_ts` (controller time) must show the arm still and the
-    /// robot running; a gap of [`STALE_PERIODS`] RTDE periods with no newer sample is an
-    /// error. With the daemon, keepalives go out on the held connection four per deadman
+    /// sample newer than `from_ts` (controller time; it arrived at `from_at`) must show
+    /// the arm still and the robot running; [`STALE_PERIODS`] RTDE periods after the
+    /// arrival of the last sample with no newer one is an error. With the daemon, keepalives go out on the held connection four per deadman
     /// interval, written without waiting; their replies are read as they come. Returns
     /// the keepalives sent.
     pub(super) fn watch_exposure(
         &mut self,
         label: &str,
         settled: &RobotState,
-        from_ts: f64,
+        (from_ts, from_at): (f64, Instant),
         exposure: Duration,
         daemon: Option<&DaemonInfo>,
         t0: Instant,
@@ -30,7 +30,8 @@ impl Executor<'_> {
         let hz = self.rig.robot.rtde_frequency_hz;
         let stale = Duration::from_secs_f64(STALE_PERIODS as f64 / hz);
         let every = daemon.map(|d| Duration::from_secs_f64(d.deadman_s / 4.0).max(Duration::from_millis(5)));
-        let (mut last_ts, mut fresh_at) = (from_ts, Instant::now());
+        // The window runs from the arrival of the last sample checked (before set_pwm).
+        let (mut last_ts, mut fresh_at) = (from_ts, from_at);
         let mut last_keepalive = Instant::now();
         let mut keepalives = 0usize;
         if let Some(stall) = self.opts.stall_during_exposure.take() {
@@ -47,14 +48,12 @@ impl Executor<'_> {
                 .min(stale.saturating_sub(fresh_at.elapsed()))
                 .max(Duration::from_micros(100));
             let new = self.dev.arm.states_after(last_ts, wait)?;
-            for s in &new {
+            for (s, at) in &new {
                 check_running(s)?;
                 self.still_at(settled, s, label)?;
-                last_ts = s.timestamp_s;
+                (last_ts, fresh_at) = (s.timestamp_s, *at);
             }
-            if !new.is_empty() {
-                fresh_at = Instant::now();
-            } else if fresh_at.elapsed() > stale {
+            if new.is_empty() && fresh_at.elapsed() > stale {
                 return Err(HwError::Timeout {
                     device: "robot (RTDE)",
                     what: format!(

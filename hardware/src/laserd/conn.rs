@@ -69,6 +69,9 @@ impl Inner {
 
 /// Accepts connections until the daemon quits.
 pub(super) fn accept_loop(inner: &Arc<Inner>, listener: TcpListener) {
+    // Blocking: a stop's connection is taken at once; shutdown wakes it with a
+    // connection of its own.
+    let _ = listener.set_nonblocking(false);
     while !inner.quit.load(Ordering::SeqCst) {
         let (s, peer) = match listener.accept() {
             Ok(x) => x,
@@ -77,6 +80,9 @@ pub(super) fn accept_loop(inner: &Arc<Inner>, listener: TcpListener) {
                 continue;
             }
         };
+        if inner.quit.load(Ordering::SeqCst) {
+            return;
+        }
         if !inner.cfg.allow.is_empty() && !inner.cfg.allow.contains(&peer.ip()) {
             inner.event("refused", format!("connection from {peer}: not an allowed peer"));
             let _ = s.shutdown(Shutdown::Both);

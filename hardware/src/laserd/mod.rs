@@ -601,7 +601,6 @@ impl Daemon {
         cfg.validate().map_err(std::io::Error::other)?;
         out.off()?;
         let addr = listener.local_addr()?;
-        listener.set_nonblocking(true)?;
         let (tx, rx) = sync_channel::<Event>(EVENT_QUEUE);
         let describe = out.describe();
         let inner = Arc::new(Inner {
@@ -746,6 +745,12 @@ impl Daemon {
             // Already quitting (a fatal error): the output off once more all the same.
             let _ = self.inner.lock().out.off();
         }
+        // The accept loop blocks in accept(): a connection of our own wakes it.
+        let mut wake = self.addr;
+        if wake.ip().is_unspecified() {
+            wake.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
+        }
+        let _ = std::net::TcpStream::connect_timeout(&wake, Duration::from_millis(200));
         for t in self.threads.drain(..) {
             let _ = t.join();
         }

@@ -105,6 +105,8 @@ pub struct Trace {
     pub off_at: Option<Instant>,
     /// When the last sample was sent (real time).
     pub last_sample_at: Option<Instant>,
+    /// When the last sample before the laser last went off was sent (real time).
+    pub last_sample_at_off: Option<Instant>,
 }
 
 /// One laser emission as the simulated world saw it.
@@ -389,6 +391,7 @@ impl SimState {
         let Some((t_on, pose_on)) = self.on.take() else { return };
         self.trace.off_at_sample = Some(self.trace.samples_sent);
         self.trace.last_sample_ts_at_off = self.trace.last_sample_ts;
+        self.trace.last_sample_at_off = self.trace.last_sample_at;
         self.trace.off_at = Some(Instant::now());
         let on_s = t_on.elapsed().as_secs_f64();
         let now = self.arm_pose();

@@ -35,12 +35,13 @@ fn scenario() -> Scenario {
     .expect("the example's scenario")
 }
 
-/// One shot through the simulated rig with `faults`; the world's trace afterwards.
-fn one_shot(faults: Faults) -> (rats_hardware::sim::Trace, String) {
+/// One shot through the simulated rig with `faults` at time scale `scale`; the world's
+/// trace, the session's error and the RTDE rate.
+fn one_shot(faults: Faults, scale: f64) -> (rats_hardware::sim::Trace, String, f64) {
     let sc = scenario();
     let scene = sc.build_scene(1).expect("scene");
     let dir = tempfile::tempdir().expect("temp dir");
-    let (mut sim, rig) = start_sim(&sc, &scene, 1, false, 0.01, &dir.path().join("oct")).expect("sim rig");
+    let (mut sim, rig) = start_sim(&sc, &scene, 1, false, scale, &dir.path().join("oct")).expect("sim rig");
     sim.state().faults = faults;
     let shot = Shot {
         x_mm: 0.0,
@@ -67,14 +68,14 @@ fn one_shot(faults: Faults) -> (rats_hardware::sim::Trace, String) {
             rig: &rig,
             log_path: &log,
             opts: Options {
-                time_scale: 0.01,
+                time_scale: scale,
                 ..Options::default()
             },
         },
     );
     let err = r.err().map(|e| e.to_string()).unwrap_or_default();
     let t = sim.state().trace.clone();
-    (t, err)
+    (t, err, rig.robot.rtde_frequency_hz)
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -145,14 +146,16 @@ fn main() {
         .nth(1)
         .and_then(|n| n.parse().ok())
         .unwrap_or(10);
-    let period_ms = 1e3 / 500.0; // the simulated rig's RTDE rate
 
     let mut samples = Vec::new();
     for _ in 0..repeat {
-        let (t, err) = one_shot(Faults {
-            rotate_when_on_deg: 0.3,
-            ..Faults::default()
-        });
+        let (t, err, _) = one_shot(
+            Faults {
+                rotate_when_on_deg: 0.3,
+                ..Faults::default()
+            },
+            0.01,
+        );
         assert!(err.contains("moved while the laser was armed"), "{err}");
         samples.push((t.off_at_sample.unwrap_or(0) - t.on_at_sample.unwrap_or(0)) as f64);
     }
@@ -163,17 +166,23 @@ fn main() {
     );
 
     let mut gaps = Vec::new();
+    let mut period_ms = 0.0;
     for _ in 0..repeat {
-        let (t, err) = one_shot(Faults {
-            rtde_stall_when_on: true,
-            ..Faults::default()
-        });
+        let (t, err, hz) = one_shot(
+            Faults {
+                rtde_stall_when_on: true,
+                ..Faults::default()
+            },
+            0.05,
+        ); // a 75 ms exposure: longer than the 24 ms window
         assert!(err.contains("RTDE sample newer"), "{err}");
+        period_ms = 1e3 / hz;
         let (a, b) = (t.last_sample_at_off.expect("a sample"), t.off_at.expect("off"));
         gaps.push(b.saturating_duration_since(a).as_secs_f64() * 1e3);
     }
     let max = gaps.iter().cloned().fold(0.0, f64::max);
     // One stop round trip on a fresh connection, for the comparison.
+    println!("(the simulated rig's RTDE at {:.0} Hz)", 1e3 / period_ms);
     let (mut c, port, out) = daemon();
     let mut owner = connect(port);
     let mut rt: Vec<f64> = (0..repeat).map(|_| stop_latency(port, &mut owner)).collect();

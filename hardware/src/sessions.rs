@@ -58,7 +58,10 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, ascans_per_cell: usize) -> R
     r.laser.host = "127.0.0.1".into();
     // SPEC §2: the total tilt (both axes together) is at most 10°.
     r.robot.tilt_max_deg = 10.0;
-    r.robot.rtde_frequency_hz = 500.0;
+    // The lab's rate (rig.toml's default): the exposure's freshness window is 3 periods,
+    // 24 ms, which a simulated controller on a loaded 2-core machine keeps (at 500 Hz,
+    // 6 ms, a concurrent build made it miss).
+    r.robot.rtde_frequency_hz = 125.0;
     r.laser.reply_timeout_s = 0.5;
     r.laser.watchdog_margin_s = 1.0;
     r.laser.window_cleaning_pause_s = 1.0;

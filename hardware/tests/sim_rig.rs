@@ -36,10 +36,15 @@ struct Setup {
 }
 
 fn setup(faults: Faults) -> Setup {
+    setup_scaled(faults, SCALE)
+}
+
+/// [`setup`] with the simulated world's durations times `scale`.
+fn setup_scaled(faults: Faults, scale: f64) -> Setup {
     let sc = scenario();
     let scene = sc.build_scene(1).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (sim, rig) = start_sim(&sc, &scene, 1, false, SCALE, &dir.path().join("oct")).unwrap();
+    let (sim, rig) = start_sim(&sc, &scene, 1, false, scale, &dir.path().join("oct")).unwrap();
     sim.state().faults = faults;
     Setup {
         sim,
@@ -511,12 +516,21 @@ fn keepalives_hold_a_long_exposure_and_the_executor_ends_it() {
 /// the error names the last sample's controller time.
 #[test]
 fn rtde_stalled_while_emitting_stops_the_laser() {
-    let mut s = setup(Faults {
-        rtde_stall_when_on: true,
-        ..Faults::default()
-    });
+    // A 75 ms exposure: longer than the window (3 periods at 125 Hz, 24 ms).
+    let scale = 0.05;
+    let mut s = setup_scaled(
+        Faults {
+            rtde_stall_when_on: true,
+            ..Faults::default()
+        },
+        scale,
+    );
     let log = log_path(&s);
-    let e = run(&mut s, &plan(2), &log, opts(), &BTreeSet::new()).unwrap_err();
+    let o = Options {
+        time_scale: scale,
+        ..Options::default()
+    };
+    let e = run(&mut s, &plan(2), &log, o, &BTreeSet::new()).unwrap_err();
     assert_safe_end(&s, &log, "an RTDE sample newer than controller time", &e);
     let w = s.sim.state();
     assert_eq!(w.emissions.len(), 1);

@@ -588,7 +588,11 @@ pub struct Daemon {
     inner: Arc<Inner>,
     addr: SocketAddr,
     threads: Vec<JoinHandle<()>>,
+    sink: Option<JoinHandle<()>>,
 }
+
+/// How long a shutdown waits for the event sink to take the last events.
+pub const SINK_DRAIN: Duration = Duration::from_millis(500);
 
 impl Daemon {
     /// Switches `out` off, then serves `listener` with the limits of `cfg`.
@@ -656,8 +660,9 @@ impl Daemon {
                 format!("no key: anyone who can reach {addr} can switch the laser on (degraded mode; give --key-file)"),
             );
         }
-        // The sink's thread is never joined: a sink that blocks must not hold a shutdown.
-        {
+        // The sink's thread is joined at shutdown for a bounded time only: a sink that
+        // blocks must not hold a shutdown, one that works must not lose the last events.
+        let sink = {
             let (inner, events) = (inner.clone(), hooks.events);
             std::thread::spawn(move || {
                 use std::sync::mpsc::RecvTimeoutError;
@@ -682,8 +687,8 @@ impl Daemon {
                 while let Ok(e) = rx.try_recv() {
                     events(&e);
                 }
-            });
-        }
+            })
+        };
         let sup = {
             let (inner, tick) = (inner.clone(), hooks.tick);
             std::thread::spawn(move || {
@@ -716,6 +721,7 @@ impl Daemon {
             inner,
             addr,
             threads: vec![sup, acc],
+            sink: Some(sink),
         })
     }
 
@@ -753,6 +759,15 @@ impl Daemon {
         let _ = std::net::TcpStream::connect_timeout(&wake, Duration::from_millis(200));
         for t in self.threads.drain(..) {
             let _ = t.join();
+        }
+        if let Some(sink) = self.sink.take() {
+            let t0 = Instant::now();
+            while !sink.is_finished() && t0.elapsed() < SINK_DRAIN {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            if sink.is_finished() {
+                let _ = sink.join();
+            }
         }
     }
 }

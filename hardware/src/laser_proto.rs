@@ -24,7 +24,7 @@
 //!   daemon keeps reporting it until then (a `start` does not clear it).
 //! - every reply carries `"nonce"`, and status replies `"auth"` (`"hmac-sha256"` when the
 //!   daemon has a key, `"none"` when not): with a key, `start`, `set_pwm` and `ack` carry
-//!   `"auth"`, the proof of [`crate::laserd::auth`].
+//!   `"auth"`, the proof of [`crate::laser_auth`].
 
 use crate::error::{HwError, Result};
 use serde::{Deserialize, Serialize};
@@ -97,8 +97,8 @@ impl Request {
     }
 
     /// The request's bytes with the daemon's proof (`"auth"`) under `key` and the
-    /// connection's `nonce` ([`crate::laserd::auth`]).
-    pub fn encode_authenticated(&self, key: &crate::laserd::auth::Key, nonce: &str) -> Result<Vec<u8>> {
+    /// connection's `nonce` ([`crate::laser_auth`]).
+    pub fn encode_authenticated(&self, key: &crate::laser_auth::Key, nonce: &str) -> Result<Vec<u8>> {
         let mut v: serde_json::Value = serde_json::from_slice(&self.encode()?).expect("our own JSON");
         let tag = key.mac(nonce, &v);
         v["auth"] = serde_json::Value::String(tag);

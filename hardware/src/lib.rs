@@ -4,7 +4,8 @@
 //! - Protocols are pure (bytes in, messages out): [`rtde`], [`urscript`], [`laser_proto`],
 //!   [`lumedica_proto`]; [`dashboard`]: the UR dashboard's replies and its client.
 //! - [`laserd`]: the laser daemon that runs on the Pi (binary `rats-laserd`) and keeps the
-//!   laser off on its own: deadman, on-time and duty limits, off at start, exit and signal.
+//!   laser off on its own: deadman, on-time and duty limits, off at start, exit and signal;
+//!   [`laser_auth`]: the HMAC proof its `start`/`set_pwm` need.
 //! - Devices behind traits ([`devices::Arm`], [`devices::Laser`], [`devices::OctScanner`]),
 //!   with real-transport clients in [`devices`] and simulated devices in [`sim`].
 //! - [`kinematics`]: UR5e FK and analytical IK; [`chain`]: shot → flange pose through
@@ -24,6 +25,7 @@ pub mod error;
 pub mod executor;
 pub mod foxglove;
 pub mod kinematics;
+pub mod laser_auth;
 pub mod laser_proto;
 pub mod laserd;
 pub mod log;

@@ -131,9 +131,10 @@ pub fn start_sim_daemon(
     // the simulation's clock.
     // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.
     let key = match &rig.laser.key {
-        Some(k) => crate::laserd::auth::Key::from_hex(&k.0)
-            .map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?,
-        None => crate::laserd::auth::Key::generate(),
+        Some(k) => {
+            crate::laser_auth::Key::from_hex(&k.0).map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?
+        }
+        None => crate::laser_auth::Key::generate(),
     };
     let laserd = crate::laserd::Config {
         key: Some(key.clone()),
@@ -169,7 +170,7 @@ fn devices(rig: &RigConfig, oct: Option<Box<dyn crate::devices::OctScanner>>) ->
         .laser
         .key
         .as_ref()
-        .map(|k| crate::laserd::auth::Key::from_hex(&k.0))
+        .map(|k| crate::laser_auth::Key::from_hex(&k.0))
         .transpose()
         .map_err(|e| HwError::Refused(format!("rig.toml laser.key: {e}")))?;
     let pi = PiLaser::new(

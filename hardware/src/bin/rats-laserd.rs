@@ -23,7 +23,7 @@
 //! on its own) go to stdout, one JSON object a line, from a thread of their own.
 
 use clap::{Parser, ValueEnum};
-use rats_hardware::laserd::auth::Key;
+use rats_hardware::laser_auth::Key;
 use rats_hardware::laserd::{Config, Daemon, Event, Hooks, MemoryOutput, PwmOutput};
 use std::io::Write;
 use std::net::{IpAddr, SocketAddr, TcpListener};

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 ///   executor sends keepalives on it through every exposure, so the daemon's deadman ends
 ///   the emission if this process dies, hangs or loses the network. With a key
 ///   ([`PiLaser::with_key`]) `start`, `set_pwm` and `ack` carry the daemon's proof over
-///   the connection's nonce ([`crate::laserd::auth`]).
+///   the connection's nonce ([`crate::laser_auth`]).
 /// - **degraded** (a Pi that knows only the four SPEC actions): one connection per
 ///   request, as the reference client does; only this process's watchdog guards the
 ///   exposure.
@@ -32,7 +32,7 @@ pub struct PiLaser {
     timeout: Duration,
     conn: Option<Held>,
     daemon: Option<crate::laser_proto::DaemonInfo>,
-    key: Option<crate::laserd::auth::Key>,
+    key: Option<crate::laser_auth::Key>,
 }
 
 const PI: &str = "laser (Pi)";
@@ -157,7 +157,7 @@ impl PiLaser {
     }
 
     /// Proves `start`, `set_pwm` and `ack` with `key` (rig.toml `laser.key`).
-    pub fn with_key(mut self, key: Option<crate::laserd::auth::Key>) -> Self {
+    pub fn with_key(mut self, key: Option<crate::laser_auth::Key>) -> Self {
         self.key = key;
         self
     }

@@ -37,7 +37,7 @@
 //! bounded queue to their sink on a thread of their own: a sink that blocks (a stdout
 //! nobody drains) never holds the daemon's state, its supervisor, or a `stop`.
 
-pub mod auth;
+pub use crate::laser_auth as auth;
 mod conn;
 mod output;
 mod requests;

@@ -19,8 +19,9 @@
 use hmac::{Hmac, Mac};
 use sha2::{Digest, Sha256};
 
-/// The MAC's domain-separation line (the daemon's protocol name).
-pub const DOMAIN: &str = crate::laser_proto::DAEMON_PROTOCOL;
+/// The MAC's domain-separation line: the daemon's protocol name
+/// ([`crate::laser_proto::DAEMON_PROTOCOL`], checked equal by a test).
+pub const DOMAIN: &str = "rats-laserd/2";
 
 /// The shared key.
 #[derive(Clone, PartialEq, Eq)]
@@ -150,6 +151,11 @@ mod tests {
         );
         assert!(!Key::generate().verify("00ff", &req, &tag), "another key");
         assert!(!k.verify("00ff", &req, "zz"), "not hex");
+    }
+
+    #[test]
+    fn the_domain_is_the_daemons_protocol_name() {
+        assert_eq!(DOMAIN, crate::laser_proto::DAEMON_PROTOCOL);
     }
 
     #[test]

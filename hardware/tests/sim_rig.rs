@@ -401,6 +401,20 @@ fn long_exposure_setup(faults: Faults, daemon: rats_hardware::laserd::Config) ->
 
 const LONG_SCALE: f64 = 0.5;
 
+/// One shot whose executor stalls `stall_ms` mid-exposure, its watchdog margin
+/// `margin_s`: the log and the session's error.
+fn stall_one_shot(s: &mut Setup, margin_s: f64, stall_ms: u64) -> (PathBuf, rats_hardware::HwError) {
+    s.rig.laser.watchdog_margin_s = margin_s;
+    let log = log_path(s);
+    let o = Options {
+        time_scale: LONG_SCALE,
+        stall_during_exposure: Some(Duration::from_millis(stall_ms)),
+        ..Options::default()
+    };
+    let e = run(s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
+    (log, e)
+}
+
 /// The daemon's events so far.
 fn laser_events(s: &Setup) -> Vec<rats_hardware::laserd::Event> {
     s.sim.state().laser_events.iter().cloned().collect()
@@ -421,14 +435,7 @@ fn watchdog_stops_the_laser_when_the_executor_stalls() {
             ..Default::default()
         },
     );
-    s.rig.laser.watchdog_margin_s = 0.2;
-    let log = log_path(&s);
-    let o = Options {
-        time_scale: LONG_SCALE,
-        stall_during_exposure: Some(Duration::from_millis(1500)),
-        ..Options::default()
-    };
-    let e = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
+    let (log, e) = stall_one_shot(&mut s, 0.2, 1500);
     assert_safe_end(&s, &log, "watchdog", &e);
     let ev = laser_events(&s);
     assert!(
@@ -449,14 +456,7 @@ fn watchdog_stops_the_laser_when_the_executor_stalls() {
 #[test]
 fn the_daemons_deadman_ends_the_shot_of_a_stalled_executor() {
     let mut s = long_exposure_setup(Faults::default(), Default::default());
-    s.rig.laser.watchdog_margin_s = 2.0;
-    let log = log_path(&s);
-    let o = Options {
-        time_scale: LONG_SCALE,
-        stall_during_exposure: Some(Duration::from_millis(1200)),
-        ..Options::default()
-    };
-    let e = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
+    let (log, e) = stall_one_shot(&mut s, 2.0, 1200);
     assert_safe_end(&s, &log, "deadman", &e);
     let ev = laser_events(&s);
     assert!(
@@ -1547,4 +1547,19 @@ fn one_bad_sample_during_the_exposure_is_caught() {
         err.to_string().contains(&format!("controller time {t:.4} s")),
         "{err}: the bad sample was t = {t:.4} s"
     );
+}
+
+/// The session log records the rig's settings but never the laser's key: `laser.key`
+/// reads as set, not logged, in every record read back.
+#[test]
+fn the_session_log_never_holds_the_laser_key() {
+    let mut s = setup(Faults::default());
+    let key = s.rig.laser.key.clone().expect("the simulated rig has a key").0;
+    let log = log_path(&s);
+    run(&mut s, &plan(1), &log, opts(), &BTreeSet::new()).unwrap();
+    let c = read_log(&log).unwrap();
+    let start = c.sessions.iter().find(|v| v["kind"] == "start").unwrap();
+    assert_eq!(start["rig"]["laser"]["key"], "(set: 64 hex digits, not logged)", "{start}");
+    let all = format!("{:?} {:?} {:?}", c.sessions, c.events, c.plan);
+    assert!(!all.contains(&key), "the key is in the log");
 }

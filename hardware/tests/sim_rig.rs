@@ -1559,7 +1559,45 @@ fn the_session_log_never_holds_the_laser_key() {
     run(&mut s, &plan(1), &log, opts(), &BTreeSet::new()).unwrap();
     let c = read_log(&log).unwrap();
     let start = c.sessions.iter().find(|v| v["kind"] == "start").unwrap();
-    assert_eq!(start["rig"]["laser"]["key"], "(set: 64 hex digits, not logged)", "{start}");
+    assert_eq!(
+        start["rig"]["laser"]["key"], "(set: 64 hex digits, not logged)",
+        "{start}"
+    );
     let all = format!("{:?} {:?} {:?}", c.sessions, c.events, c.plan);
     assert!(!all.contains(&key), "the key is in the log");
+}
+
+/// Keepalives never hold the watch: the daemon never answers the first keepalive (its
+/// reply is owed for the 0.5 s reply timeout), and 150 ms into a 0.75 s exposure one
+/// RTDE sample shows the flange rotated. The executor stops at that sample; with a
+/// keepalive that waits for its reply (as before) it would have been blocked from the
+/// first keepalive (~62 ms) to the timeout (~560 ms) and seen nothing.
+#[test]
+fn an_unanswered_keepalive_does_not_hold_the_watch() {
+    let mut s = long_exposure_setup(
+        Faults {
+            laser_silent: Some(("keepalive".into(), 1)),
+            glitch_when_on_deg: 0.3,
+            glitch_after_on: Duration::from_millis(150),
+            ..Faults::default()
+        },
+        Default::default(),
+    );
+    let log = log_path(&s);
+    let o = Options {
+        time_scale: LONG_SCALE,
+        ..Options::default()
+    };
+    let err = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
+    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
+    let t = s
+        .sim
+        .state()
+        .trace
+        .first_rotated_sample_ts
+        .expect("the bad sample was sent");
+    assert!(
+        err.to_string().contains(&format!("controller time {t:.4} s")),
+        "{err}: the bad sample was t = {t:.4} s"
+    );
 }

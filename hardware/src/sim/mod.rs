@@ -75,6 +75,8 @@ pub struct Faults {
     /// much (deg, about its x axis); the arm itself does not move: one bad sample, which
     /// a watch that reads only the latest state can miss.
     pub glitch_when_on_deg: f64,
+    /// How long the laser must have been on before that sample (0: the first one).
+    pub glitch_after_on: Duration,
     /// RTDE sends no sample while the laser is on (the connection stays open): a
     /// controller, or a network, that stalls mid-exposure.
     pub rtde_stall_when_on: bool,
@@ -228,7 +230,8 @@ impl SimState {
     /// The `glitch_when_on_deg` fault: this one sample shows the flange rotated.
     pub(crate) fn glitch(&mut self, st: &mut RobotState) -> bool {
         let deg = self.faults.glitch_when_on_deg;
-        if deg == 0.0 || !self.laser_emitting() {
+        let on_for = self.on.as_ref().map(|(t, _)| t.elapsed());
+        if deg == 0.0 || !self.laser_emitting() || on_for.is_none_or(|d| d < self.faults.glitch_after_on) {
             return false;
         }
         let pose = self.pose * DAffine3::from_rotation_x(deg.to_radians());

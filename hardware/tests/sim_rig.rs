@@ -1506,6 +1506,22 @@ fn every_fire_and_done_record_is_synced_to_disk() {
 /// the focal point moves ~0.8 mm. The "arm still" check during the exposure compares
 /// the focal point and the beam, so the exposure is cut short; before, it compared the
 /// flange's position only and saw nothing.
+/// The session ended at the first sample that showed the fault's rotation: its error is
+/// the motion check's, naming that sample's controller time.
+fn assert_stopped_at_the_rotated_sample(s: &Setup, log: &Path, err: &rats_hardware::HwError) {
+    assert_safe_end(s, log, "moved while the laser was armed", err);
+    let t = s
+        .sim
+        .state()
+        .trace
+        .first_rotated_sample_ts
+        .expect("a sample showed the rotation");
+    assert!(
+        err.to_string().contains(&format!("controller time {t:.4} s")),
+        "{err}: the first rotated sample was t = {t:.4} s"
+    );
+}
+
 /// A rotation of the flange when the laser comes on: the focal point moves, the
 /// flange does not. Asserted on events: the executor's error names the controller time
 /// of the first sample that showed the rotation (it checks every sample, not the latest
@@ -1519,14 +1535,8 @@ fn a_rotation_during_the_exposure_is_motion_at_the_focal_point() {
     });
     let log = log_path(&s);
     let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
-    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
-    let w = s.sim.state();
-    assert_eq!(w.emissions.len(), 1, "only the shot that was on");
-    let first = w.trace.first_rotated_sample_ts.expect("a sample showed the rotation");
-    assert!(
-        err.to_string().contains(&format!("controller time {first:.4} s")),
-        "{err}: the first rotated sample was t = {first:.4} s"
-    );
+    assert_stopped_at_the_rotated_sample(&s, &log, &err);
+    assert_eq!(s.sim.state().emissions.len(), 1, "only the shot that was on");
 }
 
 /// One RTDE sample during the exposure shows the flange rotated (the arm itself does not
@@ -1540,13 +1550,7 @@ fn one_bad_sample_during_the_exposure_is_caught() {
     });
     let log = log_path(&s);
     let err = run(&mut s, &plan(2), &log, opts_exec(), &BTreeSet::new()).unwrap_err();
-    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
-    let w = s.sim.state();
-    let t = w.trace.first_rotated_sample_ts.expect("the bad sample was sent");
-    assert!(
-        err.to_string().contains(&format!("controller time {t:.4} s")),
-        "{err}: the bad sample was t = {t:.4} s"
-    );
+    assert_stopped_at_the_rotated_sample(&s, &log, &err);
 }
 
 /// The session log records the rig's settings but never the laser's key: `laser.key`
@@ -1589,15 +1593,5 @@ fn an_unanswered_keepalive_does_not_hold_the_watch() {
         ..Options::default()
     };
     let err = run(&mut s, &plan(1), &log, o, &BTreeSet::new()).unwrap_err();
-    assert_safe_end(&s, &log, "moved while the laser was armed", &err);
-    let t = s
-        .sim
-        .state()
-        .trace
-        .first_rotated_sample_ts
-        .expect("the bad sample was sent");
-    assert!(
-        err.to_string().contains(&format!("controller time {t:.4} s")),
-        "{err}: the bad sample was t = {t:.4} s"
-    );
+    assert_stopped_at_the_rotated_sample(&s, &log, &err);
 }

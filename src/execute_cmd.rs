@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use rats_engine::closed_loop::{Progress, RunOptions, RunResult};
 use rats_engine::heightfield::Grid;
 use rats_engine::planner::Evaluator;
-use rats_engine::rig::RigConfig;
+use rats_hardware::rig_config::RigConfig;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;

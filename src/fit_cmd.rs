@@ -16,7 +16,7 @@ use rats_engine::fit::{self, TableRow};
 use rats_engine::heightfield::Grid;
 use rats_engine::lti::{self, LtiParams};
 use rats_engine::oct::{self, ExtractParams, LoadOptions, Volume};
-use rats_engine::rig::OctSpacing;
+use rats_engine::geometry::OctSpacing;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 

@@ -3,7 +3,7 @@
 //! off), and SDU's `ur_rtde` Python package reading the simulated arm.
 
 use crate::util::rats_bin;
-use rats_engine::rig::RigConfig;
+use rats_hardware::rig_config::RigConfig;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};

@@ -61,7 +61,7 @@ fn calibrate_laser_and_spacing_write_rig_toml_and_keep_other_sections() {
     assert!(o.status.success(), "{}", stderr(&o));
     let o = rats(&["calibrate", "spacing", "--x", "250:3.5", "--rig", rig.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let cfg = rats_engine::rig::RigConfig::load(&rig).unwrap();
+    let cfg = rats_hardware::rig_config::RigConfig::load(&rig).unwrap();
     assert_eq!(cfg.robot.host, "10.0.0.7", "other sections are kept");
     let t = cfg.calibration.oct_from_laser.translation_mm;
     assert!(
@@ -189,7 +189,7 @@ fn calibrate_hand_eye_recovers_the_transform_from_poses_json() {
         rig.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let got = rats_engine::rig::RigConfig::load(&rig)
+    let got = rats_hardware::rig_config::RigConfig::load(&rig)
         .unwrap()
         .calibration
         .ee_from_oct

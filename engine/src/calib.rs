@@ -14,7 +14,7 @@
 //! or (near-)parallel rotation axes (`MᵀM` rank-deficient), are errors.
 
 use crate::error::{EngineError, Result};
-use crate::rig::{OctSpacing, Transform};
+use crate::geometry::{OctSpacing, Transform};
 use glam::{DAffine3, DMat3, DQuat, DVec3};
 use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen};
 use serde::{Deserialize, Serialize};

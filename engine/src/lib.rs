@@ -34,7 +34,8 @@
 //!
 //! The "See" half of the paper lives in [`oct`] (volumes, simulated scanner, surface
 //! extraction, segmentation), [`fit`] (crater fits) and [`calib`] (calibration);
-//! [`rig`] is the `rig.toml` schema; [`sweep`] runs parameter sweeps; [`bench`] builds the
+//! [`geometry`] holds the rig's transforms and OCT spacing (the rest of `rig.toml` is
+//! `rats_hardware::rig_config`); [`sweep`] runs parameter sweeps; [`bench`] builds the
 //! benchmark problems of `rats bench` and the criterion benches.
 #![warn(missing_docs)]
 
@@ -63,7 +64,7 @@ pub mod plant_world;
 #[cfg(test)]
 mod proptests;
 pub mod report;
-pub mod rig;
+pub mod geometry;
 pub mod rig_model;
 pub mod rng;
 pub mod scenario;

@@ -7,7 +7,6 @@
 //! The mutation strategy ([`mutated`]) is `rats-testkit`'s, shared with `rats-hardware`.
 
 use crate::npy::{self, Expect};
-use crate::rig::RigConfig;
 use crate::scenario::{Scenario, BUILTIN};
 use proptest::prelude::*;
 use rats_testkit::{config, mutated};
@@ -182,18 +181,6 @@ proptest! {
         }
     }
 
-    #[test]
-    fn rig_toml_mutated_is_ok_or_an_error(
-        b in Just(toml::to_string(&RigConfig::default()).expect("serialises").into_bytes()).prop_flat_map(mutated)
-    ) {
-        let text = String::from_utf8_lossy(&b);
-        match RigConfig::from_toml(&text, "rig.toml") {
-            Ok(r) => prop_assert!(
-                (r.oct.a_scans * r.oct.b_scans * r.oct.depth_px) as u64 <= crate::oct::volume::MAX_VOLUME_VOXELS
-            ),
-            Err(e) => prop_assert!(e.to_string().contains("rig.toml"), "{}", e),
-        }
-    }
 }
 
 /// Deep nesting is refused by the TOML parser's own recursion limit, not by the stack.

@@ -11,7 +11,7 @@ use rats_engine::heightfield::{Grid, Heightfield};
 use rats_engine::oct::{
     extract_surface_with, field_in_tissue, ExtractParams, LoadOptions, Resample, ScannerParams, SimScanner, Volume,
 };
-use rats_engine::rig::OctSpacing;
+use rats_engine::geometry::OctSpacing;
 use rats_engine::scene::Structure;
 use rats_engine::world::{OctScan, Scan};
 use std::path::Path;

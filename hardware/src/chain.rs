@@ -13,7 +13,7 @@
 use crate::error::{HwError, Result};
 use crate::kinematics;
 use glam::{DAffine3, DMat3, DQuat, DVec3};
-use rats_engine::rig::RigConfig;
+use crate::rig_config::RigConfig;
 
 /// A UR pose `[x, y, z (m), rx, ry, rz (rotation vector, rad)]` → affine in **mm**.
 pub fn ur_pose_to_affine_mm(p: &[f64; 6]) -> DAffine3 {
@@ -225,7 +225,7 @@ impl Chain {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rats_engine::rig::Transform;
+    use rats_engine::geometry::Transform;
 
     fn rig() -> RigConfig {
         let mut r = RigConfig::default();

@@ -29,7 +29,7 @@ use crate::log::{now_ns, SessionLog};
 use crate::rtde::{RobotState, ROBOT_MODE_RUNNING, SAFETY_NORMAL};
 use glam::{DAffine3, DVec3};
 use rats_engine::lti::{Laser as LaserModel, LtiParams};
-use rats_engine::rig::RigConfig;
+use crate::rig_config::RigConfig;
 use rats_engine::shot::Shot;
 use serde_json::{json, Value};
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -32,6 +32,7 @@ pub mod log;
 pub mod lumedica_proto;
 pub mod mcap_read;
 pub mod plan;
+pub mod rig_config;
 #[cfg(test)]
 mod proptests;
 pub mod rtde;

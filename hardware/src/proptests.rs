@@ -12,6 +12,7 @@ use crate::laser_proto::{Reply, Request};
 use crate::lumedica_proto::{self, Command, Event, LineBuffer};
 use crate::mcap_read;
 use crate::plan::Plan;
+use crate::rig_config::RigConfig;
 use crate::rtde::{self, Codec, Packet, Recipe, Side};
 use crate::urscript::Script;
 use proptest::prelude::*;
@@ -157,6 +158,21 @@ proptest! {
             let need: usize = types.iter().map(|t| rtde::type_size(t).unwrap_or(usize::MAX)).sum();
             prop_assert_eq!(need, payload.len());
             prop_assert_eq!(Recipe::pack(&v), payload);
+        }
+    }
+
+    /// A mutated `rig.toml` parses or gives an error naming the file, and what parses
+    /// stays within the volume ceiling.
+    #[test]
+    fn rig_toml_mutated_is_ok_or_an_error(
+        b in Just(toml::to_string(&RigConfig::default()).expect("serialises").into_bytes()).prop_flat_map(mutated)
+    ) {
+        let text = String::from_utf8_lossy(&b);
+        match RigConfig::from_toml(&text, "rig.toml") {
+            Ok(r) => prop_assert!(
+                (r.oct.a_scans * r.oct.b_scans * r.oct.depth_px) as u64 <= rats_engine::input::MAX_VOLUME_VOXELS
+            ),
+            Err(e) => prop_assert!(e.to_string().contains("rig.toml"), "{}", e),
         }
     }
 }

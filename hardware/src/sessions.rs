@@ -14,7 +14,8 @@ use rats_engine::closed_loop::{self, Progress, RunOptions, RunResult};
 use rats_engine::heightfield::{Grid, Heightfield};
 use rats_engine::planner::Evaluator;
 use rats_engine::plant::{Delivery, Plant};
-use rats_engine::rig::{RigConfig, Transform};
+use crate::rig_config::RigConfig;
+use rats_engine::geometry::Transform;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;
@@ -143,7 +144,7 @@ pub fn start_sim_daemon(
             ..crate::laserd::Config::default()
         })
     };
-    rig.laser.key = Some(rats_engine::rig::LaserKey(key.to_hex()));
+    rig.laser.key = Some(crate::rig_config::LaserKey(key.to_hex()));
     let sim = SimRig::start_with(state, &rig, save_dir.to_path_buf(), &laserd, ports)
         .map_err(|e| HwError::io("simulated rig", "127.0.0.1", e))?;
     rig.robot.host = "127.0.0.1".into();

@@ -1,7 +1,7 @@
 //! End-to-end tests of the executor against the simulated devices, through real
 //! sockets and a pty: the happy path, every fault path, resume and dry run.
 
-use rats_engine::rig::RigConfig;
+use rats_hardware::rig_config::RigConfig;
 use rats_engine::scenario::Scenario;
 use rats_engine::scene::Scene;
 use rats_engine::shot::Shot;

@@ -23,7 +23,7 @@
 
 use crate::heightfield::{Grid, Heightfield};
 use crate::oct::volume::Volume;
-use crate::rig::OctSpacing;
+use crate::geometry::OctSpacing;
 use crate::rng::rng_for;
 use crate::scene::Structure;
 use rand_distr::{Distribution, Exp1, Gamma};

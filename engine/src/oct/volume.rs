@@ -23,7 +23,7 @@
 //!   override it; absent both, SPEC §7's 14 µm × 28 µm × 14.59 µm.
 
 use crate::error::{EngineError, Result};
-use crate::rig::OctSpacing;
+use crate::geometry::OctSpacing;
 use ndarray::Array3;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

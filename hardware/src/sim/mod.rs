@@ -456,7 +456,7 @@ impl SimState {
     /// Renders a volume of the measured surface (the plant's scan: speckle, repositioning)
     /// as the OCT sees it from the arm's actual pose (true calibration), with the engine's
     /// simulated scanner, seeded from the world's seed and the capture count.
-    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::rig::OctSpacing) -> Volume {
+    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::geometry::OctSpacing) -> Volume {
         let measured = self.plant.scan();
         let ee = self.arm_pose();
         let base_from_oct = ee * self.chain.rig.calibration.ee_from_oct.to_affine();

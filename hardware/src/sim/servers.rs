@@ -8,7 +8,7 @@ use crate::lumedica_proto::{Command, Event, LineBuffer};
 use crate::rtde::{self, Codec, Packet, Side};
 use crate::urscript::Script;
 use rats_engine::oct::Volume;
-use rats_engine::rig::RigConfig;
+use crate::rig_config::RigConfig;
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::ops::ControlFlow;
@@ -544,7 +544,7 @@ fn lumedica_device(
     w: &Arc<Mutex<SimState>>,
     shutdown: &AtomicBool,
     size: [usize; 3],
-    spacing: rats_engine::rig::OctSpacing,
+    spacing: rats_engine::geometry::OctSpacing,
     save_dir: PathBuf,
 ) {
     use serialport::SerialPort;

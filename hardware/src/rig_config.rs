@@ -6,16 +6,9 @@
 //! ends in `_deg`, `_m` or `_s` say so. Transforms are named `a_from_b` and map
 //! coordinates in frame b to frame a.
 //!
-//! Frames:
-//! - `base`: the UR5e base frame (the robot's own, reported by RTDE, metres there).
-//! - `ee`: the robot flange / tool flange (`actual_TCP_pose` with a zero TCP offset).
-//! - `oct`: the OCT scanner's frame: x along A-scans within a B-scan, y across B-scans,
-//!   **z up** (away from the tissue, the opposite of the axial depth direction), origin
-//!   at the centre of the field of view at zero depth.
-//! - `laser`: origin at the laser's focal point, +z pointing back along the beam towards
-//!   the laser (so a vertical shot has the laser frame's z parallel to the tissue's z).
-//! - `tissue`: the planner's frame (SPEC §1, the heightfield's x, y, z up), given in the
-//!   OCT frame by `oct_from_tissue`.
+//! The frames (`base`, `ee`, `oct`, `laser`, `tissue`) are described in
+//! `rats_engine::see::geometry`, beside the [`Transform`] and [`OctSpacing`] types the
+//! engine shares with this file.
 //!
 //! A minimal file is empty: every section has defaults (identity transforms, the
 //! SPEC §7 OCT spacing, the lab's usual addresses), so `rig.toml` only needs what
@@ -23,120 +16,11 @@
 
 use std::path::Path;
 
-use glam::{DAffine3, DMat3, DVec3};
+use glam::DAffine3;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{EngineError, Result};
-
-/// A rigid transform as written in `rig.toml`: a rotation matrix (rows) and a
-/// translation in millimetres. `p_a = rotation · p_b + translation_mm`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Transform {
-    /// Rotation matrix, row by row. Must be orthonormal with determinant +1.
-    pub rotation: [[f64; 3]; 3],
-    /// Translation in mm.
-    pub translation_mm: [f64; 3],
-}
-
-impl Default for Transform {
-    fn default() -> Self {
-        Self::IDENTITY
-    }
-}
-
-impl Transform {
-    /// The identity transform.
-    pub const IDENTITY: Transform = Transform {
-        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        translation_mm: [0.0, 0.0, 0.0],
-    };
-
-    /// As a glam affine (mm).
-    pub fn to_affine(&self) -> DAffine3 {
-        let r = self.rotation;
-        // glam matrices are column-major: column j = (r[0][j], r[1][j], r[2][j]).
-        let m = DMat3::from_cols(
-            DVec3::new(r[0][0], r[1][0], r[2][0]),
-            DVec3::new(r[0][1], r[1][1], r[2][1]),
-            DVec3::new(r[0][2], r[1][2], r[2][2]),
-        );
-        DAffine3::from_mat3_translation(m, DVec3::from_array(self.translation_mm))
-    }
-
-    /// From a glam affine (mm).
-    pub fn from_affine(a: &DAffine3) -> Self {
-        let m = a.matrix3;
-        let mut rotation = [[0.0; 3]; 3];
-        for (i, row) in rotation.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = m.col(j)[i];
-            }
-        }
-        Transform {
-            rotation,
-            translation_mm: a.translation.to_array(),
-        }
-    }
-
-    /// Checks the values are finite and the rotation is a proper rotation (orthonormal
-    /// within 1e-6, determinant +1). `field` names the transform in errors.
-    pub fn validate(&self, path: &str, field: &str) -> Result<()> {
-        let bad = |reason: String, value: String| EngineError::InvalidField {
-            path: path.to_string(),
-            field: field.to_string(),
-            value,
-            reason,
-        };
-        if self
-            .rotation
-            .iter()
-            .flatten()
-            .chain(self.translation_mm.iter())
-            .any(|v| !v.is_finite())
-        {
-            return Err(bad("every entry must be a finite number".into(), format!("{self:?}")));
-        }
-        let m = self.to_affine().matrix3;
-        let err = (m.transpose() * m - DMat3::IDENTITY)
-            .to_cols_array()
-            .iter()
-            .fold(0.0f64, |a, v| a.max(v.abs()));
-        if err > 1e-6 || m.determinant() < 0.0 {
-            return Err(bad(
-                format!(
-                    "`rotation` must be orthonormal with determinant +1 \
-                     (max |RᵀR − I| = {err:.3e}, det = {:.6})",
-                    m.determinant()
-                ),
-                format!("{:?}", self.rotation),
-            ));
-        }
-        Ok(())
-    }
-}
-
-/// OCT voxel spacing (SPEC §7 defaults).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct OctSpacing {
-    /// Spacing between A-scans within a B-scan (mm).
-    pub x_mm: f64,
-    /// Spacing between B-scans (mm).
-    pub y_mm: f64,
-    /// Axial spacing per pixel (mm).
-    pub z_mm: f64,
-}
-
-impl Default for OctSpacing {
-    fn default() -> Self {
-        Self {
-            x_mm: 0.014,
-            y_mm: 0.028,
-            z_mm: 0.01459,
-        }
-    }
-}
+use rats_engine::geometry::{OctSpacing, Transform};
+use rats_engine::{EngineError, Result};
 
 /// The `[calibration]` section: what `rats calibrate` measures.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -378,7 +262,7 @@ impl RigConfig {
 
     /// Reads and validates a `rig.toml`.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = crate::input::read_text(path, crate::input::MAX_CONFIG_BYTES, "a rig.toml")?;
+        let text = rats_engine::input::read_text(path, rats_engine::input::MAX_CONFIG_BYTES, "a rig.toml")?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -609,7 +493,7 @@ impl RigConfig {
             }
         }
         let voxels = (self.oct.a_scans * self.oct.b_scans) as u64 * self.oct.depth_px as u64;
-        if voxels > crate::input::MAX_VOLUME_VOXELS {
+        if voxels > rats_engine::input::MAX_VOLUME_VOXELS {
             return Err(bad(
                 "oct.a_scans",
                 format!(
@@ -618,7 +502,7 @@ impl RigConfig {
                 ),
                 &format!(
                     "a_scans × b_scans × depth_px must be at most {} (the volume ceiling)",
-                    crate::input::MAX_VOLUME_VOXELS
+                    rats_engine::input::MAX_VOLUME_VOXELS
                 ),
             ));
         }
@@ -651,6 +535,7 @@ impl RigConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glam::DVec3;
 
     #[test]
     fn empty_file_gives_defaults_and_round_trips() {

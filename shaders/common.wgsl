@@ -1,8 +1,8 @@
 // Structs, constants and helpers shared by the RATS kernels. Each struct has a Rust twin
 // declared once (#[repr(C)], bytemuck::Pod, size checked at compile time) with the same
 // field names: kernels::{GridInfo, Model, KernelShot, Candidate, Eval} in
-// engine/src/kernels.rs and gpu::batch::RoundParams in engine/src/gpu/batch.rs. Each
-// function has a CPU twin of the same name in engine/src/kernels.rs, written to read like
+// engine/src/model/kernels.rs and gpu::batch::RoundParams in engine/src/plan/gpu/batch.rs. Each
+// function has a CPU twin of the same name in engine/src/model/kernels.rs, written to read like
 // this file; the constants are the Rust constants of the same name there (a test checks).
 
 // Rust twin: kernels::GridInfo (32 bytes).
@@ -95,7 +95,7 @@ const Z_NONE: f32 = 3.0e38;
 const NO_CONSTRAINT_MM: f32 = -3.0e38;
 
 // ---- the crater profile exp(-q^P) as short polynomials on the float's bits (accuracy
-// and the reasons: engine/src/kernel_math.rs). CPU twins: kernel_math::{exp2_poly, log2_poly,
+// and the reasons: engine/src/model/kernel_math.rs). CPU twins: kernel_math::{exp2_poly, log2_poly,
 // profile}, the same operations in the same order.
 const LN2: f32 = 0.6931472;
 const LOG2E: f32 = 1.442695;

@@ -1,6 +1,6 @@
 // Kernels of one planning tree, run round after round on the device; the tree itself
-// (nodes, counters) lives in device buffers. CPU twins: engine/src/tree/kernels.rs, same
-// names; the structs' Rust twins are in engine/src/tree/mod.rs; the binding table is
+// (nodes, counters) lives in device buffers. CPU twins: engine/src/plan/tree/kernels.rs, same
+// names; the structs' Rust twins are in engine/src/plan/tree/mod.rs; the binding table is
 // gpu::layout::TreeBinding (a test checks it against the declarations below).
 // Shared structs and helpers: common.wgsl (prepended). The per-candidate evaluation is
 // evaluate_shot.wgsl, dispatched between sample_shot and accept on the same buffers.

@@ -1,9 +1,9 @@
-//! `--backend auto|cpu|gpu`: the flag; the choice itself is `rats_engine::backend`.
+//! `--backend auto|cpu|gpu`: the flag; the choice itself is `rats_engine::plan::backend`.
 
 use anyhow::{Context, Result};
 use clap::ValueEnum;
-pub use rats_engine::backend::Backend;
-use rats_engine::backend::BackendChoice;
+pub use rats_engine::plan::backend::Backend;
+use rats_engine::plan::backend::BackendChoice;
 
 /// The `--backend` flag.
 #[derive(Clone, Copy, ValueEnum)]

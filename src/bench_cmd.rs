@@ -1,15 +1,15 @@
 //! `rats bench`: planner throughput on the embedded square_well — repeated whole trees and
-//! raw `evaluate_shot` batches ([`rats_engine::bench`] builds both problems) — and with
+//! raw `evaluate_shot` batches ([`rats_engine::study::bench`] builds both problems) — and with
 //! `--scenario NAME` the replan latency of a real run's first rescans.
 
 use crate::backend::{self, BackendArg};
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
-use rats_engine::bench::{cpu_model, median, peak_rss_mib, spread, BatchBench};
 use rats_engine::closed_loop::{self, stats::Latency, RunOptions};
-use rats_engine::kernels::copy as kernel_copy;
-use rats_engine::planner::Planner;
+use rats_engine::model::kernels::copy as kernel_copy;
+use rats_engine::plan::Planner;
 use rats_engine::scenario::{Mode, Scenario};
+use rats_engine::study::bench::{cpu_model, median, peak_rss_mib, spread, BatchBench};
 use serde_json::json;
 use std::io::Write;
 
@@ -86,7 +86,7 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
     let eps = median(&mut rates);
     let views = bb.parents();
     let mut batch_rows = Vec::new();
-    let timed = |problem: &rats_engine::planner::Problem, n: usize| {
+    let timed = |problem: &rats_engine::plan::Problem, n: usize| {
         let cands = bb.candidates(n, 1);
         let _ = evaluator.evaluate(problem, &views, &cands);
         let mut t = Vec::new();
@@ -97,7 +97,7 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
         }
         median(&mut t)
     };
-    let nominal = bb.problem(params.lambda as f32, rats_engine::kernels::Robustness::nominal());
+    let nominal = bb.problem(params.lambda as f32, rats_engine::model::kernels::Robustness::nominal());
     for &n in &a.batches {
         let s = timed(&nominal, n);
         batch_rows.push(json!({"batch": n, "batch_ms": s * 1e3, "evaluations_per_s": n as f64 / s}));

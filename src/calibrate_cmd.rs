@@ -27,10 +27,10 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use rand::Rng as _;
-use rats_engine::calib::{self, PosesFile};
-use rats_hardware::rig_config::RigConfig;
-use rats_engine::geometry::Transform;
 use rats_engine::rng::rng_for;
+use rats_engine::see::calib::{self, PosesFile};
+use rats_engine::see::geometry::Transform;
+use rats_hardware::rig_config::RigConfig;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 

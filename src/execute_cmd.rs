@@ -4,14 +4,14 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use rats_engine::closed_loop::{Progress, RunOptions, RunResult};
-use rats_engine::heightfield::Grid;
-use rats_engine::planner::Evaluator;
-use rats_hardware::rig_config::RigConfig;
+use rats_engine::model::heightfield::Grid;
+use rats_engine::model::scene::Scene;
+use rats_engine::model::shot::Shot;
+use rats_engine::plan::Evaluator;
 use rats_engine::scenario::Scenario;
-use rats_engine::scene::Scene;
-use rats_engine::shot::Shot;
 use rats_hardware::executor::Options;
 use rats_hardware::plan::Plan;
+use rats_hardware::rig_config::RigConfig;
 use rats_hardware::sessions::{
     connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim, LoopJob,
     PlanJob, Session,
@@ -216,7 +216,7 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
                 },
             );
             if r.is_ok() {
-                let m = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
+                let m = rats_engine::closed_loop::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
                 println!("{}", serde_json::to_string_pretty(&json!({"true_metrics": m}))?);
             }
             (r, Some(sim))

@@ -12,11 +12,11 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use rats_engine::fit::{self, TableRow};
-use rats_engine::heightfield::Grid;
-use rats_engine::lti::{self, LtiParams};
-use rats_engine::oct::{self, ExtractParams, LoadOptions, Volume};
-use rats_engine::geometry::OctSpacing;
+use rats_engine::model::heightfield::Grid;
+use rats_engine::model::lti::{self, LtiParams};
+use rats_engine::see::fit::{self, TableRow};
+use rats_engine::see::geometry::OctSpacing;
+use rats_engine::see::oct::{self, ExtractParams, LoadOptions, Volume};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -146,7 +146,7 @@ fn cloud_of(path: &Path, a: &FitArgs) -> Result<Vec<[f64; 3]>> {
 
 /// Number of dimensions in a `.npy` header, if readable (only the header is read).
 fn ndarray_npy_dims(path: &Path) -> Option<usize> {
-    rats_engine::npy::read_header(path).ok().map(|h| h.shape.len())
+    rats_engine::input::npy::read_header(path).ok().map(|h| h.shape.len())
 }
 
 /// Runs `rats fit`.

@@ -5,8 +5,8 @@ use crate::backend::{self, BackendArg};
 use crate::execute_cmd;
 use anyhow::Result;
 use clap::Args;
-use rats_engine::metrics;
-use rats_engine::planner::{self, Planner};
+use rats_engine::closed_loop::metrics;
+use rats_engine::plan::{self as planner, Planner};
 use rats_engine::scenario::Scenario;
 use serde_json::json;
 use std::path::PathBuf;
@@ -48,7 +48,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let mut plan_scene = scene.clone();
     if robust {
         let opts = rats_engine::closed_loop::RunOptions::simulation(sc.file.run.mode, false, a.seed);
-        plan_scene.constraint = rats_engine::allowance::worst_case_constraint(
+        plan_scene.constraint = rats_engine::plan::allowance::worst_case_constraint(
             scene.grid(),
             &scene.constraint,
             &scene.z0.z_mm,

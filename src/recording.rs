@@ -28,8 +28,8 @@ use anyhow::Context;
 use anyhow::Result;
 use rats_engine::closed_loop::Progress;
 #[cfg(feature = "rerun")]
-use rats_engine::heightfield::Heightfield;
-use rats_engine::scene::Scene;
+use rats_engine::model::heightfield::Heightfield;
+use rats_engine::model::scene::Scene;
 use rats_engine::Laser;
 use std::path::PathBuf;
 
@@ -308,7 +308,7 @@ impl Recording {
         if let Some(v) = p.history.removed_volume_mm3 {
             rec.log(path::REMOVED_VOLUME, &rerun::Scalars::single(v))?;
         }
-        if let Some((_, d)) = rats_engine::metrics::closest_approach(&self.constraint, &surface.z_mm) {
+        if let Some((_, d)) = rats_engine::closed_loop::metrics::closest_approach(&self.constraint, &surface.z_mm) {
             rec.log(path::MIN_CLEARANCE, &rerun::Scalars::single(d))?;
             let crossed = violated_cells(&self.constraint, surface);
             rec.log(
@@ -330,7 +330,7 @@ impl Recording {
 
 /// The cells of `surface` below `constraint`, as points on the surface (tissue frame, mm).
 #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
-fn violated_cells(constraint: &[f32], surface: &rats_engine::heightfield::Heightfield) -> Vec<[f32; 3]> {
+fn violated_cells(constraint: &[f32], surface: &rats_engine::model::heightfield::Heightfield) -> Vec<[f32; 3]> {
     let g = surface.grid;
     (0..g.len())
         .filter(|&i| surface.z_mm[i] < constraint[i])
@@ -344,7 +344,7 @@ mod tests {
 
     #[test]
     fn the_violation_layer_holds_exactly_the_cells_below_the_constraint() {
-        use rats_engine::heightfield::{Grid, Heightfield};
+        use rats_engine::model::heightfield::{Grid, Heightfield};
         let g = Grid::centered(3, 2, 0.5, [0.0, 0.0]);
         let surface = Heightfield {
             grid: g,

@@ -5,8 +5,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use rats_hardware::rig_config::RigConfig;
 use rats_engine::scenario::Scenario;
+use rats_hardware::rig_config::RigConfig;
 use rats_hardware::sessions::start_sim_with;
 use rats_hardware::sim::SimPorts;
 use serialport::SerialPort;

@@ -9,7 +9,7 @@ use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use rats_engine::closed_loop::{self, Progress, RunOptions, RunResult};
 use rats_engine::scenario::{Mode, Scenario};
-use rats_engine::{outputs, report};
+use rats_engine::{study::outputs, study::report};
 use serde_json::json;
 use std::path::PathBuf;
 

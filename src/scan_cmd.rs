@@ -13,10 +13,10 @@
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use rats_engine::heightfield::{Grid, Heightfield};
-use rats_engine::oct::{self, ExtractParams, ScannerParams, SegmentParams, SimScanner, Volume};
+use rats_engine::model::heightfield::{Grid, Heightfield};
+use rats_engine::model::scene::{constraint_from_structures, uneven_surface, Structure};
 use rats_engine::rng::rng_for;
-use rats_engine::scene::{constraint_from_structures, uneven_surface, Structure};
+use rats_engine::see::oct::{self, ExtractParams, ScannerParams, SegmentParams, SimScanner, Volume};
 use serde_json::json;
 use std::path::PathBuf;
 

@@ -5,8 +5,8 @@ use crate::backend::{self, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use rats_engine::sweep::{self, Sweep};
-use rats_engine::{report, sweep_plot};
+use rats_engine::study::sweep::{self, Sweep};
+use rats_engine::{study::report, study::sweep_plot};
 use std::path::{Path, PathBuf};
 
 /// `rats sweep` arguments.

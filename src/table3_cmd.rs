@@ -1,10 +1,10 @@
-//! `rats table3`: the paper's Table III from this engine (`rats_engine::table3`).
+//! `rats table3`: the paper's Table III from this engine (`rats_engine::study::table3`).
 
 use crate::backend::{self, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use rats_engine::sweep::{self, Sweep};
-use rats_engine::table3;
+use rats_engine::study::sweep::{self, Sweep};
+use rats_engine::study::table3;
 use std::path::{Path, PathBuf};
 
 /// `rats table3` arguments.

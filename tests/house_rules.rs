@@ -67,18 +67,56 @@ fn imports(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
             .to_string_lossy()
             .trim_end_matches(".rs")
             .to_string();
-        if top == "lib" || top == "main" {
+        // Test-only files (`tests.rs`, `*_tests.rs`) may build fixtures from any layer.
+        let test_file = f
+            .file_stem()
+            .is_some_and(|s| s == "tests" || s.to_string_lossy().ends_with("_tests"));
+        if top == "lib" || top == "main" || test_file {
             continue;
         }
         let c = code(&f);
         let deps = g.entry(top.clone()).or_default();
         for part in c.split("crate::").skip(1) {
-            let name: String = part
-                .chars()
-                .take_while(|ch| ch.is_ascii_lowercase() || *ch == '_')
-                .collect();
-            if !name.is_empty() && name != top {
-                deps.insert(name);
+            // `crate::a::…`, or a group `crate::{a::…, b}`: its top-level names.
+            let names: Vec<String> = match part.strip_prefix('{') {
+                Some(group) => {
+                    let (mut depth, mut end) = (1, group.len());
+                    for (i, ch) in group.char_indices() {
+                        depth += match ch {
+                            '{' => 1,
+                            '}' => -1,
+                            _ => 0,
+                        };
+                        if depth == 0 {
+                            end = i;
+                            break;
+                        }
+                    }
+                    let (mut items, mut depth, mut start) = (vec![], 0, 0);
+                    for (i, ch) in group[..end].char_indices() {
+                        match ch {
+                            '{' => depth += 1,
+                            '}' => depth -= 1,
+                            ',' if depth == 0 => {
+                                items.push(&group[start..i]);
+                                start = i + 1;
+                            }
+                            _ => {}
+                        }
+                    }
+                    items.push(&group[start..end]);
+                    items.iter().map(|s| s.trim().to_string()).collect()
+                }
+                None => vec![part.to_string()],
+            };
+            for n in names {
+                let name: String = n
+                    .chars()
+                    .take_while(|ch| ch.is_ascii_lowercase() || ch.is_ascii_digit() || *ch == '_')
+                    .collect();
+                if !name.is_empty() && name != top {
+                    deps.insert(name);
+                }
             }
         }
     }
@@ -128,6 +166,61 @@ fn no_crate_has_an_import_cycle_between_its_modules() {
             panic!("{krate}: import cycle {}", c.join(" -> "));
         }
     }
+}
+
+/// The engine's layers as its crate docs list them (`engine/src/lib.rs`, the table under
+/// "# Layers"): one row per layer, the modules of a row in backticked links.
+fn engine_layers() -> Vec<Vec<String>> {
+    let lib = std::fs::read_to_string(workspace().join("engine/src/lib.rs")).unwrap();
+    let table = lib
+        .split("//! # Layers")
+        .nth(1)
+        .expect("engine/src/lib.rs has a # Layers section");
+    table
+        .lines()
+        .skip(1)
+        .take_while(|l| l.starts_with("//!"))
+        .filter(|l| l.starts_with("//! | [`"))
+        .map(|l| {
+            let first = l.trim_start_matches("//! | ").split(" | ").next().unwrap_or("");
+            first.split('`').skip(1).step_by(2).map(str::to_string).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn each_engine_layer_uses_only_the_layers_its_docs_list_before_it() {
+    let layers = engine_layers();
+    assert!(layers.len() >= 6, "{layers:?}");
+    let row = |m: &str| layers.iter().position(|r| r.iter().any(|n| n == m));
+    let g = imports(&workspace().join("engine/src"));
+    for (m, deps) in &g {
+        if m == "proptests" {
+            continue;
+        }
+        let at = row(m).unwrap_or_else(|| panic!("engine/src/lib.rs's layer table misses `{m}`"));
+        for d in deps {
+            let dat = row(d).unwrap_or_else(|| panic!("`{m}` uses `{d}`, which the layer table misses"));
+            assert!(
+                dat <= at,
+                "`{m}` (layer {at}) uses `{d}` (layer {dat}), listed after it"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_import_scan_reads_grouped_imports() {
+    let dir = std::env::temp_dir().join(format!("rats-house-rules-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("b")).unwrap();
+    std::fs::write(dir.join("a.rs"), "use crate::{b::{x, y}, c::Z};\n").unwrap();
+    std::fs::write(dir.join("b/mod.rs"), "use crate::a::W;\n").unwrap();
+    std::fs::write(dir.join("b/tests.rs"), "use crate::d;\n").unwrap();
+    let g = imports(&dir);
+    std::fs::remove_dir_all(&dir).ok();
+    assert_eq!(g["a"], BTreeSet::from(["b".to_string(), "c".to_string()]));
+    assert_eq!(g["b"], BTreeSet::from(["a".to_string()]), "a tests.rs file is skipped");
+    assert!(find_cycle(&g).is_some());
 }
 
 #[test]
@@ -258,9 +351,10 @@ fn the_readmes_layout_table_matches_the_tree() {
 
 #[test]
 fn the_layout_check_catches_a_missing_path() {
-    let fake = "### Layout\n\n| path | what |\n|---|---|\n| `engine/src/shot.rs`, `no_such.rs` | x |\n\n### Next\n";
+    let fake =
+        "### Layout\n\n| path | what |\n|---|---|\n| `engine/src/model/shot.rs`, `no_such.rs` | x |\n\n### Next\n";
     let named = layout_paths(fake);
-    assert_eq!(named, ["engine/src/shot.rs", "engine/src/no_such.rs"]);
+    assert_eq!(named, ["engine/src/model/shot.rs", "engine/src/model/no_such.rs"]);
     assert!(!workspace().join(&named[1]).exists());
     let braces = layout_paths("### Layout\n| `src/{run,plan}_cmd.rs` | x |\n");
     assert_eq!(braces, ["src/run_cmd.rs", "src/plan_cmd.rs"]);

@@ -7,8 +7,8 @@ fn fit_prints_a_table_ii_from_crater_clouds_and_json() {
     let dir = tempfile::tempdir().unwrap();
     let lti = rats_engine::LtiParams::default();
     for (k, duty) in [(1u64, 50.0), (2, 70.0)] {
-        let e = rats_engine::lti::energy_from_duty(duty).unwrap();
-        let pts = rats_engine::fit::synth_crater(&lti, e, [0.1, -0.1], 1.1, 0.04, 0.02, k);
+        let e = rats_engine::model::lti::energy_from_duty(duty).unwrap();
+        let pts = rats_engine::see::fit::synth_crater(&lti, e, [0.1, -0.1], 1.1, 0.04, 0.02, k);
         let csv: String = std::iter::once("x,y,z\n".to_string())
             .chain(pts.iter().map(|p| format!("{},{},{}\n", p[0], p[1], p[2])))
             .collect();
@@ -92,8 +92,8 @@ fn calibrate_laser_and_spacing_write_rig_toml_and_keep_other_sections() {
 
 #[test]
 fn scan_extract_turns_saved_bscans_into_a_surface() {
-    use rats_engine::heightfield::{Grid, Heightfield};
-    use rats_engine::oct::{ScannerParams, SimScanner};
+    use rats_engine::model::heightfield::{Grid, Heightfield};
+    use rats_engine::see::oct::{ScannerParams, SimScanner};
     let dir = tempfile::tempdir().unwrap();
     let g = Grid::centered(20, 16, 0.1, [0.0, 0.0]);
     let tilt = Heightfield::from_fn(g, |x, _| (0.05 * x - 0.1) as f32);
@@ -118,9 +118,9 @@ fn scan_extract_turns_saved_bscans_into_a_surface() {
 
 #[test]
 fn scan_extract_bounds_a_thin_structures_flanks_by_its_shadow_unless_told_not_to() {
-    use rats_engine::heightfield::{Grid, Heightfield};
-    use rats_engine::oct::{ScannerParams, SimScanner};
-    use rats_engine::scene::Structure;
+    use rats_engine::model::heightfield::{Grid, Heightfield};
+    use rats_engine::model::scene::Structure;
+    use rats_engine::see::oct::{ScannerParams, SimScanner};
     let dir = tempfile::tempdir().unwrap();
     let g = Grid::centered(30, 30, 0.1, [0.0, 0.0]);
     let flat = Heightfield::from_fn(g, |_, _| 0.0);
@@ -199,11 +199,11 @@ fn calibrate_hand_eye_recovers_the_transform_from_poses_json() {
 
 #[test]
 fn fit_reads_a_crater_from_an_oct_volume() {
-    use rats_engine::heightfield::{Grid, Heightfield};
-    use rats_engine::oct::{ScannerParams, SimScanner};
+    use rats_engine::model::heightfield::{Grid, Heightfield};
+    use rats_engine::see::oct::{ScannerParams, SimScanner};
     let dir = tempfile::tempdir().unwrap();
     let lti = rats_engine::LtiParams::default();
-    let e = rats_engine::lti::energy_from_duty(50.0).unwrap();
+    let e = rats_engine::model::lti::energy_from_duty(50.0).unwrap();
     // The crater on a fine grid (20 µm) so the rendered walls are the model's.
     let fine = Grid::centered(131, 131, 0.02, [0.0, 0.0]);
     let crater = Heightfield::from_fn(fine, |x, y| -lti.depth_mm(x.hypot(y), e) as f32);

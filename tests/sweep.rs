@@ -8,7 +8,7 @@ fn results_without_timing(dir: &Path) -> Vec<String> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let keep: Vec<usize> = (0..header.len())
-        .filter(|&i| !rats_engine::sweep::TIMING_COLUMNS.contains(&header[i]))
+        .filter(|&i| !rats_engine::study::sweep::TIMING_COLUMNS.contains(&header[i]))
         .collect();
     std::iter::once(lines.clone().count().to_string())
         .chain(text.lines().map(|l| {

@@ -1,14 +1,14 @@
 //! Criterion benches of the CPU kernel twins (`evaluate_shot`, `apply_shot`), one tree
 //! round and a whole planner tree, on the problem of `rats bench`
-//! ([`rats_engine::bench::BatchBench`]), and one constrained robust tree on the scenes with
-//! a structure ([`rats_engine::bench::RobustTreeBench`]). Results and ratios: README, "Performance".
+//! ([`rats_engine::study::bench::BatchBench`]), and one constrained robust tree on the scenes with
+//! a structure ([`rats_engine::study::bench::RobustTreeBench`]). Results and ratios: README, "Performance".
 //! `cargo bench -p rats-engine --bench kernels`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use rats_engine::bench::{BatchBench, RobustTreeBench};
-use rats_engine::kernels::{apply_shot, evaluate_shot, Robustness};
-use rats_engine::planner::{CpuEvaluator, Evaluator, Planner};
-use rats_engine::tree::{grow_tree_cpu_from, initial_state};
+use rats_engine::model::kernels::{apply_shot, evaluate_shot, Robustness};
+use rats_engine::plan::tree::{grow_tree_cpu_from, initial_state};
+use rats_engine::plan::{CpuEvaluator, Evaluator, Planner};
+use rats_engine::study::bench::{BatchBench, RobustTreeBench};
 
 fn bench(c: &mut Criterion) {
     let b = BatchBench::new().expect("the embedded square_well builds");
@@ -72,7 +72,7 @@ fn bench(c: &mut Criterion) {
     group.finish();
     // The same batches on the GPU backend, when an adapter exists (lavapipe counts: its
     // figures are correctness evidence, not GPU performance).
-    match rats_engine::gpu::GpuEvaluator::new(rats_engine::gpu::AdapterKind::Any) {
+    match rats_engine::plan::gpu::GpuEvaluator::new(rats_engine::plan::gpu::AdapterKind::Any) {
         Ok(gpu) => {
             eprintln!("gpu_batch on {}", gpu.adapter());
             let mut group = c.benchmark_group("gpu_batch");

@@ -6,7 +6,7 @@
 //! Case counts are set here (CI runs them as they are); `PROPTEST_CASES` overrides them all.
 //! The mutation strategy ([`mutated`]) is `rats-testkit`'s, shared with `rats-hardware`.
 
-use crate::npy::{self, Expect};
+use crate::input::npy::{self, Expect};
 use crate::scenario::{Scenario, BUILTIN};
 use proptest::prelude::*;
 use rats_testkit::{config, mutated};
@@ -175,8 +175,8 @@ proptest! {
         // A table header may appear twice (`[grid]` after the line's own): an error, fine.
         if let Ok(s) = Scenario::from_toml(&text, "s.toml", ".".into()) {
             let p = &s.file.planner;
-            prop_assert!(p.nodes * p.stall_growth.max(1) <= crate::planner::MAX_TREE_NODES);
-            prop_assert!(p.batch <= crate::planner::MAX_BATCH && p.tilt_steps <= crate::planner::MAX_TILT_STEPS);
+            prop_assert!(p.nodes * p.stall_growth.max(1) <= crate::plan::MAX_TREE_NODES);
+            prop_assert!(p.batch <= crate::plan::MAX_BATCH && p.tilt_steps <= crate::plan::MAX_TILT_STEPS);
             prop_assert!(s.grid().len() <= 4096 * 4096);
         }
     }

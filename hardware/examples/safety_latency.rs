@@ -14,8 +14,8 @@
 //!    `stop` from another connection to be answered, the output off.
 //! 4. 16 idle clients connected: the same for a fresh connection's `stop`.
 
+use rats_engine::model::shot::Shot;
 use rats_engine::scenario::Scenario;
-use rats_engine::shot::Shot;
 use rats_hardware::executor::Options;
 use rats_hardware::plan::Plan;
 use rats_hardware::sessions::{connect_sim, execute_plan, start_sim, PlanJob, Session};

@@ -1,4 +1,4 @@
-//! B-scans through the engine's OCT module (`rats_engine::oct`): the simulated scanner
+//! B-scans through the engine's OCT module (`rats_engine::see::oct`): the simulated scanner
 //! renders a volume in the OCT frame, the vendor-style B-scan folder is written and read
 //! back, and the extracted surface is carried from the OCT frame into the tissue frame.
 //!
@@ -7,13 +7,13 @@
 
 use crate::error::{HwError, Result};
 use glam::DAffine3;
-use rats_engine::heightfield::{Grid, Heightfield};
-use rats_engine::oct::{
+use rats_engine::closed_loop::world::{OctScan, Scan};
+use rats_engine::model::heightfield::{Grid, Heightfield};
+use rats_engine::model::scene::Structure;
+use rats_engine::see::geometry::OctSpacing;
+use rats_engine::see::oct::{
     extract_surface_with, field_in_tissue, ExtractParams, LoadOptions, Resample, ScannerParams, SimScanner, Volume,
 };
-use rats_engine::geometry::OctSpacing;
-use rats_engine::scene::Structure;
-use rats_engine::world::{OctScan, Scan};
 use std::path::Path;
 
 /// The lateral grid of a volume's A-scans in the OCT frame (spacing: the finer of the
@@ -81,7 +81,7 @@ pub fn load(dir: &Path, spacing: OctSpacing) -> Result<Volume> {
 /// A scan as the closed loop takes it: the surface of `vol` (OCT frame) on the tissue
 /// grid, and the volume with its extraction for segmentation. The surface is extracted on
 /// the A-scan grid, then carried into the tissue frame through `oct_from_tissue`
-/// ([`rats_engine::oct::field_in_tissue`]); cells outside the scanned field are errors (a
+/// ([`rats_engine::see::oct::field_in_tissue`]); cells outside the scanned field are errors (a
 /// scan with holes must not be planned on silently).
 pub fn scan_in_tissue(vol: Volume, oct_from_tissue: &DAffine3, grid: &Grid, p: &ExtractParams) -> Result<Scan> {
     let og = oct_grid(vol.nx, vol.ny, &vol.spacing);

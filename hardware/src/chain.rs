@@ -12,8 +12,8 @@
 
 use crate::error::{HwError, Result};
 use crate::kinematics;
-use glam::{DAffine3, DMat3, DQuat, DVec3};
 use crate::rig_config::RigConfig;
+use glam::{DAffine3, DMat3, DQuat, DVec3};
 
 /// A UR pose `[x, y, z (m), rx, ry, rz (rotation vector, rad)]` → affine in **mm**.
 pub fn ur_pose_to_affine_mm(p: &[f64; 6]) -> DAffine3 {
@@ -120,7 +120,7 @@ impl Chain {
     /// `base_from_ee` (mm) that puts the focal point at `aim_mm` (tissue frame) with the
     /// beam along the direction of tilts `(tilt_x, tilt_y)`.
     pub fn ee_for_shot(&self, aim_mm: [f64; 3], tilt_x_rad: f64, tilt_y_rad: f64) -> DAffine3 {
-        let v = rats_engine::lti::beam_direction(tilt_x_rad as f32, tilt_y_rad as f32);
+        let v = rats_engine::model::lti::beam_direction(tilt_x_rad as f32, tilt_y_rad as f32);
         // In f64 for the pose (the f32 helper fixes the convention; recompute exactly).
         let (sx, cx) = tilt_x_rad.sin_cos();
         let (sy, cy) = tilt_y_rad.sin_cos();
@@ -225,7 +225,7 @@ impl Chain {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rats_engine::geometry::Transform;
+    use rats_engine::see::geometry::Transform;
 
     fn rig() -> RigConfig {
         let mut r = RigConfig::default();
@@ -252,7 +252,7 @@ mod tests {
             let ee = c.ee_for_shot(aim, tx, ty);
             let (o, d) = c.beam_in_tissue(&ee);
             assert!((o - DVec3::from_array(aim)).length() < 1e-9, "{o:?}");
-            let v = rats_engine::lti::beam_direction(tx as f32, ty as f32);
+            let v = rats_engine::model::lti::beam_direction(tx as f32, ty as f32);
             assert!((d - DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64)).length() < 1e-6);
             let t = c.check(&ee, &c.scan_q, "shot").unwrap();
             let back = ur_pose_to_affine_mm(&t.ur_pose);

@@ -18,8 +18,8 @@
 
 use base64::Engine as _;
 use glam::{DAffine3, DQuat, DVec3};
-use rats_engine::heightfield::Heightfield;
-use rats_engine::shot::Shot;
+use rats_engine::model::heightfield::Heightfield;
+use rats_engine::model::shot::Shot;
 use serde_json::{json, Value};
 
 /// The Foxglove channels: `(topic, schema name)`.
@@ -384,7 +384,7 @@ pub fn log_of_event(t_ns: u64, event: &Value) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rats_engine::heightfield::Grid;
+    use rats_engine::model::heightfield::Grid;
 
     #[test]
     fn every_channel_has_a_schema_whose_title_is_its_name_and_every_field_required() {

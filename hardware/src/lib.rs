@@ -32,9 +32,9 @@ pub mod log;
 pub mod lumedica_proto;
 pub mod mcap_read;
 pub mod plan;
-pub mod rig_config;
 #[cfg(test)]
 mod proptests;
+pub mod rig_config;
 pub mod rtde;
 pub mod sessions;
 pub mod sim;

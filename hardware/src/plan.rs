@@ -13,22 +13,22 @@
 //! }
 //! ```
 //!
-//! Shots ([`rats_engine::shot::Shot`]) are in the planner's tissue frame (SPEC §1): the aim point on the surface, the
+//! Shots ([`rats_engine::model::shot::Shot`]) are in the planner's tissue frame (SPEC §1): the aim point on the surface, the
 //! tilts of SPEC §2 and the duty cycle of Table I. `scenario` and `seed` (optional) name
 //! the scene a simulated rig builds; `bounds_mm` (optional, `[xmin, ymin, xmax, ymax]`)
 //! is the lateral field the shots must stay inside. Every shot is checked when the file
 //! is read, before anything moves: finite numbers, `duty_pct` in [0, 100], the total
 //! tilt `acos(cos tx · cos ty)` ([`Shot::tilt_rad`]) within
-//! [`rats_engine::shot::TILT_MAX_RAD`] (SPEC §2's 10°, not 10° per axis), `|z_mm|` ≤ 50
+//! [`rats_engine::model::shot::TILT_MAX_RAD`] (SPEC §2's 10°, not 10° per axis), `|z_mm|` ≤ 50
 //! and x, y inside `bounds_mm` ([`check_shot`], which the executor also applies to the
 //! closed loop's shots).
 
 use crate::error::{HwError, Result};
-use rats_engine::shot::Shot;
+use rats_engine::model::shot::Shot;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-use rats_engine::shot::TILT_MAX_RAD;
+use rats_engine::model::shot::TILT_MAX_RAD;
 
 /// Most shots a plan may hold: 100 000, the most a run may fire (`run.max_shots`). A plan
 /// is executed shot by shot at seconds a shot; more is a mistaken or hostile file.
@@ -91,7 +91,7 @@ pub enum Planned {
     /// plan open-loop needs `rats execute --open-loop`.
     Nominal,
     /// The worst-case constraint against the plant (`[constraint] plant_allowance`,
-    /// `rats_engine::allowance::worst_case_constraint`), as the closed loop plans.
+    /// `rats_engine::plan::allowance::worst_case_constraint`), as the closed loop plans.
     PlantAllowance,
 }
 

@@ -17,7 +17,7 @@ use crate::rtde::{self, Codec, Packet, Recipe, Side};
 use crate::urscript::Script;
 use proptest::prelude::*;
 use proptest::sample::Index;
-use rats_engine::shot::Shot;
+use rats_engine::model::shot::Shot;
 use rats_testkit::{config, mutated};
 use std::sync::OnceLock;
 

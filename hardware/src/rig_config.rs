@@ -19,7 +19,7 @@ use std::path::Path;
 use glam::DAffine3;
 use serde::{Deserialize, Serialize};
 
-use rats_engine::geometry::{OctSpacing, Transform};
+use rats_engine::see::geometry::{OctSpacing, Transform};
 use rats_engine::{EngineError, Result};
 
 /// The `[calibration]` section: what `rats calibrate` measures.
@@ -209,7 +209,7 @@ pub struct OctConfig {
     /// Axial pixels per A-scan (the simulated scanner's).
     pub depth_px: usize,
     /// Surface extraction: lateral box-filter half-width (A-scans), as
-    /// `rats_engine::oct::ExtractParams::lateral_smooth`.
+    /// `rats_engine::see::oct::ExtractParams::lateral_smooth`.
     pub extract_lateral_smooth: usize,
     /// Surface extraction: lateral median half-width (A-scans).
     pub extract_median_radius: usize,

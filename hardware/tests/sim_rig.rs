@@ -1,13 +1,13 @@
 //! End-to-end tests of the executor against the simulated devices, through real
 //! sockets and a pty: the happy path, every fault path, resume and dry run.
 
-use rats_hardware::rig_config::RigConfig;
+use rats_engine::model::scene::Scene;
+use rats_engine::model::shot::Shot;
 use rats_engine::scenario::Scenario;
-use rats_engine::scene::Scene;
-use rats_engine::shot::Shot;
 use rats_hardware::executor::Options;
 use rats_hardware::log::read_log;
 use rats_hardware::plan::Plan;
+use rats_hardware::rig_config::RigConfig;
 use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim, PlanJob, Session};
 use rats_hardware::sim::{Faults, SimRig};
 use std::collections::BTreeSet;
@@ -84,7 +84,7 @@ fn opts_exec() -> Options {
 fn job<'a>(
     p: &'a Plan,
     fired: &'a BTreeSet<usize>,
-    final_scan: Option<&'a rats_engine::heightfield::Grid>,
+    final_scan: Option<&'a rats_engine::model::heightfield::Grid>,
 ) -> PlanJob<'a> {
     PlanJob {
         plan: p,
@@ -600,9 +600,9 @@ fn dry_run_moves_nothing_and_fires_nothing() {
 /// crater profile changed which shots the tree found).
 #[test]
 fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
+    use rats_engine::closed_loop::metrics::Metrics;
     use rats_engine::closed_loop::{self, RunOptions};
-    use rats_engine::metrics::Metrics;
-    use rats_engine::planner::CpuEvaluator;
+    use rats_engine::plan::CpuEvaluator;
     use rats_engine::scenario::Mode;
     let sc = scenario();
     let opts = |seed| RunOptions::simulation(Mode::Feedback, false, seed);
@@ -639,7 +639,7 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
             .unwrap();
         assert!(r.metrics_from_truth, "the simulated rig's truth gives the metrics");
         assert_eq!(seen, r.shots.len(), "progress reported every shot");
-        let truth = rats_engine::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
+        let truth = rats_engine::closed_loop::metrics::compute(&scene, &sim.state().plant.surface.z_mm);
         assert_eq!(r.metrics, truth);
         assert!(!r.shots.is_empty() && r.rescans > 0);
         assert_eq!(sim.state().interlock_violations, 0);

@@ -6,11 +6,11 @@ use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
-use rats_engine::backend::BackendChoice;
-use rats_engine::heightfield::Grid;
-use rats_engine::lti::Laser;
+use rats_engine::model::heightfield::Grid;
+use rats_engine::model::lti::Laser;
+use rats_engine::model::shot::Shot;
+use rats_engine::plan::backend::BackendChoice;
 use rats_engine::scenario::{Mode, Override};
-use rats_engine::shot::Shot;
 use serde_json::{json, Value};
 
 /// A JSON value as the Python object `json.loads` would give.

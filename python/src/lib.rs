@@ -20,12 +20,12 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyKeyError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
-use rats_engine::backend::Backend;
 use rats_engine::closed_loop::{self, RunOptions};
-use rats_engine::lti::LtiParams;
-use rats_engine::planner::{self, Planner};
+use rats_engine::model::lti::LtiParams;
+use rats_engine::plan::backend::Backend;
+use rats_engine::plan::{self as planner, Planner};
 use rats_engine::scenario::{Override, Scenario, ScenarioSource};
-use rats_engine::{fit, metrics, EngineError};
+use rats_engine::{closed_loop::metrics, see::fit, EngineError};
 use serde_json::{json, Value};
 use std::path::PathBuf;
 
@@ -55,8 +55,8 @@ impl From<EngineError> for Failure {
     }
 }
 
-impl From<rats_engine::gpu::GpuError> for Failure {
-    fn from(e: rats_engine::gpu::GpuError) -> Self {
+impl From<rats_engine::plan::gpu::GpuError> for Failure {
+    fn from(e: rats_engine::plan::gpu::GpuError) -> Self {
         Failure::Other(format!("backend: {e}"))
     }
 }

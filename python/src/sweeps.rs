@@ -5,9 +5,9 @@ use crate::convert::{backend_choice, to_py};
 use crate::{engine_err, failure, Failure};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
-use rats_engine::backend::Backend;
-use rats_engine::sweep::{self, Sweep};
-use rats_engine::{report, sweep_plot};
+use rats_engine::plan::backend::Backend;
+use rats_engine::study::sweep::{self, Sweep};
+use rats_engine::{study::report, study::sweep_plot};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 

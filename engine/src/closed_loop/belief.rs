@@ -13,11 +13,11 @@
 //! cut; the model does not).
 
 use super::config::LoopConfig;
-use crate::frame;
-use crate::heightfield::Heightfield;
-use crate::kernels::{self, GridInfo, KernelShot, Model};
-use crate::selfcal::SelfCal;
-use crate::world::Scan;
+use crate::closed_loop::selfcal::SelfCal;
+use crate::closed_loop::world::Scan;
+use crate::model::heightfield::Heightfield;
+use crate::model::kernels::{self, GridInfo, KernelShot, Model};
+use crate::see::frame;
 
 /// The belief and the scan it rests on.
 #[derive(Clone, Debug)]
@@ -125,8 +125,8 @@ fn trust_model_where_blind(belief: &mut [f32], predicted: &[f32], blind: &[f32])
 mod tests {
     use super::*;
     use crate::closed_loop::RunOptions;
+    use crate::model::shot::Shot;
     use crate::scenario::{test_scenario, Mode};
-    use crate::shot::Shot;
 
     fn setup() -> (LoopConfig, SelfCal, Heightfield) {
         let sc = test_scenario("");

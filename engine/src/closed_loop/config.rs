@@ -1,16 +1,16 @@
 //! The loop's configuration: every scenario field and option the loop reads, read once.
 
 use super::RunOptions;
-use crate::heightfield::Grid;
-use crate::kernels::Robustness;
-use crate::lti::Laser;
-use crate::oct::SegmentParams;
-use crate::planner::PlannerParams;
-use crate::rig_model::RigModel;
+use crate::closed_loop::selfcal::SelfCal;
+use crate::model::heightfield::Grid;
+use crate::model::kernels::Robustness;
+use crate::model::lti::Laser;
+use crate::model::rig_model::RigModel;
+use crate::plan::uncertainty::{self, RigEstimate};
+use crate::plan::PlannerParams;
 use crate::rng::derive_seed;
 use crate::scenario::{Mode, Scenario};
-use crate::selfcal::SelfCal;
-use crate::uncertainty::{self, RigEstimate};
+use crate::see::oct::SegmentParams;
 
 /// What one run of the loop does, decided before its first scan.
 #[derive(Clone, Debug)]
@@ -142,7 +142,11 @@ impl LoopConfig {
     /// What the planner plans with now on `plan_scene`: the rig estimate, the laser as the
     /// planner models it (the estimate folded in where the loop calibrates itself), and the
     /// spread of the robust samples.
-    pub fn knowledge(&self, cal: &SelfCal, plan_scene: &crate::scene::Scene) -> (RigEstimate, Laser, Robustness) {
+    pub fn knowledge(
+        &self,
+        cal: &SelfCal,
+        plan_scene: &crate::model::scene::Scene,
+    ) -> (RigEstimate, Laser, Robustness) {
         let est = self.estimate(cal);
         // The planner's fit has no incidence: where much of a step's cut lies on slopes it
         // reads their loss as a weak laser (0.69 against a delivered 0.98–1.03 and a true

@@ -13,14 +13,14 @@
 
 use super::belief::Belief;
 use super::config::LoopConfig;
-use crate::allowance::worst_case_constraint;
+use crate::closed_loop::selfcal::SelfCal;
+use crate::closed_loop::world::{LoopEvent, Scan};
 use crate::error::Result;
-use crate::frame;
-use crate::heightfield::Heightfield;
+use crate::model::heightfield::Heightfield;
+use crate::model::scene::Scene;
+use crate::plan::allowance::worst_case_constraint;
 use crate::scenario::Scenario;
-use crate::scene::Scene;
-use crate::selfcal::SelfCal;
-use crate::world::{LoopEvent, Scan};
+use crate::see::frame;
 
 /// One later scan's segmented constraint, in that scan's frame.
 #[derive(Clone, Debug)]
@@ -163,7 +163,7 @@ mod tests {
     use crate::closed_loop::RunOptions;
     use crate::scenario::{test_scenario, Mode};
 
-    fn cfg(sc: &Scenario, grid: crate::heightfield::Grid) -> LoopConfig {
+    fn cfg(sc: &Scenario, grid: crate::model::heightfield::Grid) -> LoopConfig {
         let opts = RunOptions {
             mode: Mode::Feedback,
             ideal: true,

@@ -5,10 +5,10 @@
 //! are the exception.
 
 use super::{simulate, RunOptions};
-use crate::planner::CpuEvaluator;
+use crate::model::shot::Shot;
+use crate::plan::CpuEvaluator;
 use crate::plant::PlantParams;
 use crate::scenario::{test_scenario, Mode, Scenario};
-use crate::shot::Shot;
 
 /// Every `[plant]` field with a changed value (valid, and different from the default).
 /// [`every_plant_field_is_in_the_table`] keeps it complete.

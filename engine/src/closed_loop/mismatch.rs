@@ -14,8 +14,8 @@
 //! lowest of the samples' surfaces. A cell is *beyond* it when the rescan's belief lies
 //! more than [`TOLERANCE_SD`] scan-noise sd plus [`TOLERANCE_MM`] below it.
 
-use crate::heightfield::Heightfield;
-use crate::kernels::{self, GridInfo, KernelShot, Model, Robustness};
+use crate::model::heightfield::Heightfield;
+use crate::model::kernels::{self, GridInfo, KernelShot, Model, Robustness};
 
 /// Scan-noise sd the rescan may read below the envelope before a cell counts as beyond.
 pub const TOLERANCE_SD: f64 = 4.0;
@@ -103,7 +103,7 @@ pub fn check_step(
 
 /// The draws' key of the run's shot `index`.
 fn key(index: u32) -> u32 {
-    crate::hash_rng::hash_u32(index.wrapping_mul(0x9E37_79B9) ^ 0x5bd1_e995)
+    crate::model::hash_rng::hash_u32(index.wrapping_mul(0x9E37_79B9) ^ 0x5bd1_e995)
 }
 
 fn min_max(z: &[f32]) -> (f32, f32) {
@@ -114,8 +114,8 @@ fn min_max(z: &[f32]) -> (f32, f32) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::heightfield::Grid;
-    use crate::lti::LtiParams;
+    use crate::model::heightfield::Grid;
+    use crate::model::lti::LtiParams;
 
     fn step(energy_j: f32, robust: Robustness) -> (Heightfield, Vec<PlannedShot>) {
         let g = Grid::centered(41, 41, 0.1, [0.0, 0.0]);

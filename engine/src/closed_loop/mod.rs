@@ -10,7 +10,7 @@
 //!   segmenting that scan; otherwise the scene's objective and constraint are used. With
 //!   `[constraint] plant_allowance` (unset: on unless a simulated loop learns the rig —
 //!   feedback, self-calibration and robust samples; always off with an ideal plant) the
-//!   planner respects [`crate::allowance::worst_case_constraint`] instead, recomputed from
+//!   planner respects [`crate::plan::allowance::worst_case_constraint`] instead, recomputed from
 //!   every new scan.
 //! - **The belief** ([`belief::Belief`]): the latest scan, cut by the model's prediction
 //!   of every shot since, and a lower bound of the true surface.
@@ -24,34 +24,39 @@
 //!
 //! Parts: [`config`] (every setting the loop reads, read once), [`frame`] (objective,
 //! ROI, constraints), [`belief`], [`stats`] (planning counts), [`result`] (the run's
-//! result and `metrics.json`).
+//! result and `metrics.json`), [`metrics`] (SPEC §5's resection metrics), [`selfcal`]
+//! (learning the rig from rescans), and what the loop acts on: [`world::World`], with
+//! [`plant_world::PlantWorld`] the simulated one.
 
 pub mod belief;
 pub mod config;
 pub mod frame;
 #[cfg(test)]
 mod leak_tests;
+pub mod metrics;
 pub mod mismatch;
+pub mod plant_world;
 pub mod result;
+pub mod selfcal;
 pub mod stats;
+pub mod world;
 
 pub use result::{HistoryRow, RunResult, METRICS_SCHEMA};
 
+use crate::closed_loop::plant_world::PlantWorld;
+use crate::closed_loop::selfcal::SelfCal;
+use crate::closed_loop::world::{LoopEvent, Scan, World};
 use crate::error::Result;
-use crate::heightfield::Heightfield;
-use crate::kernels::{GridInfo, KernelShot, Model, Robustness};
-use crate::lti::Laser;
-use crate::metrics;
-use crate::planner::{Evaluator, Plan, Planner};
+use crate::model::heightfield::Heightfield;
+use crate::model::kernels::{GridInfo, KernelShot, Model, Robustness};
+use crate::model::lti::Laser;
+use crate::model::rig_model::RigModel;
+use crate::model::scene::Scene;
+use crate::model::shot::Shot;
+use crate::plan::uncertainty;
+use crate::plan::{Evaluator, Plan, Planner};
 use crate::plant::{Delivery, PlantParams};
-use crate::plant_world::PlantWorld;
-use crate::rig_model::RigModel;
 use crate::scenario::{Mode, Scenario};
-use crate::scene::Scene;
-use crate::selfcal::SelfCal;
-use crate::shot::Shot;
-use crate::uncertainty;
-use crate::world::{LoopEvent, Scan, World};
 use belief::Belief;
 use config::LoopConfig;
 use frame::PlanningFrame;
@@ -437,7 +442,7 @@ impl State {
         scene: &Scene,
         stop_reason: StopReason,
         final_surface: Option<Heightfield>,
-        rig_truth: Option<crate::world::RigTruth>,
+        rig_truth: Option<crate::closed_loop::world::RigTruth>,
         t0: Instant,
     ) -> RunResult {
         let estimate = cfg.estimate(&self.cal);
@@ -502,7 +507,7 @@ fn history_row(scene: &Scene, n: usize, truth: Option<&Heightfield>, belief: &[f
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planner::CpuEvaluator;
+    use crate::plan::CpuEvaluator;
     use crate::scenario::test_scenario;
 
     fn quiet_run(sc: &Scenario, scene: &Scene, mode: Mode, ideal: bool, seed: u64) -> RunResult {
@@ -754,7 +759,7 @@ mod tests {
 
     impl World for Counting {
         type Error = crate::EngineError;
-        fn scan(&mut self, grid: &crate::heightfield::Grid) -> Result<crate::world::Scan> {
+        fn scan(&mut self, grid: &crate::model::heightfield::Grid) -> Result<crate::closed_loop::world::Scan> {
             self.scans += 1;
             self.inner.scan(grid)
         }

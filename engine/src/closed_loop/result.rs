@@ -2,15 +2,15 @@
 //! `engine/schema/metrics.schema.json` (a test checks that the two agree).
 
 use super::StopReason;
-use crate::heightfield::Heightfield;
-use crate::metrics::Metrics;
+use crate::closed_loop::metrics::Metrics;
+use crate::closed_loop::selfcal::StepFit;
+use crate::closed_loop::world::RigTruth;
+use crate::model::heightfield::Heightfield;
+use crate::model::scene::Scene;
+use crate::model::shot::Shot;
+use crate::plan::uncertainty::RigEstimate;
 use crate::plant::Delivery;
 use crate::scenario::Mode;
-use crate::scene::Scene;
-use crate::selfcal::StepFit;
-use crate::shot::Shot;
-use crate::uncertainty::RigEstimate;
-use crate::world::RigTruth;
 use serde::Serialize;
 
 /// The JSON Schema of `metrics.json` (draft 2020-12).
@@ -92,7 +92,7 @@ pub struct RunResult {
     /// The clearance margin the constraint adds to a structure's top (mm).
     pub clearance_margin_mm: f64,
     /// The planning constraint's height above the true one where it is smallest (mm;
-    /// [`crate::metrics::constraint_gap`]); `None` where they share no cell.
+    /// [`crate::closed_loop::metrics::constraint_gap`]); `None` where they share no cell.
     pub plan_constraint_gap_mm: Option<f64>,
     /// Cells with a true constraint where the planner had none.
     pub plan_constraint_uncovered: usize,
@@ -114,7 +114,7 @@ impl RunResult {
         seed: u64,
         ideal: bool,
         backend: &str,
-        grid: &crate::heightfield::Grid,
+        grid: &crate::model::heightfield::Grid,
     ) -> serde_json::Value {
         let m = &self.metrics;
         serde_json::json!({
@@ -174,7 +174,7 @@ impl RunResult {
 mod tests {
     use super::*;
     use crate::closed_loop::{simulate, RunOptions};
-    use crate::planner::CpuEvaluator;
+    use crate::plan::CpuEvaluator;
     use crate::scenario::test_scenario;
 
     /// The fields the CLI adds to the object (`adapter`; with `--rig`, `rig` and `log`).

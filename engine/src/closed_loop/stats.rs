@@ -1,7 +1,7 @@
 //! What planning cost over a run: trees, rescans, evaluations, time, and how long each
 //! replan kept the rig waiting.
 
-use crate::planner::Plan;
+use crate::plan::Plan;
 use serde::Serialize;
 
 /// The loop's counts, summed over its trees.

@@ -39,7 +39,7 @@
 //! checks all of it.
 
 use super::params::{CraterFamily, CraterRadiusLaw};
-use crate::lti::LtiParams;
+use crate::model::lti::LtiParams;
 
 /// One shot's crater: the family and its (per-shot drawn) parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -36,7 +36,7 @@
 
 use super::crater::CraterShape;
 use super::params::IncidenceLaw;
-use crate::heightfield::Heightfield;
+use crate::model::heightfield::Heightfield;
 
 /// One shot as it reaches the tissue.
 #[derive(Clone, Copy, Debug)]

@@ -1,11 +1,11 @@
 //! The plant's random numbers, as common random numbers: every draw is keyed by
-//! `(seed, stream, index)` with the counter-based hash of [`crate::hash_rng`] — the shot's
+//! `(seed, stream, index)` with the counter-based hash of [`crate::model::hash_rng`] — the shot's
 //! index for per-shot draws, the scan's index for per-scan draws, 0 for the session's —
 //! never taken from a sequential stream. Two runs on one seed (feedforward and feedback)
 //! therefore see the same energy noise, crater spread and pointing jitter at shot `k`, and
 //! the same scan noise at scan `j`, however many scans or shots came between.
 
-use crate::hash_rng;
+use crate::model::hash_rng;
 
 /// What a draw is for; each purpose has its own stream.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -56,9 +56,9 @@ mod params;
 pub use params::{Bias, CraterFamily, CraterRadiusLaw, IncidenceLaw, PlantParams};
 
 use crate::error::Result;
-use crate::heightfield::Heightfield;
-use crate::lti::{Laser, LtiParams};
-use crate::shot::Shot;
+use crate::model::heightfield::Heightfield;
+use crate::model::lti::{Laser, LtiParams};
+use crate::model::shot::Shot;
 use crater::CraterShape;
 use cut::{Beam, CutEffects};
 use draws::{Draws, Stream};
@@ -286,7 +286,7 @@ impl Plant {
         } else {
             1.0
         };
-        let dir = crate::lti::beam_direction(shot.tilt_x_rad as f32, shot.tilt_y_rad as f32);
+        let dir = crate::model::lti::beam_direction(shot.tilt_x_rad as f32, shot.tilt_y_rad as f32);
         let beam = Beam {
             aim_mm: [x, y, shot.z_mm],
             dir: [dir[0] as f64, dir[1] as f64, dir[2] as f64],

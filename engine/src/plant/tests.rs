@@ -1,7 +1,7 @@
 use super::*;
-use crate::heightfield::Grid;
-use crate::kernels::{self, GridInfo, KernelShot, Model};
-use crate::lti::LtiParams;
+use crate::model::heightfield::Grid;
+use crate::model::kernels::{self, GridInfo, KernelShot, Model};
+use crate::model::lti::LtiParams;
 
 fn laser() -> Laser {
     Laser {
@@ -459,7 +459,7 @@ fn scan_adds_speckle_of_the_set_size_and_shifts_the_surface() {
 fn incidence_does_not_drill_one_cell_pits() {
     use rand::Rng as _;
     let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
-    let z0 = crate::scene::uneven_surface(g, 0.05, 1.0, &mut crate::rng::rng_for(3, "s", 0));
+    let z0 = crate::model::scene::uneven_surface(g, 0.05, 1.0, &mut crate::rng::rng_for(3, "s", 0));
     // The deepest drop of a cell below all eight of its neighbours (mm).
     let deepest_pit = |f: &Heightfield| {
         let mut worst = 0.0f32;
@@ -536,7 +536,8 @@ fn fitted_p_fixed(base: PlantParams) -> Vec<(f64, f64, f64)> {
                 .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
                 .collect();
             let e = laser().energy_from_duty(duty).unwrap();
-            let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Fixed(12.72661), "plant").unwrap();
+            let f =
+                crate::see::fit::fit_crater(&pts, e, 1.939, crate::see::fit::PMode::Fixed(12.72661), "plant").unwrap();
             (duty, f.a_mm_per_j, f.sigma_mm)
         })
         .collect()
@@ -592,7 +593,8 @@ fn fits_with_p_fixed_give_table_ii_per_duty_and_20_percent_duty_cuts() {
                     .map(|i| [g.x_mm(i % g.nx), g.y_mm(i / g.nx), plant.surface.z_mm[i] as f64])
                     .collect();
                 let e = laser().energy_from_duty(duty).unwrap();
-                let f = crate::fit::fit_crater(&pts, e, 1.939, crate::fit::PMode::Fixed(12.72661), "plant").unwrap();
+                let f = crate::see::fit::fit_crater(&pts, e, 1.939, crate::see::fit::PMode::Fixed(12.72661), "plant")
+                    .unwrap();
                 a_sum += f.a_mm_per_j / 12.0;
                 s_sum += f.sigma_mm / 12.0;
                 all.0.push(f.a_mm_per_j);

@@ -7,10 +7,10 @@ mod validate;
 pub use spec::*;
 
 use crate::error::{EngineError, Result};
-use crate::heightfield::{Grid, Heightfield};
-use crate::lti::{Laser, LtiParams};
+use crate::model::heightfield::{Grid, Heightfield};
+use crate::model::lti::{Laser, LtiParams};
+use crate::model::scene::{self, Scene, Structure};
 use crate::rng::rng_for;
-use crate::scene::{self, Scene, Structure};
 use parry3d::math::Vector;
 use parry3d::shape::TriMesh;
 use std::path::{Path, PathBuf};
@@ -433,11 +433,11 @@ fn expand_planner_preset(doc: &mut toml::Table) -> std::result::Result<(), (Stri
     let Some(v) = planner.remove("preset") else {
         return Ok(());
     };
-    let known = crate::planner::PRESETS.join(", ");
+    let known = crate::plan::PRESETS.join(", ");
     let name = v
         .as_str()
         .ok_or_else(|| (v.to_string(), format!("must be a string, one of {known}")))?;
-    let params = crate::planner::PlannerParams::preset(name)
+    let params = crate::plan::PlannerParams::preset(name)
         .ok_or_else(|| (format!("{name:?}"), format!("unknown preset; known: {known}")))?;
     let mut merged = toml::Table::try_from(&params).map_err(|e| (name.to_string(), e.to_string()))?;
     merged.extend(std::mem::take(planner));
@@ -477,7 +477,7 @@ pub(crate) fn test_scenario(extra: &str) -> Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planner::PlannerParams;
+    use crate::plan::PlannerParams;
 
     #[test]
     fn the_vessel_mesh_scenario_protects_the_tube_and_nothing_beside_it() {

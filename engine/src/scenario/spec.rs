@@ -1,10 +1,10 @@
 //! The scenario file's schema (TOML): one struct or enum per table, unknown fields
 //! rejected. Every field is documented in `scenarios/README.md`.
 
-use crate::lti::LtiParams;
-use crate::planner::PlannerParams;
+use crate::model::lti::LtiParams;
+use crate::model::rig_model::RigModel;
+use crate::plan::PlannerParams;
 use crate::plant::PlantParams;
-use crate::rig_model::RigModel;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 

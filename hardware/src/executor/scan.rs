@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use rats_engine::heightfield::Grid;
+use rats_engine::model::heightfield::Grid;
 use serde_json::json;
 
 use super::Executor;
@@ -12,7 +12,7 @@ use crate::chain::ur_pose_to_affine_mm;
 use crate::error::{HwError, Result};
 use crate::foxglove;
 use crate::log::now_ns;
-use rats_engine::world::Scan;
+use rats_engine::closed_loop::world::Scan;
 
 impl Executor<'_> {
     /// Moves to the scan pose, captures, saves, loads the B-scans and extracts the surface
@@ -50,7 +50,7 @@ impl Executor<'_> {
         // Where the OCT really was: the settled flange pose through the calibration.
         let base_from_oct = ur_pose_to_affine_mm(&settled.tcp_pose) * self.rig.calibration.ee_from_oct.to_affine();
         let oct_from_tissue = base_from_oct.inverse() * self.chain.base_from_tissue;
-        let ep = rats_engine::oct::ExtractParams {
+        let ep = rats_engine::see::oct::ExtractParams {
             lateral_smooth: o.extract_lateral_smooth,
             median_radius: o.extract_median_radius,
             ..Default::default()

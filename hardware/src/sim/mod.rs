@@ -30,11 +30,11 @@ mod servers;
 pub use servers::{SessionStats, SimOutput, SimPorts, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
 
 use glam::{DAffine3, DVec3};
-use rats_engine::heightfield::Heightfield;
-use rats_engine::oct::Volume;
+use rats_engine::model::heightfield::Heightfield;
+use rats_engine::model::scene::Structure;
+use rats_engine::model::shot::Shot;
 use rats_engine::plant::Plant;
-use rats_engine::scene::Structure;
-use rats_engine::shot::Shot;
+use rats_engine::see::oct::Volume;
 use serde::Serialize;
 use std::time::{Duration, Instant};
 
@@ -456,7 +456,7 @@ impl SimState {
     /// Renders a volume of the measured surface (the plant's scan: speckle, repositioning)
     /// as the OCT sees it from the arm's actual pose (true calibration), with the engine's
     /// simulated scanner, seeded from the world's seed and the capture count.
-    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::geometry::OctSpacing) -> Volume {
+    fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::see::geometry::OctSpacing) -> Volume {
         let measured = self.plant.scan();
         let ee = self.arm_pose();
         let base_from_oct = ee * self.chain.rig.calibration.ee_from_oct.to_affine();

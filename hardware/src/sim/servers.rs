@@ -5,10 +5,10 @@
 use super::{rtde_vars, SimState};
 use crate::laser_proto::Request;
 use crate::lumedica_proto::{Command, Event, LineBuffer};
+use crate::rig_config::RigConfig;
 use crate::rtde::{self, Codec, Packet, Side};
 use crate::urscript::Script;
-use rats_engine::oct::Volume;
-use crate::rig_config::RigConfig;
+use rats_engine::see::oct::Volume;
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::ops::ControlFlow;
@@ -544,7 +544,7 @@ fn lumedica_device(
     w: &Arc<Mutex<SimState>>,
     shutdown: &AtomicBool,
     size: [usize; 3],
-    spacing: rats_engine::geometry::OctSpacing,
+    spacing: rats_engine::see::geometry::OctSpacing,
     save_dir: PathBuf,
 ) {
     use serialport::SerialPort;

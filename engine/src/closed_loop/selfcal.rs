@@ -1,0 +1,776 @@
+//! Self-calibration: the closed loop learns the rig from its own scans.
+//!
+//! After every rescan the loop fits one step: the new scan against the previous one with
+//! the shots fired in between. The model of the step (tissue frame, `T` the true surface):
+//!
+//! - a scan is the truth seen from a displaced probe: `S_k(v) = T(v + d_k)` (the OCT's
+//!   repositioning error `d_k` is new at every scan);
+//! - a shot commanded at `p` lands at `p + o` (`o`: the session's pointing offset) and
+//!   delivers `s` times its nominal energy (window transmission, defocus, power);
+//!
+//! so `S_k(v) = P(v + Δ_k)` where `P` is `S_{k-1}` cut by the shots landing at `p + b_k`
+//! with energy `s E`, `Δ_k = d_k - d_{k-1}` and `b_k = o - d_{k-1}`. Levenberg–Marquardt
+//! (`levenberg-marquardt`) fits `(Δ_k, b_k, ln s)` and gains on the crater model's A,
+//! sigma and P ([`SHAPE_PRIOR_SD`]: A is held) over every cell, with each parameter's
+//! prior as an extra residual (so a flat phantom that cannot separate `Δ` from `b` still
+//! gets a sensible split), two passes with Huber weights (crater shapes vary shot to
+//! shot). The covariance is the inverse of the normal matrix, scaled by the residuals'
+//! reduced χ² when that exceeds 1.
+//!
+//! The steps combine: `D_k = Σ Δ` places every scan relative to the first; `c = b_k +
+//! D_{k-1} = o - d_0` is the same every step (inverse-variance mean). The truth frame is
+//! taken as the mean of the scans' positions (the repositioning error has zero mean), so
+//! `d_0 ≈ -mean(D)`, `o ≈ c - mean(D)` and scan `k` sits at `d_k ≈ D_k - mean(D)`; an error
+//! common to all `D` (a bad first split) cancels. The energy scale is the inverse-variance
+//! mean of the steps' `ln s`.
+//!
+//! Each step is fitted twice. The fit above uses the planner's model, so its `s` is the
+//! scale that model predicts its cuts with (the planner uses it). The second carries the
+//! incidence — a surface element on a slope receives the beam's energy times `|v · n|` and
+//! recedes along its normal (`apply_with_incidence`, the law of SPEC §3 and of the plant's
+//! `cut`) — which the planner's kernels do not: where much
+//! of the cut lies on slopes (a well's walls, the cusps between craters) the first reads
+//! the loss as a weak laser, the second gives the delivered energy (`delivered_*`).
+
+use crate::model::heightfield::{bilinear, Heightfield};
+use crate::model::kernels::{self, GridInfo, KernelShot, Model};
+use crate::model::lti::Laser;
+use crate::model::rig_model::RigModel;
+use crate::model::shot::Shot;
+use crate::plan::uncertainty::RigEstimate;
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{storage::Owned, DVector, Dyn, U8};
+
+/// Parameters of a step: `(Δx, Δy, bx, by, ln s, ln kA, ln kσ, ln kP)`.
+const NP: usize = 8;
+type Params = nalgebra::SVector<f64, NP>;
+use serde::Serialize;
+
+/// One fitted step.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct StepFit {
+    /// Scan shift since the previous scan, `d_k - d_{k-1}` (mm).
+    pub delta_mm: [f64; 2],
+    /// Landing offset in the previous scan's frame, `o - d_{k-1}` (mm).
+    pub b_mm: [f64; 2],
+    /// Delivered over nominal energy as the planner's model reads it (its crater family,
+    /// no incidence loss): the scale the planner uses.
+    pub energy_scale: f64,
+    /// Delivered over nominal energy from the step model with the incidence loss, and the
+    /// sd of its `ln`, filled in by [`SelfCal::update`]; `None` when that fit failed.
+    pub delivered_energy_scale: Option<(f64, f64)>,
+    /// The craters' shape over the model's: gains on A, sigma and P.
+    pub shape_scale: [f64; 3],
+    /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale` and the three
+    /// `ln shape_scale`.
+    pub sd: [f64; NP],
+    /// RMS of the data residuals (mm).
+    pub rms_mm: f64,
+    /// Shots in the step.
+    pub shots: usize,
+}
+
+/// The running self-calibration of one run.
+#[derive(Clone, Debug)]
+pub struct SelfCal {
+    /// Per-axis sd of one scan's repositioning vector (mm).
+    reposition_sd: f64,
+    /// Per-axis sd of the pointing offset before any estimate (mm).
+    offset_prior_sd: f64,
+    /// The rig model's estimates before any step.
+    prior: RigEstimate,
+    /// Every scan's position relative to the first, `D_k` (mm); `D_0 = 0`.
+    positions: Vec<[f64; 2]>,
+    /// Inverse-variance sums for `c = o - d_0`: `Σ c/var`, `Σ 1/var` per axis.
+    c_sum: [f64; 2],
+    c_w: [f64; 2],
+    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`.
+    ln_sum: [f64; 4],
+    ln_w: [f64; 4],
+    /// Inverse-variance sums for the delivered energy's `ln s` (the fit with incidence).
+    delivered_sum: f64,
+    delivered_w: f64,
+    /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
+    pub shape_prior_sd: [f64; 3],
+    /// Whether the rig model has the incidence loss (`rig_model.incidence`): only then does the
+    /// second fit carry it; without it the delivered energy is the first fit's.
+    incidence: bool,
+    /// The fitted steps.
+    pub steps: Vec<StepFit>,
+}
+
+impl SelfCal {
+    /// Nothing learned yet; the priors come from the rig model `rig`.
+    pub fn new(rig: &RigModel) -> Self {
+        let per_axis = |m: f64, sd: f64| ((m * m + sd * sd) / 2.0).sqrt();
+        SelfCal {
+            reposition_sd: per_axis(rig.reposition_mm[0], rig.reposition_mm[1]),
+            offset_prior_sd: per_axis(rig.pointing_mm[0], rig.pointing_mm[1]).max(0.02),
+            prior: RigEstimate::prior(rig),
+            positions: vec![[0.0; 2]],
+            c_sum: [0.0; 2],
+            c_w: [0.0; 2],
+            ln_sum: [0.0; 4],
+            ln_w: [0.0; 4],
+            delivered_sum: 0.0,
+            delivered_w: 0.0,
+            shape_prior_sd: SHAPE_PRIOR_SD,
+            incidence: rig.incidence,
+            steps: Vec::new(),
+        }
+    }
+
+    fn mean_position(&self) -> [f64; 2] {
+        let n = self.positions.len() as f64;
+        let s = self.positions.iter().fold([0.0; 2], |a, p| [a[0] + p[0], a[1] + p[1]]);
+        [s[0] / n, s[1] / n]
+    }
+
+    /// Where scan `k` (0 = the first) looks in the estimated truth frame, `d_k` (mm).
+    pub fn scan_position(&self, k: usize) -> [f64; 2] {
+        let m = self.mean_position();
+        let d = self.positions.get(k).copied().unwrap_or(m);
+        [d[0] - m[0], d[1] - m[1]]
+    }
+
+    /// Whether a step has been fitted: the loop has calibrated itself on the rig at least
+    /// once.
+    pub fn calibrated(&self) -> bool {
+        !self.steps.is_empty()
+    }
+
+    /// The latest scan's position, `d_k` (mm).
+    pub fn latest_position(&self) -> [f64; 2] {
+        self.scan_position(self.positions.len() - 1)
+    }
+
+    /// The estimates so far.
+    pub fn estimate(&self) -> RigEstimate {
+        let n = self.positions.len() as f64;
+        let frame_sd = self.reposition_sd / n.sqrt();
+        let (offset_mm, offset_sd_mm) = if self.c_w[0] > 0.0 && self.c_w[1] > 0.0 {
+            let m = self.mean_position();
+            let c = [self.c_sum[0] / self.c_w[0], self.c_sum[1] / self.c_w[1]];
+            let var_c = 0.5 * (1.0 / self.c_w[0] + 1.0 / self.c_w[1]);
+            ([c[0] - m[0], c[1] - m[1]], Some((var_c + frame_sd * frame_sd).sqrt()))
+        } else {
+            ([0.0; 2], None)
+        };
+        let scale = |k: usize, prior: (f64, f64)| {
+            if self.ln_w[k] > 0.0 {
+                ((self.ln_sum[k] / self.ln_w[k]).exp(), (1.0 / self.ln_w[k]).sqrt())
+            } else {
+                prior
+            }
+        };
+        let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
+        let (delivered_energy_scale, delivered_energy_scale_sd) = if self.delivered_w > 0.0 {
+            (
+                (self.delivered_sum / self.delivered_w).exp(),
+                (1.0 / self.delivered_w).sqrt(),
+            )
+        } else {
+            (self.prior.delivered_energy_scale, self.prior.delivered_energy_scale_sd)
+        };
+        let mut shape_scale = [1.0; 3];
+        let mut shape_scale_sd = [0.0; 3];
+        for k in 0..3 {
+            // Before the first step the planner knows the shape only by the rig model's own
+            // spread (`RigModel::shape_sd`): no extra sd here.
+            (shape_scale[k], shape_scale_sd[k]) = scale(k + 1, (1.0, 0.0));
+        }
+        RigEstimate {
+            offset_mm,
+            offset_sd_mm,
+            energy_scale,
+            energy_scale_sd,
+            delivered_energy_scale,
+            delivered_energy_scale_sd,
+            shape_scale,
+            shape_scale_sd,
+            frame_sd_mm: frame_sd,
+        }
+    }
+
+    /// Fits the step from scan `prev` to scan `new` (raw, as the world returned them) with
+    /// the commanded `shots` fired in between, and folds it into the estimates. `noise_mm`
+    /// is the scans' per-cell noise sd. Returns the step, or `None` when nothing was fired
+    /// or the fit failed (the estimates are unchanged then; only the scan is placed).
+    pub fn update(
+        &mut self,
+        prev: &Heightfield,
+        new: &Heightfield,
+        shots: &[Shot],
+        laser: &Laser,
+        noise_mm: f64,
+    ) -> Option<StepFit> {
+        let last = *self.positions.last().unwrap_or(&[0.0; 2]);
+        let est = self.estimate();
+        // Priors of this step: b = c - D_{k-1}, with c's current estimate.
+        let (c, c_sd) = if self.c_w[0] > 0.0 && self.c_w[1] > 0.0 {
+            let m = self.mean_position();
+            (
+                [est.offset_mm[0] + m[0], est.offset_mm[1] + m[1]],
+                (0.5 * (1.0 / self.c_w[0] + 1.0 / self.c_w[1])).sqrt(),
+            )
+        } else {
+            (
+                [0.0; 2],
+                (self.offset_prior_sd.powi(2) + self.reposition_sd.powi(2)).sqrt(),
+            )
+        };
+        let step_shift_sd = (2.0f64).sqrt() * self.reposition_sd.max(1e-3);
+        let prior = Prior {
+            mean: [
+                0.0,
+                0.0,
+                c[0] - last[0],
+                c[1] - last[1],
+                est.energy_scale.ln(),
+                est.shape_scale[0].ln(),
+                est.shape_scale[1].ln(),
+                est.shape_scale[2].ln(),
+            ],
+            sd: [
+                step_shift_sd,
+                step_shift_sd,
+                c_sd.max(1e-3),
+                c_sd.max(1e-3),
+                est.energy_scale_sd.max(0.01),
+                self.shape_sd(0, est.shape_scale_sd[0]),
+                self.shape_sd(1, est.shape_scale_sd[1]),
+                self.shape_sd(2, est.shape_scale_sd[2]),
+            ],
+        };
+        let mut fit = if shots.is_empty() {
+            None
+        } else {
+            fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior, None)
+        };
+        if let Some(f) = fit.as_mut().filter(|_| !self.incidence) {
+            f.delivered_energy_scale = Some((f.energy_scale, f.sd[4]));
+        } else if let Some(f) = fit.as_mut() {
+            // The same step read by the step model with the incidence loss, for the
+            // delivered energy (its own running estimate as the prior).
+            let mut with = prior;
+            with.mean[4] = est.delivered_energy_scale.ln();
+            with.sd[4] = est.delivered_energy_scale_sd.max(0.01);
+            let at = Some(laser.lti.sigma_mm);
+            f.delivered_energy_scale =
+                fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &with, at).map(|d| (d.energy_scale, d.sd[4]));
+        }
+        match fit {
+            Some(f) => {
+                if let Some((v, sd)) = f.delivered_energy_scale {
+                    let w = 1.0 / (sd * sd).max(1e-8);
+                    self.delivered_sum += v.ln() * w;
+                    self.delivered_w += w;
+                }
+                let d = [last[0] + f.delta_mm[0], last[1] + f.delta_mm[1]];
+                for (a, (&b, &sd)) in [f.b_mm[0], f.b_mm[1]].iter().zip(&f.sd[2..4]).enumerate() {
+                    let ck = b + last[a];
+                    let w = 1.0 / (sd * sd).max(1e-8);
+                    self.c_sum[a] += ck * w;
+                    self.c_w[a] += w;
+                }
+                let scales = [f.energy_scale, f.shape_scale[0], f.shape_scale[1], f.shape_scale[2]];
+                for (k, v) in scales.iter().enumerate() {
+                    if k > 0 && self.shape_prior_sd[k - 1] == 0.0 {
+                        continue;
+                    }
+                    let w = 1.0 / (f.sd[4 + k] * f.sd[4 + k]).max(1e-8);
+                    self.ln_sum[k] += v.ln() * w;
+                    self.ln_w[k] += w;
+                }
+                self.positions.push(d);
+                self.steps.push(f);
+                Some(f)
+            }
+            None => {
+                self.positions.push(last);
+                None
+            }
+        }
+    }
+}
+
+/// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step. The rig's craters need
+/// not be the model's family (the default plant's are not), and near threshold their
+/// width and profile differ most: sigma's 0.15 is Table II's crater-to-crater spread (11 %)
+/// rounded up, P's 0.6 is Table II's (7.52 / 12.73). A is held at the model's (0): its gain
+/// trades against the energy scale (`A s (E - φ/s)`) unless a step's shots span a wide
+/// range of energies; with it free the energy scale came out 14–34 % low on tapered
+/// craters at 20–80 % duty, with it held 0–3 % (`selfcal::tests`).
+pub const SHAPE_PRIOR_SD: [f64; 3] = [0.0, 0.15, 0.6];
+
+impl SelfCal {
+    /// A step's prior sd of the `ln` shape gain `k`: [`SelfCal::shape_prior_sd`] before the
+    /// first step, the running estimate's after (at least 0.01); a gain held at 1 (prior
+    /// sd 0) is pinned.
+    fn shape_sd(&self, k: usize, est_sd: f64) -> f64 {
+        match self.shape_prior_sd[k] {
+            0.0 => 1e-6,
+            p if self.ln_w[k + 1] == 0.0 => p,
+            _ => est_sd.max(0.01),
+        }
+    }
+}
+
+/// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
+#[derive(Clone, Copy)]
+struct Prior {
+    mean: [f64; NP],
+    sd: [f64; NP],
+}
+
+/// The least-squares problem of one step.
+struct Step<'a> {
+    prev: &'a Heightfield,
+    new: &'a Heightfield,
+    shots: Vec<(Shot, f64)>,
+    lti: crate::LtiParams,
+    noise_mm: f64,
+    prior: &'a Prior,
+    /// The half-width (mm) of the surface normals of the incidence loss; `None`: the
+    /// planner's model, without it.
+    incidence_mm: Option<f64>,
+    /// Huber weights of the data residuals (1 on the first pass).
+    weights: Vec<f64>,
+    x: Params,
+}
+
+impl Step<'_> {
+    fn predict(&self, x: &Params) -> Vec<f32> {
+        let mut z = self.prev.z_mm.clone();
+        let s = x[4].exp();
+        let lti = crate::LtiParams {
+            a_mm_per_j: self.lti.a_mm_per_j * x[5].exp(),
+            sigma_mm: self.lti.sigma_mm * x[6].exp(),
+            p: self.lti.p * x[7].exp(),
+            ..self.lti
+        };
+        let model = Model::from(&lti);
+        for (k, e) in &self.shots {
+            let shot = KernelShot::new(
+                &lti,
+                [(k.x_mm + x[2]) as f32, (k.y_mm + x[3]) as f32, k.z_mm as f32],
+                [k.tilt_x_rad as f32, k.tilt_y_rad as f32],
+                (e * s) as f32,
+            );
+            match self.incidence_mm {
+                Some(h) => apply_with_incidence(&self.prev.grid, &model, &mut z, &shot, h),
+                None => {
+                    let (lo, hi) = bounds(&z);
+                    kernels::apply_shot(&GridInfo::from(&self.prev.grid), &model, &mut z, &shot, lo, hi);
+                }
+            }
+        }
+        z
+    }
+
+    fn data_residuals(&self, x: &Params) -> Vec<f64> {
+        let p = self.predict(x);
+        let g = &self.prev.grid;
+        let mut r = Vec::with_capacity(g.len());
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                let (u, v) = (g.x_mm(ix) + x[0], g.y_mm(iy) + x[1]);
+                let z = bilinear(g, &p, u as f32, v as f32) as f64;
+                r.push((self.new.z_mm[g.index(ix, iy)] as f64 - z) / self.noise_mm);
+            }
+        }
+        r
+    }
+
+    fn residuals_at(&self, x: &Params) -> DVector<f64> {
+        let d = self.data_residuals(x);
+        let mut out: Vec<f64> = d.iter().zip(&self.weights).map(|(r, w)| r * w.sqrt()).collect();
+        for k in 0..NP {
+            out.push((x[k] - self.prior.mean[k]) / self.prior.sd[k]);
+        }
+        DVector::from_vec(out)
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, U8>;
+    type ParameterStorage = Owned<f64, U8>;
+    fn set_params(&mut self, x: &Params) {
+        self.x = *x;
+    }
+    fn params(&self) -> Params {
+        self.x
+    }
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let r = self.residuals_at(&self.x);
+        r.iter().all(|v| v.is_finite()).then_some(r)
+    }
+    fn jacobian(&self) -> Option<nalgebra::OMatrix<f64, Dyn, U8>> {
+        use rayon::prelude::*;
+        let n = self.weights.len() + NP;
+        let mut j = nalgebra::OMatrix::<f64, Dyn, U8>::zeros(n);
+        // Central differences; the 2 NP residual vectors are independent, so they are
+        // computed in parallel (each column's arithmetic is the same on any thread count).
+        // This is most of a rescan's cost: ~0.4 s of square_well's 0.4 s replans after a
+        // rescan, against 10 ms for its tree.
+        let cols: Vec<DVector<f64>> = (0..NP)
+            .into_par_iter()
+            .map(|k| {
+                let h = if k >= 4 { 1e-4 } else { 2e-4 };
+                let (mut a, mut b) = (self.x, self.x);
+                a[k] += h;
+                b[k] -= h;
+                let (ra, rb) = rayon::join(|| self.residuals_at(&a), || self.residuals_at(&b));
+                (ra - rb) / (2.0 * h)
+            })
+            .collect();
+        for (k, col) in cols.iter().enumerate() {
+            j.set_column(k, col);
+        }
+        j.iter().all(|v| v.is_finite()).then_some(j)
+    }
+}
+
+/// Cuts `shot` into `z` as the planner's model does ([`kernels::cell_after_shot`]), except
+/// that the energy reaching each surface element is the beam's times `|v · n|`, `n` the
+/// element's normal from central differences of the surface before the shot over
+/// `±scale_mm` (at least one cell; one-sided at the grid's edge). Without it every
+/// sloped element (a crater's wall, a well's side) cuts less than the model says, and the
+/// fit reads that as a weak laser: the energy scale came out 17–21 % low on `square_well`
+/// (a 2 mm well), 0.2–0.4 % off with the plant's incidence loss switched off. The scale is
+/// the crater model's sigma: a 1.5 s exposure's heat spreads over about the spot, so a
+/// feature much narrower than the spot neither gains nor loses energy by its own walls.
+fn apply_with_incidence(
+    g: &crate::model::heightfield::Grid,
+    m: &Model,
+    z: &mut [f32],
+    shot: &KernelShot,
+    scale_mm: f64,
+) {
+    let before = z.to_vec();
+    let (lo, hi) = bounds(&before);
+    let gi = GridInfo::from(g);
+    // The cells the kernel's own footprint covers (the incidence only lowers the energy).
+    let Some(fp) = kernels::Footprint::new(&gi, shot, lo, hi) else {
+        return;
+    };
+    let v = shot.dir;
+    let _ = scale_mm;
+    // The surface's own slope at the grid's resolution, one-sided differences chosen as the
+    // upwind scheme of a receding front chooses them (the law SPEC §3 states, which the
+    // plant's `cut` also follows): at a valley the side that cuts less, at a ridge the
+    // slope in between that faces the beam most.
+    let facing = [
+        v[0] as f64 / -(v[2] as f64).min(-1e-3),
+        v[1] as f64 / -(v[2] as f64).min(-1e-3),
+    ];
+    let h = g.spacing_mm;
+    let upwind = |i: usize, n: usize, at: &dyn Fn(usize) -> f32, star: f64| {
+        let c = at(i) as f64;
+        let back = if i > 0 { (c - at(i - 1) as f64) / h } else { 0.0 };
+        let fwd = if i + 1 < n { (at(i + 1) as f64 - c) / h } else { 0.0 };
+        if back <= fwd {
+            if (back - star).abs() >= (fwd - star).abs() {
+                back
+            } else {
+                fwd
+            }
+        } else {
+            star.clamp(fwd, back)
+        }
+    };
+    for iy in fp.iy0 as usize..=fp.iy1 as usize {
+        let Some((ix0, ix1)) = fp.row(&gi, gi.origin_y_mm + iy as f32 * gi.spacing_mm) else {
+            continue;
+        };
+        for ix in ix0 as usize..=ix1 as usize {
+            let i = g.index(ix, iy);
+            let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
+            let gx = upwind(ix, g.nx, &|j| before[g.index(j, iy)], facing[0]);
+            let gy = upwind(iy, g.ny, &|j| before[g.index(ix, j)], facing[1]);
+            let dot = (-v[0] as f64 * gx - v[1] as f64 * gy + v[2] as f64) / (1.0 + gx * gx + gy * gy).sqrt();
+            // Recession along the normal (SPEC §3): the model's depth at the projected
+            // energy, `A (E |v·n| − φ)`, is along the normal; along the beam it is that
+            // over `|v·n|`.
+            let c = (dot.abs() as f32).max(1e-3);
+            let cell = KernelShot {
+                energy_j: shot.energy_j * c,
+                ..*shot
+            };
+            z[i] = before[i] + (kernels::cell_after_shot(m, &cell, x, y, before[i]) - before[i]) / c;
+        }
+    }
+}
+
+fn bounds(z: &[f32]) -> (f32, f32) {
+    z.iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
+}
+
+/// Fits one step (see the module docs), with the incidence loss over normals of
+/// half-width `incidence_mm` when given; `None` when the fit does not converge to finite
+/// values.
+fn fit_step(
+    prev: &Heightfield,
+    new: &Heightfield,
+    shots: &[Shot],
+    laser: &Laser,
+    noise_mm: f64,
+    prior: &Prior,
+    incidence_mm: Option<f64>,
+) -> Option<StepFit> {
+    let shots: Vec<(Shot, f64)> = shots
+        .iter()
+        .filter_map(|s| Some((*s, laser.energy_j(s).ok()?)))
+        .collect();
+    if shots.is_empty() || prev.grid != new.grid {
+        return None;
+    }
+    let mut step = Step {
+        prev,
+        new,
+        shots,
+        lti: laser.lti,
+        noise_mm,
+        prior,
+        incidence_mm,
+        weights: vec![1.0; prev.grid.len()],
+        x: Params::from_column_slice(&prior.mean),
+    };
+    // Two passes: plain least squares, then Huber weights at 2 noise sd.
+    for pass in 0..2 {
+        if pass == 1 {
+            let r = step.data_residuals(&step.x);
+            step.weights = r
+                .iter()
+                .map(|v| {
+                    let a = v.abs();
+                    if a <= 2.0 {
+                        1.0
+                    } else {
+                        2.0 / a
+                    }
+                })
+                .collect();
+        }
+        let (s, report) = LevenbergMarquardt::new().with_patience(60).minimize(step);
+        step = s;
+        if !report.termination.was_successful() && !report.objective_function.is_finite() {
+            return None;
+        }
+    }
+    let x = step.x;
+    if !x.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let j = step.jacobian()?;
+    let data = step.data_residuals(&x);
+    let n = data.len() as f64;
+    let rss: f64 = data.iter().zip(&step.weights).map(|(r, w)| r * r * w).sum();
+    let chi2 = (rss / (n - NP as f64).max(1.0)).max(1.0);
+    let cov = (j.transpose() * &j).try_inverse()? * chi2;
+    let sd = std::array::from_fn(|k| cov[(k, k)].max(0.0).sqrt());
+    let rms_mm = (data.iter().map(|r| r * r).sum::<f64>() / n).sqrt() * noise_mm;
+    Some(StepFit {
+        delta_mm: [x[0], x[1]],
+        b_mm: [x[2], x[3]],
+        energy_scale: x[4].exp(),
+        delivered_energy_scale: None,
+        shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
+        sd,
+        rms_mm,
+        shots: step.shots.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::heightfield::Grid;
+    use crate::plant::{Plant, PlantParams};
+    use crate::rng::rng_for;
+
+    fn laser() -> Laser {
+        Laser {
+            lti: crate::LtiParams::default(),
+            exposure_s: 1.5,
+        }
+    }
+
+    fn shots(k: usize, n: usize) -> Vec<Shot> {
+        (0..n)
+            .map(|i| {
+                let j = k * n + i;
+                Shot {
+                    x_mm: -2.0 + 0.9 * (j % 5) as f64,
+                    y_mm: -2.0 + 0.9 * ((j / 5) % 5) as f64,
+                    z_mm: 0.0,
+                    tilt_x_rad: 0.0,
+                    tilt_y_rad: 0.0,
+                    duty_pct: 30.0 + 10.0 * (j % 4) as f64,
+                }
+            })
+            .collect()
+    }
+
+    /// Six steps of nine shots (`shots`, duty cycles from `duty` when given) on a plant of
+    /// `params` (surface and plant seeds `seeds`), calibrated from its rescans; asserts the
+    /// energy scale within 5 % of the truth, and returns the estimate and the offset's
+    /// error (mm).
+    fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64) {
+        let (e, err, s_true) = calibrated_any(params, seeds, duty);
+        assert!(
+            (e.delivered_energy_scale / s_true - 1.0).abs() < 0.05,
+            "delivered energy scale {} vs {s_true}",
+            e.delivered_energy_scale
+        );
+        (e, err)
+    }
+
+    /// [`calibrated`] without the energy check: the estimate, the offset's error and the
+    /// plant's true energy scale.
+    fn calibrated_any(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64, f64) {
+        let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
+        let z0 = crate::model::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(seeds[0], "s", 0));
+        let mut plant = Plant::new(z0, params.clone(), laser(), seeds[1]);
+        let truth = plant.pointing_offset_mm();
+        let mut cal = SelfCal::new(&RigModel {
+            incidence: params.incidence,
+            ..RigModel::default()
+        });
+        let mut prev = plant.scan();
+        for k in 0..6 {
+            let mut batch = shots(k, 9);
+            if let Some(d) = duty {
+                batch.iter_mut().enumerate().for_each(|(i, s)| s.duty_pct = d(i));
+            }
+            for s in &batch {
+                plant.fire(s).unwrap();
+            }
+            let new = plant.scan();
+            cal.update(&prev, &new, &batch, &laser(), params.speckle_sd_mm)
+                .expect("fit");
+            prev = new;
+        }
+        let e = cal.estimate();
+        let err = ((e.offset_mm[0] - truth[0]).powi(2) + (e.offset_mm[1] - truth[1]).powi(2)).sqrt();
+        (e, err, plant.energy_scale())
+    }
+
+    /// A plant with a known pointing offset and debris, scanned with repositioning and
+    /// speckle: the steps recover the offset and the energy scale.
+    #[test]
+    fn the_offset_and_energy_scale_are_recovered_from_rescans() {
+        // The plant's heat build-up changes the cut with the surface's history, which the
+        // step model does not carry, so it is off here; the crater is the model's family
+        // (the next test takes the plant's own). The incidence loss is on: the step model
+        // carries it.
+        let params = PlantParams {
+            shape_spread: false,
+            rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            ..PlantParams::default()
+        };
+        let (e, err) = calibrated(params, [3, 7], None);
+        assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
+        assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
+    }
+
+    /// A rig model without the incidence loss (`--ideal`, `bias = "none"`, or
+    /// `incidence = false`) gets no second fit: the delivered energy is the planner fit's.
+    #[test]
+    fn without_incidence_in_the_rig_model_the_delivered_energy_is_the_planner_fits() {
+        let params = PlantParams {
+            shape_spread: false,
+            rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            incidence: false,
+            ..PlantParams::default()
+        };
+        let (e, err) = calibrated(params, [3, 7], None);
+        assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
+        assert_eq!(
+            (e.delivered_energy_scale, e.delivered_energy_scale_sd),
+            (e.energy_scale, e.energy_scale_sd)
+        );
+    }
+
+    /// The default plant's tapered craters are not the model's super-Gaussian: near
+    /// threshold they are bowls, and the tissue's threshold is lower than the model's. Read with the model's shape they look like a weak
+    /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
+    /// 1–3); with sigma and P fitted beside them both are recovered. The plant's incidence
+    /// loss is on: over six sessions the offset's error is 0.018–0.050 mm (median 0.039).
+    #[test]
+    fn craters_unlike_the_models_are_learned_as_shape_not_as_energy_or_offset() {
+        let params = PlantParams {
+            heat_gain: 0.0,
+            rayleigh_range_mm: 0.0,
+            ..PlantParams::default()
+        };
+        assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
+        let mut errs = Vec::new();
+        for seeds in [[2, 2], [2, 3], [3, 4], [5, 6], [7, 8], [9, 1]] {
+            let (e, err, s_true) = calibrated_any(params.clone(), seeds, Some(|i| 20.5 + 0.9 * (i % 6) as f64));
+            // The tissue's threshold (1.88 J) is below the model's 1.939 J and its depth
+            // per joule higher at low energy: with A held, only the energy scale can carry
+            // the deeper near-threshold cuts, so it reads high. A threshold or an
+            // energy-dependent crater in the fit (issue 31) would separate them.
+            assert!(
+                e.delivered_energy_scale > s_true,
+                "{seeds:?}: {} vs {s_true}",
+                e.delivered_energy_scale
+            );
+            // Near threshold the bowl is far from the model's flat top: P comes down.
+            assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);
+            assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");
+            assert!(err < 0.06, "{seeds:?}: offset {:?} off by {err:.3} mm", e.offset_mm);
+            errs.push(err);
+        }
+        errs.sort_by(f64::total_cmp);
+        let median = 0.5 * (errs[2] + errs[3]);
+        assert!(median < 0.05, "median offset error {median:.3} mm ({errs:?})");
+    }
+
+    /// The step model's incidence: a vertical beam on a plane of slope 0.5 cuts each cell
+    /// as the model does with the energy times `cos` of the incidence angle
+    /// (`1/sqrt(1.25)`), divided by `cos` (recession along the normal), and on a flat
+    /// surface as the planner's kernel does.
+    #[test]
+    fn the_step_model_cuts_sloped_surfaces_with_the_projected_energy() {
+        let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
+        let lti = crate::LtiParams::default();
+        let m = Model::from(&lti);
+        let shot = KernelShot::new(&lti, [0.0, 0.0, 0.0], [0.0, 0.0], 6.0);
+        let flat = vec![0.0f32; g.len()];
+        let (mut a, mut b) = (flat.clone(), flat);
+        apply_with_incidence(&g, &m, &mut a, &shot, lti.sigma_mm);
+        kernels::apply_shot(&crate::model::kernels::GridInfo::from(&g), &m, &mut b, &shot, 0.0, 0.0);
+        // The kernel's windowed (AVX2) form agrees with the per-cell one within rounding.
+        let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "flat surface: {worst} mm from the kernel");
+        assert!(a.iter().any(|&z| z < -0.5));
+        let plane = Heightfield::from_fn(g, |x, _| (0.5 * x) as f32);
+        let mut z = plane.z_mm.clone();
+        apply_with_incidence(&g, &m, &mut z, &shot, lti.sigma_mm);
+        let cos = 1.0 / 1.25f32.sqrt();
+        let slanted = KernelShot {
+            energy_j: shot.energy_j * cos,
+            ..shot
+        };
+        let mut cut = 0;
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                let i = g.index(ix, iy);
+                let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
+                let z0 = plane.z_mm[i];
+                let want = z0 + (kernels::cell_after_shot(&m, &slanted, x, y, z0) - z0) / cos;
+                assert!((z[i] - want).abs() < 1e-5, "cell ({ix}, {iy}): {} vs {want}", z[i]);
+                cut += usize::from(want < plane.z_mm[i]);
+            }
+        }
+        assert!(cut > 50, "{cut} cells cut");
+    }
+}

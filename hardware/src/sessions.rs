@@ -11,27 +11,29 @@ use crate::plan::Plan;
 use crate::rig_config::RigConfig;
 use crate::sim::{SimPorts, SimRig, SimState};
 use glam::{DAffine3, DVec3};
+use rats_engine::closed_loop::plant_world::{run_plant, SimOct};
 use rats_engine::closed_loop::world::{LoopEvent, RigTruth, Scan, World};
 use rats_engine::closed_loop::{self, Progress, RunOptions, RunResult};
 use rats_engine::model::heightfield::{Grid, Heightfield};
 use rats_engine::model::scene::Scene;
 use rats_engine::model::shot::Shot;
 use rats_engine::plan::Evaluator;
-use rats_engine::plant::{Delivery, Plant};
-use rats_engine::scenario::Scenario;
+use rats_engine::plant::Delivery;
+use rats_engine::scenario::{ScanSpec, Scenario};
 use rats_engine::see::geometry::Transform;
 use serde_json::json;
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// The `rig.toml` of the simulated rig for a scenario grid: the OCT looks straight down
-/// 150 mm below the flange, the laser's focal point 25 mm beside the OCT's field centre,
-/// the OCT volume sampled `ascans_per_cell` A-scans per grid cell along x and y (the
-/// scenario's `scan.ascans_per_cell`; segmenting structures needs at least 2), the tissue
-/// surface 1 mm below the top of the image. Timeouts and the watchdog margin are real
+/// The `rig.toml` of the simulated rig for a scenario grid and `[scan]` table: the OCT
+/// looks straight down 150 mm below the flange, the laser's focal point 25 mm beside the
+/// OCT's field centre, the OCT volume sampled `scan.ascans_per_cell` A-scans per grid cell
+/// along x and y (segmenting structures needs at least 2), the tissue surface 1 mm below
+/// the top of the image, the surface extracted with the scenario's `scan.extract_*` (as
+/// `rats run` extracts its simulated scans). Timeouts and the watchdog margin are real
 /// seconds.
-pub fn sim_rig_config(grid: &Grid, save_dir: &Path, ascans_per_cell: usize) -> RigConfig {
+pub fn sim_rig_config(grid: &Grid, save_dir: &Path, scan: &ScanSpec) -> RigConfig {
     let mut r = RigConfig::default();
     let c = [
         grid.origin_mm[0] + 0.5 * (grid.nx as f64 - 1.0) * grid.spacing_mm,
@@ -42,18 +44,18 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, ascans_per_cell: usize) -> R
     );
     r.calibration.oct_from_laser = Transform::from_affine(&DAffine3::from_translation(DVec3::new(25.0, 0.0, 0.0)));
     r.calibration.oct_from_tissue = Transform::from_affine(&DAffine3::from_translation(DVec3::new(-c[0], -c[1], -1.0)));
-    let k = ascans_per_cell.max(1);
+    let k = scan.ascans_per_cell.max(1);
     r.calibration.oct_spacing.x_mm = grid.spacing_mm / k as f64;
     r.calibration.oct_spacing.y_mm = grid.spacing_mm / k as f64;
     r.oct.a_scans = k * (grid.nx - 1) + 1;
     r.oct.b_scans = k * (grid.ny - 1) + 1;
     r.oct.depth_px = 320;
-    // A-scans 3.5–7× coarser than the real scanner's 14 µm: the default 3-A-scan lateral
-    // box filter would smear each well wall over 0.15–0.3 mm and read the wall cells high
-    // (measured at 0.1 mm: +4.9 mm³ of phantom material on a clean 6 × 6 × 2 mm well, +0.0
-    // with these).
-    r.oct.extract_lateral_smooth = 0;
-    r.oct.extract_median_radius = 1;
+    // The scenario's extraction (its defaults, 0 and 1, suit A-scans 3.5–7× coarser than
+    // the real scanner's 14 µm: rig.toml's default 3-A-scan lateral box filter would smear
+    // each well wall over 0.15–0.3 mm and read the wall cells high — measured at 0.1 mm:
+    // +4.9 mm³ of phantom material on a clean 6 × 6 × 2 mm well, +0.0 with these).
+    r.oct.extract_lateral_smooth = scan.extract_lateral_smooth;
+    r.oct.extract_median_radius = scan.extract_median_radius;
     r.oct.save_dir = save_dir.display().to_string();
     r.robot.host = "127.0.0.1".into();
     r.laser.host = "127.0.0.1".into();
@@ -114,20 +116,15 @@ pub fn start_sim_daemon(
     ports: SimPorts,
     daemon: Option<crate::laserd::Config>,
 ) -> Result<(SimRig, RigConfig)> {
-    let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, sc.file.scan.ascans_per_cell));
+    let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, &sc.file.scan));
     let opts = RunOptions::simulation(sc.file.run.mode, ideal, seed);
-    let plant = Plant::new(
-        scene.z0.clone(),
-        opts.plant_params(sc),
-        sc.laser(),
-        rats_engine::rng::derive_seed(seed, "plant", 0),
-    );
+    let plant = run_plant(sc, &scene.z0, &opts.plant_params(sc), seed);
+    let oct = SimOct::new(sc, &scene.z0, seed)?;
     rig.laser.exposure_s = sc.laser().exposure_s;
     // The lab's procedure, as the rig model states it (the plant's window follows its own
     // `[plant] clean_every`).
     rig.laser.window_cleaning_every = sc.file.rig_model.clean_every as u32;
-    let mut state = SimState::new(plant, Chain::new(&rig), time_scale, rig.laser.exposure_s, seed);
-    state.structures = sc.structures(&scene.z0)?;
+    let state = SimState::new(plant, oct, Chain::new(&rig), time_scale, rig.laser.exposure_s);
     // The daemon as the lab runs it: a key only this rig.toml holds, its off time on
     // the simulation's clock.
     // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.
@@ -472,13 +469,9 @@ impl World for RigWorld<'_, '_> {
     }
 
     fn rig_truth(&self) -> Option<RigTruth> {
-        self.truth.as_ref().map(|s| {
-            let st = s.lock().unwrap_or_else(|p| p.into_inner());
-            RigTruth {
-                offset_mm: st.plant.pointing_offset_mm(),
-                energy_scale: st.plant.energy_scale(),
-            }
-        })
+        self.truth
+            .as_ref()
+            .map(|s| RigTruth::of(&s.lock().unwrap_or_else(|p| p.into_inner()).plant))
     }
 
     fn note(&mut self, event: &LoopEvent) -> Result<()> {

@@ -10,7 +10,7 @@
 use crate::error::{EngineError, Result};
 use crate::model::heightfield::{Grid, Heightfield};
 use crate::model::shot::Shot;
-use crate::plant::Delivery;
+use crate::plant::{Delivery, Plant};
 use crate::see::oct::{self, Resample, SegmentParams, SurfaceExtraction, Volume};
 use glam::DAffine3;
 
@@ -50,6 +50,16 @@ pub struct RigTruth {
     pub offset_mm: [f64; 2],
     /// The mean of delivered over nominal energy of the shots fired so far.
     pub energy_scale: f64,
+}
+
+impl RigTruth {
+    /// What the simulated `plant` knows of its rig (both simulated worlds report this).
+    pub fn of(plant: &Plant) -> Self {
+        RigTruth {
+            offset_mm: plant.pointing_offset_mm(),
+            energy_scale: plant.energy_scale(),
+        }
+    }
 }
 
 /// What a scan gives the loop.

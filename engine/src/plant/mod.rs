@@ -329,20 +329,30 @@ impl Plant {
 
     /// Index of the next rescan, and counts it: its draws are keyed by it, and the clock
     /// advances by `scan_duration_s`.
-    pub fn next_scan(&mut self) -> u64 {
+    fn next_scan(&mut self) -> u64 {
         let k = self.scans;
         self.scans += 1;
         self.wait(self.params.scan_duration_s);
         k
     }
 
-    /// An OCT rescan: the true surface with repositioning error and speckle.
-    pub fn scan(&mut self) -> Heightfield {
+    /// Counts a rescan (its draws are keyed by its index, the clock advances by
+    /// `scan_duration_s`) and draws where the probe landed: the lateral repositioning
+    /// error `(dx, dy)` (mm) of `reposition_mm`, so that the scan at nominal `(x, y)` images
+    /// the tissue at `(x + dx, y + dy)`. Every simulated scan draws it here, once.
+    pub fn next_scan_offset(&mut self) -> (u64, [f64; 2]) {
         let k = self.next_scan();
-        let [dx, dy] = lateral(
+        let d = lateral(
             &mut Draws::new(self.seed, Stream::ScanPosition, k),
             self.params.reposition_mm,
         );
+        (k, d)
+    }
+
+    /// The plant's own rescan (`[scan] source = "plant"`): the true surface with the
+    /// repositioning error ([`Plant::next_scan_offset`]) and speckle of sd `speckle_sd_mm`.
+    pub fn scan(&mut self) -> Heightfield {
+        let (k, [dx, dy]) = self.next_scan_offset();
         let sd = self.params.speckle_sd_mm;
         let g = self.surface.grid;
         let mut out = self.surface.clone();

@@ -10,7 +10,7 @@
 //! true surface, so a calibration or motion error shows in the result.
 //!
 //! The simulated OCT renders the plant's measured surface and the true subsurface
-//! structures ([`SimState::structures`]) as the scanner sees them from the arm's actual
+//! structures ([`SimState::oct`]) as the scanner sees them from the arm's actual
 //! pose, so the closed loop segments the rig's own scans as it segments simulated ones.
 //!
 //! Time scale: every simulated duration (motion, capture) is multiplied by `time_scale`;
@@ -30,6 +30,7 @@ mod servers;
 pub use servers::{SessionStats, SimOutput, SimPorts, SimRig, MAX_SESSIONS_PER_DEVICE, PI_REQUEST_DEADLINE};
 
 use glam::{DAffine3, DVec3};
+use rats_engine::closed_loop::plant_world::SimOct;
 use rats_engine::model::heightfield::Heightfield;
 use rats_engine::model::scene::Structure;
 use rats_engine::model::shot::Shot;
@@ -175,10 +176,9 @@ pub struct SimState {
     /// Captures started.
     pub captures: usize,
     start: Instant,
-    /// The run's seed (the scanner's speckle derives from it).
-    pub seed: u64,
-    /// The true subsurface structures (tissue frame) the OCT renders.
-    pub structures: Vec<Structure>,
+    /// The run's simulated OCT (the engine's, shared with `rats run`'s world): the true
+    /// structures it images, its speckle, the repositioning of each scan.
+    pub oct: SimOct,
     nan_until: Option<Instant>,
     /// What the stream and the laser did, in samples.
     pub trace: Trace,
@@ -189,7 +189,7 @@ pub struct SimState {
 
 impl SimState {
     /// A world whose arm rests at the chain's scan pose.
-    pub fn new(plant: Plant, chain: Chain, time_scale: f64, exposure_s: f64, seed: u64) -> Self {
+    pub fn new(plant: Plant, oct: SimOct, chain: Chain, time_scale: f64, exposure_s: f64) -> Self {
         SimState {
             plant,
             pose: chain.base_from_ee_scan,
@@ -213,8 +213,7 @@ impl SimState {
             interlock_violations: 0,
             captures: 0,
             start: Instant::now(),
-            seed,
-            structures: Vec::new(),
+            oct,
             nan_until: None,
             trace: Trace::default(),
             laser_events: Default::default(),
@@ -453,27 +452,36 @@ impl SimState {
         self.freq = frequency_hz;
     }
 
-    /// Renders a volume of the measured surface (the plant's scan: speckle, repositioning)
-    /// as the OCT sees it from the arm's actual pose (true calibration), with the engine's
-    /// simulated scanner, seeded from the world's seed and the capture count.
+    /// Renders a volume of the true surface and structures as the OCT sees them from the
+    /// arm's actual pose (true calibration), with the run's simulated OCT ([`SimOct`]): the
+    /// probe lands off by the plant's repositioning draw and the volume is labelled as if
+    /// it had not, as in `rats run`'s own world.
     fn render(&mut self, nx: usize, ny: usize, nz: usize, spacing: rats_engine::see::geometry::OctSpacing) -> Volume {
-        let measured = self.plant.scan();
+        let draw = self.oct.next_scan(&mut self.plant);
+        let [dx, dy] = draw.offset_mm;
         let ee = self.arm_pose();
+        let truth = &self.plant.surface;
         let base_from_oct = ee * self.chain.rig.calibration.ee_from_oct.to_affine();
         let tissue_from_oct = self.chain.base_from_tissue.inverse() * base_from_oct;
         let oct_from_tissue = tissue_from_oct.inverse();
         let f = |x: f64, y: f64| {
             let t = tissue_from_oct.transform_point3(DVec3::new(x, y, 0.0));
-            let h = measured.sample(t.x, t.y) as f64;
+            let h = truth.sample(t.x + dx, t.y + dy) as f64;
             oct_from_tissue.transform_point3(DVec3::new(t.x, t.y, h)).z
         };
-        let seed = rats_engine::rng::derive_seed(self.seed, "rig-oct-scan", self.captures as u64);
-        let structures: Vec<Structure> = self
-            .structures
-            .iter()
-            .map(|s| s.transformed(&oct_from_tissue))
-            .collect();
-        crate::bscan::render(nx, ny, nz, spacing, &f, &structures, seed)
+        // A structure at s in the tissue appears at s − d in the labelled volume.
+        let labelled = oct_from_tissue * DAffine3::from_translation(DVec3::new(-dx, -dy, 0.0));
+        let structures: Vec<Structure> = self.oct.structures.iter().map(|s| s.transformed(&labelled)).collect();
+        crate::bscan::render(
+            nx,
+            ny,
+            nz,
+            spacing,
+            self.oct.speckle_looks,
+            &f,
+            &structures,
+            draw.speckle_seed,
+        )
     }
 }
 
@@ -506,3 +514,6 @@ pub fn intersect(hf: &Heightfield, o: DVec3, d: DVec3) -> DVec3 {
     }
     o // no crossing: the focal point itself
 }
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,91 @@
+//! The simulated rig's OCT is `rats run`'s: one scan model for both simulated worlds.
+
+use super::*;
+use crate::sessions::sim_rig_config;
+use rats_engine::closed_loop::plant_world::{run_plant, PlantWorld, SimOct};
+use rats_engine::closed_loop::world::{Scan, World};
+use rats_engine::closed_loop::RunOptions;
+use rats_engine::scenario::{Mode, ScanSource, Scenario, SurfaceSpec};
+
+/// The `k`-th scan (from 0) of an uneven surface through `rats run`'s world and through
+/// the simulated rig's rendering, B-scan extraction and tissue-frame resampling, with a
+/// repositioning error of `reposition_mm` (speckle off: only geometry is compared).
+fn both_worlds(reposition_mm: f64, k: usize) -> (Scan, Scan) {
+    let mut sc = Scenario::resolve("square_well").unwrap();
+    sc.file.scan.source = ScanSource::Oct;
+    sc.file.scan.speckle_looks = 0.0;
+    sc.file.surface = SurfaceSpec::Uneven {
+        amplitude_mm: 0.3,
+        correlation_mm: 0.8,
+    };
+    let seed = 3;
+    let scene = sc.build_scene(seed).unwrap();
+    let mut params = RunOptions::simulation(Mode::Feedback, false, seed).plant_params(&sc);
+    params.reposition_mm = [reposition_mm, 0.0];
+    let grid = *scene.grid();
+
+    let mut world = PlantWorld::new(&sc, &scene.z0, &params, seed).unwrap();
+    let engine = (0..=k).map(|_| world.scan(&grid).unwrap()).last().unwrap();
+
+    let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
+    let oct = SimOct::new(&sc, &scene.z0, seed).unwrap();
+    let mut st = SimState::new(
+        run_plant(&sc, &scene.z0, &params, seed),
+        oct,
+        Chain::new(&rig),
+        0.0,
+        0.01,
+    );
+    let spacing = rig.calibration.oct_spacing;
+    let (nx, ny, nz) = (rig.oct.a_scans, rig.oct.b_scans, rig.oct.depth_px);
+    let vol = (0..=k).map(|_| st.render(nx, ny, nz, spacing)).last().unwrap();
+    let base_from_oct = st.arm_pose() * rig.calibration.ee_from_oct.to_affine();
+    let oct_from_tissue = base_from_oct.inverse() * st.chain.base_from_tissue;
+    let extract = rats_engine::see::oct::ExtractParams {
+        lateral_smooth: rig.oct.extract_lateral_smooth,
+        median_radius: rig.oct.extract_median_radius,
+        ..Default::default()
+    };
+    let through_rig = crate::bscan::scan_in_tissue(vol, &oct_from_tissue, &grid, &extract).unwrap();
+    (engine, through_rig)
+}
+
+/// Median and 99th percentile of |a − b| over the cells neither scan is blind at.
+fn difference(a: &Scan, b: &Scan) -> (f32, f32) {
+    let mut d: Vec<f32> = (0..a.surface.z_mm.len())
+        .filter(|&i| !a.blind[i] && !b.blind[i])
+        .map(|i| (a.surface.z_mm[i] - b.surface.z_mm[i]).abs())
+        .collect();
+    assert!(d.len() > a.surface.z_mm.len() / 2, "{} cells seen", d.len());
+    d.sort_by(f32::total_cmp);
+    (d[d.len() / 2], d[d.len() * 99 / 100])
+}
+
+#[test]
+fn the_simulated_rig_and_rats_runs_world_scan_the_same_tissue() {
+    // Both worlds' second scan, landed 0.3 mm off: the same surface.
+    let (engine, rig) = both_worlds(0.3, 1);
+    let (median, p99) = difference(&engine, &rig);
+    assert!(
+        median < 0.01 && p99 < 0.04,
+        "median {median} mm, 99th percentile {p99} mm"
+    );
+    // The landing error is visible: without it, the scans differ.
+    let (unshifted, _) = both_worlds(0.0, 1);
+    let (median, _) = difference(&engine, &unshifted);
+    assert!(
+        median > 0.02,
+        "a 0.3 mm landing error changed the scan by a median {median} mm only"
+    );
+}
+
+/// The simulated rig extracts its scans with the scenario's `[scan] extract_*`.
+#[test]
+fn the_simulated_rigs_extraction_is_the_scenarios() {
+    let mut sc = Scenario::resolve("small_well").unwrap();
+    sc.file.scan.extract_lateral_smooth = 2;
+    sc.file.scan.extract_median_radius = 3;
+    let grid = *sc.build_scene(1).unwrap().grid();
+    let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
+    assert_eq!((rig.oct.extract_lateral_smooth, rig.oct.extract_median_radius), (2, 3));
+}

@@ -14,7 +14,7 @@ use rats_hardware::plan::Plan;
 use rats_hardware::rig_config::RigConfig;
 use rats_hardware::sessions::{
     connect_lab, connect_sim, default_log_path, execute_plan, resume_info, run_closed_loop_session, start_sim, LoopJob,
-    PlanJob, Session,
+    PlanJob, Session, SimRigSpec,
 };
 use rats_hardware::sim::SimRig;
 use serde_json::json;
@@ -197,7 +197,10 @@ pub fn cmd_execute(a: ExecuteArgs) -> Result<()> {
             let seed = plan.seed.unwrap_or(1);
             let scene = sc.build_scene(seed)?;
             let oct_dir = log.with_extension("oct");
-            let (mut sim, rig) = start_sim(&sc, &scene, seed, a.ideal, opts.time_scale, &oct_dir)?;
+            let (mut sim, rig) = start_sim(SimRigSpec {
+                ideal: a.ideal,
+                ..SimRigSpec::new(&sc, &scene, seed, opts.time_scale, &oct_dir)
+            })?;
             let dev = connect_sim(&mut sim, &rig)?;
             let grid = *scene.grid();
             let r = execute_plan(
@@ -338,14 +341,11 @@ impl RigRun {
                 run_closed_loop_session(job(None), dev, session(&rig), progress)
             }
             RigKind::Sim => {
-                let (mut sim, rig) = start_sim(
-                    sc,
-                    scene,
-                    opts.seed,
-                    opts.ideal,
-                    exec.time_scale,
-                    &log.with_extension("oct"),
-                )?;
+                let oct = log.with_extension("oct");
+                let (mut sim, rig) = start_sim(SimRigSpec {
+                    ideal: opts.ideal,
+                    ..SimRigSpec::new(sc, scene, opts.seed, exec.time_scale, &oct)
+                })?;
                 let dev = connect_sim(&mut sim, &rig)?;
                 let r = run_closed_loop_session(job(Some(sim.state.clone())), dev, session(&rig), progress);
                 sim_report(&sim);

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use rats_engine::scenario::Scenario;
 use rats_hardware::rig_config::RigConfig;
-use rats_hardware::sessions::start_sim_with;
+use rats_hardware::sessions::{start_sim, SimRigSpec};
 use rats_hardware::sim::SimPorts;
 use serialport::SerialPort;
 use std::path::PathBuf;
@@ -71,8 +71,12 @@ fn serve(a: ServeArgs) -> Result<()> {
         SimPorts::LAB
     };
     // Real time: clients drive it as they drive the lab.
-    let (mut sim, mut rig) = start_sim_with(&sc, &scene, a.seed, false, 1.0, &oct_dir, base, ports)
-        .context("starting the simulated rig (with the lab's ports, --any-ports picks free ones)")?;
+    let (mut sim, mut rig) = start_sim(SimRigSpec {
+        base,
+        ports,
+        ..SimRigSpec::new(&sc, &scene, a.seed, 1.0, &oct_dir)
+    })
+    .context("starting the simulated rig (with the lab's ports, --any-ports picks free ones)")?;
     // The OCT's serial line: the pty's device path is the rig.toml's serial port. This
     // process keeps its own end of the slave open (unread) so the line stays up between
     // clients.

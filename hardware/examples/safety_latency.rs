@@ -18,7 +18,7 @@ use rats_engine::model::shot::Shot;
 use rats_engine::scenario::Scenario;
 use rats_hardware::executor::Options;
 use rats_hardware::plan::Plan;
-use rats_hardware::sessions::{connect_sim, execute_plan, start_sim, PlanJob, Session};
+use rats_hardware::sessions::{connect_sim, execute_plan, start_sim, PlanJob, Session, SimRigSpec};
 use rats_hardware::sim::Faults;
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -41,7 +41,7 @@ fn one_shot(faults: Faults, scale: f64) -> (rats_hardware::sim::Trace, String, f
     let sc = scenario();
     let scene = sc.build_scene(1).expect("scene");
     let dir = tempfile::tempdir().expect("temp dir");
-    let (mut sim, rig) = start_sim(&sc, &scene, 1, false, scale, &dir.path().join("oct")).expect("sim rig");
+    let (mut sim, rig) = start_sim(SimRigSpec::new(&sc, &scene, 1, scale, &dir.path().join("oct"))).expect("sim rig");
     sim.state().faults = faults;
     let shot = Shot {
         x_mm: 0.0,

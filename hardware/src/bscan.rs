@@ -30,32 +30,32 @@ pub fn oct_grid(nx: usize, ny: usize, spacing: &OctSpacing) -> Grid {
     )
 }
 
-/// Renders a C-scan of a surface given in the OCT frame (`surface_z(x, y)`, mm) and of
-/// `structures` (OCT frame) with the engine's simulated scanner (depth attenuation,
-/// speckle of `speckle_looks`, bright-topped structures with their shadow), seeded.
-#[allow(clippy::too_many_arguments)]
-pub fn render(
-    nx: usize,
-    ny: usize,
-    nz: usize,
-    spacing: OctSpacing,
-    speckle_looks: f64,
-    surface_z: &dyn Fn(f64, f64) -> f64,
-    structures: &[Structure],
-    seed: u64,
-) -> Volume {
-    let grid = oct_grid(nx, ny, &spacing);
-    let hf = Heightfield::from_fn(grid, |x, y| surface_z(x, y) as f32);
-    let params = ScannerParams {
+/// The simulated scanner of a volume of `nx × ny × nz` voxels of `spacing` in the OCT
+/// frame (field centred on the axis, depth pixel 0 at z = 0), with the default speckle.
+pub fn oct_scanner(nx: usize, ny: usize, nz: usize, spacing: OctSpacing) -> ScannerParams {
+    ScannerParams {
         nx,
         ny,
         nz,
         spacing,
         center_mm: [0.0, 0.0],
         z_top_mm: 0.0,
-        speckle_looks,
         ..ScannerParams::default()
-    };
+    }
+}
+
+/// Renders a C-scan of a surface given in the OCT frame (`surface_z(x, y)`, mm) and of
+/// `structures` (OCT frame) with the engine's simulated scanner of `params`
+/// ([`oct_scanner`]: depth attenuation, speckle, bright-topped structures with their
+/// shadow), seeded.
+pub fn render(
+    params: ScannerParams,
+    surface_z: &dyn Fn(f64, f64) -> f64,
+    structures: &[Structure],
+    seed: u64,
+) -> Volume {
+    let grid = oct_grid(params.nx, params.ny, &params.spacing);
+    let hf = Heightfield::from_fn(grid, |x, y| surface_z(x, y) as f32);
     SimScanner::new(params).scan(&hf, structures, seed)
 }
 
@@ -150,7 +150,7 @@ mod tests {
             let t = oct_from_tissue.inverse().transform_point3(DVec3::new(x, y, 0.0));
             truth(t.x, t.y) - 1.0
         };
-        let v = render(nx, ny, nz, sp, 1.0, &f, &[], 7);
+        let v = render(oct_scanner(nx, ny, nz, sp), &f, &[], 7);
         let dir = std::env::temp_dir().join(format!("rats-bscan-{}", std::process::id()));
         v.save_bscans(&dir, "scan").unwrap();
         std::fs::remove_file(dir.join("volume.toml")).unwrap();
@@ -199,7 +199,7 @@ mod tests {
                 -1.0
             }
         };
-        let v = render(31, 21, 200, sp, 1.0, &f, &[], 3);
+        let v = render(oct_scanner(31, 21, 200, sp), &f, &[], 3);
         let g = Grid::centered(20, 14, 0.1, [1.0, -0.5]);
         let scan = scan_in_tissue(v, &oct_from_tissue, &g, &ExtractParams::default()).unwrap();
         let at = |x: f64, y: f64| {

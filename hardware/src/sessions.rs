@@ -71,51 +71,63 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, scan: &ScanSpec) -> RigConfi
     r
 }
 
-/// A simulated rig for a scenario: the world (plant with the scenario's plant settings,
-/// or an ideal one; seeded as `rats run` seeds it) and its devices.
-pub fn start_sim(
-    sc: &Scenario,
-    scene: &Scene,
-    seed: u64,
-    ideal: bool,
-    time_scale: f64,
-    save_dir: &Path,
-) -> Result<(SimRig, RigConfig)> {
-    start_sim_with(sc, scene, seed, ideal, time_scale, save_dir, None, SimPorts::default())
+/// What a simulated rig is started from.
+pub struct SimRigSpec<'a> {
+    /// The scenario it simulates (plant settings, `[scan]`, laser, rig model).
+    pub scenario: &'a Scenario,
+    /// Its scene (initial surface, structures).
+    pub scene: &'a Scene,
+    /// The run's seed: the plant and the simulated OCT are seeded as `rats run` seeds them.
+    pub seed: u64,
+    /// The plant equal to the planner's model.
+    pub ideal: bool,
+    /// Multiplier of every simulated wait.
+    pub time_scale: f64,
+    /// Where the simulated OCT saves its B-scan folders.
+    pub save_dir: &'a Path,
+    /// A rig.toml to start from (its calibration, laser and robot settings; hosts and
+    /// ports are replaced by the simulated devices'); `None`: [`sim_rig_config`].
+    pub base: Option<RigConfig>,
+    /// The loopback ports (default: free ones).
+    pub ports: SimPorts,
+    /// The laser daemon's limits (`None`: the Pi's defaults, its off time on the
+    /// simulation's clock); the daemon always has a key, rig.toml's or a new one.
+    pub daemon: Option<crate::laserd::Config>,
 }
 
-/// [`start_sim`] on the loopback `ports`, with the rig settings of `base` (a rig.toml)
-/// where given: its calibration, laser and robot settings; host and ports are replaced
-/// by the simulated devices'. The returned rig.toml names the devices as the lab's are
-/// named (`rats rig serve --sim` prints it).
-#[allow(clippy::too_many_arguments)]
-pub fn start_sim_with(
-    sc: &Scenario,
-    scene: &Scene,
-    seed: u64,
-    ideal: bool,
-    time_scale: f64,
-    save_dir: &Path,
-    base: Option<RigConfig>,
-    ports: SimPorts,
-) -> Result<(SimRig, RigConfig)> {
-    start_sim_daemon(sc, scene, seed, ideal, time_scale, save_dir, base, ports, None)
+impl<'a> SimRigSpec<'a> {
+    /// A simulated rig of `scenario` with the default plant, free ports, the Pi's daemon
+    /// limits and [`sim_rig_config`].
+    pub fn new(scenario: &'a Scenario, scene: &'a Scene, seed: u64, time_scale: f64, save_dir: &'a Path) -> Self {
+        SimRigSpec {
+            scenario,
+            scene,
+            seed,
+            ideal: false,
+            time_scale,
+            save_dir,
+            base: None,
+            ports: SimPorts::default(),
+            daemon: None,
+        }
+    }
 }
 
-/// [`start_sim_with`] with the laser daemon's limits (`None`: the Pi's defaults, its off
-/// time on the simulation's clock); the daemon always has a key, rig.toml's or a new one.
-#[allow(clippy::too_many_arguments)]
-pub fn start_sim_daemon(
-    sc: &Scenario,
-    scene: &Scene,
-    seed: u64,
-    ideal: bool,
-    time_scale: f64,
-    save_dir: &Path,
-    base: Option<RigConfig>,
-    ports: SimPorts,
-    daemon: Option<crate::laserd::Config>,
-) -> Result<(SimRig, RigConfig)> {
+/// A simulated rig: the world (plant with the scenario's plant settings, or an ideal
+/// one; seeded as `rats run` seeds it) and its devices. The returned rig.toml names the
+/// devices as the lab's are named (`rats rig serve --sim` prints it).
+pub fn start_sim(spec: SimRigSpec) -> Result<(SimRig, RigConfig)> {
+    let SimRigSpec {
+        scenario: sc,
+        scene,
+        seed,
+        ideal,
+        time_scale,
+        save_dir,
+        base,
+        ports,
+        daemon,
+    } = spec;
     let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, &sc.file.scan));
     let opts = RunOptions::simulation(sc.file.run.mode, ideal, seed);
     let plant = run_plant(sc, &scene.z0, &opts.plant_params(sc), seed);

@@ -8,7 +8,7 @@ use rats_hardware::executor::Options;
 use rats_hardware::log::read_log;
 use rats_hardware::plan::Plan;
 use rats_hardware::rig_config::RigConfig;
-use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim, PlanJob, Session};
+use rats_hardware::sessions::{connect_sim, execute_plan, resume_info, start_sim, PlanJob, Session, SimRigSpec};
 use rats_hardware::sim::{Faults, SimRig};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -44,7 +44,7 @@ fn setup_scaled(faults: Faults, scale: f64) -> Setup {
     let sc = scenario();
     let scene = sc.build_scene(1).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (sim, rig) = start_sim(&sc, &scene, 1, false, scale, &dir.path().join("oct")).unwrap();
+    let (sim, rig) = start_sim(SimRigSpec::new(&sc, &scene, 1, scale, &dir.path().join("oct"))).unwrap();
     sim.state().faults = faults;
     Setup {
         sim,
@@ -377,17 +377,11 @@ fn long_exposure_setup(faults: Faults, daemon: rats_hardware::laserd::Config) ->
     let sc = scenario();
     let scene = sc.build_scene(1).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let (sim, rig) = rats_hardware::sessions::start_sim_daemon(
-        &sc,
-        &scene,
-        1,
-        false,
-        LONG_SCALE,
-        &dir.path().join("oct"),
-        None,
-        Default::default(),
-        Some(daemon),
-    )
+    let oct = dir.path().join("oct");
+    let (sim, rig) = start_sim(SimRigSpec {
+        daemon: Some(daemon),
+        ..SimRigSpec::new(&sc, &scene, 1, LONG_SCALE, &oct)
+    })
     .unwrap();
     sim.state().faults = faults;
     Setup {
@@ -621,7 +615,7 @@ fn closed_loop_through_the_devices_matches_the_simulation_within_noise() {
     for seed in [2u64, 3, 4] {
         let scene = sc.build_scene(seed).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let (mut sim, rig) = start_sim(&sc, &scene, seed, false, SCALE, &dir.path().join("oct")).unwrap();
+        let (mut sim, rig) = start_sim(SimRigSpec::new(&sc, &scene, seed, SCALE, &dir.path().join("oct"))).unwrap();
         let dev = connect_sim(&mut sim, &rig).unwrap();
         let log = dir.path().join("loop.mcap");
         let mut seen = 0;

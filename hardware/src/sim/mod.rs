@@ -35,7 +35,7 @@ use rats_engine::model::heightfield::Heightfield;
 use rats_engine::model::scene::Structure;
 use rats_engine::model::shot::Shot;
 use rats_engine::plant::Plant;
-use rats_engine::see::oct::Volume;
+use rats_engine::see::oct::{ScannerParams, Volume};
 use serde::Serialize;
 use std::time::{Duration, Instant};
 
@@ -472,16 +472,11 @@ impl SimState {
         // A structure at s in the tissue appears at s − d in the labelled volume.
         let labelled = oct_from_tissue * DAffine3::from_translation(DVec3::new(-dx, -dy, 0.0));
         let structures: Vec<Structure> = self.oct.structures.iter().map(|s| s.transformed(&labelled)).collect();
-        crate::bscan::render(
-            nx,
-            ny,
-            nz,
-            spacing,
-            self.oct.speckle_looks,
-            &f,
-            &structures,
-            draw.speckle_seed,
-        )
+        let params = ScannerParams {
+            speckle_looks: self.oct.speckle_looks,
+            ..crate::bscan::oct_scanner(nx, ny, nz, spacing)
+        };
+        crate::bscan::render(params, &f, &structures, draw.speckle_seed)
     }
 }
 

@@ -1,5 +1,5 @@
-//! Property tests of the engine's parsers of user files: `.npy` headers and arrays,
-//! scenario TOML, rig.toml. Arbitrary bytes and mutated valid encodings (bytes flipped,
+//! Property tests of the engine's parsers of user files: `.npy` headers and arrays, `.ply`
+//! clouds, camera intrinsics, scenario TOML (rig.toml's are `rats-hardware`'s). Arbitrary bytes and mutated valid encodings (bytes flipped,
 //! cut, extended, spliced) must give `Ok` or a typed error — never a panic, and never an
 //! allocation the input did not pay for.
 //!
@@ -107,6 +107,91 @@ proptest! {
                 prop_assert!(a.data.len() as u64 <= ANY3.max_elements);
             }
             Err(e) => prop_assert!(e.to_string().contains("m.npy"), "{}", e),
+        }
+    }
+}
+
+// ---------------------------------------------------------------- .ply clouds, camera intrinsics
+
+/// A valid `.ply` cloud of a few points: ASCII, little- or big-endian, with or without
+/// colours, sometimes with a face element after the vertices.
+fn valid_ply() -> impl Strategy<Value = Vec<u8>> {
+    (
+        0..3usize,
+        any::<bool>(),
+        any::<bool>(),
+        prop::collection::vec(prop::array::uniform3(-1.0f32..1.0), 0..6),
+    )
+        .prop_map(|(format, colors, faces, pts)| {
+            let name = ["ascii", "binary_little_endian", "binary_big_endian"][format];
+            let mut h = format!(
+                "ply\nformat {name} 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
+                pts.len()
+            );
+            if colors {
+                h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+            }
+            if faces {
+                h += "element face 0\nproperty list uchar int vertex_indices\n";
+            }
+            h += "end_header\n";
+            let mut b = h.into_bytes();
+            for p in &pts {
+                if format == 0 {
+                    b.extend_from_slice(
+                        format!("{} {} {}{}\n", p[0], p[1], p[2], if colors { " 1 2 3" } else { "" }).as_bytes(),
+                    );
+                    continue;
+                }
+                for v in p {
+                    b.extend_from_slice(&if format == 1 { v.to_le_bytes() } else { v.to_be_bytes() });
+                }
+                if colors {
+                    b.extend_from_slice(&[1, 2, 3]);
+                }
+            }
+            b
+        })
+}
+
+const INTRINSICS: &str = r#"{"width": 640, "height": 480, "ppx": 320.5, "ppy": 240.5, "fx": 600.0, "fy": 600.0, "model": "Brown Conrady", "coeffs": [0, 0, 0, 0, 0], "depth_scale": 0.001}"#;
+
+proptest! {
+    #![proptest_config(config(256))]
+
+    /// A mutated cloud reads to finite points (with a colour each when it has colours)
+    /// or to an error naming the file.
+    #[test]
+    fn ply_mutated_is_ok_or_an_error_naming_it(b in valid_ply().prop_flat_map(mutated)) {
+        let d = tempfile::tempdir().expect("tempdir");
+        let p = d.path().join("m.ply");
+        std::fs::write(&p, &b).expect("write");
+        match crate::input::ply::read_ply(&p) {
+            Ok(c) => {
+                prop_assert!(c.points.iter().flatten().all(|v| v.is_finite()));
+                if let Some(col) = &c.colors {
+                    prop_assert_eq!(col.len(), c.points.len());
+                }
+            }
+            Err(e) => prop_assert!(e.to_string().contains("m.ply"), "{}", e),
+        }
+    }
+
+    /// Mutated intrinsics parse to a usable camera (positive focal lengths, a size within
+    /// the ceiling) or to an error naming the file.
+    #[test]
+    fn intrinsics_mutated_are_ok_or_an_error_naming_them(b in mutated(INTRINSICS.as_bytes().to_vec())) {
+        let d = tempfile::tempdir().expect("tempdir");
+        let p = d.path().join("i.json");
+        std::fs::write(&p, &b).expect("write");
+        match crate::see::camera::Intrinsics::load(&p) {
+            Ok((i, _)) => {
+                prop_assert!(i.fx > 0.0 && i.fy > 0.0);
+                prop_assert!(i.width >= 1 && i.width <= crate::see::camera::MAX_FRAME_SIDE_PX);
+                let q = i.deproject(i.ppx, i.ppy, 100.0);
+                prop_assert!(q.is_finite());
+            }
+            Err(e) => prop_assert!(e.to_string().contains("i.json"), "{}", e),
         }
     }
 }

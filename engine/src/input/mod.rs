@@ -7,6 +7,7 @@
 //! go through [`crate::input::npy`], which checks what the header declares instead.
 
 pub mod npy;
+pub mod ply;
 
 use crate::error::{EngineError, Result};
 use std::io::Read;
@@ -26,6 +27,13 @@ pub use crate::error::human_bytes;
 /// before anything is allocated. (Here, not in `oct::volume`, so that `rig.toml`'s checks
 /// can use it without the rig depending on the OCT module.)
 pub const MAX_VOLUME_VOXELS: u64 = 1 << 29;
+
+/// Most points a point cloud may hold (crater clouds, `.ply` camera clouds): 10 million.
+/// An OCT crater scan is 512 × 256 = 131 072 A-scans, a lab profilometer gives a few
+/// million points, a D435i depth frame at 1280 × 720 under a million; the crater fit holds
+/// a Jacobian of 6 f64 per point, so 10 million points are ~0.5 GB. A file declaring more
+/// is refused before it is read.
+pub const MAX_CLOUD_POINTS: usize = 10_000_000;
 
 fn io_err(path: &Path, source: std::io::Error) -> EngineError {
     EngineError::Read {

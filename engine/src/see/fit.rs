@@ -363,11 +363,7 @@ pub fn fit_table(
     Ok((rows, p_fix))
 }
 
-/// Most points a crater cloud may hold: 10 million. An OCT crater scan is 512 × 256 =
-/// 131 072 A-scans and a lab profilometer gives a few million points; the fit holds a
-/// Jacobian of 6 f64 per point, so 10 million points are ~0.5 GB. A file declaring more
-/// is refused before it is read.
-pub const MAX_CLOUD_POINTS: usize = 10_000_000;
+pub use crate::input::MAX_CLOUD_POINTS;
 
 /// Largest point-cloud CSV file: 1 GB, room for [`MAX_CLOUD_POINTS`] rows of three numbers
 /// written with full f64 precision (~75 bytes a row) plus a header and comments.

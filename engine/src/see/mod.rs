@@ -1,9 +1,11 @@
 //! The "See" half of the paper: OCT volumes, the simulated scanner, surface extraction and
-//! segmentation ([`oct`]), crater fits ([`fit`]), calibration ([`calib`]), the rig's
+//! segmentation ([`oct`]), crater fits ([`fit`]), calibration ([`calib`]), the RGB-D
+//! camera's frames and intrinsics ([`camera`]), the rig's
 //! transforms and OCT spacing ([`geometry`]) and frame changes of the planner's fields
 //! ([`frame`]).
 
 pub mod calib;
+pub mod camera;
 pub mod fit;
 pub mod frame;
 pub mod geometry;

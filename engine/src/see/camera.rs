@@ -409,6 +409,44 @@ impl RgbdFrame {
         })
     }
 
+    /// Writes the frame as a RealSense user's files: `STEM-depth.png` (16-bit, depth units
+    /// of `depth_scale_m`), `STEM-color.png` and `STEM-intrinsics.json` (with
+    /// `depth_scale`) in `dir`; returns their paths in that order.
+    pub fn save(&self, dir: &Path, stem: &str, depth_scale_m: f64) -> Result<[std::path::PathBuf; 3]> {
+        let paths = ["depth.png", "color.png", "intrinsics.json"].map(|s| dir.join(format!("{stem}-{s}")));
+        let w = |p: &Path, e: String| arr_err(p, format!("cannot write: {e}"));
+        let unit_mm = depth_scale_m * 1e3;
+        let units: Vec<u16> = self
+            .depth
+            .depth_mm
+            .iter()
+            .map(|d| (*d as f64 / unit_mm).round().clamp(0.0, u16::MAX as f64) as u16)
+            .collect();
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(self.depth.width, self.depth.height, units)
+            .ok_or_else(|| w(&paths[0], "depth frame size".into()))?
+            .save(&paths[0])
+            .map_err(|e| w(&paths[0], e.to_string()))?;
+        let rgb: Vec<u8> = self.color.rgb.iter().flatten().copied().collect();
+        image::RgbImage::from_raw(self.color.width, self.color.height, rgb)
+            .ok_or_else(|| w(&paths[1], "colour frame size".into()))?
+            .save(&paths[1])
+            .map_err(|e| w(&paths[1], e.to_string()))?;
+        let i = &self.intrinsics;
+        let model = match i.model {
+            Distortion::None => "None",
+            Distortion::ModifiedBrownConrady => "Modified Brown Conrady",
+            Distortion::InverseBrownConrady => "Inverse Brown Conrady",
+            Distortion::FTheta => "Ftheta",
+            Distortion::BrownConrady => "Brown Conrady",
+            Distortion::KannalaBrandt4 => "Kannala Brandt4",
+        };
+        let json = serde_json::json!({"width": i.width, "height": i.height, "ppx": i.ppx, "ppy": i.ppy, "fx": i.fx,
+            "fy": i.fy, "model": model, "coeffs": i.coeffs, "depth_scale": depth_scale_m});
+        std::fs::write(&paths[2], serde_json::to_string_pretty(&json).unwrap_or_default())
+            .map_err(|e| w(&paths[2], e.to_string()))?;
+        Ok(paths)
+    }
+
     /// The frame's points in the camera frame (mm) with their colours, pixels without
     /// depth left out.
     pub fn points(&self) -> Vec<(DVec3, [u8; 3])> {
@@ -426,5 +464,6 @@ impl RgbdFrame {
     }
 }
 
+pub mod sim;
 #[cfg(test)]
 mod tests;

@@ -1,4 +1,6 @@
 use super::*;
+use crate::model::heightfield::Heightfield;
+use glam::DAffine3;
 
 fn dir() -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("rats-camera-{}", std::process::id()));
@@ -176,4 +178,81 @@ fn the_sdks_model_names_and_values_are_read() {
         assert_eq!(Distortion::parse(&v), Some(want), "{v}");
     }
     assert_eq!(Distortion::parse(&serde_json::json!(6)), None);
+}
+
+/// A camera 300 mm above flat tissue, looking straight down, its 160 × 120 pixels
+/// spanning ~30 × 22 mm; a 4 mm lesion disc at (2, −1).
+fn overhead() -> (sim::SimCamera, Heightfield, DAffine3) {
+    let cam = sim::SimCamera {
+        intrinsics: Intrinsics {
+            width: 160,
+            height: 120,
+            ppx: 79.5,
+            ppy: 59.5,
+            fx: 1600.0,
+            fy: 1600.0,
+            model: Distortion::BrownConrady,
+            coeffs: [0.0; 5],
+        },
+        ..Default::default()
+    };
+    let grid = crate::model::heightfield::Grid::centered(201, 161, 0.1, [0.0, 0.0]);
+    let surface = Heightfield::flat(grid, 0.0);
+    let pose =
+        DAffine3::from_translation(DVec3::new(0.0, 0.0, 300.0)) * DAffine3::from_rotation_x(std::f64::consts::PI);
+    (cam, surface, pose)
+}
+
+fn lesion(x: f64, y: f64) -> bool {
+    (x - 2.0).hypot(y + 1.0) < 4.0
+}
+
+#[test]
+fn the_simulated_camera_sees_the_tissue_at_its_distance_and_the_lesion_where_it_is() {
+    let (cam, surface, pose) = overhead();
+    let f = cam.render(&surface, &lesion, &pose, 7);
+    let w = f.depth.width as usize;
+    let centre = f.depth.depth_mm[60 * w + 80];
+    assert!((centre - 300.0).abs() <= 1.0, "{centre}");
+    // 20 × 16 mm of tissue in a ~30 × 22 mm view: the rest has no depth.
+    let seen = f.depth.depth_mm.iter().filter(|d| **d > 0.0).count();
+    let expect = (20.0 * 16.0) / ((300.0 / 1600.0f64).powi(2));
+    assert!(
+        (seen as f64 - expect).abs() < 0.05 * expect,
+        "{seen} pixels with depth, ~{expect} expected"
+    );
+    assert_eq!(f.depth.depth_mm[0], 0.0);
+    // Every lesion-coloured pixel deprojects into the disc (a pixel is 0.19 mm wide).
+    let tinted: Vec<DVec3> = f
+        .points()
+        .into_iter()
+        .filter(|(_, c)| c[0] < 180)
+        .map(|(p, _)| pose.transform_point3(p))
+        .collect();
+    assert!(tinted.len() > 1000, "{} tinted points", tinted.len());
+    for p in &tinted {
+        assert!((p.x - 2.0).hypot(p.y + 1.0) < 4.0 + 0.4, "{p}");
+        assert!(p.z.abs() <= 1.0, "{p}: depth quantised to 1 mm");
+    }
+    // Stated noise: 300² · 0.08 / (1600 · 50) mm.
+    assert!((cam.depth_rms_mm(300.0) - 0.09).abs() < 1e-9);
+}
+
+#[test]
+fn a_simulated_frame_saved_as_a_realsense_user_would_reads_back_the_same() {
+    let (cam, surface, pose) = overhead();
+    let f = cam.render(&surface, &lesion, &pose, 8);
+    let d = dir();
+    let [depth, color, intr] = f.save(&d, "sim", cam.depth_scale_m).unwrap();
+    let back = RgbdFrame::load(&depth, &color, &intr, None).unwrap();
+    assert_eq!(back.color, f.color);
+    assert_eq!(back.intrinsics, f.intrinsics);
+    assert!(back
+        .depth
+        .depth_mm
+        .iter()
+        .zip(&f.depth.depth_mm)
+        .all(|(a, b)| (a - b).abs() < 1e-3));
+    // Same seed, same frame.
+    assert_eq!(cam.render(&surface, &lesion, &pose, 8), f);
 }

@@ -1,8 +1,8 @@
 //! The "See" half of the paper: OCT volumes, the simulated scanner, surface extraction and
 //! segmentation ([`oct`]), crater fits ([`fit`]), calibration ([`calib`]), the RGB-D
-//! camera's frames and intrinsics ([`camera`]), the rig's
-//! transforms and OCT spacing ([`geometry`]) and frame changes of the planner's fields
-//! ([`frame`]).
+//! camera's frames and intrinsics ([`camera`]), the region of interest it shows and the
+//! OCT fields that cover it ([`roi`]), the rig's transforms and OCT spacing
+//! ([`geometry`]) and frame changes of the planner's fields ([`frame`]).
 
 pub mod calib;
 pub mod camera;
@@ -10,3 +10,4 @@ pub mod fit;
 pub mod frame;
 pub mod geometry;
 pub mod oct;
+pub mod roi;

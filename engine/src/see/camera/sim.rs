@@ -91,6 +91,7 @@ impl SimCamera {
         let mut rgb = vec![self.background_rgb; w * h];
         let origin = tissue_from_camera.translation;
         let camera_from_tissue = tissue_from_camera.inverse();
+        let range = surface.min_max();
         let cos_max = self.max_incidence_deg.to_radians().cos();
         for v in 0..h {
             // Noise keyed by the row, so the frame does not depend on the thread count.
@@ -101,7 +102,7 @@ impl SimCamera {
                 let dir = tissue_from_camera.transform_vector3(ray_cam).normalize();
                 let (n1, n2, n3) = (unit.sample(&mut rng), unit.sample(&mut rng), unit.sample(&mut rng));
                 let n0 = unit.sample(&mut rng);
-                let Some((hit, normal)) = intersect(surface, origin, dir) else {
+                let Some((hit, normal)) = intersect_within(surface, range, origin, dir) else {
                     continue;
                 };
                 let cos_inc = normal.dot(-dir).abs();
@@ -147,7 +148,11 @@ impl SimCamera {
 /// Where the ray `o + t d` (`t > 0`, tissue frame) first meets the heightfield inside its
 /// grid, and the surface's unit normal there; `None` if it does not.
 pub fn intersect(hf: &Heightfield, o: DVec3, d: DVec3) -> Option<(DVec3, DVec3)> {
-    let (lo, hi) = hf.min_max();
+    intersect_within(hf, hf.min_max(), o, d)
+}
+
+/// [`intersect`] with the heightfield's lowest and highest heights given.
+fn intersect_within(hf: &Heightfield, (lo, hi): (f32, f32), o: DVec3, d: DVec3) -> Option<(DVec3, DVec3)> {
     let (lo, hi) = (lo as f64 - 1e-3, hi as f64 + 1e-3);
     if d.z.abs() < 1e-12 {
         return None;

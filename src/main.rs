@@ -17,6 +17,7 @@ mod fit_cmd;
 mod plan_cmd;
 mod recording;
 mod rig_cmd;
+mod roi_cmd;
 mod run_cmd;
 mod scan_cmd;
 mod set_arg;
@@ -66,6 +67,9 @@ enum Command {
     Calibrate(calibrate_cmd::CalibrateArgs),
     /// OCT volumes: simulate a scan with known truth, or extract surface and constraint.
     Scan(scan_cmd::ScanArgs),
+    /// The region of interest from an RGB-D camera frame, and the OCT scan poses that
+    /// cover it (`--simulate`: on the simulated camera's frames).
+    Roi(roi_cmd::RoiArgs),
     /// Measure planner throughput: one tree on the embedded square_well, repeated.
     Bench(bench_cmd::BenchArgs),
     /// The paper's Table III (square_well, feedforward and feedback, both planner
@@ -101,6 +105,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Fit(a) => fit_cmd::run(a),
         Command::Calibrate(a) => calibrate_cmd::run(a),
         Command::Scan(a) => scan_cmd::run(a),
+        Command::Roi(a) => roi_cmd::cmd_roi(a),
         Command::Bench(a) => bench_cmd::cmd_bench(a),
         Command::Table3(a) => table3_cmd::cmd_table3(a),
     }

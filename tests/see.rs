@@ -1,4 +1,4 @@
-//! The "See" commands end to end: `rats fit`, `rats calibrate`, `rats scan`.
+//! The "See" commands end to end: `rats fit`, `rats calibrate`, `rats scan`, `rats roi`.
 
 use crate::util::*;
 
@@ -221,4 +221,57 @@ fn fit_reads_a_crater_from_an_oct_volume() {
     // pulls the near-vertical walls inward, so sigma comes out a few % small (and P high).
     assert!((a / lti.a_mm_per_j - 1.0).abs() < 0.03, "{f}");
     assert!(s < lti.sigma_mm && s > 0.93 * lti.sigma_mm, "{f}");
+}
+
+/// The camera stage without hardware: simulated frames → ROI → OCT fields, and what a
+/// user gets for frames that do not fit together.
+#[test]
+fn roi_from_simulated_camera_frames_and_bad_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("roi");
+    let o = rats(&["roi", "--simulate", "--tilt-deg", "15", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("roi.json")).unwrap()).unwrap();
+    // A 12 × 9 mm lesion needs 2 × 2 fields of 7.168 mm overlapping by 1 mm.
+    assert_eq!(v["fields"].as_array().unwrap().len(), 4, "{v}");
+    assert!(v["outline_mm"].as_array().unwrap().len() > 50);
+    let n = &v["plane"]["normal"];
+    let tilt = n[2].as_f64().unwrap().acos().to_degrees();
+    assert!((tilt - 15.0).abs() < 0.5, "plane tilted {tilt}°");
+    assert!(out.join("roi.png").exists() && out.join("camera-depth.png").exists());
+    // The same frames with a polygon in pixels (the lesion's neighbourhood).
+    let o = rats(&[
+        "roi",
+        "--depth",
+        out.join("camera-depth.png").to_str().unwrap(),
+        "--color",
+        out.join("camera-color.png").to_str().unwrap(),
+        "--intrinsics",
+        out.join("camera-intrinsics.json").to_str().unwrap(),
+        "--polygon",
+        "600,330 680,330 680,390 600,390",
+        "--out",
+        dir.path().join("poly").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("ROI: 4800 pixels"), "{}", stdout(&o));
+    // A colour frame of another size, and missing intrinsics: errors naming the file.
+    let small = dir.path().join("small.png");
+    std::fs::write(&small, []).unwrap();
+    for (color, intr, want) in [
+        (small.clone(), out.join("camera-intrinsics.json"), "small.png"),
+        (out.join("camera-color.png"), dir.path().join("none.json"), "none.json"),
+    ] {
+        let o = rats(&[
+            "roi",
+            "--depth",
+            out.join("camera-depth.png").to_str().unwrap(),
+            "--color",
+            color.to_str().unwrap(),
+            "--intrinsics",
+            intr.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(2));
+        assert!(stderr(&o).contains(want), "{}", stderr(&o));
+    }
 }

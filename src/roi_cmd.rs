@@ -11,9 +11,8 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use glam::{DAffine3, DMat3, DVec3};
-use rats_engine::model::heightfield::{Grid, Heightfield};
-use rats_engine::see::camera::sim::SimCamera;
+use glam::{DAffine3, DVec3};
+use rats_engine::see::camera::sim::{overhead, LesionScene, SimCamera};
 use rats_engine::see::camera::RgbdFrame;
 use rats_engine::see::roi::{self, Roi, Selection};
 use rats_hardware::chain::ur_pose_to_affine_mm;
@@ -67,32 +66,13 @@ pub struct RoiArgs {
     out: PathBuf,
 }
 
-/// Renders the simulated scene into `dir`; returns the three files and the camera pose.
+/// Renders the simulated scene into `a.out`; returns the three files and the camera pose.
 fn simulate(a: &RoiArgs) -> Result<([PathBuf; 3], DAffine3)> {
-    let r = DMat3::from_rotation_x(a.tilt_deg.to_radians());
-    let (u, v, n) = (r * DVec3::X, r * DVec3::Y, r * DVec3::Z);
-    let grid = Grid::centered(301, 251, 0.2, [0.0, 0.0]);
-    let surface = Heightfield::from_fn(grid, |x, y| (-(n.x * x + n.y * y) / n.z) as f32);
-    let lesion = |x: f64, y: f64| {
-        let p = DVec3::new(x, y, -(n.x * x + n.y * y) / n.z);
-        let (s, t) = (p.dot(u), p.dot(v));
-        (s / 6.0).powi(2) + (t / 4.5).powi(2) < 1.0
-    };
-    // The camera 300 mm above, looking down; its colour-aligned stream at 1280 × 720.
-    let mut cam = SimCamera::default();
-    cam.intrinsics.width = 1280;
-    cam.intrinsics.height = 720;
-    (
-        cam.intrinsics.ppx,
-        cam.intrinsics.ppy,
-        cam.intrinsics.fx,
-        cam.intrinsics.fy,
-    ) = (639.5, 359.5, 920.0, 920.0);
-    let pose =
-        DAffine3::from_translation(DVec3::new(0.0, 0.0, 300.0)) * DAffine3::from_rotation_x(std::f64::consts::PI);
-    let frame = cam.render(&surface, &lesion, &pose, a.seed);
+    let scene = LesionScene::new(a.tilt_deg, [12.0, 9.0]);
+    let cam = SimCamera::color_aligned();
+    let frame = scene.frame(&cam, 300.0, a.seed);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    Ok((frame.save(&a.out, "camera", cam.depth_scale_m)?, pose))
+    Ok((frame.save(&a.out, "camera", cam.depth_scale_m)?, overhead(300.0)))
 }
 
 fn parse_polygon(s: &str) -> Result<Vec<[f64; 2]>> {

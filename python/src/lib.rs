@@ -11,6 +11,7 @@
 //! anything else the engine reports (a file it cannot write, a GPU that failed) raises
 //! `rats.RatsError` (a `RuntimeError`).
 
+mod camera;
 mod convert;
 mod sweeps;
 
@@ -453,6 +454,8 @@ fn _rats(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(plan, m)?)?;
     m.add_function(wrap_pyfunction!(fit_points, m)?)?;
     m.add_function(wrap_pyfunction!(synth_crater, m)?)?;
+    m.add_function(wrap_pyfunction!(camera::simulate_camera, m)?)?;
+    m.add_function(wrap_pyfunction!(camera::roi, m)?)?;
     m.add_function(wrap_pyfunction!(sweeps::sweep_runs, m)?)?;
     m.add_function(wrap_pyfunction!(sweeps::run_sweep, m)?)?;
     m.add_function(wrap_pyfunction!(sweeps::summarize_sweep, m)?)?;

@@ -140,8 +140,13 @@ impl Intrinsics {
     /// unit), if it has one.
     pub fn load(path: &Path) -> Result<(Intrinsics, Option<f64>)> {
         let text = crate::input::read_text(path, crate::input::MAX_CONFIG_BYTES, "a camera intrinsics file (JSON)")?;
+        Self::from_json(&text, path)
+    }
+
+    /// [`Intrinsics::load`] of JSON `text`; `path` names its source in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<(Intrinsics, Option<f64>)> {
         let f: IntrinsicsFile =
-            serde_json::from_str(&text).map_err(|e| arr_err(path, format!("camera intrinsics: {e}")))?;
+            serde_json::from_str(text).map_err(|e| arr_err(path, format!("camera intrinsics: {e}")))?;
         let model = Distortion::parse(&f.model).ok_or_else(|| {
             field_err(
                 path,

@@ -17,6 +17,7 @@ in degrees or percent: ``tilt_max_deg``, ``duty_pct``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
@@ -36,7 +37,9 @@ __all__ = [
     "fit",
     "load_scenario",
     "plan",
+    "roi",
     "run",
+    "simulate_camera",
     "summarize_sweep",
     "sweep",
     "sweep_runs",
@@ -229,6 +232,50 @@ def synth_crater(
         noise_mm=noise_mm,
         seed=seed,
     )
+
+
+def simulate_camera(
+    tilt_deg: float = 10.0,
+    lesion_mm: Tuple[float, float] = (12.0, 9.0),
+    distance_mm: float = 300.0,
+    seed: int = 1,
+) -> Dict[str, Any]:
+    """The simulated RealSense D435i (colour-aligned, 1280 × 720) ``distance_mm`` above
+    tissue tilted by ``tilt_deg`` about x, with an elliptic tinted lesion of full axes
+    ``lesion_mm``, as ``rats roi --simulate`` renders it: ``depth_mm`` ``(h, w)`` float32
+    (0 = no depth), ``color`` ``(h, w, 3)`` uint8, ``intrinsics`` (``rs2_intrinsics``'
+    fields and ``depth_scale``) and ``base_from_camera`` (4 × 4, mm; the base frame is the
+    tissue's here)."""
+    d = _rats.simulate_camera(tilt_deg=tilt_deg, lesion_mm=tuple(lesion_mm), distance_mm=distance_mm, seed=seed)
+    d["intrinsics"] = json.loads(d["intrinsics"])
+    return d
+
+
+def roi(
+    depth_mm: np.ndarray,
+    color: np.ndarray,
+    intrinsics: Mapping[str, Any],
+    base_from_camera: Optional[np.ndarray] = None,
+    polygon: Optional[Sequence[Tuple[float, float]]] = None,
+    field_mm: float = 7.168,
+    overlap_mm: float = 1.0,
+) -> Dict[str, Any]:
+    """The region of interest of an aligned RGB-D frame and the OCT fields that cover it,
+    as ``rats roi`` finds them: the tinted lesion (or ``polygon`` in pixels ``(u, v)``),
+    the fitted tissue ``plane``, ``outline_mm`` ``(N, 3)`` and ``fields`` (centre and
+    in-plane axes), all in the frame ``base_from_camera`` maps to (default: the camera's).
+    ``intrinsics`` holds ``rs2_intrinsics``' fields (as a pyrealsense2 user dumps them)."""
+    r = _rats.roi(
+        np.ascontiguousarray(depth_mm, dtype=np.float32),
+        np.ascontiguousarray(color, dtype=np.uint8),
+        json.dumps(dict(intrinsics)),
+        base_from_camera=None if base_from_camera is None else np.ascontiguousarray(base_from_camera, dtype=np.float64),
+        polygon=None if polygon is None else [(float(u), float(v)) for u, v in polygon],
+        field_mm=field_mm,
+        overlap_mm=overlap_mm,
+    )
+    r["outline_mm"] = np.asarray(r["outline_mm"], dtype=np.float64).reshape(-1, 3)
+    return r
 
 
 def sweep_runs(path: Union[str, "os.PathLike[str]"]) -> list:

@@ -75,6 +75,21 @@ def synth_crater(
     noise_mm: float = 0.02,
     seed: int = 1,
 ) -> npt.NDArray[np.float64]: ...
+def simulate_camera(
+    tilt_deg: float = 10.0,
+    lesion_mm: Tuple[float, float] = (12.0, 9.0),
+    distance_mm: float = 300.0,
+    seed: int = 1,
+) -> Dict[str, Any]: ...
+def roi(
+    depth_mm: npt.NDArray[np.float32],
+    color: npt.NDArray[np.uint8],
+    intrinsics: str,
+    base_from_camera: Optional[npt.NDArray[np.float64]] = None,
+    polygon: Optional[List[Tuple[float, float]]] = None,
+    field_mm: float = 7.168,
+    overlap_mm: float = 1.0,
+) -> Dict[str, Any]: ...
 def sweep_runs(path: str) -> List[Dict[str, Any]]: ...
 def sweep(
     path: str,

@@ -197,3 +197,63 @@ fn intersect_within(hf: &Heightfield, (lo, hi): (f32, f32), o: DVec3, d: DVec3) 
     }
     None
 }
+
+impl SimCamera {
+    /// The D435i's colour stream at 1280 × 720 (`fx = fy = 920` px, about its 69° field),
+    /// depth aligned to it, the other assumptions the default's.
+    pub fn color_aligned() -> Self {
+        let mut c = SimCamera::default();
+        let i = &mut c.intrinsics;
+        (i.width, i.height, i.ppx, i.ppy, i.fx, i.fy) = (1280, 720, 639.5, 359.5, 920.0, 920.0);
+        c
+    }
+}
+
+/// The camera `distance_mm` above the origin, looking straight down: its pose in the
+/// tissue frame (camera x along tissue x, camera y along −y).
+pub fn overhead(distance_mm: f64) -> DAffine3 {
+    DAffine3::from_translation(DVec3::new(0.0, 0.0, distance_mm)) * DAffine3::from_rotation_x(std::f64::consts::PI)
+}
+
+/// A scene for the camera stage: tissue a plane through the origin, tilted by `tilt_deg`
+/// about the x axis, over 60 × 50 mm at 0.2 mm; an elliptic lesion of full axes
+/// `lesion_mm` (in the plane, the first along x) centred on the origin.
+#[derive(Clone, Debug)]
+pub struct LesionScene {
+    /// The tissue surface.
+    pub surface: Heightfield,
+    /// The plane's unit normal.
+    pub normal: DVec3,
+    /// The plane's in-plane axes.
+    pub axes: [DVec3; 2],
+    /// The lesion's full axes (mm).
+    pub lesion_mm: [f64; 2],
+}
+
+impl LesionScene {
+    /// The scene.
+    pub fn new(tilt_deg: f64, lesion_mm: [f64; 2]) -> Self {
+        let r = glam::DMat3::from_rotation_x(tilt_deg.to_radians());
+        let n = r * DVec3::Z;
+        let grid = crate::model::heightfield::Grid::centered(301, 251, 0.2, [0.0, 0.0]);
+        LesionScene {
+            surface: Heightfield::from_fn(grid, |x, y| (-(n.x * x + n.y * y) / n.z) as f32),
+            normal: n,
+            axes: [r * DVec3::X, r * DVec3::Y],
+            lesion_mm,
+        }
+    }
+
+    /// Whether the surface point above `(x, y)` is lesion.
+    pub fn lesion(&self, x: f64, y: f64) -> bool {
+        let n = self.normal;
+        let p = DVec3::new(x, y, -(n.x * x + n.y * y) / n.z);
+        let (s, t) = (p.dot(self.axes[0]), p.dot(self.axes[1]));
+        (2.0 * s / self.lesion_mm[0]).powi(2) + (2.0 * t / self.lesion_mm[1]).powi(2) < 1.0
+    }
+
+    /// The frame `camera` takes from `overhead(distance_mm)`, seeded.
+    pub fn frame(&self, camera: &SimCamera, distance_mm: f64, seed: u64) -> RgbdFrame {
+        camera.render(&self.surface, &|x, y| self.lesion(x, y), &overhead(distance_mm), seed)
+    }
+}

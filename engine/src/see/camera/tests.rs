@@ -106,7 +106,7 @@ fn bad_frames_and_intrinsics_are_errors_naming_the_file() {
         "{e}"
     );
     // NaN depth in a float frame.
-    let mut m = vec![0.3f32; 4 * 3];
+    let mut m = [0.3f32; 4 * 3];
     m[5] = f32::NAN;
     let bytes: Vec<u8> = m.iter().flat_map(|v| v.to_le_bytes()).collect();
     let nan = d.join("nan.npy");

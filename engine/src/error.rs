@@ -121,6 +121,26 @@ pub enum EngineError {
 /// Result with [`EngineError`].
 pub type Result<T, E = EngineError> = std::result::Result<T, E>;
 
+impl EngineError {
+    /// A file that cannot be read as what it should be, with what went wrong.
+    pub fn array(path: &std::path::Path, message: impl Into<String>) -> Self {
+        EngineError::Array {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
+    }
+
+    /// A bad value in a file: the file, the field, the value and why it is refused.
+    pub fn field(path: &std::path::Path, field: &str, value: impl std::fmt::Display, reason: &str) -> Self {
+        EngineError::InvalidField {
+            path: path.display().to_string(),
+            field: field.to_string(),
+            value: value.to_string(),
+            reason: reason.to_string(),
+        }
+    }
+}
+
 /// Bytes as a person reads them: `228 bytes`, `2.4 TB` (decimal units, one decimal).
 pub fn human_bytes(n: u64) -> String {
     const UNITS: [&str; 6] = ["kB", "MB", "GB", "TB", "PB", "EB"];

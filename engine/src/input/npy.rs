@@ -469,13 +469,6 @@ pub struct Array<T> {
     pub data: Vec<T>,
 }
 
-fn arr_err(path: &Path, message: impl Into<String>) -> EngineError {
-    EngineError::Array {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
 /// Checks a parsed header against what a reader accepts and what the file really holds
 /// (`file_len` bytes in all). The order is that of the questions a user would ask: is it
 /// the right kind of array, does the file hold what its header declares, is it within the
@@ -518,7 +511,7 @@ pub fn check(path: &Path, h: &Header, file_len: u64, e: &Expect) -> Result<()> {
         String::new()
     };
     if have < h.data_bytes {
-        return Err(arr_err(
+        return Err(EngineError::array(
             path,
             format!(
                 "truncated: header shape {} of {} needs {} of data but {holds}{ceiling_note}",
@@ -529,7 +522,7 @@ pub fn check(path: &Path, h: &Header, file_len: u64, e: &Expect) -> Result<()> {
         ));
     }
     if have > h.data_bytes {
-        return Err(arr_err(
+        return Err(EngineError::array(
             path,
             format!(
                 "header shape {} of {} needs {} of data but {holds}: {} bytes too many, not one array{ceiling_note}",
@@ -541,7 +534,7 @@ pub fn check(path: &Path, h: &Header, file_len: u64, e: &Expect) -> Result<()> {
         ));
     }
     if h.elements > e.max_elements {
-        return Err(arr_err(
+        return Err(EngineError::array(
             path,
             format!(
                 "header shape {} of {} declares {} values ({}), more than the ceiling of {} values for {}",
@@ -561,18 +554,18 @@ pub fn check(path: &Path, h: &Header, file_len: u64, e: &Expect) -> Result<()> {
 /// after [`parse_header`] and [`check`]: nothing is allocated for the data before the header
 /// has been checked against the file's length and `expect.max_elements`.
 pub fn read<T: Copy + Default>(path: &Path, expect: &Expect, conv: impl Fn(f64) -> T) -> Result<Array<T>> {
-    let f = std::fs::File::open(path).map_err(|e| arr_err(path, format!("cannot read: {e}")))?;
+    let f = std::fs::File::open(path).map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
     let file_len = f
         .metadata()
-        .map_err(|e| arr_err(path, format!("cannot read: {e}")))?
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?
         .len();
     let mut r = std::io::BufReader::new(f);
     let mut head = Vec::new();
     (&mut r)
         .take((12 + MAX_HEADER_BYTES) as u64)
         .read_to_end(&mut head)
-        .map_err(|e| arr_err(path, format!("cannot read: {e}")))?;
-    let h = parse_header(&head).map_err(|e| arr_err(path, e.to_string()))?;
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
+    let h = parse_header(&head).map_err(|e| EngineError::array(path, e.to_string()))?;
     check(path, &h, file_len.max(head.len() as u64), expect)?;
     // Checked above: elements ≤ max_elements and the file holds data_bytes.
     let n = h.elements as usize;
@@ -618,9 +611,9 @@ pub fn read<T: Copy + Default>(path: &Path, expect: &Expect, conv: impl Fn(f64) 
         }
         let got = r
             .read(&mut chunk)
-            .map_err(|e| arr_err(path, format!("cannot read: {e}")))?;
+            .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
         if got == 0 {
-            return Err(arr_err(
+            return Err(EngineError::array(
                 path,
                 format!(
                     "truncated: the data ends after {k} of the {n} values its header shape {} declares",
@@ -640,12 +633,12 @@ pub fn read<T: Copy + Default>(path: &Path, expect: &Expect, conv: impl Fn(f64) 
 /// Reads only the header of a `.npy` file (at most `12 + MAX_HEADER_BYTES` bytes), e.g. to
 /// tell a 3-D volume from an N×3 cloud before choosing a reader.
 pub fn read_header(path: &Path) -> Result<Header> {
-    let f = std::fs::File::open(path).map_err(|e| arr_err(path, format!("cannot read: {e}")))?;
+    let f = std::fs::File::open(path).map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
     let mut head = Vec::new();
     f.take((12 + MAX_HEADER_BYTES) as u64)
         .read_to_end(&mut head)
-        .map_err(|e| arr_err(path, format!("cannot read: {e}")))?;
-    parse_header(&head).map_err(|e| arr_err(path, e.to_string()))
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
+    parse_header(&head).map_err(|e| EngineError::array(path, e.to_string()))
 }
 
 /// The bytes of a `.npy` file (version 1.0) holding `data` as `descr` with `shape`: for

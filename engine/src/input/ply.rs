@@ -106,36 +106,23 @@ struct Element {
     props: Option<Vec<(String, Scalar)>>,
 }
 
-fn err(path: &Path, message: impl Into<String>) -> EngineError {
-    EngineError::Array {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
-fn field_err(path: &Path, field: &str, value: impl std::fmt::Display, reason: &str) -> EngineError {
-    EngineError::InvalidField {
-        path: path.display().to_string(),
-        field: field.to_string(),
-        value: value.to_string(),
-        reason: reason.to_string(),
-    }
-}
-
 /// Reads a `.ply` point cloud (its `vertex` element's `x y z`, and `red green blue` when
 /// present). Every error names the file and, for a header problem, the line.
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
-    let f = std::fs::File::open(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
-    let file_len = f.metadata().map_err(|e| err(path, format!("cannot read: {e}")))?.len();
+    let f = std::fs::File::open(path).map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
+    let file_len = f
+        .metadata()
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?
+        .len();
     let mut r = BufReader::new(f);
     let (format, elements, header_len) = read_header(path, &mut r)?;
     let vi = elements
         .iter()
         .position(|e| e.name == "vertex")
-        .ok_or_else(|| err(path, "the header declares no `element vertex`"))?;
+        .ok_or_else(|| EngineError::array(path, "the header declares no `element vertex`"))?;
     let vertex = &elements[vi];
     if vertex.count > MAX_CLOUD_POINTS as u64 {
-        return Err(field_err(
+        return Err(EngineError::field(
             path,
             "element vertex",
             vertex.count,
@@ -143,7 +130,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
         ));
     }
     let props = vertex.props.as_ref().ok_or_else(|| {
-        field_err(
+        EngineError::field(
             path,
             "element vertex",
             "a list property",
@@ -152,7 +139,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     })?;
     let find = |n: &str| props.iter().position(|(p, _)| p == n);
     let (Some(ix), Some(iy), Some(iz)) = (find("x"), find("y"), find("z")) else {
-        return Err(field_err(
+        return Err(EngineError::field(
             path,
             "element vertex",
             props.iter().map(|(p, _)| p.as_str()).collect::<Vec<_>>().join(" "),
@@ -170,7 +157,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let mut push = |values: &[f64], k: usize| -> Result<()> {
         let p = [values[ix], values[iy], values[iz]];
         if !p.iter().all(|v| v.is_finite()) {
-            return Err(field_err(
+            return Err(EngineError::field(
                 path,
                 &format!("vertex {k}"),
                 format!("{p:?}"),
@@ -193,18 +180,18 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
         }
         for k in 0..n {
             read_line(path, &mut r, &mut line)
-                .map_err(|_| err(path, format!("the file ends after {k} of {n} vertices")))?;
+                .map_err(|_| EngineError::array(path, format!("the file ends after {k} of {n} vertices")))?;
             let mut words = line.split_ascii_whitespace();
             for (j, v) in values.iter_mut().enumerate() {
                 let w = words.next().ok_or_else(|| {
-                    err(
+                    EngineError::array(
                         path,
                         format!("vertex {k}: {} values, the header declares {}", j, props.len()),
                     )
                 })?;
-                *v = w
-                    .parse::<f64>()
-                    .map_err(|_| field_err(path, &format!("vertex {k}, property {}", props[j].0), w, "not a number"))?;
+                *v = w.parse::<f64>().map_err(|_| {
+                    EngineError::field(path, &format!("vertex {k}, property {}", props[j].0), w, "not a number")
+                })?;
             }
             push(&values, k)?;
         }
@@ -214,7 +201,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let mut skip = 0u64;
     for e in &elements[..vi] {
         let Some(p) = &e.props else {
-            return Err(field_err(
+            return Err(EngineError::field(
                 path,
                 &format!("element {}", e.name),
                 "a list property",
@@ -228,18 +215,18 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
         .saturating_add(skip)
         .saturating_add((n as u64).saturating_mul(stride as u64));
     if need > file_len {
-        return Err(err(
+        return Err(EngineError::array(
             path,
             format!("the header declares {n} vertices of {stride} bytes ({need} bytes with the header), the file has {file_len}"),
         ));
     }
     std::io::copy(&mut (&mut r).take(skip), &mut std::io::sink())
-        .map_err(|e| err(path, format!("cannot read: {e}")))?;
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
     let big = format == Format::Big;
     let mut buf = vec![0u8; stride];
     for k in 0..n {
         r.read_exact(&mut buf)
-            .map_err(|e| err(path, format!("vertex {k}: {e}")))?;
+            .map_err(|e| EngineError::array(path, format!("vertex {k}: {e}")))?;
         let mut at = 0;
         for (v, (_, s)) in values.iter_mut().zip(props) {
             *v = s.decode(&buf[at..at + s.size()], big);
@@ -255,12 +242,15 @@ fn read_line(path: &Path, r: &mut impl BufRead, line: &mut String) -> Result<()>
     let got = r
         .take(MAX_ASCII_LINE_BYTES as u64 + 1)
         .read_line(line)
-        .map_err(|e| err(path, format!("cannot read: {e}")))?;
+        .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
     if got == 0 {
-        return Err(err(path, "the file ends early"));
+        return Err(EngineError::array(path, "the file ends early"));
     }
     if got > MAX_ASCII_LINE_BYTES {
-        return Err(err(path, format!("a line longer than {MAX_ASCII_LINE_BYTES} bytes")));
+        return Err(EngineError::array(
+            path,
+            format!("a line longer than {MAX_ASCII_LINE_BYTES} bytes"),
+        ));
     }
     Ok(())
 }
@@ -276,20 +266,21 @@ fn read_header(path: &Path, r: &mut impl BufRead) -> Result<(Format, Vec<Element
         let got = r
             .take((MAX_PLY_HEADER_BYTES - len) as u64 + 1)
             .read_until(b'\n', &mut line)
-            .map_err(|e| err(path, format!("cannot read: {e}")))?;
+            .map_err(|e| EngineError::array(path, format!("cannot read: {e}")))?;
         len += got;
         if got == 0 {
-            return Err(err(path, "the header has no `end_header`"));
+            return Err(EngineError::array(path, "the header has no `end_header`"));
         }
         if len > MAX_PLY_HEADER_BYTES {
-            return Err(err(
+            return Err(EngineError::array(
                 path,
                 format!("the header is longer than {MAX_PLY_HEADER_BYTES} bytes"),
             ));
         }
         let text = String::from_utf8_lossy(&line);
         let text = text.trim_end_matches(['\n', '\r']);
-        let bad = |reason: &str| field_err(path, &format!("header line {number}"), format!("{text:?}"), reason);
+        let bad =
+            |reason: &str| EngineError::field(path, &format!("header line {number}"), format!("{text:?}"), reason);
         if number == 1 {
             if text != "ply" {
                 return Err(bad("a .ply file starts with the line `ply`"));
@@ -327,7 +318,7 @@ fn read_header(path: &Path, r: &mut impl BufRead) -> Result<(Format, Vec<Element
                 }
             }
             ["end_header"] => {
-                let format = format.ok_or_else(|| err(path, "the header has no `format` line"))?;
+                let format = format.ok_or_else(|| EngineError::array(path, "the header has no `format` line"))?;
                 return Ok((format, elements, len));
             }
             _ => return Err(bad("not a .ply header line")),

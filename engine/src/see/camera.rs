@@ -119,22 +119,6 @@ struct IntrinsicsFile {
     depth_scale: Option<f64>,
 }
 
-fn field_err(path: &Path, field: &str, value: impl std::fmt::Display, reason: &str) -> EngineError {
-    EngineError::InvalidField {
-        path: path.display().to_string(),
-        field: field.to_string(),
-        value: value.to_string(),
-        reason: reason.to_string(),
-    }
-}
-
-fn arr_err(path: &Path, message: impl Into<String>) -> EngineError {
-    EngineError::Array {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
 impl Intrinsics {
     /// Reads an intrinsics JSON file: the intrinsics and its `depth_scale` (m per depth
     /// unit), if it has one.
@@ -146,9 +130,9 @@ impl Intrinsics {
     /// [`Intrinsics::load`] of JSON `text`; `path` names its source in errors.
     pub fn from_json(text: &str, path: &Path) -> Result<(Intrinsics, Option<f64>)> {
         let f: IntrinsicsFile =
-            serde_json::from_str(text).map_err(|e| arr_err(path, format!("camera intrinsics: {e}")))?;
+            serde_json::from_str(text).map_err(|e| EngineError::array(path, format!("camera intrinsics: {e}")))?;
         let model = Distortion::parse(&f.model).ok_or_else(|| {
-            field_err(
+            EngineError::field(
                 path,
                 "model",
                 &f.model,
@@ -167,21 +151,26 @@ impl Intrinsics {
         };
         for (field, v) in [("width", i.width), ("height", i.height)] {
             if v == 0 || v > MAX_FRAME_SIDE_PX {
-                return Err(field_err(path, field, v, &format!("1 to {MAX_FRAME_SIDE_PX} pixels")));
+                return Err(EngineError::field(
+                    path,
+                    field,
+                    v,
+                    &format!("1 to {MAX_FRAME_SIDE_PX} pixels"),
+                ));
             }
         }
         for (field, v) in [("fx", i.fx), ("fy", i.fy)] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(field_err(path, field, v, "a focal length in pixels, positive"));
+                return Err(EngineError::field(path, field, v, "a focal length in pixels, positive"));
             }
         }
         for (field, v) in [("ppx", i.ppx), ("ppy", i.ppy)] {
             if !v.is_finite() {
-                return Err(field_err(path, field, v, "a finite pixel coordinate"));
+                return Err(EngineError::field(path, field, v, "a finite pixel coordinate"));
             }
         }
         if let Some(k) = i.coeffs.iter().position(|c| !c.is_finite()) {
-            return Err(field_err(
+            return Err(EngineError::field(
                 path,
                 &format!("coeffs[{k}]"),
                 i.coeffs[k],
@@ -190,14 +179,19 @@ impl Intrinsics {
         }
         if let Some(s) = f.depth_scale {
             if !(s.is_finite() && s > 0.0 && s <= 1.0) {
-                return Err(field_err(path, "depth_scale", s, "metres per depth unit, in (0, 1]"));
+                return Err(EngineError::field(
+                    path,
+                    "depth_scale",
+                    s,
+                    "metres per depth unit, in (0, 1]",
+                ));
             }
         }
         if matches!(
             model,
             Distortion::FTheta | Distortion::KannalaBrandt4 | Distortion::ModifiedBrownConrady
         ) {
-            return Err(field_err(
+            return Err(EngineError::field(
                 path,
                 "model",
                 &f.model,
@@ -305,7 +299,7 @@ pub struct RgbdFrame {
 fn decode(path: &Path, what: &str) -> Result<image::DynamicImage> {
     let mut reader = image::ImageReader::open(path)
         .and_then(|r| r.with_guessed_format())
-        .map_err(|e| arr_err(path, format!("cannot read {what}: {e}")))?;
+        .map_err(|e| EngineError::array(path, format!("cannot read {what}: {e}")))?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_FRAME_SIDE_PX);
     limits.max_image_height = Some(MAX_FRAME_SIDE_PX);
@@ -313,7 +307,7 @@ fn decode(path: &Path, what: &str) -> Result<image::DynamicImage> {
     reader.limits(limits);
     reader
         .decode()
-        .map_err(|e| arr_err(path, format!("cannot read {what}: {e}")))
+        .map_err(|e| EngineError::array(path, format!("cannot read {what}: {e}")))
 }
 
 /// What a depth `.npy` must be: 2-D `(height, width)`, `u2` depth units or `f4`/`f8` metres.
@@ -340,7 +334,7 @@ impl DepthFrame {
         } else {
             let img = decode(path, "a depth frame")?;
             if !matches!(img.color(), image::ColorType::L16) {
-                return Err(field_err(
+                return Err(EngineError::field(
                     path,
                     "pixel format",
                     format!("{:?}", img.color()),
@@ -352,7 +346,7 @@ impl DepthFrame {
             (w, h, raw.into_iter().map(|v| v as f64 * depth_scale_m).collect())
         };
         if let Some(k) = metres.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
-            return Err(field_err(
+            return Err(EngineError::field(
                 path,
                 &format!("pixel (row {}, column {})", k / width as usize, k % width as usize),
                 metres[k],
@@ -384,7 +378,7 @@ impl RgbdFrame {
     pub fn load(depth: &Path, color: &Path, intrinsics: &Path, depth_scale_m: Option<f64>) -> Result<RgbdFrame> {
         let (i, file_scale) = Intrinsics::load(intrinsics)?;
         let scale = file_scale.or(depth_scale_m).ok_or_else(|| {
-            field_err(
+            EngineError::field(
                 intrinsics,
                 "depth_scale",
                 "missing",
@@ -396,7 +390,7 @@ impl RgbdFrame {
         let want = format!("{} × {}", i.width, i.height);
         for (path, w, h) in [(depth, d.width, d.height), (color, c.width, c.height)] {
             if (w, h) != (i.width, i.height) {
-                return Err(field_err(
+                return Err(EngineError::field(
                     path,
                     "image size (width × height)",
                     format!("{w} × {h}"),
@@ -419,7 +413,7 @@ impl RgbdFrame {
     /// `depth_scale`) in `dir`; returns their paths in that order.
     pub fn save(&self, dir: &Path, stem: &str, depth_scale_m: f64) -> Result<[std::path::PathBuf; 3]> {
         let paths = ["depth.png", "color.png", "intrinsics.json"].map(|s| dir.join(format!("{stem}-{s}")));
-        let w = |p: &Path, e: String| arr_err(p, format!("cannot write: {e}"));
+        let w = |p: &Path, e: String| EngineError::array(p, format!("cannot write: {e}"));
         let unit_mm = depth_scale_m * 1e3;
         let units: Vec<u16> = self
             .depth

@@ -83,7 +83,7 @@ const BSCAN_DECODE_BYTES: u64 = 1 << 30;
 fn bscan_reader(f: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
     image::ImageReader::open(f)
         .and_then(|r| r.with_guessed_format())
-        .map_err(|e| arr_err(f, format!("cannot read B-scan image: {e}")))
+        .map_err(|e| EngineError::array(f, format!("cannot read B-scan image: {e}")))
 }
 
 /// A B-scan's width and height from its header alone, checked against
@@ -91,9 +91,9 @@ fn bscan_reader(f: &Path) -> Result<image::ImageReader<std::io::BufReader<std::f
 fn bscan_dimensions(f: &Path) -> Result<(u32, u32)> {
     let (w, h) = bscan_reader(f)?
         .into_dimensions()
-        .map_err(|e| arr_err(f, format!("cannot read B-scan image header: {e}")))?;
+        .map_err(|e| EngineError::array(f, format!("cannot read B-scan image header: {e}")))?;
     if w > MAX_BSCAN_SIDE_PX || h > MAX_BSCAN_SIDE_PX || w == 0 || h == 0 {
-        return Err(field_err(
+        return Err(EngineError::field(
             f,
             "image size (width × height)",
             format!("{w} × {h}"),
@@ -113,22 +113,6 @@ const NPY_VOLUME: crate::input::npy::Expect = crate::input::npy::Expect {
 
 /// Image file extensions accepted in a B-scan folder.
 pub const BSCAN_EXTENSIONS: [&str; 4] = ["tif", "tiff", "jpg", "jpeg"];
-
-fn arr_err(path: &Path, message: impl Into<String>) -> EngineError {
-    EngineError::Array {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
-fn field_err(path: &Path, field: &str, value: impl std::fmt::Display, reason: &str) -> EngineError {
-    EngineError::InvalidField {
-        path: path.display().to_string(),
-        field: field.to_string(),
-        value: value.to_string(),
-        reason: reason.to_string(),
-    }
-}
 
 /// Splits a name into text and number runs so that `b2` sorts before `b10`.
 fn natural_key(name: &str) -> Vec<(String, u128)> {
@@ -159,7 +143,7 @@ fn natural_key(name: &str) -> Vec<(String, u128)> {
 
 /// The B-scan image files of a folder, in natural order of their names.
 pub fn bscan_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| arr_err(dir, format!("cannot list folder: {e}")))?;
+    let rd = std::fs::read_dir(dir).map_err(|e| EngineError::array(dir, format!("cannot list folder: {e}")))?;
     let mut files: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -241,7 +225,7 @@ impl Volume {
     /// file in errors.
     pub fn validate(&self, source: &Path) -> Result<()> {
         if self.nx == 0 || self.ny == 0 || self.nz < 2 {
-            return Err(field_err(
+            return Err(EngineError::field(
                 source,
                 "shape (ny, nz, nx)",
                 format!("({}, {}, {})", self.ny, self.nz, self.nx),
@@ -249,7 +233,7 @@ impl Volume {
             ));
         }
         if self.data.len() != self.nx * self.ny * self.nz {
-            return Err(field_err(
+            return Err(EngineError::field(
                 source,
                 "data",
                 format!("{} values", self.data.len()),
@@ -268,11 +252,11 @@ impl Volume {
             ("spacing.z_mm", self.spacing.z_mm),
         ] {
             if !(v.is_finite() && v > 0.0 && v < 10.0) {
-                return Err(field_err(source, f, v, "voxel spacing must be in (0, 10) mm"));
+                return Err(EngineError::field(source, f, v, "voxel spacing must be in (0, 10) mm"));
             }
         }
         if self.origin_mm.iter().any(|v| !v.is_finite()) {
-            return Err(field_err(
+            return Err(EngineError::field(
                 source,
                 "origin_mm",
                 format!("{:?}", self.origin_mm),
@@ -282,7 +266,7 @@ impl Volume {
         if let Some(i) = self.data.iter().position(|v| !v.is_finite()) {
             let (ix, rest) = (i % self.nx, i / self.nx);
             let (iz, iy) = (rest % self.nz, rest / self.nz);
-            return Err(field_err(
+            return Err(EngineError::field(
                 source,
                 &format!("voxel (B-scan {iy}, depth {iz}, A-scan {ix})"),
                 self.data[i],
@@ -291,7 +275,7 @@ impl Volume {
         }
         let (lo, hi) = self.min_max();
         if hi <= lo {
-            return Err(field_err(
+            return Err(EngineError::field(
                 source,
                 "intensities",
                 format!("all {lo}"),
@@ -326,9 +310,9 @@ impl Volume {
         {
             (Self::read_npy(path)?, path.with_extension("toml"))
         } else if !path.exists() {
-            return Err(arr_err(path, "no such file or folder"));
+            return Err(EngineError::array(path, "no such file or folder"));
         } else {
-            return Err(arr_err(
+            return Err(EngineError::array(
                 path,
                 "not an OCT volume: expected a folder of .tif/.jpg B-scans or a .npy array",
             ));
@@ -355,7 +339,7 @@ impl Volume {
     fn read_bscans(dir: &Path) -> Result<Self> {
         let files = bscan_files(dir)?;
         if files.is_empty() {
-            return Err(arr_err(
+            return Err(EngineError::array(
                 dir,
                 format!("the folder holds no B-scan images ({})", BSCAN_EXTENSIONS.join(", ")),
             ));
@@ -370,7 +354,7 @@ impl Volume {
                 (nx, nz) = (w, h);
                 let voxels = (w as u64 * h as u64).saturating_mul(files.len() as u64);
                 if voxels > MAX_VOLUME_VOXELS {
-                    return Err(arr_err(
+                    return Err(EngineError::array(
                         dir,
                         format!(
                             "{} B-scans of {w} × {h} pixels ({}) make {voxels} voxels, more than the ceiling of {MAX_VOLUME_VOXELS} for an OCT volume",
@@ -381,7 +365,7 @@ impl Volume {
                 }
                 data.reserve(w * h * files.len());
             } else if (w, h) != (nx, nz) {
-                return Err(field_err(
+                return Err(EngineError::field(
                     f,
                     "image size (width × height)",
                     format!("{w} × {h}"),
@@ -399,9 +383,9 @@ impl Volume {
             reader.limits(limits);
             let img = reader
                 .decode()
-                .map_err(|e| arr_err(f, format!("cannot read B-scan image: {e}")))?;
+                .map_err(|e| EngineError::array(f, format!("cannot read B-scan image: {e}")))?;
             if (img.width() as usize, img.height() as usize) != (nx, nz) {
-                return Err(arr_err(
+                return Err(EngineError::array(
                     f,
                     format!(
                         "decoded to {} × {} pixels, its header said {nx} × {nz}",
@@ -450,8 +434,8 @@ impl Volume {
     /// origin to the sidecar `NAME.toml` beside it.
     pub fn save_npy(&self, path: &Path) -> Result<()> {
         let arr = Array3::from_shape_vec((self.ny, self.nz, self.nx), self.data.clone())
-            .map_err(|e| arr_err(path, e.to_string()))?;
-        ndarray_npy::write_npy(path, &arr).map_err(|e| arr_err(path, e.to_string()))?;
+            .map_err(|e| EngineError::array(path, e.to_string()))?;
+        ndarray_npy::write_npy(path, &arr).map_err(|e| EngineError::array(path, e.to_string()))?;
         self.meta().save(&path.with_extension("toml"))
     }
 
@@ -474,9 +458,9 @@ impl Volume {
                 .map(|&v| v.round().clamp(0.0, 65535.0) as u16)
                 .collect();
             let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(self.nx as u32, self.nz as u32, px)
-                .ok_or_else(|| arr_err(&p, "B-scan buffer size mismatch"))?;
+                .ok_or_else(|| EngineError::array(&p, "B-scan buffer size mismatch"))?;
             img.save(&p)
-                .map_err(|e| arr_err(&p, format!("cannot write B-scan: {e}")))?;
+                .map_err(|e| EngineError::array(&p, format!("cannot write B-scan: {e}")))?;
             out.push(p);
         }
         self.meta().save(&dir.join("volume.toml"))?;
@@ -505,7 +489,7 @@ impl VolumeMeta {
     }
     /// Writes a sidecar.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let text = toml::to_string(self).map_err(|e| arr_err(path, e.to_string()))?;
+        let text = toml::to_string(self).map_err(|e| EngineError::array(path, e.to_string()))?;
         std::fs::write(path, format!("# OCT voxel spacing and origin (mm)\n{text}")).map_err(|source| {
             EngineError::Write {
                 path: path.to_path_buf(),

@@ -215,6 +215,13 @@ pub struct OctConfig {
     pub extract_median_radius: usize,
 }
 
+impl OctConfig {
+    /// How a surface is extracted from this OCT's scans (`extract_*`).
+    pub fn extract_params(&self) -> rats_engine::see::oct::ExtractParams {
+        rats_engine::see::oct::ExtractParams::with_filters(self.extract_lateral_smooth, self.extract_median_radius)
+    }
+}
+
 impl Default for OctConfig {
     fn default() -> Self {
         Self {

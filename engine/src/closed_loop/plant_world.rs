@@ -62,11 +62,7 @@ impl SimOct {
         Ok(SimOct {
             structures: sc.structures(z0)?,
             speckle_looks: s.speckle_looks,
-            extract: ExtractParams {
-                lateral_smooth: s.extract_lateral_smooth,
-                median_radius: s.extract_median_radius,
-                ..ExtractParams::default()
-            },
+            extract: ExtractParams::with_filters(s.extract_lateral_smooth, s.extract_median_radius),
             seed,
         })
     }

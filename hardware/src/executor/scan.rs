@@ -50,11 +50,7 @@ impl Executor<'_> {
         // Where the OCT really was: the settled flange pose through the calibration.
         let base_from_oct = ur_pose_to_affine_mm(&settled.tcp_pose) * self.rig.calibration.ee_from_oct.to_affine();
         let oct_from_tissue = base_from_oct.inverse() * self.chain.base_from_tissue;
-        let ep = rats_engine::see::oct::ExtractParams {
-            lateral_smooth: o.extract_lateral_smooth,
-            median_radius: o.extract_median_radius,
-            ..Default::default()
-        };
+        let ep = o.extract_params();
         let dims = [vol.nx, vol.ny, vol.nz];
         let scan = crate::bscan::scan_in_tissue(vol, &oct_from_tissue, grid, &ep)?;
         scan.surface.check_finite(&format!("OCT scan {name}"))?;

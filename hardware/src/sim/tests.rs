@@ -41,11 +41,7 @@ fn both_worlds(reposition_mm: f64, k: usize) -> (Scan, Scan) {
     let vol = (0..=k).map(|_| st.render(nx, ny, nz, spacing)).last().unwrap();
     let base_from_oct = st.arm_pose() * rig.calibration.ee_from_oct.to_affine();
     let oct_from_tissue = base_from_oct.inverse() * st.chain.base_from_tissue;
-    let extract = rats_engine::see::oct::ExtractParams {
-        lateral_smooth: rig.oct.extract_lateral_smooth,
-        median_radius: rig.oct.extract_median_radius,
-        ..Default::default()
-    };
+    let extract = rig.oct.extract_params();
     let through_rig = crate::bscan::scan_in_tissue(vol, &oct_from_tissue, &grid, &extract).unwrap();
     (engine, through_rig)
 }

@@ -58,6 +58,19 @@ impl Default for ExtractParams {
     }
 }
 
+impl ExtractParams {
+    /// The defaults with the lateral filters given: box half-width `lateral_smooth` and
+    /// median half-width `median_radius` (A-scans), as `[scan] extract_*` and rig.toml's
+    /// `oct.extract_*` set them.
+    pub fn with_filters(lateral_smooth: usize, median_radius: usize) -> Self {
+        ExtractParams {
+            lateral_smooth,
+            median_radius,
+            ..ExtractParams::default()
+        }
+    }
+}
+
 /// A surface found in a volume.
 #[derive(Clone, Debug)]
 pub struct SurfaceExtraction {

@@ -31,7 +31,7 @@ use std::time::Duration;
 /// OCT's field centre, the OCT volume sampled `scan.ascans_per_cell` A-scans per grid cell
 /// along x and y (segmenting structures needs at least 2), the tissue surface 1 mm below
 /// the top of the image, the surface extracted with the scenario's `scan.extract_*` (as
-/// `rats run` extracts its simulated scans). Timeouts and the watchdog margin are real
+/// `rats run` extracts its simulated scans), the RGB-D camera ~300 mm from the tissue. Timeouts and the watchdog margin are real
 /// seconds.
 pub fn sim_rig_config(grid: &Grid, save_dir: &Path, scan: &ScanSpec) -> RigConfig {
     let mut r = RigConfig::default();
@@ -43,6 +43,11 @@ pub fn sim_rig_config(grid: &Grid, save_dir: &Path, scan: &ScanSpec) -> RigConfi
         &(DAffine3::from_translation(DVec3::new(0.0, 0.0, 150.0)) * DAffine3::from_rotation_x(std::f64::consts::PI)),
     );
     r.calibration.oct_from_laser = Transform::from_affine(&DAffine3::from_translation(DVec3::new(25.0, 0.0, 0.0)));
+    // The RGB-D camera on the wrist, 40 mm beside the OCT and 150 mm behind the flange,
+    // looking along the OCT's axis: ~300 mm from the tissue at the scan pose.
+    r.calibration.ee_from_camera = Some(Transform::from_affine(&DAffine3::from_translation(DVec3::new(
+        -40.0, 0.0, -150.0,
+    ))));
     r.calibration.oct_from_tissue = Transform::from_affine(&DAffine3::from_translation(DVec3::new(-c[0], -c[1], -1.0)));
     let k = scan.ascans_per_cell.max(1);
     r.calibration.oct_spacing.x_mm = grid.spacing_mm / k as f64;
@@ -136,7 +141,14 @@ pub fn start_sim(spec: SimRigSpec) -> Result<(SimRig, RigConfig)> {
     // The lab's procedure, as the rig model states it (the plant's window follows its own
     // `[plant] clean_every`).
     rig.laser.window_cleaning_every = sc.file.rig_model.clean_every as u32;
-    let state = SimState::new(plant, oct, Chain::new(&rig), time_scale, rig.laser.exposure_s);
+    let mut state = SimState::new(plant, oct, Chain::new(&rig), time_scale, rig.laser.exposure_s);
+    state.lesion = scene
+        .z0
+        .z_mm
+        .iter()
+        .zip(&scene.target)
+        .map(|(z, t)| t < &(z - 1e-3))
+        .collect();
     // The daemon as the lab runs it: a key only this rig.toml holds, its off time on
     // the simulation's clock.
     // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.

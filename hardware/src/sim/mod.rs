@@ -35,6 +35,8 @@ use rats_engine::model::heightfield::Heightfield;
 use rats_engine::model::scene::Structure;
 use rats_engine::model::shot::Shot;
 use rats_engine::plant::Plant;
+use rats_engine::see::camera::sim::SimCamera;
+use rats_engine::see::camera::RgbdFrame;
 use rats_engine::see::oct::{ScannerParams, Volume};
 use serde::Serialize;
 use std::time::{Duration, Instant};
@@ -179,6 +181,9 @@ pub struct SimState {
     /// The run's simulated OCT (the engine's, shared with `rats run`'s world): the true
     /// structures it images, its speckle, the repositioning of each scan.
     pub oct: SimOct,
+    /// The tumour the camera sees tinted: per cell of the plant's grid, whether the
+    /// objective lies below the initial surface there.
+    pub lesion: Vec<bool>,
     nan_until: Option<Instant>,
     /// What the stream and the laser did, in samples.
     pub trace: Trace,
@@ -213,6 +218,7 @@ impl SimState {
             interlock_violations: 0,
             captures: 0,
             start: Instant::now(),
+            lesion: Vec::new(),
             oct,
             nan_until: None,
             trace: Trace::default(),
@@ -477,6 +483,29 @@ impl SimState {
             ..crate::bscan::oct_scanner(nx, ny, nz, spacing)
         };
         crate::bscan::render(params, &f, &structures, draw.speckle_seed)
+    }
+}
+
+impl SimState {
+    /// The RGB-D frame the simulated camera (`camera`) takes from the arm's actual pose
+    /// through the world's true camera hand-eye (`calibration.ee_from_camera`, identity if
+    /// none): the true surface, the lesion ([`SimState::lesion`]) tinted; `None` without
+    /// a hand-eye.
+    pub fn camera_frame(&mut self, camera: &SimCamera, seed: u64) -> Option<RgbdFrame> {
+        let ee_from_camera = self.chain.rig.calibration.ee_from_camera?.to_affine();
+        let tissue_from_camera = self.chain.base_from_tissue.inverse() * self.arm_pose() * ee_from_camera;
+        let g = self.plant.surface.grid;
+        let lesion = &self.lesion;
+        let is_lesion = |x: f64, y: f64| {
+            let ix = ((x - g.origin_mm[0]) / g.spacing_mm).round();
+            let iy = ((y - g.origin_mm[1]) / g.spacing_mm).round();
+            ix >= 0.0
+                && iy >= 0.0
+                && (ix as usize) < g.nx
+                && (iy as usize) < g.ny
+                && lesion.get(g.index(ix as usize, iy as usize)).copied().unwrap_or(false)
+        };
+        Some(camera.render(&self.plant.surface, &is_lesion, &tissue_from_camera, seed))
     }
 }
 

@@ -85,3 +85,76 @@ fn the_simulated_rigs_extraction_is_the_scenarios() {
     let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
     assert_eq!((rig.oct.extract_lateral_smooth, rig.oct.extract_median_radius), (2, 3));
 }
+
+/// The camera stage on the simulated rig: the wrist camera's frame at the scan pose,
+/// placed in the base frame with what the executor knows (the flange pose and rig.toml's
+/// hand-eye), outlines the square well's 6 × 6 mm objective where it is on the tissue.
+#[test]
+fn the_sim_rigs_camera_shows_the_objective_where_the_rig_places_it() {
+    let sc = Scenario::resolve("square_well").unwrap();
+    let seed = 1;
+    let scene = sc.build_scene(seed).unwrap();
+    let grid = *scene.grid();
+    let params = RunOptions::simulation(Mode::Feedback, false, seed).plant_params(&sc);
+    let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
+    let oct = SimOct::new(&sc, &scene.z0, seed).unwrap();
+    let mut st = SimState::new(
+        run_plant(&sc, &scene.z0, &params, seed),
+        oct,
+        Chain::new(&rig),
+        0.0,
+        0.01,
+    );
+    st.lesion = scene
+        .z0
+        .z_mm
+        .iter()
+        .zip(&scene.target)
+        .map(|(z, t)| *t < z - 1e-3)
+        .collect();
+    let frame = st
+        .camera_frame(&SimCamera::color_aligned(), 5)
+        .expect("the sim rig has a camera hand-eye");
+    let ee_from_camera = rig.calibration.ee_from_camera.expect("hand-eye").to_affine();
+    let base_from_camera = st.arm_pose() * ee_from_camera;
+    let roi = rats_engine::see::roi::select(
+        &frame,
+        &base_from_camera,
+        &rats_engine::see::roi::Selection::Tint,
+        7.168,
+        1.0,
+    )
+    .unwrap();
+    let tissue_from_base = st.chain.base_from_tissue.inverse();
+    // Mean distance of the outline from the well's edge (tissue frame).
+    let edge = |x: f64, y: f64| {
+        let (dx, dy) = (x.abs() - 3.0, y.abs() - 3.0);
+        if dx <= 0.0 && dy <= 0.0 {
+            -dx.max(dy)
+        } else {
+            dx.max(0.0).hypot(dy.max(0.0))
+        }
+    };
+    let d: Vec<f64> = roi
+        .outline_mm
+        .iter()
+        .map(|p| {
+            let t = tissue_from_base.transform_point3(*p);
+            edge(t.x, t.y)
+        })
+        .collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    eprintln!(
+        "camera at the scan pose: outline {mean:.3} mm from the well's edge on average, {} points",
+        d.len()
+    );
+    assert!(
+        mean < 0.5,
+        "mean distance from the well's edge {mean} mm over {} points",
+        d.len()
+    );
+    // One 7.168 mm field holds the 6 mm well, centred on it within a millimetre.
+    assert_eq!(roi.fields.len(), 1);
+    let c = tissue_from_base.transform_point3(roi.fields[0].center_mm);
+    assert!(c.x.hypot(c.y) < 1.0, "field centre at {c}");
+}

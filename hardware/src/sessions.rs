@@ -118,6 +118,18 @@ impl<'a> SimRigSpec<'a> {
     }
 }
 
+/// Per cell of `scene`'s grid, whether the objective lies below the initial surface: the
+/// tumour the simulated camera shows tinted.
+pub fn objective_mask(scene: &Scene) -> Vec<bool> {
+    scene
+        .z0
+        .z_mm
+        .iter()
+        .zip(&scene.target)
+        .map(|(z, t)| *t < z - 1e-3)
+        .collect()
+}
+
 /// A simulated rig: the world (plant with the scenario's plant settings, or an ideal
 /// one; seeded as `rats run` seeds it) and its devices. The returned rig.toml names the
 /// devices as the lab's are named (`rats rig serve --sim` prints it).
@@ -142,13 +154,7 @@ pub fn start_sim(spec: SimRigSpec) -> Result<(SimRig, RigConfig)> {
     // `[plant] clean_every`).
     rig.laser.window_cleaning_every = sc.file.rig_model.clean_every as u32;
     let mut state = SimState::new(plant, oct, Chain::new(&rig), time_scale, rig.laser.exposure_s);
-    state.lesion = scene
-        .z0
-        .z_mm
-        .iter()
-        .zip(&scene.target)
-        .map(|(z, t)| t < &(z - 1e-3))
-        .collect();
+    state.lesion = objective_mask(scene);
     // The daemon as the lab runs it: a key only this rig.toml holds, its off time on
     // the simulation's clock.
     // rig.toml's key when it has one (`rats rig serve --sim --config`), else a new one.

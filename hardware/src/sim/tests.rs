@@ -1,11 +1,24 @@
 //! The simulated rig's OCT is `rats run`'s: one scan model for both simulated worlds.
 
 use super::*;
-use crate::sessions::sim_rig_config;
+use crate::rig_config::RigConfig;
+use crate::sessions::{objective_mask, sim_rig_config};
 use rats_engine::closed_loop::plant_world::{run_plant, PlantWorld, SimOct};
 use rats_engine::closed_loop::world::{Scan, World};
 use rats_engine::closed_loop::RunOptions;
+use rats_engine::model::scene::Scene;
+use rats_engine::plant::PlantParams;
 use rats_engine::scenario::{Mode, ScanSource, Scenario, SurfaceSpec};
+
+/// The simulated rig's state for a run of `sc` on `scene` with `params` and `seed`, as
+/// `start_sim` builds it (without its servers), and its rig.toml.
+fn sim_state(sc: &Scenario, scene: &Scene, params: &PlantParams, seed: u64) -> (SimState, RigConfig) {
+    let rig = sim_rig_config(scene.grid(), std::path::Path::new("."), &sc.file.scan);
+    let oct = SimOct::new(sc, &scene.z0, seed).unwrap();
+    let mut st = SimState::new(run_plant(sc, &scene.z0, params, seed), oct, Chain::new(&rig), 0.0, 0.01);
+    st.lesion = objective_mask(scene);
+    (st, rig)
+}
 
 /// The `k`-th scan (from 0) of an uneven surface through `rats run`'s world and through
 /// the simulated rig's rendering, B-scan extraction and tissue-frame resampling, with a
@@ -27,15 +40,7 @@ fn both_worlds(reposition_mm: f64, k: usize) -> (Scan, Scan) {
     let mut world = PlantWorld::new(&sc, &scene.z0, &params, seed).unwrap();
     let engine = (0..=k).map(|_| world.scan(&grid).unwrap()).last().unwrap();
 
-    let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
-    let oct = SimOct::new(&sc, &scene.z0, seed).unwrap();
-    let mut st = SimState::new(
-        run_plant(&sc, &scene.z0, &params, seed),
-        oct,
-        Chain::new(&rig),
-        0.0,
-        0.01,
-    );
+    let (mut st, rig) = sim_state(&sc, &scene, &params, seed);
     let spacing = rig.calibration.oct_spacing;
     let (nx, ny, nz) = (rig.oct.a_scans, rig.oct.b_scans, rig.oct.depth_px);
     let vol = (0..=k).map(|_| st.render(nx, ny, nz, spacing)).last().unwrap();
@@ -94,24 +99,8 @@ fn the_sim_rigs_camera_shows_the_objective_where_the_rig_places_it() {
     let sc = Scenario::resolve("square_well").unwrap();
     let seed = 1;
     let scene = sc.build_scene(seed).unwrap();
-    let grid = *scene.grid();
     let params = RunOptions::simulation(Mode::Feedback, false, seed).plant_params(&sc);
-    let rig = sim_rig_config(&grid, std::path::Path::new("."), &sc.file.scan);
-    let oct = SimOct::new(&sc, &scene.z0, seed).unwrap();
-    let mut st = SimState::new(
-        run_plant(&sc, &scene.z0, &params, seed),
-        oct,
-        Chain::new(&rig),
-        0.0,
-        0.01,
-    );
-    st.lesion = scene
-        .z0
-        .z_mm
-        .iter()
-        .zip(&scene.target)
-        .map(|(z, t)| *t < z - 1e-3)
-        .collect();
+    let (mut st, rig) = sim_state(&sc, &scene, &params, seed);
     let frame = st
         .camera_frame(&SimCamera::color_aligned(), 5)
         .expect("the sim rig has a camera hand-eye");

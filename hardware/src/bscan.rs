@@ -7,12 +7,14 @@
 
 use crate::error::{HwError, Result};
 use glam::DAffine3;
+use rats_engine::closed_loop::fields::FieldScan;
 use rats_engine::closed_loop::world::{OctScan, Scan};
 use rats_engine::model::heightfield::{Grid, Heightfield};
 use rats_engine::model::scene::Structure;
 use rats_engine::see::geometry::OctSpacing;
 use rats_engine::see::oct::{
-    extract_surface_with, field_in_tissue, ExtractParams, LoadOptions, Resample, ScannerParams, SimScanner, Volume,
+    extract_surface_with, field_in_tissue, field_in_tissue_or, ExtractParams, LoadOptions, Resample, ScannerParams,
+    SimScanner, Volume,
 };
 use std::path::Path;
 
@@ -87,32 +89,56 @@ pub fn load(dir: &Path, spacing: OctSpacing) -> Result<Volume> {
 /// ([`rats_engine::see::oct::field_in_tissue`]); cells outside the scanned field are errors (a
 /// scan with holes must not be planned on silently).
 pub fn scan_in_tissue(vol: Volume, oct_from_tissue: &DAffine3, grid: &Grid, p: &ExtractParams) -> Result<Scan> {
+    let f = field_on_grid(vol, oct_from_tissue, grid, p, false)?;
+    Ok(Scan::from_bounds(
+        Heightfield {
+            grid: *grid,
+            z_mm: f.surface,
+        },
+        &f.low,
+        f.blind,
+        vec![f.oct],
+    ))
+}
+
+/// One field of a scan of several ([`rats_engine::closed_loop::fields::stitch_fields`]):
+/// as [`scan_in_tissue`], but cells outside the field are NaN (surface, bound) and not
+/// blind.
+pub fn field_in_tissue_grid(
+    vol: Volume,
+    oct_from_tissue: &DAffine3,
+    grid: &Grid,
+    p: &ExtractParams,
+) -> Result<FieldScan> {
+    field_on_grid(vol, oct_from_tissue, grid, p, true)
+}
+
+fn field_on_grid(
+    vol: Volume,
+    oct_from_tissue: &DAffine3,
+    grid: &Grid,
+    p: &ExtractParams,
+    partial: bool,
+) -> Result<FieldScan> {
     let og = oct_grid(vol.nx, vol.ny, &vol.spacing);
     let extraction = extract_surface_with(&vol, &og, p, "OCT scan")?;
-    let z_mm = field_in_tissue(
-        &og,
-        &extraction.surface.z_mm,
-        oct_from_tissue,
-        grid,
-        Resample::Bilinear,
-        "OCT scan",
-    )?;
-    let low = field_in_tissue(
-        &og,
-        &extraction.surface_low.z_mm,
-        oct_from_tissue,
-        grid,
-        Resample::Lowest,
-        "OCT scan",
-    )?;
+    let carry = |field: &[f32], how: Resample, outside: f32| {
+        if partial {
+            field_in_tissue_or(&og, field, oct_from_tissue, grid, how, outside, "OCT scan")
+        } else {
+            field_in_tissue(&og, field, oct_from_tissue, grid, how, "OCT scan")
+        }
+    };
+    let surface = carry(&extraction.surface.z_mm, Resample::Bilinear, f32::NAN)?;
+    let low = carry(&extraction.surface_low.z_mm, Resample::Lowest, f32::NAN)?;
     // Blind cells as -inf (which the frame change keeps) so that the lowest of the four
-    // samples finds any blind A-scan cell a tissue cell lies among.
+    // samples finds any blind A-scan cell a tissue cell lies among; outside the field, seen.
     let unseen: Vec<f32> = extraction
         .blind
         .iter()
         .map(|&b| if b { f32::NEG_INFINITY } else { 0.0 })
         .collect();
-    let blind = field_in_tissue(&og, &unseen, oct_from_tissue, grid, Resample::Lowest, "OCT scan")?
+    let blind = carry(&unseen, Resample::Lowest, 0.0)?
         .iter()
         .map(|v| !v.is_finite())
         .collect();
@@ -122,12 +148,12 @@ pub fn scan_in_tissue(vol: Volume, oct_from_tissue: &DAffine3, grid: &Grid, p: &
         grid: og,
         oct_from_tissue: Some(*oct_from_tissue),
     };
-    Ok(Scan::from_bounds(
-        Heightfield { grid: *grid, z_mm },
-        &low,
+    Ok(FieldScan {
+        surface,
+        low,
         blind,
-        Some(oct),
-    ))
+        oct,
+    })
 }
 
 #[cfg(test)]

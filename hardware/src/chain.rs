@@ -133,6 +133,14 @@ impl Chain {
         self.base_from_tissue * tissue_from_laser * self.ee_from_laser.inverse()
     }
 
+    /// `base_from_ee` (mm) of the scan pose moved by `offset_mm` in the tissue frame's
+    /// plane: the pose that scans the OCT field centred that far from the calibrated
+    /// scan's (`oct.fields_mm`).
+    pub fn base_from_ee_field(&self, offset_mm: [f64; 2]) -> DAffine3 {
+        let tissue_from_ee = self.base_from_tissue.inverse() * self.base_from_ee_scan;
+        self.base_from_tissue * DAffine3::from_translation(DVec3::new(offset_mm[0], offset_mm[1], 0.0)) * tissue_from_ee
+    }
+
     /// The beam in the tissue frame for a flange pose `base_from_ee` (mm): focal point and
     /// unit direction into the tissue.
     pub fn beam_in_tissue(&self, base_from_ee: &DAffine3) -> (DVec3, DVec3) {

@@ -51,6 +51,7 @@ pub type LaserStop = Arc<dyn Fn() -> Result<()> + Send + Sync>;
 
 mod exposure;
 mod scan;
+pub use scan::StitchPrior;
 mod stop;
 
 pub use stop::guarded;
@@ -113,6 +114,10 @@ pub struct Executor<'a> {
     scans: usize,
     /// The crater model of the shot markers in the log (`/shot_markers`).
     crater_model: LaserModel,
+    /// How the fields of a scan of several are stitched (`oct.fields_mm`).
+    pub stitch_prior: StitchPrior,
+    /// What stitching the last scan of several fields told.
+    pub last_stitch: Option<rats_engine::closed_loop::fields::StitchReport>,
 }
 
 fn state_json(s: &RobotState) -> Value {
@@ -163,6 +168,8 @@ impl<'a> Executor<'a> {
                 lti: LtiParams::default(),
                 exposure_s: rig.laser.exposure_s,
             },
+            stitch_prior: StitchPrior::default(),
+            last_stitch: None,
         }
     }
 

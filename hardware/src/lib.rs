@@ -18,6 +18,7 @@
 #![warn(missing_docs)]
 
 pub mod bscan;
+pub mod camera_stage;
 pub mod chain;
 pub mod dashboard;
 pub mod devices;

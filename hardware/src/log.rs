@@ -22,8 +22,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 /// Topics and the JSON schema title of each.
-pub const TOPICS: [&str; 9] = [
-    "/session", "/plan", "/command", "/reply", "/pose", "/scan", "/shot", "/metrics", "/event",
+pub const TOPICS: [&str; 10] = [
+    "/session", "/plan", "/command", "/reply", "/pose", "/scan", "/stitch", "/shot", "/metrics", "/event",
 ];
 
 /// An open session log.

@@ -213,6 +213,12 @@ pub struct OctConfig {
     pub extract_lateral_smooth: usize,
     /// Surface extraction: lateral median half-width (A-scans).
     pub extract_median_radius: usize,
+    /// The OCT fields one scan is made of, as the centres of their fields relative to the
+    /// calibrated scan pose's (tissue frame, mm): each is scanned from the scan pose moved
+    /// by that much, and the fields are stitched into one surface
+    /// (`rats_engine::closed_loop::fields`). Empty (the default): one field, at the scan
+    /// pose. `rats run --rig sim --start camera` fills it from the camera's ROI.
+    pub fields_mm: Vec<[f64; 2]>,
 }
 
 impl OctConfig {
@@ -235,9 +241,13 @@ impl Default for OctConfig {
             depth_px: 512,
             extract_lateral_smooth: 1,
             extract_median_radius: 2,
+            fields_mm: Vec::new(),
         }
     }
 }
+
+/// Most OCT fields one scan may have (`oct.fields_mm`).
+pub const MAX_OCT_FIELDS: usize = 64;
 
 /// Longest wait (timeout, exposure, pause) a rig.toml may set: a day, in seconds.
 pub const MAX_WAIT_S: f64 = 86_400.0;
@@ -525,6 +535,25 @@ impl RigConfig {
         if self.oct.baud == 0 {
             return Err(bad("oct.baud", "0".into(), "must be positive"));
         }
+        if self.oct.fields_mm.len() > MAX_OCT_FIELDS {
+            return Err(bad(
+                "oct.fields_mm",
+                format!("{} fields", self.oct.fields_mm.len()),
+                &format!("at most {MAX_OCT_FIELDS} fields a scan"),
+            ));
+        }
+        if let Some(f) = self
+            .oct
+            .fields_mm
+            .iter()
+            .find(|f| !f.iter().all(|v| v.is_finite() && v.abs() <= 100.0))
+        {
+            return Err(bad(
+                "oct.fields_mm",
+                format!("{f:?}"),
+                "each field centre must be finite and within 100 mm of the scan pose's",
+            ));
+        }
         Ok(())
     }
 
@@ -570,6 +599,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("oct.extract_median_radius") && e.contains("100000"), "{e}");
+        let e = RigConfig::from_toml("[oct]\nfields_mm = [[0.0, 0.0], [6.2, 1e9]]\n", "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("oct.fields_mm") && e.contains("1000000000"), "{e}");
+        let ok = RigConfig::from_toml("[oct]\nfields_mm = [[-3.1, -3.1], [3.1, 3.1]]\n", "r.toml").unwrap();
+        assert_eq!(ok.oct.fields_mm, vec![[-3.1, -3.1], [3.1, 3.1]]);
         // A timeout that would not fit a std::time::Duration.
         let e = RigConfig::from_toml("[laser]\nreply_timeout_s = 1e300\n", "r.toml")
             .unwrap_err()

@@ -98,6 +98,9 @@ pub struct SimRigSpec<'a> {
     /// The laser daemon's limits (`None`: the Pi's defaults, its off time on the
     /// simulation's clock); the daemon always has a key, rig.toml's or a new one.
     pub daemon: Option<crate::laserd::Config>,
+    /// The simulated OCT's field side (mm, to the nearest grid cell); `None`: one field
+    /// the size of the whole grid (a scan sees everything at once).
+    pub oct_field_mm: Option<f64>,
 }
 
 impl<'a> SimRigSpec<'a> {
@@ -114,6 +117,7 @@ impl<'a> SimRigSpec<'a> {
             base: None,
             ports: SimPorts::default(),
             daemon: None,
+            oct_field_mm: None,
         }
     }
 }
@@ -144,8 +148,23 @@ pub fn start_sim(spec: SimRigSpec) -> Result<(SimRig, RigConfig)> {
         base,
         ports,
         daemon,
+        oct_field_mm,
     } = spec;
     let mut rig = base.unwrap_or_else(|| sim_rig_config(scene.grid(), save_dir, &sc.file.scan));
+    if let Some(f) = oct_field_mm {
+        let g = scene.grid();
+        let cells = (f / g.spacing_mm).round();
+        if !(cells >= 2.0 && cells <= 4000.0) {
+            return Err(HwError::Refused(format!(
+                "simulated OCT field {f} mm: must span 2 or more cells of {} mm",
+                g.spacing_mm
+            )));
+        }
+        let k = sc.file.scan.ascans_per_cell.max(1);
+        rig.oct.a_scans = k * cells as usize + 1;
+        rig.oct.b_scans = k * cells as usize + 1;
+        rig.validate(&format!("the simulated rig (OCT field {f} mm)"))?;
+    }
     let opts = RunOptions::simulation(sc.file.run.mode, ideal, seed);
     let plant = run_plant(sc, &scene.z0, &opts.plant_params(sc), seed);
     let oct = SimOct::new(sc, &scene.z0, seed)?;
@@ -242,6 +261,8 @@ pub struct ExecReport {
     pub skipped: usize,
     /// The surface scanned at the end (when requested).
     pub final_scan: Option<Heightfield>,
+    /// What stitching that scan's OCT fields told (`oct.fields_mm`), when it had several.
+    pub stitch: Option<rats_engine::closed_loop::fields::StitchReport>,
 }
 
 /// What a log says about resuming: the plan and the shots already fired.
@@ -418,6 +439,7 @@ pub fn execute_plan(job: PlanJob, dev: Devices, session: Session) -> Result<Exec
                 fired,
                 skipped,
                 final_scan: scan,
+                stitch: ex.last_stitch.clone(),
             })
         },
         |_| json!({"kind": "end", "outcome": "ok"}),
@@ -552,7 +574,10 @@ pub fn run_closed_loop_session(
         opts: exec,
     };
     bracket.run(
-        |ex| ex.set_crater_model(sc.laser()),
+        |ex| {
+            ex.set_crater_model(sc.laser());
+            ex.stitch_prior = stitch_prior(&sc.file.rig_model);
+        },
         |ex| {
             let mut world = RigWorld { ex, truth };
             let r = closed_loop::run(&mut world, sc, scene, opts, evaluator, progress)?;
@@ -565,6 +590,17 @@ pub fn run_closed_loop_session(
         },
         |r| json!({"kind": "end", "outcome": "ok", "shots": r.shots.len(), "stop_reason": r.stop_reason.to_string()}),
     )
+}
+
+/// How a scan's OCT fields are stitched, from what the lab knows of its rig: each
+/// field's placement error per axis from the repositioning error's magnitude
+/// (`[mean, sd]`: `√((mean² + sd²)/2)`), the heights' noise from the scans' speckle.
+pub fn stitch_prior(m: &rats_engine::model::rig_model::RigModel) -> crate::executor::StitchPrior {
+    let [mean, sd] = m.reposition_mm;
+    crate::executor::StitchPrior {
+        placement_mm: ((mean * mean + sd * sd) / 2.0).sqrt().max(1e-3),
+        height_mm: m.speckle_sd_mm.max(0.005),
+    }
 }
 
 /// A default log path next to the plan: `PLAN-session.mcap`, or `-resume.mcap` for a resume.

@@ -59,19 +59,22 @@ impl PlanningFrame {
     pub fn from_first_scan(cfg: &LoopConfig, scenario: &Scenario, first: &Scan) -> Result<Self> {
         let gseed = scenario.geometry_seed(cfg.opts.seed);
         let (target, outline) = scenario.objective_on(&first.surface, gseed);
-        let (constraint, allowance_mm, source) = match &first.oct {
-            Some(o) => {
-                let (c, a) = o.constraint(&cfg.grid, &cfg.segment_params(0))?;
-                (c, a, "segmented first scan")
-            }
+        let (mut constraint, allowance_mm, source) = match first.constraint(&cfg.grid, &cfg.segment_params(0))? {
+            Some((c, a)) => (c, a, "segmented first scan"),
             None => (
                 scenario.constraint_on(&first.surface)?,
                 0.0,
                 "declared structures on the first scan",
             ),
         };
-        let roi = scenario.roi_on(&first.surface, &target, &constraint);
-        let from_scan = first.oct.is_some();
+        let mut roi = scenario.roi_on(&first.surface, &target, &constraint);
+        // Cells no OCT field saw: the planner may not lower them at all, and they count
+        // for nothing in its cost.
+        for (i, _) in first.unseen.iter().enumerate().filter(|(_, u)| **u) {
+            constraint[i] = first.surface.z_mm[i];
+            roi[i] = 0.0;
+        }
+        let from_scan = !first.oct.is_empty();
         Ok(PlanningFrame {
             z0: first.surface.clone(),
             target,
@@ -99,8 +102,10 @@ impl PlanningFrame {
     /// Adds the segmentation of later scan number `k`, when it is an OCT scan and the
     /// scenario re-segments.
     pub fn add_scan(&mut self, cfg: &LoopConfig, k: usize, scan: &Scan) -> Result<()> {
-        if let (Some(o), true) = (&scan.oct, cfg.resegment) {
-            let (constraint, allowance_mm) = o.constraint(&cfg.grid, &cfg.segment_params(k as u64))?;
+        if !cfg.resegment {
+            return Ok(());
+        }
+        if let Some((constraint, allowance_mm)) = scan.constraint(&cfg.grid, &cfg.segment_params(k as u64))? {
             self.later.push(Segmentation {
                 scan: k,
                 constraint,

@@ -30,6 +30,7 @@
 
 pub mod belief;
 pub mod config;
+pub mod fields;
 pub mod frame;
 #[cfg(test)]
 mod leak_tests;

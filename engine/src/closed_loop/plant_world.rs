@@ -131,7 +131,7 @@ impl World for PlantWorld {
             grid: *grid,
             oct_from_tissue: None,
         };
-        Ok(Scan::from_bounds(surface, &low, blind, Some(oct)))
+        Ok(Scan::from_bounds(surface, &low, blind, vec![oct]))
     }
 
     fn fire(&mut self, _index: usize, shot: &Shot) -> Result<Option<Delivery>> {

@@ -72,9 +72,12 @@ pub struct Scan {
     /// Per cell: the scan saw no surface there (it lies below the scanned field) and its
     /// height is a fill from the neighbours ([`crate::see::oct::SurfaceExtraction::blind`]).
     pub blind: Vec<bool>,
-    /// The OCT volume behind it, when the scan came from an OCT: the loop segments the
-    /// first one for the structures it must protect.
-    pub oct: Option<OctScan>,
+    /// The OCT volumes behind it, one per field, when the scan came from an OCT: the loop
+    /// segments them for the structures it must protect.
+    pub oct: Vec<OctScan>,
+    /// Per cell: no OCT field covered it (a scan of several fields that do not reach the
+    /// whole grid); its height is a fill, and the planner may not cut there.
+    pub unseen: Vec<bool>,
 }
 
 impl Scan {
@@ -85,19 +88,38 @@ impl Scan {
             surface,
             below_mm: vec![below_mm.max(0.0); n],
             blind: vec![false; n],
-            oct: None,
+            oct: Vec::new(),
+            unseen: vec![false; n],
         }
     }
 
     /// A scan from an OCT extraction's surface, lower bound and blind cells (same grid).
-    pub fn from_bounds(surface: Heightfield, low: &[f32], blind: Vec<bool>, oct: Option<OctScan>) -> Self {
+    pub fn from_bounds(surface: Heightfield, low: &[f32], blind: Vec<bool>, oct: Vec<OctScan>) -> Self {
         let below_mm = surface.z_mm.iter().zip(low).map(|(z, l)| (z - l).max(0.0)).collect();
+        let unseen = vec![false; blind.len()];
         Scan {
             surface,
             below_mm,
             blind,
             oct,
+            unseen,
         }
+    }
+
+    /// The constraint of the structures segmented in every OCT field of this scan, on the
+    /// tissue grid `grid` (`-inf` where none; where fields overlap, the highest of their
+    /// upper bounds), and the largest of their segmentation allowances (mm); `None` for a
+    /// scan without a volume.
+    pub fn constraint(&self, grid: &Grid, params: &SegmentParams) -> Result<Option<(Vec<f32>, f64)>> {
+        let mut out: Option<(Vec<f32>, f64)> = None;
+        for o in &self.oct {
+            let (c, a) = o.constraint(grid, params)?;
+            out = Some(match out {
+                None => (c, a),
+                Some((b, ab)) => (b.iter().zip(&c).map(|(x, y)| x.max(*y)).collect(), ab.max(a)),
+            });
+        }
+        Ok(out)
     }
 }
 
@@ -122,12 +144,15 @@ impl OctScan {
         let seg = oct::segment_structures(&self.volume, &self.extraction, &self.grid, params)?;
         let c = match &self.oct_from_tissue {
             None => seg.constraint,
-            Some(t) => oct::field_in_tissue(
+            // -inf outside the field: another field of the scan covers those cells, or
+            // none does and the planner keeps off them (`Scan::unseen`).
+            Some(t) => oct::field_in_tissue_or(
                 &self.grid,
                 &seg.constraint,
                 t,
                 grid,
                 Resample::Highest,
+                f32::NEG_INFINITY,
                 "segmented constraint",
             )?,
         };

@@ -17,7 +17,7 @@ pub mod volume;
 pub use extract::{extract_surface, extract_surface_with, ExtractParams, SurfaceExtraction};
 pub use scanner::{ScannerParams, SimScanner};
 pub use segment::{segment_structures, SegmentParams, Segmentation, SegmentedStructure};
-pub use to_tissue::{field_in_tissue, Resample};
+pub use to_tissue::{field_in_tissue, field_in_tissue_or, Resample};
 pub use volume::{LoadOptions, Volume, VolumeMeta};
 
 #[cfg(test)]

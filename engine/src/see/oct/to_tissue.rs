@@ -3,8 +3,9 @@
 //! An OCT volume's lateral grid is its A-scan grid in the OCT frame; the rig's calibration
 //! (`oct_from_tissue`) places that frame over the tissue. Each tissue cell centre goes to
 //! the OCT frame, the OCT-frame field is sampled there, and the point comes back to
-//! tissue z. Cells outside the scanned field are errors: a scan with holes must not be
-//! planned on silently.
+//! tissue z. Cells outside the scanned field are errors ([`field_in_tissue`]: a scan with
+//! holes must not be planned on silently), or a stated value where a scan is one of several
+//! fields ([`field_in_tissue_or`]).
 
 use crate::error::{EngineError, Result};
 use crate::model::heightfield::Grid;
@@ -33,6 +34,32 @@ pub fn field_in_tissue(
     how: Resample,
     what: &str,
 ) -> Result<Vec<f32>> {
+    resample(src, field, oct_from_tissue, dst, how, None, what)
+}
+
+/// As [`field_in_tissue`], but cells outside the scanned field get `outside` (NaN for a
+/// surface, `-inf` for a constraint): one field of several ([`crate::see::stitch`]).
+pub fn field_in_tissue_or(
+    src: &Grid,
+    field: &[f32],
+    oct_from_tissue: &DAffine3,
+    dst: &Grid,
+    how: Resample,
+    outside: f32,
+    what: &str,
+) -> Result<Vec<f32>> {
+    resample(src, field, oct_from_tissue, dst, how, Some(outside), what)
+}
+
+fn resample(
+    src: &Grid,
+    field: &[f32],
+    oct_from_tissue: &DAffine3,
+    dst: &Grid,
+    how: Resample,
+    outside: Option<f32>,
+    what: &str,
+) -> Result<Vec<f32>> {
     if field.len() != src.len() {
         return Err(EngineError::GridMismatch(format!(
             "{what}: {} values for a {}×{} grid",
@@ -49,6 +76,10 @@ pub fn field_in_tissue(
         for ix in 0..dst.nx {
             let p = oct_from_tissue.transform_point3(DVec3::new(dst.x_mm(ix), dst.y_mm(iy), 0.0));
             if p.x < x0 - tol || p.x > x1 + tol || p.y < y0 - tol || p.y > y1 + tol {
+                if let Some(v) = outside {
+                    out[dst.index(ix, iy)] = v;
+                    continue;
+                }
                 return Err(EngineError::OutsideScan(format!(
                     "{what}: tissue cell ({ix}, {iy}) at ({:.3}, {:.3}) mm lies outside the scanned field \
                      [{x0:.3}, {y0:.3}, {x1:.3}, {y1:.3}] mm (OCT frame)",

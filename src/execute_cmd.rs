@@ -113,6 +113,43 @@ fn load_rig(config: Option<&Path>) -> Result<RigConfig> {
     Ok(RigConfig::load(p)?)
 }
 
+/// The camera stage on the simulated rig: its frames, `roi.json` and `roi.png` into
+/// `c.out`; returns the OCT fields (`oct.fields_mm`).
+fn camera_start(sim: &SimRig, rig: &RigConfig, c: &CameraStart, seed: u64) -> Result<Vec<[f64; 2]>> {
+    use rats_engine::see::camera::sim::SimCamera;
+    let camera = SimCamera::color_aligned();
+    let stage = rats_hardware::camera_stage::camera_stage(
+        sim,
+        rig,
+        &camera,
+        &c.stage,
+        rats_engine::rng::derive_seed(seed, "camera", 0),
+    )?;
+    std::fs::create_dir_all(&c.out).with_context(|| format!("creating {}", c.out.display()))?;
+    let [d, col, i] = stage.frame.save(&c.out, "camera", camera.depth_scale_m)?;
+    let inputs = json!({"depth": d, "color": col, "intrinsics": i, "selection": "tint", "source": "simulated wrist camera at the scan pose"});
+    let (jp, pp) = crate::roi_cmd::write_roi(
+        &c.out,
+        &stage.frame,
+        &stage.roi,
+        &stage.base_from_camera,
+        rig,
+        inputs,
+        1.0,
+        Some(&stage.fields_mm),
+    )?;
+    eprintln!(
+        "camera stage: ROI of {} pixels; {} OCT field(s) of {:.2} mm overlapping by {} mm ({} and {})",
+        stage.roi.mask.iter().filter(|m| **m).count(),
+        stage.fields_mm.len(),
+        stage.roi.field_mm,
+        c.stage.overlap_mm,
+        jp.display(),
+        pp.display()
+    );
+    Ok(stage.fields_mm)
+}
+
 fn sim_report(sim: &SimRig) {
     let mut w = sim.state();
     eprintln!(
@@ -302,6 +339,20 @@ pub struct RigRun {
     pub time_scale: Option<f64>,
     /// The session log.
     pub log: PathBuf,
+    /// Start from the camera stage (`--start camera`, simulated rig only).
+    pub camera: Option<CameraStart>,
+}
+
+/// `--start camera`: the simulated rig's wrist camera → ROI → the OCT fields that cover
+/// it → the closed loop on their stitched scans.
+#[derive(Clone, Debug)]
+pub struct CameraStart {
+    /// The simulated OCT's field side (mm).
+    pub oct_field_mm: f64,
+    /// How the fields are laid over the ROI.
+    pub stage: rats_hardware::camera_stage::StageOptions,
+    /// Where the camera's frames, roi.json and roi.png go.
+    pub out: PathBuf,
 }
 
 impl RigRun {
@@ -336,16 +387,26 @@ impl RigRun {
         };
         let r = match self.kind {
             RigKind::Lab => {
+                if self.camera.is_some() {
+                    bail!(
+                        "--start camera: the lab rig has no camera driver here; run `rats roi` on the RealSense's frames \
+                         (with --tcp-pose and --config) and put the `fields_mm` it prints into rig.toml's [oct] table"
+                    );
+                }
                 let rig = load_rig(self.config.as_deref())?;
                 let dev = connect_lab(&rig)?;
                 run_closed_loop_session(job(None), dev, session(&rig), progress)
             }
             RigKind::Sim => {
                 let oct = log.with_extension("oct");
-                let (mut sim, rig) = start_sim(SimRigSpec {
+                let (mut sim, mut rig) = start_sim(SimRigSpec {
                     ideal: opts.ideal,
+                    oct_field_mm: self.camera.as_ref().map(|c| c.oct_field_mm),
                     ..SimRigSpec::new(sc, scene, opts.seed, exec.time_scale, &oct)
                 })?;
+                if let Some(c) = &self.camera {
+                    rig.oct.fields_mm = camera_start(&sim, &rig, c, opts.seed)?;
+                }
                 let dev = connect_sim(&mut sim, &rig)?;
                 let r = run_closed_loop_session(job(Some(sim.state.clone())), dev, session(&rig), progress);
                 sim_report(&sim);

@@ -205,38 +205,31 @@ pub fn cmd_roi(a: RoiArgs) -> Result<()> {
         Some(p) => Selection::Polygon(parse_polygon(p)?),
         None => Selection::Tint,
     };
-    let field_mm = (rig.oct.a_scans as f64 * rig.calibration.oct_spacing.x_mm)
-        .min(rig.oct.b_scans as f64 * rig.calibration.oct_spacing.y_mm);
+    let field_mm = rats_hardware::camera_stage::field_side_mm(&rig);
     let roi = roi::select(&frame, &base_from_camera, &selection, field_mm, a.overlap_mm)
         .with_context(|| format!("choosing the ROI in {}", color.display()))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let ee_from_oct = rig.calibration.ee_from_oct.to_affine();
-    let fields: Vec<_> = roi
-        .fields
-        .iter()
-        .map(|f| {
-            let base_from_oct = f.base_from_oct(roi.plane.normal, a.depth_below_top_mm);
-            let base_from_ee = base_from_oct * ee_from_oct.inverse();
-            json!({
-                "center_mm": f.center_mm.to_array(),
-                "base_from_oct": rats_engine::see::geometry::Transform::from_affine(&base_from_oct),
-                "base_from_ee": rats_engine::see::geometry::Transform::from_affine(&base_from_ee),
-            })
-        })
-        .collect();
-    let out = json!({
+    // With the flange pose, the fields the rig scans: along the tissue frame's axes,
+    // relative to the calibrated scan pose (rig.toml's `oct.fields_mm`).
+    let rig_fields = if a.tcp_pose.is_some() {
+        Some(rig_fields_mm(&rig, &roi, a.overlap_mm)?)
+    } else {
+        None
+    };
+    let inputs = json!({
         "depth": depth, "color": color, "intrinsics": intrinsics,
-        "plane": {"point_mm": roi.plane.point.to_array(), "normal": roi.plane.normal.to_array(), "rms_mm": roi.plane.rms_mm},
         "selection": if a.polygon.is_some() { "polygon" } else { "tint" },
-        "mask_pixels": roi.mask.iter().filter(|m| **m).count(),
-        "outline_mm": roi.outline_mm.iter().map(|p| p.to_array()).collect::<Vec<_>>(),
-        "field_mm": roi.field_mm, "overlap_mm": roi.overlap_mm, "depth_below_top_mm": a.depth_below_top_mm,
-        "fields": fields,
     });
-    let jp = a.out.join("roi.json");
-    std::fs::write(&jp, serde_json::to_string_pretty(&out)?).with_context(|| format!("writing {}", jp.display()))?;
-    let pp = a.out.join("roi.png");
-    picture(&frame, &roi, &base_from_camera.inverse(), &pp)?;
+    let (jp, pp) = write_roi(
+        &a.out,
+        &frame,
+        &roi,
+        &base_from_camera,
+        &rig,
+        inputs,
+        a.depth_below_top_mm,
+        rig_fields.as_deref(),
+    )?;
     println!(
         "ROI: {} pixels, outline of {} points; tissue plane tilted {:.1}° from the camera axis (RMS {:.3} mm); {} OCT field(s) of {field_mm:.3} mm overlapping by {} mm",
         roi.mask.iter().filter(|m| **m).count(),
@@ -246,6 +239,83 @@ pub fn cmd_roi(a: RoiArgs) -> Result<()> {
         roi.fields.len(),
         a.overlap_mm
     );
+    if let Some(f) = &rig_fields {
+        println!(
+            "rig.toml [oct] for these fields: fields_mm = {}",
+            serde_json::to_string(f)?
+        );
+    }
     println!("wrote {} and {}", jp.display(), pp.display());
     Ok(())
+}
+
+/// The fields the rig scans over `roi` (`oct.fields_mm`: along the tissue frame's axes,
+/// relative to the calibrated scan pose's field), with 0.5 mm of margin.
+fn rig_fields_mm(rig: &RigConfig, roi: &Roi, overlap_mm: f64) -> Result<Vec<[f64; 2]>> {
+    let chain = rats_hardware::chain::Chain::new(rig);
+    let tissue_from_base = chain.base_from_tissue.inverse();
+    let outline: Vec<[f64; 2]> = roi
+        .outline_mm
+        .iter()
+        .map(|p| {
+            let t = tissue_from_base.transform_point3(*p);
+            [t.x, t.y]
+        })
+        .collect();
+    let c0 = rig.calibration.oct_from_tissue.to_affine().inverse().translation;
+    let o = rats_hardware::camera_stage::StageOptions {
+        overlap_mm,
+        ..Default::default()
+    };
+    Ok(rats_hardware::camera_stage::fields_over(
+        &outline,
+        [c0.x, c0.y],
+        roi.field_mm,
+        &o,
+    )?)
+}
+
+/// Writes `roi.json` (the inputs named in `inputs`, the tissue plane, the outline, each
+/// OCT field's pose and, when given, rig.toml's `oct.fields_mm`) and `roi.png` into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn write_roi(
+    out: &Path,
+    frame: &RgbdFrame,
+    roi: &Roi,
+    base_from_camera: &DAffine3,
+    rig: &RigConfig,
+    inputs: serde_json::Value,
+    depth_below_top_mm: f64,
+    rig_fields_mm: Option<&[[f64; 2]]>,
+) -> Result<(PathBuf, PathBuf)> {
+    let ee_from_oct = rig.calibration.ee_from_oct.to_affine();
+    let fields: Vec<_> = roi
+        .fields
+        .iter()
+        .map(|f| {
+            let base_from_oct = f.base_from_oct(roi.plane.normal, depth_below_top_mm);
+            let base_from_ee = base_from_oct * ee_from_oct.inverse();
+            json!({
+                "center_mm": f.center_mm.to_array(),
+                "base_from_oct": rats_engine::see::geometry::Transform::from_affine(&base_from_oct),
+                "base_from_ee": rats_engine::see::geometry::Transform::from_affine(&base_from_ee),
+            })
+        })
+        .collect();
+    let mut doc = inputs;
+    doc["plane"] = json!({"point_mm": roi.plane.point.to_array(), "normal": roi.plane.normal.to_array(), "rms_mm": roi.plane.rms_mm});
+    doc["mask_pixels"] = json!(roi.mask.iter().filter(|m| **m).count());
+    doc["outline_mm"] = json!(roi.outline_mm.iter().map(|p| p.to_array()).collect::<Vec<_>>());
+    doc["field_mm"] = json!(roi.field_mm);
+    doc["overlap_mm"] = json!(roi.overlap_mm);
+    doc["depth_below_top_mm"] = json!(depth_below_top_mm);
+    doc["fields"] = json!(fields);
+    if let Some(f) = rig_fields_mm {
+        doc["oct_fields_mm"] = json!(f);
+    }
+    let jp = out.join("roi.json");
+    std::fs::write(&jp, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", jp.display()))?;
+    let pp = out.join("roi.png");
+    picture(frame, roi, &base_from_camera.inverse(), &pp)?;
+    Ok((jp, pp))
 }

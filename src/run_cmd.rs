@@ -84,6 +84,26 @@ pub struct RunArgs {
     /// Session log with --rig (default: beside the outputs, session.mcap).
     #[arg(long, requires = "rig", value_name = "FILE.mcap")]
     log: Option<PathBuf>,
+    /// Where a --rig run starts: `oct` (one OCT field over the whole grid) or `camera`
+    /// (the wrist camera's frame → ROI → the OCT fields that cover it, stitched; the
+    /// simulated rig only). The camera's frames and roi.png go to OUT/camera.
+    #[arg(long, value_enum, requires = "rig", default_value = "oct")]
+    start: StartArg,
+    /// With --start camera: the simulated OCT's field side (mm; the Lumedica's 7.168).
+    #[arg(long, default_value_t = 7.168, requires = "rig")]
+    oct_field_mm: f64,
+    /// With --start camera: overlap of neighbouring OCT fields (mm).
+    #[arg(long, default_value_t = 1.0, requires = "rig")]
+    overlap_mm: f64,
+}
+
+/// Where a `--rig` run starts.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StartArg {
+    /// One OCT scan at the calibrated scan pose.
+    Oct,
+    /// The camera stage first: ROI, then the OCT fields over it.
+    Camera,
 }
 
 fn progress_bar(max_shots: usize, prefix: String) -> ProgressBar {
@@ -142,11 +162,20 @@ pub fn cmd_run(a: RunArgs) -> Result<()> {
         Some(kind) => {
             std::fs::create_dir_all(&out).with_context(|| format!("cannot create output folder {}", out.display()))?;
             let log = a.log.unwrap_or_else(|| out.join("session.mcap"));
+            let camera = (a.start == StartArg::Camera).then(|| execute_cmd::CameraStart {
+                oct_field_mm: a.oct_field_mm,
+                stage: rats_hardware::camera_stage::StageOptions {
+                    overlap_mm: a.overlap_mm,
+                    ..Default::default()
+                },
+                out: out.join("camera"),
+            });
             let rig = execute_cmd::RigRun {
                 kind,
                 config: a.config,
                 time_scale: a.time_scale,
                 log: log.clone(),
+                camera,
             };
             (rig.run(&sc, &scene, opts, evaluator, &mut on_shot)?, Some(log))
         }

@@ -275,3 +275,56 @@ fn roi_from_simulated_camera_frames_and_bad_frames() {
         assert!(stderr(&o).contains(want), "{}", stderr(&o));
     }
 }
+
+/// `rats run --rig sim --start camera`: the wrist camera's frame → ROI → 2 × 2 OCT fields
+/// of 4 mm over a 6 × 4 mm lesion → stitched scans → plan → cut → rescan; the stitch's
+/// figures in metrics.json and the camera's picture beside them. The lab rig, which has
+/// no camera driver, says what to do instead.
+#[test]
+fn run_on_the_simulated_rig_from_the_camera_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("wide.toml");
+    std::fs::write(
+        &sc,
+        "name = \"wide\"\n[grid]\nsize_mm = [8.0, 6.0]\n[objective]\nkind = \"rect_well\"\nsize_mm = [6.0, 4.0]\ndepth_mm = 0.3\n\
+         [planner]\nnodes = 200\n[run]\nmax_shots = 6\nrescan_every = 3\n",
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let o = rats(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--start",
+        "camera",
+        "--oct-field-mm",
+        "4",
+        "--backend",
+        "cpu",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("4 OCT field(s)"), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let f = &m["oct_fields"];
+    assert_eq!(f["fields"], 4, "{f}");
+    assert!(f["scans"].as_u64().unwrap() >= 2, "{f}");
+    let first = f["seam_rms_vs_truth_mm"]["first_scan"].as_f64().unwrap();
+    assert!(first < 0.05, "first scan's seams {first} mm from the truth");
+    assert_eq!(m["true_constraint_violations"], 0, "{m}");
+    assert!(m["shots"].as_u64().unwrap() > 0);
+    let roi: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("camera/roi.json")).unwrap()).unwrap();
+    assert_eq!(roi["oct_fields_mm"].as_array().unwrap().len(), 4, "{roi}");
+    assert!(out.join("camera/roi.png").exists() && out.join("camera/camera-depth.png").exists());
+    // The lab rig: no camera driver here, and the error says what to run instead.
+    let o = rats(&["run", sc.to_str().unwrap(), "--rig", "lab", "--start", "camera"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("rats roi") && stderr(&o).contains("fields_mm"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -9,6 +9,7 @@ use crate::error::{EngineError, Result};
 use crate::model::heightfield::{Grid, Heightfield};
 use crate::see::stitch::{stitch, Stitched};
 use glam::{DAffine3, DVec3};
+use serde::Serialize;
 
 /// One OCT field of a scan, on the planner's grid.
 pub struct FieldScan {
@@ -107,17 +108,77 @@ pub fn stitch_fields(
         .collect();
     let mut scan = Scan::from_bounds(surface, &low, blind, octs);
     scan.unseen = unseen;
-    Ok((
-        scan,
-        StitchReport {
-            fields: shifts_mm.len(),
-            shifts_mm,
-            overlap_rms_mm,
-            overlap_cells,
-            unseen_cells,
-            coverage,
+    let report = StitchReport {
+        fields: shifts_mm.len(),
+        shifts_mm,
+        overlap_rms_mm,
+        overlap_cells,
+        unseen_cells,
+        coverage,
+    };
+    scan.stitch = Some(report.clone());
+    Ok((scan, report))
+}
+
+/// One stitched scan of a run, as `metrics.json`'s `oct_fields` reports it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FieldsSummary {
+    /// Fields stitched.
+    pub fields: usize,
+    /// RMS height difference between overlapping fields before and after registration (mm).
+    pub overlap_rms_mm: [f64; 2],
+    /// Cells no field saw.
+    pub unseen_cells: usize,
+    /// RMS of the stitched surface minus the truth over the seams (the cells two or more
+    /// fields saw), when the world knows its truth (mm).
+    pub seam_rms_vs_truth_mm: Option<f64>,
+}
+
+impl FieldsSummary {
+    /// The summary of `scan` (`None` unless it was stitched), measured against `truth`
+    /// (the world's true surface when the scan was taken) where there is one.
+    pub fn of(scan: &Scan, truth: Option<&Heightfield>) -> Option<Self> {
+        let r = scan.stitch.as_ref()?;
+        let seam_rms_vs_truth_mm = truth.and_then(|t| {
+            let d: Vec<f64> = (0..r.coverage.len())
+                .filter(|&i| r.coverage[i] >= 2)
+                .map(|i| (scan.surface.z_mm[i] as f64 - t.z_mm[i] as f64).powi(2))
+                .collect();
+            (!d.is_empty()).then(|| (d.iter().sum::<f64>() / d.len() as f64).sqrt())
+        });
+        Some(FieldsSummary {
+            fields: r.fields,
+            overlap_rms_mm: r.overlap_rms_mm,
+            unseen_cells: r.unseen_cells,
+            seam_rms_vs_truth_mm,
+        })
+    }
+}
+
+/// `metrics.json`'s `oct_fields`: null for a run whose scans were one field each;
+/// else the fields per scan, the stitched scans, the cells no field saw, and over the
+/// scans the seams' RMS against the truth (first scan, median, largest; null without a
+/// truth) and the median RMS between overlapping fields after registration.
+pub fn oct_fields_json(s: &[FieldsSummary]) -> serde_json::Value {
+    let Some(first) = s.first() else {
+        return serde_json::Value::Null;
+    };
+    let median = |mut v: Vec<f64>| -> Option<f64> {
+        v.sort_by(f64::total_cmp);
+        (!v.is_empty()).then(|| v[v.len() / 2])
+    };
+    let seams: Vec<f64> = s.iter().filter_map(|f| f.seam_rms_vs_truth_mm).collect();
+    serde_json::json!({
+        "fields": first.fields,
+        "scans": s.len(),
+        "unseen_cells": first.unseen_cells,
+        "seam_rms_vs_truth_mm": {
+            "first_scan": first.seam_rms_vs_truth_mm,
+            "median": median(seams.clone()),
+            "max": seams.iter().copied().reduce(f64::max),
         },
-    ))
+        "overlap_rms_after_mm_median": median(s.iter().map(|f| f.overlap_rms_mm[1]).collect()),
+    })
 }
 
 /// `z` with every NaN cell given the mean of its finite 4-neighbours, pass after pass

@@ -58,7 +58,7 @@ impl PlanningFrame {
     /// The frame of a run whose first scan is `first`.
     pub fn from_first_scan(cfg: &LoopConfig, scenario: &Scenario, first: &Scan) -> Result<Self> {
         let gseed = scenario.geometry_seed(cfg.opts.seed);
-        let (target, outline) = scenario.objective_on(&first.surface, gseed);
+        let (mut target, outline) = scenario.objective_on(&first.surface, gseed);
         let (mut constraint, allowance_mm, source) = match first.constraint(&cfg.grid, &cfg.segment_params(0))? {
             Some((c, a)) => (c, a, "segmented first scan"),
             None => (
@@ -68,11 +68,18 @@ impl PlanningFrame {
             ),
         };
         let mut roi = scenario.roi_on(&first.surface, &target, &constraint);
-        // Cells no OCT field saw: the planner may not lower them at all, and they count
-        // for nothing in its cost.
+        // Cells no OCT field saw lie outside the ROI with nothing to remove (the fields
+        // cover the ROI and a margin). What lies under them is unknown: where the scans
+        // show structures to protect, the planner may not lower those cells at all. (A
+        // scene without structures keeps its unconstrained planner: a no-go band at the
+        // fields' edge alone would switch every tree to constrained, robust planning.)
+        let constrained = constraint.iter().any(|c| c.is_finite());
         for (i, _) in first.unseen.iter().enumerate().filter(|(_, u)| **u) {
-            constraint[i] = first.surface.z_mm[i];
+            target[i] = first.surface.z_mm[i];
             roi[i] = 0.0;
+            if constrained {
+                constraint[i] = first.surface.z_mm[i];
+            }
         }
         let from_scan = !first.oct.is_empty();
         Ok(PlanningFrame {
@@ -233,5 +240,44 @@ mod tests {
         assert!((s.constraint[i] + 1.2 - 0.01).abs() < 1e-6, "{}", s.constraint[i]);
         assert!((s.constraint[j] + 0.8 - 0.01).abs() < 1e-6, "{}", s.constraint[j]);
         assert_eq!(s.constraint[g.index(0, 0)], f32::NEG_INFINITY);
+    }
+
+    /// Cells no OCT field saw: nothing to remove and outside the ROI; with a structure
+    /// somewhere in view, no-go as well.
+    #[test]
+    fn unseen_cells_hold_no_objective_and_are_no_go_where_structures_are_protected() {
+        for (structures, no_go) in [
+            ("", false),
+            (
+                "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 0.5\ntop_below_surface_mm = 1.0\n",
+                true,
+            ),
+        ] {
+            let sc = test_scenario(structures);
+            let scene = sc.build_scene(3).unwrap();
+            let g = *scene.grid();
+            let cfg = cfg(&sc, g);
+            let mut scan = Scan::surface(scene.z0.clone(), 0.0);
+            // A column of cells inside the objective, unseen.
+            let unseen: Vec<usize> = (0..g.ny).map(|iy| g.index(g.nx / 2 + 2, iy)).collect();
+            for &i in &unseen {
+                scan.unseen[i] = true;
+            }
+            let f = PlanningFrame::from_first_scan(&cfg, &sc, &scan).unwrap();
+            let inside = g.index(g.nx / 2 + 2, g.ny / 2);
+            assert!(scene.target[inside] < scene.z0.z_mm[inside] - 0.1, "the cell is in the objective");
+            assert_eq!(f.target[inside], scan.surface.z_mm[inside]);
+            assert!(unseen.iter().all(|&i| f.roi[i] == 0.0));
+            let c = f.first.constraint[inside];
+            if no_go {
+                assert_eq!(c, scan.surface.z_mm[inside], "no-go with a structure in view");
+            } else {
+                assert_eq!(c, f32::NEG_INFINITY, "no constraint without structures");
+            }
+            // A seen cell keeps its objective.
+            let seen = g.index(g.nx / 2 - 2, g.ny / 2);
+            assert!(f.target[seen] < scan.surface.z_mm[seen] - 0.1);
+            assert!(f.roi[seen] > 0.0);
+        }
     }
 }

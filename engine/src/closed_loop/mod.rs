@@ -192,6 +192,7 @@ pub fn run<W: World>(
     let cfg = LoopConfig::new(scenario, *scene.grid(), opts);
     let first = world.scan(&cfg.grid)?;
     let mut st = State::new(&cfg, scenario, scene, &first, world.truth().as_ref())?;
+    st.stats.note_fields(&first, || world.truth());
     world.note(&st.frame.event())?;
     let (mut since_scan, mut rescan_before_stopping) = (0usize, false);
     let stop_reason = loop {
@@ -200,6 +201,7 @@ pub fn run<W: World>(
         if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping) {
             let scan = world.scan(&cfg.grid)?;
             step_t0 = Instant::now();
+            st.stats.note_fields(&scan, || world.truth());
             let check = st.rescan(&cfg, &scan)?;
             (since_scan, rescan_before_stopping) = (0, false);
             // Only where there is a structure the mismatch could endanger.
@@ -479,6 +481,7 @@ impl State {
             rejected: s.rejected,
             plan_s: s.plan_s,
             replan_s: s.replan_s,
+            scan_fields: s.scan_fields,
             wall_s: t0.elapsed().as_secs_f64(),
             final_surface,
             belief: self.belief.surface,

@@ -70,6 +70,8 @@ pub struct RunResult {
     pub plan_s: f64,
     /// Each replan's latency (s; [`crate::closed_loop::stats::PlanStats::replan_s`]).
     pub replan_s: Vec<f64>,
+    /// Each scan stitched from several OCT fields (`metrics.json`'s `oct_fields`).
+    pub scan_fields: Vec<crate::closed_loop::fields::FieldsSummary>,
     /// Seconds of the whole run.
     pub wall_s: f64,
     /// The true final surface, when the world knows it.
@@ -164,6 +166,7 @@ impl RunResult {
             "rejected_candidates": self.rejected,
             "evaluations_per_s": self.evaluations as f64 / self.plan_s.max(1e-9),
             "replan_ms": crate::closed_loop::stats::Latency::of(&self.replan_s),
+            "oct_fields": crate::closed_loop::fields::oct_fields_json(&self.scan_fields),
             "wall_s": self.wall_s,
             "grid": grid,
         })

@@ -23,6 +23,24 @@ pub struct PlanStats {
     /// the rescan's registration, segmentation and calibration included, the scan's
     /// acquisition not.
     pub replan_s: Vec<f64>,
+    /// Each stitched scan's summary (scans of several OCT fields only).
+    pub scan_fields: Vec<crate::closed_loop::fields::FieldsSummary>,
+}
+
+impl PlanStats {
+    /// Notes `scan` when it was stitched from several fields, measured against the
+    /// world's truth (`truth` is asked only then).
+    pub fn note_fields(
+        &mut self,
+        scan: &crate::closed_loop::world::Scan,
+        truth: impl FnOnce() -> Option<crate::model::heightfield::Heightfield>,
+    ) {
+        if scan.stitch.is_some() {
+            let t = truth();
+            self.scan_fields
+                .extend(crate::closed_loop::fields::FieldsSummary::of(scan, t.as_ref()));
+        }
+    }
 }
 
 /// Median, 95th percentile and maximum of a run's replan latencies, in ms

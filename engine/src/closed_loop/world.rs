@@ -78,6 +78,8 @@ pub struct Scan {
     /// Per cell: no OCT field covered it (a scan of several fields that do not reach the
     /// whole grid); its height is a fill, and the planner may not cut there.
     pub unseen: Vec<bool>,
+    /// What stitching told, when the scan was made of several fields.
+    pub stitch: Option<crate::closed_loop::fields::StitchReport>,
 }
 
 impl Scan {
@@ -90,6 +92,7 @@ impl Scan {
             blind: vec![false; n],
             oct: Vec::new(),
             unseen: vec![false; n],
+            stitch: None,
         }
     }
 
@@ -103,6 +106,7 @@ impl Scan {
             blind,
             oct,
             unseen,
+            stitch: None,
         }
     }
 

@@ -483,9 +483,13 @@ impl Sweep {
 }
 
 /// `replan_ms: {median, p95, max, count}` as the columns `replan_ms_median`, `replan_ms_p95`
-/// and `replan_ms_max` of `results.csv` (absent for a run that planned nothing).
+/// and `replan_ms_max` of `results.csv` (absent for a run that planned nothing); a null
+/// `oct_fields` (a sweep's runs scan one field) is no column.
 fn flatten_replan_ms(mut v: serde_json::Value) -> serde_json::Value {
     if let Some(o) = v.as_object_mut() {
+        if o.get("oct_fields").is_some_and(|f| f.is_null()) {
+            o.remove("oct_fields");
+        }
         if let Some(serde_json::Value::Object(l)) = o.remove("replan_ms") {
             for k in ["median", "p95", "max"] {
                 if let Some(x) = l.get(k) {

@@ -37,7 +37,7 @@ impl ModeArg {
 #[derive(Args)]
 pub struct RunArgs {
     /// Scenario TOML file, or a built-in name (square_well, subsurface_sphere, ex_vivo_4x4,
-    /// small_well). Default: the embedded square_well.
+    /// small_well, wide_lesion). Default: the embedded square_well.
     scenario: Option<String>,
     /// Feedforward (plan on the model only) or feedback (rescan and re-plan).
     /// Default: the scenario's `run.mode`.

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 
 /// Built-in scenarios, embedded in the binary: `(name, TOML text)`. A scenario argument
 /// that is not a file is looked up here by name ([`Scenario::resolve`]).
-pub const BUILTIN: [(&str, &str); 4] = [
+pub const BUILTIN: [(&str, &str); 5] = [
     ("square_well", include_str!("../../../scenarios/square_well.toml")),
     (
         "subsurface_sphere",
@@ -25,6 +25,7 @@ pub const BUILTIN: [(&str, &str); 4] = [
     ),
     ("ex_vivo_4x4", include_str!("../../../scenarios/ex_vivo_4x4.toml")),
     ("small_well", include_str!("../../../scenarios/small_well.toml")),
+    ("wide_lesion", include_str!("../../../scenarios/wide_lesion.toml")),
 ];
 
 /// Largest OBJ file a `[[structures]]` mesh may be: 256 MiB (a few million triangles). A

@@ -36,6 +36,37 @@ def test_every_metrics_json_the_cli_writes_follows_its_schema(repo, rats_bin, ti
         assert not errors, f"{scenario.stem} {mode}: {errors}"
 
 
+WIDE = """
+name = "wide"
+[grid]
+size_mm = [8.0, 6.0]
+[objective]
+kind = "rect_well"
+size_mm = [6.0, 4.0]
+depth_mm = 0.3
+[planner]
+nodes = 200
+[run]
+max_shots = 4
+rescan_every = 2
+"""
+
+
+def test_a_run_from_the_camera_stage_follows_the_schema_with_its_oct_fields(repo, rats_bin, tmp_path):
+    """`--rig sim --start camera`: 2 × 2 stitched OCT fields, `oct_fields` filled in."""
+    sc = tmp_path / "wide.toml"
+    sc.write_text(WIDE)
+    out = tmp_path / "wide-camera"
+    run_cli(rats_bin, "run", sc, "--rig", "sim", "--start", "camera", "--oct-field-mm", 4, "--backend", "cpu", "--out", out)
+    m = json.loads((out / "metrics.json").read_text())
+    errors = [f"{'/'.join(map(str, e.path))}: {e.message}" for e in validator(repo).iter_errors(m)]
+    assert not errors, errors
+    f = m["oct_fields"]
+    assert f["fields"] == 4 and f["scans"] >= 2, f
+    assert f["seam_rms_vs_truth_mm"]["first_scan"] < 0.05, f
+    assert f["interior_rms_vs_truth_mm"]["median"] is not None, f
+
+
 def test_the_python_packages_metrics_follow_the_schema_too(repo, tiny):
     m = rats.run(tiny, seed=2, backend="cpu").metrics
     errors = [e.message for e in validator(repo).iter_errors(m)]

@@ -132,6 +132,9 @@ pub struct FieldsSummary {
     /// RMS of the stitched surface minus the truth over the seams (the cells two or more
     /// fields saw), when the world knows its truth (mm).
     pub seam_rms_vs_truth_mm: Option<f64>,
+    /// The same over the cells one field saw: what the scan's own error is away from the
+    /// seams (mm).
+    pub interior_rms_vs_truth_mm: Option<f64>,
 }
 
 impl FieldsSummary {
@@ -139,26 +142,30 @@ impl FieldsSummary {
     /// (the world's true surface when the scan was taken) where there is one.
     pub fn of(scan: &Scan, truth: Option<&Heightfield>) -> Option<Self> {
         let r = scan.stitch.as_ref()?;
-        let seam_rms_vs_truth_mm = truth.and_then(|t| {
-            let d: Vec<f64> = (0..r.coverage.len())
-                .filter(|&i| r.coverage[i] >= 2)
-                .map(|i| (scan.surface.z_mm[i] as f64 - t.z_mm[i] as f64).powi(2))
-                .collect();
-            (!d.is_empty()).then(|| (d.iter().sum::<f64>() / d.len() as f64).sqrt())
-        });
+        let rms = |pick: fn(u8) -> bool| {
+            truth.and_then(|t| {
+                let d: Vec<f64> = (0..r.coverage.len())
+                    .filter(|&i| pick(r.coverage[i]))
+                    .map(|i| (scan.surface.z_mm[i] as f64 - t.z_mm[i] as f64).powi(2))
+                    .collect();
+                (!d.is_empty()).then(|| (d.iter().sum::<f64>() / d.len() as f64).sqrt())
+            })
+        };
         Some(FieldsSummary {
             fields: r.fields,
             overlap_rms_mm: r.overlap_rms_mm,
             unseen_cells: r.unseen_cells,
-            seam_rms_vs_truth_mm,
+            seam_rms_vs_truth_mm: rms(|c| c >= 2),
+            interior_rms_vs_truth_mm: rms(|c| c == 1),
         })
     }
 }
 
 /// `metrics.json`'s `oct_fields`: null for a run whose scans were one field each;
 /// else the fields per scan, the stitched scans, the cells no field saw, and over the
-/// scans the seams' RMS against the truth (first scan, median, largest; null without a
-/// truth) and the median RMS between overlapping fields after registration.
+/// scans the RMS against the truth of the seams and of the cells one field saw (first
+/// scan, median, largest; null without a truth) and the median RMS between overlapping
+/// fields after registration.
 pub fn oct_fields_json(s: &[FieldsSummary]) -> serde_json::Value {
     let Some(first) = s.first() else {
         return serde_json::Value::Null;
@@ -167,16 +174,20 @@ pub fn oct_fields_json(s: &[FieldsSummary]) -> serde_json::Value {
         v.sort_by(f64::total_cmp);
         (!v.is_empty()).then(|| v[v.len() / 2])
     };
-    let seams: Vec<f64> = s.iter().filter_map(|f| f.seam_rms_vs_truth_mm).collect();
+    let over = |pick: fn(&FieldsSummary) -> Option<f64>| {
+        let v: Vec<f64> = s.iter().filter_map(pick).collect();
+        serde_json::json!({
+            "first_scan": pick(first),
+            "median": median(v.clone()),
+            "max": v.iter().copied().reduce(f64::max),
+        })
+    };
     serde_json::json!({
         "fields": first.fields,
         "scans": s.len(),
         "unseen_cells": first.unseen_cells,
-        "seam_rms_vs_truth_mm": {
-            "first_scan": first.seam_rms_vs_truth_mm,
-            "median": median(seams.clone()),
-            "max": seams.iter().copied().reduce(f64::max),
-        },
+        "seam_rms_vs_truth_mm": over(|f| f.seam_rms_vs_truth_mm),
+        "interior_rms_vs_truth_mm": over(|f| f.interior_rms_vs_truth_mm),
         "overlap_rms_after_mm_median": median(s.iter().map(|f| f.overlap_rms_mm[1]).collect()),
     })
 }

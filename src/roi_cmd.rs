@@ -212,7 +212,11 @@ pub fn cmd_roi(a: RoiArgs) -> Result<()> {
     // With the flange pose, the fields the rig scans: along the tissue frame's axes,
     // relative to the calibrated scan pose (rig.toml's `oct.fields_mm`).
     let rig_fields = if a.tcp_pose.is_some() {
-        Some(rig_fields_mm(&rig, &roi, a.overlap_mm)?)
+        let o = rats_hardware::camera_stage::StageOptions {
+            overlap_mm: a.overlap_mm,
+            ..Default::default()
+        };
+        Some(rats_hardware::camera_stage::rig_fields_over(&rig, &roi, &o)?)
     } else {
         None
     };
@@ -247,32 +251,6 @@ pub fn cmd_roi(a: RoiArgs) -> Result<()> {
     }
     println!("wrote {} and {}", jp.display(), pp.display());
     Ok(())
-}
-
-/// The fields the rig scans over `roi` (`oct.fields_mm`: along the tissue frame's axes,
-/// relative to the calibrated scan pose's field), with 0.5 mm of margin.
-fn rig_fields_mm(rig: &RigConfig, roi: &Roi, overlap_mm: f64) -> Result<Vec<[f64; 2]>> {
-    let chain = rats_hardware::chain::Chain::new(rig);
-    let tissue_from_base = chain.base_from_tissue.inverse();
-    let outline: Vec<[f64; 2]> = roi
-        .outline_mm
-        .iter()
-        .map(|p| {
-            let t = tissue_from_base.transform_point3(*p);
-            [t.x, t.y]
-        })
-        .collect();
-    let c0 = rig.calibration.oct_from_tissue.to_affine().inverse().translation;
-    let o = rats_hardware::camera_stage::StageOptions {
-        overlap_mm,
-        ..Default::default()
-    };
-    Ok(rats_hardware::camera_stage::fields_over(
-        &outline,
-        [c0.x, c0.y],
-        roi.field_mm,
-        &o,
-    )?)
 }
 
 /// Writes `roi.json` (the inputs named in `inputs`, the tissue plane, the outline, each

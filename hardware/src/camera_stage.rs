@@ -102,6 +102,22 @@ pub fn fields_over(
         .collect())
 }
 
+/// The fields (`oct.fields_mm`) that cover `roi` (base frame) on the rig of `rig`: its
+/// outline carried into the tissue frame, tiled with the OCT's field ([`fields_over`]).
+pub fn rig_fields_over(rig: &RigConfig, roi: &Roi, o: &StageOptions) -> Result<Vec<[f64; 2]>> {
+    let tissue_from_base = Chain::new(rig).base_from_tissue.inverse();
+    let outline: Vec<[f64; 2]> = roi
+        .outline_mm
+        .iter()
+        .map(|p| {
+            let t = tissue_from_base.transform_point3(*p);
+            [t.x, t.y]
+        })
+        .collect();
+    let c0 = rig.calibration.oct_from_tissue.to_affine().inverse().translation;
+    fields_over(&outline, [c0.x, c0.y], roi.field_mm, o)
+}
+
 /// The camera stage on the simulated rig `sim` (its arm at the scan pose): the wrist
 /// camera's frame, the ROI of the tinted lesion, the OCT fields over it.
 pub fn camera_stage(
@@ -127,17 +143,8 @@ pub fn camera_stage(
     let field_mm = field_side_mm(rig);
     let mut roi = roi::select(&frame, &base_from_camera, &Selection::Tint, field_mm, o.overlap_mm)
         .map_err(|e| HwError::Refused(format!("camera stage: {e}")))?;
-    let tissue_from_base = chain.base_from_tissue.inverse();
-    let outline: Vec<[f64; 2]> = roi
-        .outline_mm
-        .iter()
-        .map(|p| {
-            let t = tissue_from_base.transform_point3(*p);
-            [t.x, t.y]
-        })
-        .collect();
+    let fields_mm = rig_fields_over(rig, &roi, o)?;
     let c0 = rig.calibration.oct_from_tissue.to_affine().inverse().translation;
-    let fields_mm = fields_over(&outline, [c0.x, c0.y], field_mm, o)?;
     // The ROI's fields as the rig scans them, for its picture: on the tissue plane, along
     // the tissue's axes.
     let base_from_tissue = chain.base_from_tissue;

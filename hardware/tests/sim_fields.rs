@@ -37,6 +37,33 @@ fn plan(n: usize) -> Plan {
     Plan::new(Some("wide".into()), Some(1), Some([-5.0, -4.0, 5.0, 4.0]), shots)
 }
 
+/// Executes plan `p` and a final scan on `grid` through `dev`, logged to `log`.
+fn execute(
+    p: &Plan,
+    grid: &rats_engine::model::heightfield::Grid,
+    dev: rats_hardware::executor::Devices,
+    rig: &rats_hardware::rig_config::RigConfig,
+    log: &std::path::Path,
+) -> rats_hardware::Result<rats_hardware::sessions::ExecReport> {
+    let none = BTreeSet::new();
+    let job = PlanJob {
+        plan: p,
+        source: "plan.json",
+        already_fired: &none,
+        resumed_from: None,
+        final_scan_grid: Some(grid),
+    };
+    let session = Session {
+        rig,
+        log_path: log,
+        opts: Options {
+            time_scale: 0.01,
+            ..Options::default()
+        },
+    };
+    execute_plan(job, dev, session)
+}
+
 /// The plant's truth and the rig's scan after `shots` shots of [`plan`], with 2 × 2 OCT
 /// fields of 5.5 mm (`fields`) or one field the size of the grid; the stitch's report.
 fn scan_after(
@@ -69,23 +96,8 @@ fn scan_after(
     }
     let dev = connect_sim(&mut sim, &rig).unwrap();
     let log = dir.path().join("s.mcap");
-    let (p, none) = (plan(shots), BTreeSet::new());
-    let job = PlanJob {
-        plan: &p,
-        source: "plan.json",
-        already_fired: &none,
-        resumed_from: None,
-        final_scan_grid: Some(&grid),
-    };
-    let session = Session {
-        rig: &rig,
-        log_path: &log,
-        opts: Options {
-            time_scale: 0.01,
-            ..Options::default()
-        },
-    };
-    let r = execute_plan(job, dev, session).unwrap();
+    let p = plan(shots);
+    let r = execute(&p, &grid, dev, &rig, &log).unwrap();
     assert_eq!(r.fired, shots);
     let c = read_log(&log).unwrap();
     assert!(c.finished);
@@ -169,23 +181,8 @@ fn an_unreachable_field_is_refused_naming_it_and_so_are_fields_without_overlap()
     rig.oct.fields_mm = vec![[0.0, 0.0], [60.0, 0.0]];
     let dev = connect_sim(&mut sim, &rig).unwrap();
     let log = dir.path().join("s.mcap");
-    let (p, none) = (plan(0), BTreeSet::new());
-    let job = PlanJob {
-        plan: &p,
-        source: "plan.json",
-        already_fired: &none,
-        resumed_from: None,
-        final_scan_grid: Some(&grid),
-    };
-    let session = Session {
-        rig: &rig,
-        log_path: &log,
-        opts: Options {
-            time_scale: 0.01,
-            ..Options::default()
-        },
-    };
-    let e = execute_plan(job, dev, session).unwrap_err().to_string();
+    let p = plan(0);
+    let e = execute(&p, &grid, dev, &rig, &log).unwrap_err().to_string();
     assert!(e.contains("OCT field 2") && e.contains("60.00"), "{e}");
     assert!(sim.state().emissions.is_empty());
     // Fields that do not overlap cannot be registered: a clear error too.
@@ -197,21 +194,6 @@ fn an_unreachable_field_is_refused_naming_it_and_so_are_fields_without_overlap()
     rig.oct.fields_mm = vec![[-3.0, 0.0], [3.0, 0.0]];
     let dev = connect_sim(&mut sim, &rig).unwrap();
     let log = dir.path().join("s2.mcap");
-    let job = PlanJob {
-        plan: &p,
-        source: "plan.json",
-        already_fired: &none,
-        resumed_from: None,
-        final_scan_grid: Some(&grid),
-    };
-    let session = Session {
-        rig: &rig,
-        log_path: &log,
-        opts: Options {
-            time_scale: 0.01,
-            ..Options::default()
-        },
-    };
-    let e = execute_plan(job, dev, session).unwrap_err().to_string();
+    let e = execute(&p, &grid, dev, &rig, &log).unwrap_err().to_string();
     assert!(e.contains("no two fields overlap"), "{e}");
 }

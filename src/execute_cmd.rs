@@ -341,6 +341,40 @@ pub struct RigRun {
     pub log: PathBuf,
     /// Start from the camera stage (`--start camera`, simulated rig only).
     pub camera: Option<CameraStart>,
+    /// `--fields roi.json`: scan the OCT fields `rats roi` chose (its `oct_fields_mm`), and
+    /// on the simulated rig an OCT field of this side (mm).
+    pub fields: Option<(PathBuf, f64)>,
+}
+
+/// The OCT fields (`oct.fields_mm`) of a `roi.json` written by `rats roi --tcp-pose …
+/// --config rig.toml` (or by `--start camera`).
+fn fields_from_roi(path: &Path) -> Result<Vec<[f64; 2]>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("--fields: reading {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("--fields: {} is not JSON", path.display()))?;
+    let f = v.get("oct_fields_mm").with_context(|| {
+        format!(
+            "--fields: {} has no `oct_fields_mm` (rats roi writes it when given --tcp-pose and --config rig.toml)",
+            path.display()
+        )
+    })?;
+    let fields: Vec<[f64; 2]> = serde_json::from_value(f.clone()).with_context(|| {
+        format!(
+            "--fields: {} field `oct_fields_mm` = {f}: must be a list of [x, y] (mm)",
+            path.display()
+        )
+    })?;
+    if fields.is_empty() {
+        bail!("--fields: {} field `oct_fields_mm` is empty", path.display());
+    }
+    Ok(fields)
+}
+
+/// `rig` scanning `fields`, checked as rig.toml's `oct.fields_mm` (named after `source`).
+fn with_fields(mut rig: RigConfig, fields: Vec<[f64; 2]>, source: &Path) -> Result<RigConfig> {
+    rig.oct.fields_mm = fields;
+    rig.validate(&source.display().to_string())?;
+    Ok(rig)
 }
 
 /// `--start camera`: the simulated rig's wrist camera → ROI → the OCT fields that cover
@@ -390,10 +424,14 @@ impl RigRun {
                 if self.camera.is_some() {
                     bail!(
                         "--start camera: the lab rig has no camera driver here; run `rats roi` on the RealSense's frames \
-                         (with --tcp-pose and --config) and put the `fields_mm` it prints into rig.toml's [oct] table"
+                         (with --tcp-pose and --config rig.toml), then `rats run … --rig lab --fields OUT/roi.json` \
+                         (or put the `fields_mm` it prints into rig.toml's [oct] table)"
                     );
                 }
-                let rig = load_rig(self.config.as_deref())?;
+                let mut rig = load_rig(self.config.as_deref())?;
+                if let Some((f, _)) = &self.fields {
+                    rig = with_fields(rig, fields_from_roi(f)?, f)?;
+                }
                 let dev = connect_lab(&rig)?;
                 run_closed_loop_session(job(None), dev, session(&rig), progress)
             }
@@ -401,11 +439,17 @@ impl RigRun {
                 let oct = log.with_extension("oct");
                 let (mut sim, mut rig) = start_sim(SimRigSpec {
                     ideal: opts.ideal,
-                    oct_field_mm: self.camera.as_ref().map(|c| c.oct_field_mm),
+                    oct_field_mm: self
+                        .camera
+                        .as_ref()
+                        .map(|c| c.oct_field_mm)
+                        .or(self.fields.as_ref().map(|f| f.1)),
                     ..SimRigSpec::new(sc, scene, opts.seed, exec.time_scale, &oct)
                 })?;
                 if let Some(c) = &self.camera {
                     rig.oct.fields_mm = camera_start(&sim, &rig, c, opts.seed)?;
+                } else if let Some((f, _)) = &self.fields {
+                    rig = with_fields(rig, fields_from_roi(f)?, f)?;
                 }
                 let dev = connect_sim(&mut sim, &rig)?;
                 let r = run_closed_loop_session(job(Some(sim.state.clone())), dev, session(&rig), progress);

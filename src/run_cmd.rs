@@ -89,9 +89,14 @@ pub struct RunArgs {
     /// simulated rig only). The camera's frames and roi.png go to OUT/camera.
     #[arg(long, value_enum, requires = "rig", default_value = "oct")]
     start: StartArg,
-    /// With --start camera: the simulated OCT's field side (mm; the Lumedica's 7.168).
+    /// With --start camera or --fields: the simulated OCT's field side (mm; the
+    /// Lumedica's 7.168).
     #[arg(long, default_value_t = 7.168, requires = "rig")]
     oct_field_mm: f64,
+    /// Scan the OCT fields of a roi.json (`rats roi --tcp-pose … --config rig.toml`, or an
+    /// earlier `--start camera` run's OUT/camera/roi.json) instead of one field.
+    #[arg(long, requires = "rig", conflicts_with = "start", value_name = "ROI.json")]
+    fields: Option<PathBuf>,
     /// With --start camera: overlap of neighbouring OCT fields (mm).
     #[arg(long, default_value_t = 1.0, requires = "rig")]
     overlap_mm: f64,
@@ -176,6 +181,7 @@ pub fn cmd_run(a: RunArgs) -> Result<()> {
                 time_scale: a.time_scale,
                 log: log.clone(),
                 camera,
+                fields: a.fields.map(|f| (f, a.oct_field_mm)),
             };
             (rig.run(&sc, &scene, opts, evaluator, &mut on_shot)?, Some(log))
         }

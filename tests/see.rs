@@ -319,6 +319,43 @@ fn run_on_the_simulated_rig_from_the_camera_stage() {
     let roi: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("camera/roi.json")).unwrap()).unwrap();
     assert_eq!(roi["oct_fields_mm"].as_array().unwrap().len(), 4, "{roi}");
     assert!(out.join("camera/roi.png").exists() && out.join("camera/camera-depth.png").exists());
+    // The same fields again from that roi.json (`--fields`, as a lab run takes `rats roi`'s).
+    let roi_json = out.join("camera/roi.json");
+    let o = rats(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--fields",
+        roi_json.to_str().unwrap(),
+        "--oct-field-mm",
+        "4",
+        "--backend",
+        "cpu",
+        "--json",
+        "--out",
+        dir.path().join("again").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(m["oct_fields"]["fields"], 4, "{m}");
+    // A roi.json without the rig's fields: an error naming the file and the field.
+    let bare = dir.path().join("bare.json");
+    std::fs::write(&bare, "{\"fields\": []}").unwrap();
+    let o = rats(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--fields",
+        bare.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("bare.json") && stderr(&o).contains("oct_fields_mm"),
+        "{}",
+        stderr(&o)
+    );
     // The lab rig: no camera driver here, and the error says what to run instead.
     let o = rats(&["run", sc.to_str().unwrap(), "--rig", "lab", "--start", "camera"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));

@@ -154,7 +154,7 @@ pub fn start_sim(spec: SimRigSpec) -> Result<(SimRig, RigConfig)> {
     if let Some(f) = oct_field_mm {
         let g = scene.grid();
         let cells = (f / g.spacing_mm).round();
-        if !(cells >= 2.0 && cells <= 4000.0) {
+        if !(2.0..=4000.0).contains(&cells) {
             return Err(HwError::Refused(format!(
                 "simulated OCT field {f} mm: must span 2 or more cells of {} mm",
                 g.spacing_mm

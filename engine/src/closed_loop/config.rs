@@ -163,7 +163,7 @@ impl LoopConfig {
             } else {
                 est.energy_scale
             },
-            ..est.clone()
+            ..est
         };
         let model_laser = modelled.laser(&self.laser, self.self_calibrate);
         let mut robust = Robustness {

@@ -122,20 +122,20 @@ pub fn stitch(grid: &Grid, fields: &[Vec<f32>], prior_mm: f64, height_sd_mm: f64
                 }
             }
         }
-        for f in 0..k {
-            for c in 0..3 {
+        for (f, pf) in p.iter().enumerate() {
+            for (c, v) in pf.iter().enumerate() {
                 let i = 3 * f + c;
                 jtj[(i, i)] += w_prior * w_prior;
-                jtr[i] += w_prior * w_prior * p[f][c];
+                jtr[i] += w_prior * w_prior * v;
             }
         }
         let Some(step) = jtj.lu().solve(&(-jtr)) else {
             break;
         };
         let mut largest = 0.0f64;
-        for f in 0..k {
-            for c in 0..3 {
-                p[f][c] += step[3 * f + c];
+        for (f, pf) in p.iter_mut().enumerate() {
+            for (c, v) in pf.iter_mut().enumerate() {
+                *v += step[3 * f + c];
                 largest = largest.max(step[3 * f + c].abs());
             }
         }

@@ -447,7 +447,8 @@ impl RigRun {
                     ..SimRigSpec::new(sc, scene, opts.seed, exec.time_scale, &oct)
                 })?;
                 if let Some(c) = &self.camera {
-                    rig.oct.fields_mm = camera_start(&sim, &rig, c, opts.seed)?;
+                    let fields = camera_start(&sim, &rig, c, opts.seed)?;
+                    rig = with_fields(rig, fields, &c.out.join("roi.json"))?;
                 } else if let Some((f, _)) = &self.fields {
                     rig = with_fields(rig, fields_from_roi(f)?, f)?;
                 }

@@ -356,6 +356,27 @@ fn run_on_the_simulated_rig_from_the_camera_stage() {
         "{}",
         stderr(&o)
     );
+    // Fields too small for the lesion: more than rig.toml allows, refused before a scan.
+    let o = rats(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--rig",
+        "sim",
+        "--start",
+        "camera",
+        "--oct-field-mm",
+        "0.5",
+        "--overlap-mm",
+        "0.2",
+        "--out",
+        dir.path().join("tiny-fields").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("oct.fields_mm") && stderr(&o).contains("at most 64"),
+        "{}",
+        stderr(&o)
+    );
     // The lab rig: no camera driver here, and the error says what to run instead.
     let o = rats(&["run", sc.to_str().unwrap(), "--rig", "lab", "--start", "camera"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));

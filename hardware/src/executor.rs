@@ -116,8 +116,6 @@ pub struct Executor<'a> {
     crater_model: LaserModel,
     /// How the fields of a scan of several are stitched (`oct.fields_mm`).
     pub stitch_prior: StitchPrior,
-    /// What stitching the last scan of several fields told.
-    pub last_stitch: Option<rats_engine::closed_loop::fields::StitchReport>,
 }
 
 fn state_json(s: &RobotState) -> Value {
@@ -169,7 +167,6 @@ impl<'a> Executor<'a> {
                 exposure_s: rig.laser.exposure_s,
             },
             stitch_prior: StitchPrior::default(),
-            last_stitch: None,
         }
     }
 

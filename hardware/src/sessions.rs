@@ -425,9 +425,12 @@ pub fn execute_plan(job: PlanJob, dev: Devices, session: Session) -> Result<Exec
             for ((i, s), t) in todo.iter().zip(&targets) {
                 ex.execute_shot(*i, s, t)?;
             }
-            let scan = match (final_scan_grid, dry) {
-                (Some(g), false) => Some(ex.scan(g)?.surface),
-                _ => None,
+            let (scan, stitch) = match (final_scan_grid, dry) {
+                (Some(g), false) => {
+                    let s = ex.scan(g)?;
+                    (Some(s.surface), s.stitch)
+                }
+                _ => (None, None),
             };
             let fired = ex.fired;
             let syncs = ex.log().syncs();
@@ -439,7 +442,7 @@ pub fn execute_plan(job: PlanJob, dev: Devices, session: Session) -> Result<Exec
                 fired,
                 skipped,
                 final_scan: scan,
-                stitch: ex.last_stitch.clone(),
+                stitch,
             })
         },
         |_| json!({"kind": "end", "outcome": "ok"}),

@@ -43,12 +43,7 @@ pub struct StitchReport {
 /// Stitches `fields` on `grid` into one scan; `prior_mm` is the sd of the robot's
 /// placement of each field (the OCT's repositioning error), `height_sd_mm` the sd of a
 /// scan's height noise.
-pub fn stitch_fields(
-    grid: &Grid,
-    fields: Vec<FieldScan>,
-    prior_mm: f64,
-    height_sd_mm: f64,
-) -> Result<(Scan, StitchReport)> {
+pub fn stitch_fields(grid: &Grid, fields: Vec<FieldScan>, prior_mm: f64, height_sd_mm: f64) -> Result<Scan> {
     let n = grid.len();
     if fields
         .iter()
@@ -116,8 +111,8 @@ pub fn stitch_fields(
         unseen_cells,
         coverage,
     };
-    scan.stitch = Some(report.clone());
-    Ok((scan, report))
+    scan.stitch = Some(report);
+    Ok(scan)
 }
 
 /// One stitched scan of a run, as `metrics.json`'s `oct_fields` reports it.

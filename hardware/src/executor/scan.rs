@@ -43,8 +43,8 @@ impl Executor<'_> {
     /// Moves to the scan pose, captures, saves, loads the B-scans and extracts the surface
     /// onto `grid` (tissue frame); the volume comes with it for segmentation. With
     /// `oct.fields_mm`, every field is scanned in turn and the fields are stitched
-    /// ([`stitch_fields`]; the report is logged on `/stitch` and kept in
-    /// [`Executor::last_stitch`]).
+    /// ([`stitch_fields`]; the report is logged on `/stitch` and kept in the scan's
+    /// `stitch`).
     pub fn scan(&mut self, grid: &Grid) -> Result<Scan> {
         self.check_cancel()?;
         self.scans += 1;
@@ -74,19 +74,20 @@ impl Executor<'_> {
                 dirs.push(dir.display().to_string());
             }
             let p = self.stitch_prior;
-            let (scan, report) = stitch_fields(grid, parts, p.placement_mm, p.height_mm)?;
+            let scan = stitch_fields(grid, parts, p.placement_mm, p.height_mm)?;
             scan.surface.check_finite(&format!("OCT scan {name}"))?;
-            self.log.write(
-                "/stitch",
-                &json!({"name": name, "fields": report.fields, "shifts_mm": report.shifts_mm,
-                        "overlap_rms_mm": report.overlap_rms_mm, "overlap_cells": report.overlap_cells,
-                        "unseen_cells": report.unseen_cells}),
-            )?;
+            if let Some(r) = &scan.stitch {
+                self.log.write(
+                    "/stitch",
+                    &json!({"name": name, "fields": r.fields, "shifts_mm": r.shifts_mm,
+                            "overlap_rms_mm": r.overlap_rms_mm, "overlap_cells": r.overlap_cells,
+                            "unseen_cells": r.unseen_cells}),
+                )?;
+            }
             self.log.write(
                 "/scan",
                 &json!({"name": name, "dirs": dirs, "fields_mm": fields, "grid": grid, "z_mm": scan.surface.z_mm}),
             )?;
-            self.last_stitch = Some(report);
             scan
         };
         let t = now_ns();

@@ -1,6 +1,8 @@
 // Kernel evaluate_shot: one invocation per (candidate, perturbation sample), index
 // c * samples + k: the cost change, feasibility and lowest new height over the sampled
-// shot's footprint on its parent's surface (sample 0: the nominal model).
+// shot's footprint on its parent's surface (sample 0: the nominal model). A tree runs it
+// as two passes over the same slots instead (evaluate_first, evaluate_rest), so that a
+// candidate rejected by its first samples costs no more footprints.
 // CPU twin: kernels::evaluate_sample (kernels::evaluate_shot for one shot and model).
 // Shared structs and helpers: common.wgsl (prepended).
 
@@ -21,9 +23,65 @@ fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     if (t >= params.n_cands * ns) {
         return;
     }
+    evals[t] = eval_sample(t / ns, t % ns);
+}
+
+// The samples a tree evaluates first: the nominal one and sample 1, whose energy draw is
+// always the hot one (common.wgsl's HOT_DRAW): between them they reject most of the
+// candidates a constrained tree rejects. CPU twin: plan::tree::FIRST_SAMPLES.
+const FIRST_SAMPLES: u32 = 2u;
+
+// A tree's first pass: samples 0 and 1 of every candidate, into the same slots as
+// evaluate_shot's (c * samples + k).
+@compute @workgroup_size(64)
+fn evaluate_first(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    let ns = max(params.robust.samples, 1u);
+    let f = min(ns, FIRST_SAMPLES);
+    if (t >= params.n_cands * f) {
+        return;
+    }
+    let ci = t / f;
+    let k = t % f;
+    evals[ci * ns + k] = eval_sample(ci, k);
+}
+
+// A tree's second pass: samples 2.. of the candidates both first samples left feasible.
+// A candidate already rejected gets a copy of its infeasible sample in every other slot
+// and costs nothing more: a candidate is feasible only if every sample is, and the tree's
+// accept reads nothing else of a rejected one (CPU twin: grow.rs' evaluate_samples, which
+// stops at the first infeasible sample).
+@compute @workgroup_size(64)
+fn evaluate_rest(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    let ns = max(params.robust.samples, 1u);
+    if (ns <= FIRST_SAMPLES) {
+        return;
+    }
+    let rest = ns - FIRST_SAMPLES;
+    if (t >= params.n_cands * rest) {
+        return;
+    }
+    let ci = t / rest;
+    let slot = ci * ns + FIRST_SAMPLES + t % rest;
+    let e0 = evals[ci * ns];
+    if (e0.feasible == 0u) {
+        evals[slot] = e0;
+        return;
+    }
+    let e1 = evals[ci * ns + 1u];
+    if (e1.feasible == 0u) {
+        evals[slot] = e1;
+        return;
+    }
+    evals[slot] = eval_sample(ci, FIRST_SAMPLES + t % rest);
+}
+
+// Candidate `ci` under perturbation sample `k`. CPU twin: kernels::evaluate_sample.
+fn eval_sample(ci: u32, k: u32) -> Eval {
     let g = params.grid;
-    let c = cands[t / ns];
-    let pert = perturb(params.model, c.shot, params.robust, c.rng_key, t % ns);
+    let c = cands[ci];
+    let pert = perturb(params.model, c.shot, params.robust, c.rng_key, k);
     let m = pert.model;
     let s = pert.shot;
     let base = c.slot * params.n_cells;
@@ -58,7 +116,7 @@ fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
         }
     }
     out.delta_sum_sq = reduce_slots(acc);
-    evals[t] = out;
+    return out;
 }
 
 // The partial sums' total in a fixed tree. CPU twin: kernel_math::reduce_slots.

@@ -62,6 +62,11 @@ pub struct EvalPipeline {
     pub layout: wgpu::BindGroupLayout,
     /// The pipeline.
     pub pipeline: wgpu::ComputePipeline,
+    /// A tree's first pass (`evaluate_first`): samples 0 and 1 of every candidate.
+    pub first: wgpu::ComputePipeline,
+    /// Its second pass (`evaluate_rest`): the other samples of the candidates the first
+    /// two left feasible.
+    pub rest: wgpu::ComputePipeline,
 }
 
 impl EvalPipeline {
@@ -73,7 +78,14 @@ impl EvalPipeline {
         });
         let layout = layout::bind_group_layout(device, "evaluate_shot", &EvalBinding::ALL.map(EvalBinding::decl));
         let pipeline = layout::pipeline(device, &module, &layout, "evaluate_shot");
-        EvalPipeline { layout, pipeline }
+        let first = layout::pipeline(device, &module, &layout, "evaluate_first");
+        let rest = layout::pipeline(device, &module, &layout, "evaluate_rest");
+        EvalPipeline {
+            layout,
+            pipeline,
+            first,
+            rest,
+        }
     }
 }
 

@@ -358,7 +358,8 @@ mod tests {
         assert_eq!(value("LN2"), crate::model::kernel_math::LN2);
         assert_eq!(value("LOG2E"), crate::model::kernel_math::LOG2E);
         assert_eq!(value("EXP2_LIMIT"), crate::model::kernel_math::EXP2_LIMIT);
-        let int = |name: &str| -> usize {
+        let eval_src = KernelFile::EvaluateShot.source();
+        let int_in = |src: &str, name: &str| -> usize {
             let line = src
                 .lines()
                 .find(|l| l.trim_start().starts_with(&format!("const {name}: u32 =")))
@@ -372,7 +373,9 @@ mod tests {
                 .parse()
                 .unwrap()
         };
+        let int = |name: &str| int_in(&src, name);
         assert_eq!(int("MAX_DEPTH"), crate::plan::tree::MAX_DEPTH);
         assert_eq!(int("WG"), crate::plan::tree::WG);
+        assert_eq!(int_in(&eval_src, "FIRST_SAMPLES"), crate::plan::tree::FIRST_SAMPLES);
     }
 }

@@ -295,7 +295,8 @@ mod planner_parity {
             // Robust trees, 16 samples of the default plant's prior spread, under either
             // cost: the CPU twins stop a candidate's samples at the first infeasible one
             // and, under the nominal cost, skip those whose footprint holds no
-            // constrained cell; the device evaluates them all. Counters (rejected ones
+            // constrained cell; the device evaluates samples 0 and 1 of every candidate
+            // and the others only where those passed. Counters (rejected ones
             // included) and nodes must still agree. Without a constraint the nominal cost
             // takes one sample, and the mean all 16.
             (sphere, "nodes = 1500\nrobust_cost = \"mean\"\n# robust 16"),

@@ -7,7 +7,7 @@ use super::context::GpuContext;
 use super::layout::{self, dispatch_grid, TreeBinding};
 use super::{GpuError, KernelFile};
 use crate::model::kernels::{Candidate, Eval};
-use crate::plan::tree::{self, Node, TreeInputs, TreeOutput, TreeParams, TreeState, MAX_DEPTH};
+use crate::plan::tree::{self, Node, TreeInputs, TreeOutput, TreeParams, TreeState, FIRST_SAMPLES, MAX_DEPTH};
 
 /// The pipelines of one round, by kernel.
 struct TreePipelines {
@@ -293,7 +293,12 @@ impl TreeDriver {
         up(TreeBinding::Nodes, bytemuck::cast_slice(init_nodes));
         up(TreeBinding::State, bytemuck::bytes_of(&init_state));
         let (gx, gy) = dispatch_grid(n_cands as u32);
-        let (ex, ey) = dispatch_grid((n_cands * p.samples.max(1) as usize) as u32);
+        // Samples in two passes: the first two of every candidate, then the rest of those
+        // still feasible (`evaluate_rest` returns at once for a rejected candidate).
+        let ns = p.samples.max(1) as usize;
+        let first = ns.min(FIRST_SAMPLES);
+        let (fx, fy) = dispatch_grid((n_cands * first) as u32);
+        let (rx, ry) = dispatch_grid((n_cands * (ns - first)) as u32);
         let cell_groups = p.n_cells.div_ceil(64);
         // Enough rounds for a tree whose candidates all become nodes, then more chunks of
         // the same size while the tree is not done.
@@ -325,8 +330,12 @@ impl TreeDriver {
                     pass.set_pipeline(&k.sample_shot);
                     pass.dispatch_workgroups(gx, gy, 1);
                     pass.set_bind_group(0, &b.eval_bind, &[]);
-                    pass.set_pipeline(&eval.pipeline);
-                    pass.dispatch_workgroups(ex, ey, 1);
+                    pass.set_pipeline(&eval.first);
+                    pass.dispatch_workgroups(fx, fy, 1);
+                    if ns > first {
+                        pass.set_pipeline(&eval.rest);
+                        pass.dispatch_workgroups(rx, ry, 1);
+                    }
                     pass.set_bind_group(0, &b.tree_bind, &[]);
                     pass.set_pipeline(&k.accept);
                     pass.dispatch_workgroups(1, 1, 1);

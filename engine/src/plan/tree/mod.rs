@@ -16,7 +16,10 @@
 //!    draw.
 //! 5. `evaluate_shot` ([`crate::model::kernels::evaluate_sample`]) — per candidate and
 //!    perturbation sample: cost change, feasibility and lowest new height over the
-//!    footprint.
+//!    footprint. Both backends stop at a rejected candidate: the CPU at its first
+//!    infeasible sample, the device in two passes (`evaluate_first`: the
+//!    [`FIRST_SAMPLES`] of every candidate; `evaluate_rest`: the others, only for the
+//!    candidates those left feasible).
 //! 6. [`accept`] — each candidate's samples combined ([`crate::model::kernels::combine_samples`]:
 //!    feasible only if every sample is, cost change the nominal sample's or their mean,
 //!    `TreeParams::cost_mean`); feasible children join
@@ -45,6 +48,11 @@ pub use kernels::{
 };
 
 use crate::model::kernels::{GridInfo, KernelShot, Model};
+
+/// Samples the device evaluates for every candidate before the others (the nominal one and
+/// sample 1, whose energy is always the hot draw): the other samples of a candidate either
+/// rejected run no footprint. WGSL twin: `FIRST_SAMPLES` in `shaders/evaluate_shot.wgsl`.
+pub const FIRST_SAMPLES: usize = 2;
 
 /// Deepest node a tree may hold (the device keeps each slot's path in a fixed array).
 pub const MAX_DEPTH: usize = 256;

@@ -34,6 +34,10 @@ def test_every_metrics_json_the_cli_writes_follows_its_schema(repo, rats_bin, ti
         m = json.loads((out / "metrics.json").read_text())
         errors = [f"{'/'.join(map(str, e.path))}: {e.message}" for e in v.iter_errors(m)]
         assert not errors, f"{scenario.stem} {mode}: {errors}"
+        assert m["evaluations"] > 0, f"{scenario.stem} {mode}: the trees evaluated nothing"
+        assert m["rejected_share"] == m["rejected_candidates"] / m["evaluations"], f"{scenario.stem} {mode}"
+        if scenario == with_sphere:
+            assert m["rejected_share"] > 0, "the sphere run rejected nothing: the share went untested"
 
 
 WIDE = """

@@ -164,6 +164,7 @@ impl RunResult {
             "evaluations": self.evaluations,
             "sample_evaluations": self.sample_evaluations,
             "rejected_candidates": self.rejected,
+            "rejected_share": (self.evaluations > 0).then(|| self.rejected as f64 / self.evaluations as f64),
             "evaluations_per_s": self.evaluations as f64 / self.plan_s.max(1e-9),
             "replan_ms": crate::closed_loop::stats::Latency::of(&self.replan_s),
             "oct_fields": crate::closed_loop::fields::oct_fields_json(&self.scan_fields),

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Measures the GPU backend on whatever adapter this machine has, next to the CPU backend:
 # raw batch throughput (1k, 4k, 16k, 64k candidates) and 10 000-node trees at the planner's
-# default batch and at GPU-sized batches. Usage: scripts/gpu-bench.sh [OUT_DIR]
+# default batch and at GPU-sized batches, then the replans of the constrained robust trees
+# (subsurface_sphere, vessel_mesh: the first plan and 3 rescans, seeds 1-3) on both
+# backends. Usage: scripts/gpu-bench.sh [OUT_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-gpu-bench-out}
@@ -15,6 +17,12 @@ $rats bench --backend gpu --json --repeat 9 --batches 1024,4096,16384,65536,2621
 for b in 4096 16384 65536; do
   $rats bench --backend gpu --json --repeat 9 --batch "$b" --batches 1024 > "$out/gpu-tree-batch$b.json"
 done
+for sc in subsurface_sphere scenarios/vessel_mesh.toml; do
+  name=$(basename "$sc" .toml)
+  for be in cpu gpu; do
+    $rats bench --scenario "$sc" --seeds 1,2,3 --rescans 3 --repeat 1 --backend "$be" --json > "$out/replan-$name-$be.json"
+  done
+done
 $rats run scenarios/square_well.toml --backend cpu --seed 1 --json --out "$out/run-cpu" > /dev/null
 $rats run scenarios/square_well.toml --backend gpu --seed 1 --json --out "$out/run-gpu" > /dev/null
 python3 - "$out" <<'PY'
@@ -22,6 +30,10 @@ import json, sys, glob, os
 d = sys.argv[1]
 for f in sorted(glob.glob(os.path.join(d, "*.json"))):
     v = json.load(open(f))
+    if "scenario" in v:
+        r = v["replan_ms"]
+        print(os.path.basename(f), v["adapter"], "replan_ms median %.1f p95 %.1f max %.1f over %d" % (r["median"], r["p95"], r["max"], r["count"]))
+        continue
     print(os.path.basename(f), v["adapter"], "tree_ms %.2f" % v["tree_ms"], "tree evals/s %.3g" % v["evaluations_per_s"],
           " ".join("b%d:%.3g/s" % (r["batch"], r["evaluations_per_s"]) for r in v["batches"]))
 for k in ["run-cpu", "run-gpu"]:

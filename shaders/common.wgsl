@@ -24,7 +24,8 @@ struct Model {
     p: f32,
     phi_j: f32,
     q_flat: f32,
-    _pad0: u32,
+    // 1: the incidence loss is on (Rust twin: kernels::Model::incidence).
+    incidence: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -162,13 +163,52 @@ fn cost_delta(z_new: f32, z: f32, t: f32, lambda: f32) -> f32 {
     return (a - b) * (a + b);
 }
 
-// CPU twin: kernels::cell_after_shot.
-fn cell_after_shot(m: Model, s: KernelShot, x: f32, y: f32, z: f32) -> f32 {
+// Smallest |v . n| the incidence loss divides by. CPU twin: kernels::INCIDENCE_COS_MIN.
+const INCIDENCE_COS_MIN: f32 = 1.0e-3;
+
+// The beam-facing slope per axis. CPU twin: kernels::facing.
+fn facing(dir: vec3<f32>) -> vec2<f32> {
+    let vz = -min(dir.z, -1.0e-3);
+    return vec2<f32>(dir.x / vz, dir.y / vz);
+}
+
+// The upwind choice of a cell's slope. CPU twin: kernels::upwind.
+fn upwind(back: f32, fwd: f32, star: f32) -> f32 {
+    var valley = fwd;
+    if (abs(back - star) >= abs(fwd - star)) {
+        valley = back;
+    }
+    let ridge = min(max(star, fwd), back);
+    if (back <= fwd) {
+        return valley;
+    }
+    return ridge;
+}
+
+// |v . n| of beam direction dir on a cell of slopes sl. CPU twin: kernels::incidence_cos.
+fn incidence_cos(sl: vec4<f32>, dir: vec3<f32>, star: vec2<f32>) -> f32 {
+    let gx = upwind(sl.x, sl.y, star.x);
+    let gy = upwind(sl.z, sl.w, star.y);
+    let d = (-dir.x * gx - dir.y * gy + dir.z) / sqrt(1.0 + gx * gx + gy * gy);
+    return clamp(abs(d), INCIDENCE_COS_MIN, 1.0);
+}
+
+// CPU twin: kernels::cell_depth.
+fn cell_depth(m: Model, r2: f32, energy_j: f32, vz: f32, c: f32) -> f32 {
+    return crater_depth(m, r2, energy_j * c) * vz / c;
+}
+
+// CPU twin: kernels::cell_after_shot. `slope`: the cell's slopes (read when m.incidence).
+fn cell_after_shot(m: Model, s: KernelShot, x: f32, y: f32, z: f32, slope: vec4<f32>) -> f32 {
     let w = vec3<f32>(x, y, z) - s.aim;
     let along = dot(w, s.dir);
     let r2 = max(dot(w, w) - along * along, 0.0);
     if (r2 >= s.r_max2) {
         return z;
+    }
+    if (m.incidence != 0u) {
+        let c = incidence_cos(slope, s.dir, facing(s.dir));
+        return z - cell_depth(m, r2, s.energy_j, abs(s.dir.z), c);
     }
     return z - crater_depth(m, r2, s.energy_j) * abs(s.dir.z);
 }

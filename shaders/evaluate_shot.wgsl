@@ -15,6 +15,9 @@
 @group(0) @binding(5) var<storage, read> parent_lo: array<f32>;
 @group(0) @binding(6) var<storage, read> cands: array<Candidate>;
 @group(0) @binding(7) var<storage, read_write> evals: array<Eval>;
+// The tree root's slopes (kernels::surface_slopes), read where the model has the
+// incidence loss (one unread element otherwise).
+@group(0) @binding(8) var<storage, read> slopes: array<vec4<f32>>;
 
 @compute @workgroup_size(64)
 fn evaluate_shot(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -104,7 +107,11 @@ fn eval_sample(ci: u32, k: u32) -> Eval {
             let i = row + u32(ix);
             let x = g.origin_x_mm + f32(ix) * g.spacing_mm;
             let z = parents[base + i];
-            let z_new = cell_after_shot(m, s, x, y, z);
+            var sl = vec4<f32>(0.0);
+            if (m.incidence != 0u) {
+                sl = slopes[i];
+            }
+            let z_new = cell_after_shot(m, s, x, y, z, sl);
             if (z_new < z) {
                 if (z_new < constraint_mm[i]) {
                     out.feasible = 0u;

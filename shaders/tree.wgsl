@@ -105,6 +105,9 @@ struct TreeState {
 @group(0) @binding(18) var<storage, read> evals: array<Eval>;
 // best_path[0..depth]: the best node's path, root excluded; best_path[MAX_DEPTH]: the node.
 @group(0) @binding(19) var<storage, read_write> best_path: array<Node>;
+// The root's slopes (kernels::surface_slopes), read where the model has the incidence
+// loss (one unread element otherwise).
+@group(0) @binding(20) var<storage, read> slopes: array<vec4<f32>>;
 
 var<workgroup> wg_flag: u32;
 var<workgroup> wg_count: u32;
@@ -269,8 +272,12 @@ fn materialize(@builtin(global_invocation_id) gid: vec3<u32>) {
     let y = g.origin_y_mm + f32(i / g.nx) * g.spacing_mm;
     var z = root[i];
     let depth = nodes[slots[s]].depth;
+    var sl = vec4<f32>(0.0);
+    if (tp.model.incidence != 0u) {
+        sl = slopes[i];
+    }
     for (var k = 0u; k < depth; k = k + 1u) {
-        z = cell_after_shot(tp.model, nodes[paths[s * MAX_DEPTH + k]].shot, x, y, z);
+        z = cell_after_shot(tp.model, nodes[paths[s * MAX_DEPTH + k]].shot, x, y, z, sl);
     }
     surfaces[s * tp.n_cells + i] = z;
 }

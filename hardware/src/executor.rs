@@ -165,6 +165,7 @@ impl<'a> Executor<'a> {
             crater_model: LaserModel {
                 lti: LtiParams::default(),
                 exposure_s: rig.laser.exposure_s,
+                incidence: false,
             },
             stitch_prior: StitchPrior::default(),
         }

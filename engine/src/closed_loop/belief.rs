@@ -90,9 +90,11 @@ impl Belief {
     pub fn apply_shot(&mut self, g: &GridInfo, model: &Model, shot: &KernelShot) -> Vec<f32> {
         let (lo, hi) = self.surface.min_max();
         let before = self.surface.z_mm.clone();
-        kernels::apply_shot(g, model, &mut self.surface.z_mm, shot, lo, hi);
+        let mut slopes = Vec::new();
+        kernels::apply_shot_sloped(g, model, &mut self.surface.z_mm, shot, (lo, hi), &mut slopes);
         let (llo, lhi) = min_max(&self.low);
-        kernels::apply_shot(g, model, &mut self.low, shot, llo, lhi);
+        slopes.clear();
+        kernels::apply_shot_sloped(g, model, &mut self.low, shot, (llo, lhi), &mut slopes);
         before
     }
 }

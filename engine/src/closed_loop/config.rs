@@ -139,33 +139,20 @@ impl LoopConfig {
         }
     }
 
-    /// What the planner plans with now on `plan_scene`: the rig estimate, the laser as the
-    /// planner models it (the estimate folded in where the loop calibrates itself), and the
-    /// spread of the robust samples.
-    pub fn knowledge(
-        &self,
-        cal: &SelfCal,
-        plan_scene: &crate::model::scene::Scene,
-    ) -> (RigEstimate, Laser, Robustness) {
+    /// What the planner plans with now: the rig estimate, the laser as the planner models
+    /// it (the estimate folded in where the loop calibrates itself), and the spread of the
+    /// robust samples.
+    pub fn knowledge(&self, cal: &SelfCal) -> (RigEstimate, Laser, Robustness) {
         let est = self.estimate(cal);
-        // The planner's fit has no incidence: where much of a step's cut lies on slopes it
-        // reads their loss as a weak laser (0.69 against a delivered 0.98–1.03 and a true
-        // 0.92–0.94 on vessel_mesh), and a model at that scale predicts no cut at all for
-        // near-threshold shots that cut 0.2 mm (one cell past the margin on an unseen
-        // scene). Where there is a structure to protect, the model the planner plans with
-        // never cuts shallower than the delivered-energy fit (with incidence) says. Where
-        // there is none, the planner's own fit, which predicts its cuts best (square_well,
-        // seeds 1–2: IoU 0.69–0.71 with it, 0.43–0.45 with the larger scale).
-        let protects = plan_scene.constraint.iter().any(|c| c.is_finite());
-        let modelled = RigEstimate {
-            energy_scale: if protects {
-                est.energy_scale.max(est.delivered_energy_scale)
-            } else {
-                est.energy_scale
-            },
-            ..est
+        // The planner's model and the self-calibration's step model are one: both carry
+        // the incidence loss where the rig model has it, so the fitted energy scale is the
+        // delivered energy the planner's kernels expect (before, a model without incidence
+        // read the walls' loss as a weak laser: 0.69 against a delivered 0.98–1.03 on
+        // vessel_mesh, and the loop planned near structures at the larger of two fits).
+        let model_laser = crate::model::lti::Laser {
+            incidence: self.rig.incidence,
+            ..est.laser(&self.laser, self.self_calibrate)
         };
-        let model_laser = modelled.laser(&self.laser, self.self_calibrate);
         let mut robust = Robustness {
             samples: self.planner.robust_samples as u32,
             inflation: self.planner.robust_inflation as f32,

@@ -285,6 +285,7 @@ mod tests {
         let laser = crate::model::lti::Laser {
             lti: crate::LtiParams::default(),
             exposure_s: 1.5,
+            incidence: false,
         };
         let fire = |p: PlantParams, shots: &[Shot]| {
             let mut plant = Plant::new(z0.clone(), p, laser, 1);

@@ -74,12 +74,13 @@ pub fn check_step(
     let g = GridInfo::from(&before.grid);
     let samples = shots.iter().map(|s| s.robust.sample_count()).max().unwrap_or(1);
     let mut envelope = before.z_mm.clone();
+    let mut slopes = Vec::new();
     for k in 0..samples {
         let mut z = before.z_mm.clone();
         for s in shots {
             let (shot, model) = kernels::perturb(&s.model, &s.shot, &s.robust, key(s.index), k);
             let (lo, hi) = min_max(&z);
-            kernels::apply_shot(&g, &model, &mut z, &shot, lo, hi);
+            kernels::apply_shot_sloped(&g, &model, &mut z, &shot, (lo, hi), &mut slopes);
         }
         for (e, v) in envelope.iter_mut().zip(&z) {
             *e = e.min(*v);
@@ -155,7 +156,7 @@ mod tests {
             for s in &shots {
                 let hot = KernelShot::new(&LtiParams::default(), s.shot.aim, [0.0, 0.0], e);
                 let (lo, hi) = min_max(&z.z_mm);
-                kernels::apply_shot(&g, &s.model, &mut z.z_mm, &hot, lo, hi);
+                kernels::apply_shot(&g, &s.model, &mut z.z_mm, &[], &hot, lo, hi);
             }
             z
         };
@@ -179,7 +180,7 @@ mod tests {
         let mut after = before.clone();
         for s in &shots {
             let (lo, hi) = min_max(&after.z_mm);
-            kernels::apply_shot(&g, &s.model, &mut after.z_mm, &s.shot, lo, hi);
+            kernels::apply_shot(&g, &s.model, &mut after.z_mm, &[], &s.shot, lo, hi);
         }
         // Noise of 0.02 mm sd, at most 3 sd here.
         for (i, z) in after.z_mm.iter_mut().enumerate() {

@@ -210,7 +210,7 @@ pub fn run<W: World>(
                 break StopReason::ModelMismatch;
             }
         }
-        let (est, model_laser, robust) = cfg.knowledge(&st.cal, &st.plan_scene);
+        let (est, model_laser, robust) = cfg.knowledge(&st.cal);
         let planner = Planner::new(&st.plan_scene, &model_laser, &cfg.planner, evaluator).with_robustness(robust);
         let uc = metrics::compute(&st.plan_scene, &st.belief.surface.z_mm).undercut_pct;
         let plan = if uc <= cfg.stop_uc_pct {
@@ -392,7 +392,7 @@ impl State {
         truth: Option<&Heightfield>,
     ) -> Result<()> {
         let (shot, model_laser, robust) = planned;
-        let (g, model) = (GridInfo::from(&cfg.grid), Model::from(&model_laser.lti));
+        let (g, model) = (GridInfo::from(&cfg.grid), Model::of_laser(model_laser));
         let kshot = KernelShot::of(shot, model_laser)?;
         self.step_shots.push(mismatch::PlannedShot {
             shot: kshot,

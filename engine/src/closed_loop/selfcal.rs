@@ -24,13 +24,13 @@
 //! common to all `D` (a bad first split) cancels. The energy scale is the inverse-variance
 //! mean of the steps' `ln s`.
 //!
-//! Each step is fitted twice. The fit above uses the planner's model, so its `s` is the
-//! scale that model predicts its cuts with (the planner uses it). The second carries the
-//! incidence — a surface element on a slope receives the beam's energy times `|v · n|` and
-//! recedes along its normal (`apply_with_incidence`, the law of SPEC §3 and of the plant's
-//! `cut`) — which the planner's kernels do not: where much
-//! of the cut lies on slopes (a well's walls, the cusps between craters) the first reads
-//! the loss as a weak laser, the second gives the delivered energy (`delivered_*`).
+//! The step model is the planner's: where the rig model has `incidence`, a surface
+//! element on a slope receives the beam's energy times `|v · n|` and recedes along its
+//! normal (the law of SPEC §3 and of the plant's `cut`), in the planner's kernels as here
+//! (`kernels::apply_shot_sloped`, each shot on the slopes of the surface it meets). So
+//! the energy scale the fit reports is the rig's delivered energy, not a weak laser read
+//! off the loss on a well's walls (which the model without incidence made 17–21 % low on
+//! square_well); `delivered_energy_scale` is the same fit.
 
 use crate::model::heightfield::{bilinear, Heightfield};
 use crate::model::kernels::{self, GridInfo, KernelShot, Model};
@@ -54,10 +54,10 @@ pub struct StepFit {
     /// Landing offset in the previous scan's frame, `o - d_{k-1}` (mm).
     pub b_mm: [f64; 2],
     /// Delivered over nominal energy as the planner's model reads it (its crater family,
-    /// no incidence loss): the scale the planner uses.
+    /// with the incidence loss where the rig model has it): the scale the planner uses.
     pub energy_scale: f64,
-    /// Delivered over nominal energy from the step model with the incidence loss, and the
-    /// sd of its `ln`, filled in by [`SelfCal::update`]; `None` when that fit failed.
+    /// The same fit's energy scale and the sd of its `ln` (kept beside `energy_scale` for
+    /// the reports, which once told two fits apart).
     pub delivered_energy_scale: Option<(f64, f64)>,
     /// The craters' shape over the model's: gains on A, sigma and P.
     pub shape_scale: [f64; 3],
@@ -87,13 +87,10 @@ pub struct SelfCal {
     /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`.
     ln_sum: [f64; 4],
     ln_w: [f64; 4],
-    /// Inverse-variance sums for the delivered energy's `ln s` (the fit with incidence).
-    delivered_sum: f64,
-    delivered_w: f64,
     /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
     pub shape_prior_sd: [f64; 3],
-    /// Whether the rig model has the incidence loss (`rig_model.incidence`): only then does the
-    /// second fit carry it; without it the delivered energy is the first fit's.
+    /// Whether the rig model has the incidence loss (`rig_model.incidence`): the step
+    /// model then carries it, as the planner's does.
     incidence: bool,
     /// The fitted steps.
     pub steps: Vec<StepFit>,
@@ -112,8 +109,6 @@ impl SelfCal {
             c_w: [0.0; 2],
             ln_sum: [0.0; 4],
             ln_w: [0.0; 4],
-            delivered_sum: 0.0,
-            delivered_w: 0.0,
             shape_prior_sd: SHAPE_PRIOR_SD,
             incidence: rig.incidence,
             steps: Vec::new(),
@@ -164,14 +159,7 @@ impl SelfCal {
             }
         };
         let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
-        let (delivered_energy_scale, delivered_energy_scale_sd) = if self.delivered_w > 0.0 {
-            (
-                (self.delivered_sum / self.delivered_w).exp(),
-                (1.0 / self.delivered_w).sqrt(),
-            )
-        } else {
-            (self.prior.delivered_energy_scale, self.prior.delivered_energy_scale_sd)
-        };
+        let (delivered_energy_scale, delivered_energy_scale_sd) = (energy_scale, energy_scale_sd);
         let mut shape_scale = [1.0; 3];
         let mut shape_scale_sd = [0.0; 3];
         for k in 0..3 {
@@ -242,30 +230,13 @@ impl SelfCal {
                 self.shape_sd(2, est.shape_scale_sd[2]),
             ],
         };
-        let mut fit = if shots.is_empty() {
+        let fit = if shots.is_empty() {
             None
         } else {
-            fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior, None)
+            fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &prior, self.incidence)
         };
-        if let Some(f) = fit.as_mut().filter(|_| !self.incidence) {
-            f.delivered_energy_scale = Some((f.energy_scale, f.sd[4]));
-        } else if let Some(f) = fit.as_mut() {
-            // The same step read by the step model with the incidence loss, for the
-            // delivered energy (its own running estimate as the prior).
-            let mut with = prior;
-            with.mean[4] = est.delivered_energy_scale.ln();
-            with.sd[4] = est.delivered_energy_scale_sd.max(0.01);
-            let at = Some(laser.lti.sigma_mm);
-            f.delivered_energy_scale =
-                fit_step(prev, new, shots, laser, noise_mm.max(1e-3), &with, at).map(|d| (d.energy_scale, d.sd[4]));
-        }
         match fit {
             Some(f) => {
-                if let Some((v, sd)) = f.delivered_energy_scale {
-                    let w = 1.0 / (sd * sd).max(1e-8);
-                    self.delivered_sum += v.ln() * w;
-                    self.delivered_w += w;
-                }
                 let d = [last[0] + f.delta_mm[0], last[1] + f.delta_mm[1]];
                 for (a, (&b, &sd)) in [f.b_mm[0], f.b_mm[1]].iter().zip(&f.sd[2..4]).enumerate() {
                     let ck = b + last[a];
@@ -331,9 +302,8 @@ struct Step<'a> {
     lti: crate::LtiParams,
     noise_mm: f64,
     prior: &'a Prior,
-    /// The half-width (mm) of the surface normals of the incidence loss; `None`: the
-    /// planner's model, without it.
-    incidence_mm: Option<f64>,
+    /// The step model has the incidence loss.
+    incidence: bool,
     /// Huber weights of the data residuals (1 on the first pass).
     weights: Vec<f64>,
     x: Params,
@@ -349,7 +319,9 @@ impl Step<'_> {
             p: self.lti.p * x[7].exp(),
             ..self.lti
         };
-        let model = Model::from(&lti);
+        let model = Model::from(&lti).with_incidence(self.incidence);
+        let g = GridInfo::from(&self.prev.grid);
+        let mut slopes = Vec::new();
         for (k, e) in &self.shots {
             let shot = KernelShot::new(
                 &lti,
@@ -357,13 +329,8 @@ impl Step<'_> {
                 [k.tilt_x_rad as f32, k.tilt_y_rad as f32],
                 (e * s) as f32,
             );
-            match self.incidence_mm {
-                Some(h) => apply_with_incidence(&self.prev.grid, &model, &mut z, &shot, h),
-                None => {
-                    let (lo, hi) = bounds(&z);
-                    kernels::apply_shot(&GridInfo::from(&self.prev.grid), &model, &mut z, &shot, lo, hi);
-                }
-            }
+            let (lo, hi) = bounds(&z);
+            kernels::apply_shot_sloped(&g, &model, &mut z, &shot, (lo, hi), &mut slopes);
         }
         z
     }
@@ -432,85 +399,13 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
     }
 }
 
-/// Cuts `shot` into `z` as the planner's model does ([`kernels::cell_after_shot`]), except
-/// that the energy reaching each surface element is the beam's times `|v · n|`, `n` the
-/// element's normal from central differences of the surface before the shot over
-/// `±scale_mm` (at least one cell; one-sided at the grid's edge). Without it every
-/// sloped element (a crater's wall, a well's side) cuts less than the model says, and the
-/// fit reads that as a weak laser: the energy scale came out 17–21 % low on `square_well`
-/// (a 2 mm well), 0.2–0.4 % off with the plant's incidence loss switched off. The scale is
-/// the crater model's sigma: a 1.5 s exposure's heat spreads over about the spot, so a
-/// feature much narrower than the spot neither gains nor loses energy by its own walls.
-fn apply_with_incidence(
-    g: &crate::model::heightfield::Grid,
-    m: &Model,
-    z: &mut [f32],
-    shot: &KernelShot,
-    scale_mm: f64,
-) {
-    let before = z.to_vec();
-    let (lo, hi) = bounds(&before);
-    let gi = GridInfo::from(g);
-    // The cells the kernel's own footprint covers (the incidence only lowers the energy).
-    let Some(fp) = kernels::Footprint::new(&gi, shot, lo, hi) else {
-        return;
-    };
-    let v = shot.dir;
-    let _ = scale_mm;
-    // The surface's own slope at the grid's resolution, one-sided differences chosen as the
-    // upwind scheme of a receding front chooses them (the law SPEC §3 states, which the
-    // plant's `cut` also follows): at a valley the side that cuts less, at a ridge the
-    // slope in between that faces the beam most.
-    let facing = [
-        v[0] as f64 / -(v[2] as f64).min(-1e-3),
-        v[1] as f64 / -(v[2] as f64).min(-1e-3),
-    ];
-    let h = g.spacing_mm;
-    let upwind = |i: usize, n: usize, at: &dyn Fn(usize) -> f32, star: f64| {
-        let c = at(i) as f64;
-        let back = if i > 0 { (c - at(i - 1) as f64) / h } else { 0.0 };
-        let fwd = if i + 1 < n { (at(i + 1) as f64 - c) / h } else { 0.0 };
-        if back <= fwd {
-            if (back - star).abs() >= (fwd - star).abs() {
-                back
-            } else {
-                fwd
-            }
-        } else {
-            star.clamp(fwd, back)
-        }
-    };
-    for iy in fp.iy0 as usize..=fp.iy1 as usize {
-        let Some((ix0, ix1)) = fp.row(&gi, gi.origin_y_mm + iy as f32 * gi.spacing_mm) else {
-            continue;
-        };
-        for ix in ix0 as usize..=ix1 as usize {
-            let i = g.index(ix, iy);
-            let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
-            let gx = upwind(ix, g.nx, &|j| before[g.index(j, iy)], facing[0]);
-            let gy = upwind(iy, g.ny, &|j| before[g.index(ix, j)], facing[1]);
-            let dot = (-v[0] as f64 * gx - v[1] as f64 * gy + v[2] as f64) / (1.0 + gx * gx + gy * gy).sqrt();
-            // Recession along the normal (SPEC §3): the model's depth at the projected
-            // energy, `A (E |v·n| − φ)`, is along the normal; along the beam it is that
-            // over `|v·n|`.
-            let c = (dot.abs() as f32).max(1e-3);
-            let cell = KernelShot {
-                energy_j: shot.energy_j * c,
-                ..*shot
-            };
-            z[i] = before[i] + (kernels::cell_after_shot(m, &cell, x, y, before[i]) - before[i]) / c;
-        }
-    }
-}
-
 fn bounds(z: &[f32]) -> (f32, f32) {
     z.iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
 }
 
-/// Fits one step (see the module docs), with the incidence loss over normals of
-/// half-width `incidence_mm` when given; `None` when the fit does not converge to finite
-/// values.
+/// Fits one step (see the module docs), with the incidence loss when `incidence`; `None`
+/// when the fit does not converge to finite values.
 fn fit_step(
     prev: &Heightfield,
     new: &Heightfield,
@@ -518,7 +413,7 @@ fn fit_step(
     laser: &Laser,
     noise_mm: f64,
     prior: &Prior,
-    incidence_mm: Option<f64>,
+    incidence: bool,
 ) -> Option<StepFit> {
     let shots: Vec<(Shot, f64)> = shots
         .iter()
@@ -534,7 +429,7 @@ fn fit_step(
         lti: laser.lti,
         noise_mm,
         prior,
-        incidence_mm,
+        incidence,
         weights: vec![1.0; prev.grid.len()],
         x: Params::from_column_slice(&prior.mean),
     };
@@ -576,7 +471,7 @@ fn fit_step(
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
-        delivered_energy_scale: None,
+        delivered_energy_scale: Some((x[4].exp(), sd[4])),
         shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
         sd,
         rms_mm,
@@ -595,6 +490,7 @@ mod tests {
         Laser {
             lti: crate::LtiParams::default(),
             exposure_s: 1.5,
+            incidence: false,
         }
     }
 
@@ -732,45 +628,5 @@ mod tests {
         errs.sort_by(f64::total_cmp);
         let median = 0.5 * (errs[2] + errs[3]);
         assert!(median < 0.05, "median offset error {median:.3} mm ({errs:?})");
-    }
-
-    /// The step model's incidence: a vertical beam on a plane of slope 0.5 cuts each cell
-    /// as the model does with the energy times `cos` of the incidence angle
-    /// (`1/sqrt(1.25)`), divided by `cos` (recession along the normal), and on a flat
-    /// surface as the planner's kernel does.
-    #[test]
-    fn the_step_model_cuts_sloped_surfaces_with_the_projected_energy() {
-        let g = Grid::centered(60, 60, 0.1, [0.0, 0.0]);
-        let lti = crate::LtiParams::default();
-        let m = Model::from(&lti);
-        let shot = KernelShot::new(&lti, [0.0, 0.0, 0.0], [0.0, 0.0], 6.0);
-        let flat = vec![0.0f32; g.len()];
-        let (mut a, mut b) = (flat.clone(), flat);
-        apply_with_incidence(&g, &m, &mut a, &shot, lti.sigma_mm);
-        kernels::apply_shot(&crate::model::kernels::GridInfo::from(&g), &m, &mut b, &shot, 0.0, 0.0);
-        // The kernel's windowed (AVX2) form agrees with the per-cell one within rounding.
-        let worst = a.iter().zip(&b).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "flat surface: {worst} mm from the kernel");
-        assert!(a.iter().any(|&z| z < -0.5));
-        let plane = Heightfield::from_fn(g, |x, _| (0.5 * x) as f32);
-        let mut z = plane.z_mm.clone();
-        apply_with_incidence(&g, &m, &mut z, &shot, lti.sigma_mm);
-        let cos = 1.0 / 1.25f32.sqrt();
-        let slanted = KernelShot {
-            energy_j: shot.energy_j * cos,
-            ..shot
-        };
-        let mut cut = 0;
-        for iy in 0..g.ny {
-            for ix in 0..g.nx {
-                let i = g.index(ix, iy);
-                let (x, y) = (g.x_mm(ix) as f32, g.y_mm(iy) as f32);
-                let z0 = plane.z_mm[i];
-                let want = z0 + (kernels::cell_after_shot(&m, &slanted, x, y, z0) - z0) / cos;
-                assert!((z[i] - want).abs() < 1e-5, "cell ({ix}, {iy}): {} vs {want}", z[i]);
-                cut += usize::from(want < plane.z_mm[i]);
-            }
-        }
-        assert!(cut > 50, "{cut} cells cut");
     }
 }

@@ -25,8 +25,10 @@ use crate::model::shot::Shot;
 mod avx512;
 pub mod copy;
 mod footprint;
+mod incidence;
 mod robust;
 pub use footprint::Footprint;
+pub use incidence::{apply_shot_sloped, cell_depth, facing, incidence_cos, surface_slopes, upwind, INCIDENCE_COS_MIN};
 pub use robust::{combine_samples, evaluate_sample, perturb, Robustness};
 
 /// "No cell changed" value of [`Eval::z_min_mm`]. WGSL twin: `Z_NONE` in `common.wgsl`.
@@ -101,14 +103,33 @@ pub struct Model {
     /// Below this `q = r² / (2 sigma²)`, `q^P < 2^-26` and `exp(-q^P)` rounds to 1 in f32:
     /// the kernel skips the transcendentals there.
     pub q_flat: f32,
-    /// Padding to the WGSL layout (no data).
-    pub _pad0: u32,
+    /// 1: the incidence loss (SPEC §3) is on: a surface element receives the beam's
+    /// energy times `|v · n|` ([`incidence_cos`], `n` from the [`surface_slopes`] the
+    /// kernels are given) and recedes along its normal; 0: every element receives the
+    /// beam's energy (the bits of the model without incidence).
+    pub incidence: u32,
     /// Padding.
     pub _pad1: u32,
     /// Padding.
     pub _pad2: u32,
 }
 const _: () = assert!(std::mem::size_of::<Model>() == 32);
+
+impl Model {
+    /// This model with the incidence loss on or off.
+    pub fn with_incidence(self, on: bool) -> Self {
+        Model {
+            incidence: on as u32,
+            ..self
+        }
+    }
+
+    /// The planner's model of `laser`: its crater model, the incidence loss as
+    /// `laser.incidence` says.
+    pub fn of_laser(laser: &Laser) -> Self {
+        Model::from(&laser.lti).with_incidence(laser.incidence)
+    }
+}
 
 impl From<&LtiParams> for Model {
     fn from(m: &LtiParams) -> Self {
@@ -118,7 +139,7 @@ impl From<&LtiParams> for Model {
             p: m.p as f32,
             phi_j: m.phi_j as f32,
             q_flat: (2f64.powi(-26).powf(1.0 / m.p)) as f32,
-            _pad0: 0,
+            incidence: 0,
             _pad1: 0,
             _pad2: 0,
         }
@@ -291,12 +312,17 @@ fn radial2(s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
 }
 
 /// New height of the surface point `(x, y, z)` after shot `s`; `z` itself when the point
-/// lies outside the crater.
+/// lies outside the crater. `slope`: the point's [`surface_slopes`] entry, read only when
+/// `m.incidence` is 1.
 #[inline(always)]
-pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
+pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32, slope: [f32; 4]) -> f32 {
     let r2 = radial2(s, x, y, z);
     if r2 >= s.r_max2 {
         return z;
+    }
+    if m.incidence != 0 {
+        let c = incidence_cos(slope, s.dir, facing(s.dir));
+        return z - cell_depth(m, r2, s.energy_j, s.dir[2].abs(), c);
     }
     z - crater_depth(m, r2, s.energy_j) * s.dir[2].abs()
 }
@@ -308,10 +334,13 @@ fn column_x(g: &GridInfo, ix: i32) -> f32 {
 }
 
 /// [`cell_after_shot`] over one window of a footprint row (columns `ix..ix + L`, the
-/// first `n` live): the new heights, the others' heights unchanged; `None` when no live
-/// cell lies inside the crater (the window is skipped: nothing changes there). Where every
-/// cell inside the crater is in its flat core (`q < q_flat`) the depth is the same for all
-/// and the profile is not evaluated — the same bits as `cell_after_shot` either way.
+/// first `n` live, starting at cell `i0`): the new heights, the others' heights unchanged;
+/// `None` when no live cell lies inside the crater (the window is skipped: nothing changes
+/// there). Where every cell inside the crater is in its flat core (`q < q_flat`) and there
+/// is no incidence loss, the depth is the same for all and the profile is not evaluated —
+/// the same bits as `cell_after_shot` either way. `slopes` is read only when
+/// `m.incidence` is 1.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn window_after_shot<const L: usize>(
     g: &GridInfo,
@@ -321,15 +350,26 @@ fn window_after_shot<const L: usize>(
     y: f32,
     zs: &[f32; L],
     n: usize,
+    (slopes, i0): (&[[f32; 4]], usize),
 ) -> Option<[f32; L]> {
     let r2: [f32; L] = std::array::from_fn(|j| radial2(s, column_x(g, (ix + j) as i32), y, zs[j]));
     let inside: [bool; L] = std::array::from_fn(|j| (j < n) & (r2[j] < s.r_max2));
     if !inside.iter().any(|&b| b) {
         return None;
     }
-    let flat = (0..L).all(|j| !inside[j] | (r2[j] * m.inv_two_sigma2 < m.q_flat));
     let vz = s.dir[2].abs();
     let mut out = *zs;
+    if m.incidence != 0 {
+        let star = facing(s.dir);
+        let sl = window4::<L>(slopes, i0);
+        for j in 0..L {
+            let c = incidence_cos(sl[j], s.dir, star);
+            let cut = zs[j] - cell_depth(m, r2[j], s.energy_j, vz, c);
+            out[j] = if inside[j] { cut } else { zs[j] };
+        }
+        return Some(out);
+    }
+    let flat = (0..L).all(|j| !inside[j] | (r2[j] * m.inv_two_sigma2 < m.q_flat));
     if flat {
         let d = m.a_mm_per_j * (s.energy_j * 1.0 - m.phi_j).max(0.0) * vz;
         for j in 0..L {
@@ -342,6 +382,15 @@ fn window_after_shot<const L: usize>(
         }
     }
     Some(out)
+}
+
+/// `f[i0..i0 + L]` of a slope field, flat (`[0; 4]`) past its end.
+#[inline(always)]
+fn window4<const L: usize>(f: &[[f32; 4]], i0: usize) -> [[f32; 4]; L] {
+    match f.get(i0..i0 + L) {
+        Some(w) => w.try_into().unwrap_or([[0.0; 4]; L]),
+        None => std::array::from_fn(|j| f.get(i0 + j).copied().unwrap_or([0.0; 4])),
+    }
 }
 
 /// Kernel `evaluate_shot`: the cost change, feasibility and lowest new height of one
@@ -361,6 +410,7 @@ pub fn evaluate_shot(
     target: &[f32],
     constraint: &[f32],
     roi: &[f32],
+    slopes: &[[f32; 4]],
     s: &KernelShot,
     z_lo: f32,
     z_hi: f32,
@@ -374,6 +424,7 @@ pub fn evaluate_shot(
         target,
         constraint,
         roi,
+        slopes,
         s,
         z_lo,
         z_hi,
@@ -392,6 +443,7 @@ pub(crate) fn evaluate_shot_with(
     target: &[f32],
     constraint: &[f32],
     roi: &[f32],
+    slopes: &[[f32; 4]],
     s: &KernelShot,
     z_lo: f32,
     z_hi: f32,
@@ -399,24 +451,36 @@ pub(crate) fn evaluate_shot_with(
 ) -> Eval {
     #[cfg(target_arch = "x86_64")]
     match c {
-        KernelCopy::Avx512 if avx512() => {
+        // The packed-profile copy has no incidence loss; with it, the common body
+        // compiled for AVX-512.
+        KernelCopy::Avx512 if avx512() && m.incidence == 0 => {
             // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
             return unsafe {
                 avx512::evaluate_shot_avx512(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+            };
+        }
+        KernelCopy::Avx512 if avx512() => {
+            // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
+            return unsafe {
+                with_avx512(|| {
+                    evaluate_shot_in::<LANES_AVX512>(
+                        g, m, parent, target, constraint, roi, slopes, s, z_lo, z_hi, lambda,
+                    )
+                })
             };
         }
         KernelCopy::Avx2 if avx2() => {
             // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
             return unsafe {
                 with_avx2(|| {
-                    evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+                    evaluate_shot_in::<LANES_AVX2>(g, m, parent, target, constraint, roi, slopes, s, z_lo, z_hi, lambda)
                 })
             };
         }
         _ => {}
     }
     let _ = c;
-    evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, s, z_lo, z_hi, lambda)
+    evaluate_shot_in::<LANES>(g, m, parent, target, constraint, roi, slopes, s, z_lo, z_hi, lambda)
 }
 
 /// [`evaluate_shot`]'s body over windows of `L` cells.
@@ -429,6 +493,7 @@ fn evaluate_shot_in<const L: usize>(
     target: &[f32],
     constraint: &[f32],
     roi: &[f32],
+    slopes: &[[f32; 4]],
     s: &KernelShot,
     z_lo: f32,
     z_hi: f32,
@@ -447,7 +512,7 @@ fn evaluate_shot_in<const L: usize>(
             let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
             let zs = window::<L>(parent, i0, 0.0);
-            if let Some(z_new) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) {
+            if let Some(z_new) = window_after_shot::<L>(g, m, s, ix, y, &zs, n, (slopes, i0)) {
                 let fields = (target, constraint, roi, lambda);
                 acc.add(&z_new, &zs, i0, (ix - ix0 as usize) % SLOTS, fields);
             }
@@ -521,17 +586,30 @@ impl<const L: usize> Lanes<L> {
 /// the surface its evaluation saw). Returns the lowest new height ([`Z_NONE`] if none
 /// changed). A cell outside the crater is written back unchanged (its new height is its
 /// height, bit for bit), which keeps the row loop branch-free.
-pub fn apply_shot(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
-    apply_shot_with(copy::kernel_copy(), g, m, z, s, z_lo, z_hi)
+///
+/// `slopes`: the [`surface_slopes`] the cut's incidence loss reads (only when
+/// `m.incidence` is 1; pass `&[]` otherwise).
+pub fn apply_shot(
+    g: &GridInfo,
+    m: &Model,
+    z: &mut [f32],
+    slopes: &[[f32; 4]],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+) -> f32 {
+    apply_shot_with(copy::kernel_copy(), g, m, z, slopes, s, z_lo, z_hi)
 }
 
 /// [`apply_shot`] in copy `c` (the baseline where this CPU cannot run `c`).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn apply_shot_with(
     c: KernelCopy,
     g: &GridInfo,
     m: &Model,
     z: &mut [f32],
+    slopes: &[[f32; 4]],
     s: &KernelShot,
     z_lo: f32,
     z_hi: f32,
@@ -540,21 +618,29 @@ pub(crate) fn apply_shot_with(
     match c {
         KernelCopy::Avx512 if avx512() => {
             // SAFETY: `avx512()` found AVX-512 F/BW/DQ/VL, AVX2 and FMA on this CPU.
-            return unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(g, m, z, s, z_lo, z_hi)) };
+            return unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(g, m, z, slopes, s, z_lo, z_hi)) };
         }
         KernelCopy::Avx2 if avx2() => {
             // SAFETY: `avx2()` found AVX2 and FMA on this CPU.
-            return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, s, z_lo, z_hi)) };
+            return unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(g, m, z, slopes, s, z_lo, z_hi)) };
         }
         _ => {}
     }
     let _ = c;
-    apply_shot_in::<LANES>(g, m, z, s, z_lo, z_hi)
+    apply_shot_in::<LANES>(g, m, z, slopes, s, z_lo, z_hi)
 }
 
 /// [`apply_shot`]'s body over windows of `L` cells.
 #[inline(always)]
-fn apply_shot_in<const L: usize>(g: &GridInfo, m: &Model, z: &mut [f32], s: &KernelShot, z_lo: f32, z_hi: f32) -> f32 {
+fn apply_shot_in<const L: usize>(
+    g: &GridInfo,
+    m: &Model,
+    z: &mut [f32],
+    slopes: &[[f32; 4]],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+) -> f32 {
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return Z_NONE;
     };
@@ -568,7 +654,7 @@ fn apply_shot_in<const L: usize>(g: &GridInfo, m: &Model, z: &mut [f32], s: &Ker
             let n = ix1 as usize + 1 - ix;
             let i0 = iy as usize * nx + ix;
             let zs = window::<L>(z, i0, 0.0);
-            let Some(cut) = window_after_shot::<L>(g, m, s, ix, y, &zs, n) else {
+            let Some(cut) = window_after_shot::<L>(g, m, s, ix, y, &zs, n, (slopes, i0)) else {
                 ix += L;
                 continue;
             };
@@ -611,7 +697,7 @@ mod tests {
         let (g, m, p) = setup();
         let mut z = vec![0.0f32; 81 * 81];
         let s = KernelShot::new(&p, [0.0, 0.0, 0.0], [0.0, 0.0], 7.93);
-        apply_shot(&g, &m, &mut z, &s, 0.0, 0.0);
+        apply_shot(&g, &m, &mut z, &[], &s, 0.0, 0.0);
         for (ix, iy) in [(40, 40), (45, 40), (40, 52), (50, 50), (54, 40)] {
             let x = g.origin_x_mm as f64 + ix as f64 * 0.05;
             let y = g.origin_y_mm as f64 + iy as f64 * 0.05;
@@ -627,7 +713,7 @@ mod tests {
         let mut z = vec![0.0f32; 81 * 81];
         let tilt = 0.17f32;
         let s = KernelShot::new(&p, [0.0, 0.0, 0.0], [0.0, tilt], 7.93);
-        apply_shot(&g, &m, &mut z, &s, 0.0, 0.0);
+        apply_shot(&g, &m, &mut z, &[], &s, 0.0, 0.0);
         // Height drop at the aim = d(0) * cos(tilt).
         let c = z[40 * 81 + 40] as f64;
         assert!((c + p.depth_mm(0.0, 7.93) * (tilt as f64).cos()).abs() < 1e-5);
@@ -637,6 +723,53 @@ mod tests {
         assert!(r_vertical < 0.70 && 0.70 < r_vertical / (tilt as f64).cos());
         let ix = ((0.70 - g.origin_x_mm as f64) / 0.05).round() as usize;
         assert!(z[40 * 81 + ix] < 0.0);
+    }
+
+    /// The incidence loss: a vertical beam on a plane of slope 0.5 cuts each cell as the
+    /// model does with the energy times `cos` of the incidence angle (`1/sqrt(1.25)`),
+    /// divided by `cos` (recession along the normal); on a flat surface a vertical beam
+    /// cuts as without the loss, and a tilted one as with `|v_z|` of its energy.
+    #[test]
+    fn the_incidence_loss_cuts_a_sloped_plane_with_the_projected_energy() {
+        let (g, m, p) = setup();
+        let on = m.with_incidence(true);
+        let n = (g.nx * g.ny) as usize;
+        let shot = KernelShot::new(&p, [0.0, 0.0, 0.0], [0.0, 0.0], 6.0);
+        let (mut a, mut b) = (vec![0.0f32; n], vec![0.0f32; n]);
+        apply_shot(&g, &on, &mut a, &surface_slopes(&g, &vec![0.0; n]), &shot, 0.0, 0.0);
+        apply_shot(&g, &m, &mut b, &[], &shot, 0.0, 0.0);
+        assert_eq!(a, b, "a vertical beam on a flat surface");
+        assert!(a.iter().any(|&z| z < -0.5));
+        let x = |i: usize| g.origin_x_mm + (i % g.nx as usize) as f32 * g.spacing_mm;
+        let y = |i: usize| g.origin_y_mm + (i / g.nx as usize) as f32 * g.spacing_mm;
+        let plane: Vec<f32> = (0..n).map(|i| 0.5 * x(i)).collect();
+        let mut z = plane.clone();
+        let mut scratch = Vec::new();
+        apply_shot_sloped(&g, &on, &mut z, &shot, (-1.0, 1.0), &mut scratch);
+        let cos = 1.0 / 1.25f32.sqrt();
+        let slanted = KernelShot {
+            energy_j: shot.energy_j * cos,
+            ..shot
+        };
+        let mut cut = 0;
+        for i in 0..n {
+            let z0 = plane[i];
+            let want = z0 + (cell_after_shot(&m, &slanted, x(i), y(i), z0, [0.0; 4]) - z0) / cos;
+            assert!((z[i] - want).abs() < 1e-5, "cell {i}: {} vs {want}", z[i]);
+            cut += usize::from(want < z0);
+        }
+        assert!(cut > 50, "{cut} cells cut");
+        // A 0.17 rad tilt on the flat: the energy's |v_z| share, then |v_z| of the depth
+        // along the beam over |v_z|: A (E cos t − φ) in height at the aim.
+        let tilted = KernelShot::new(&p, [0.0, 0.0, 0.0], [0.0, 0.17], 6.0);
+        let mut t = vec![0.0f32; n];
+        apply_shot(&g, &on, &mut t, &surface_slopes(&g, &vec![0.0; n]), &tilted, 0.0, 0.0);
+        let want = -p.a_mm_per_j * (6.0 * 0.17f64.cos() - p.phi_j);
+        assert!(
+            (t[40 * 81 + 40] as f64 - want).abs() < 1e-5,
+            "{} vs {want}",
+            t[40 * 81 + 40]
+        );
     }
 }
 
@@ -658,6 +791,7 @@ mod exactness {
         target: &[f32],
         constraint: &[f32],
         roi: &[f32],
+        slopes: &[[f32; 4]],
         s: &KernelShot,
         lambda: f32,
     ) -> (f64, bool, Vec<f32>) {
@@ -667,7 +801,7 @@ mod exactness {
                 let i = iy * g.nx as usize + ix;
                 let x = g.origin_x_mm + ix as f32 * g.spacing_mm;
                 let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
-                child[i] = cell_after_shot(m, s, x, y, parent[i]);
+                child[i] = cell_after_shot(m, s, x, y, parent[i], slopes.get(i).copied().unwrap_or([0.0; 4]));
             }
         }
         let feasible = child
@@ -698,7 +832,7 @@ mod exactness {
             let (lo, hi) = parent
                 .iter()
                 .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &z| (a.min(z), b.max(z)));
-            apply_shot(&g, &m, &mut parent, &s, lo, hi);
+            apply_shot(&g, &m, &mut parent, &[], &s, lo, hi);
         }
         let (lo, hi) = parent
             .iter()
@@ -715,8 +849,11 @@ mod exactness {
             .collect();
         let roi: Vec<f32> = (0..parent.len()).map(|i| if i % 72 > 3 { 1.0 } else { 0.0 }).collect();
         let parent_sum = sum_cost(&parent, &target, &roi, 2.0);
-        let (mut infeasible, mut tilted, mut edge) = (0, 0, 0);
+        let slopes = surface_slopes(&g, &parent);
+        let (mut infeasible, mut tilted, mut edge, mut lessened) = (0, 0, 0, 0);
         for k in 0..3000 {
+            // Every other candidate with the incidence loss.
+            let m = m.with_incidence(k % 2 == 1);
             // Aim anywhere, including past the grid edges; tilts up to the 10° limit.
             let aim = [
                 rng.random_range(x0 - 0.5..x1 + 0.5),
@@ -729,8 +866,28 @@ mod exactness {
                 [rng.random_range(-0.1745..0.1745), rng.random_range(-0.1745..0.1745)]
             };
             let s = KernelShot::new(&lti, [aim[0], aim[1], z_aim], tilt, rng.random_range(1.5..11.05));
-            let fast = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0);
-            let (child_sum, feasible, child) = naive(&g, &m, &parent, &target, &constraint, &roi, &s, 2.0);
+            let fast = evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &slopes, &s, lo, hi, 2.0);
+            let (child_sum, feasible, child) = naive(&g, &m, &parent, &target, &constraint, &roi, &slopes, &s, 2.0);
+            if m.incidence != 0 {
+                // The loss only lessens a cut, and on this relief it does.
+                let plain = naive(
+                    &g,
+                    &m.with_incidence(false),
+                    &parent,
+                    &target,
+                    &constraint,
+                    &roi,
+                    &[],
+                    &s,
+                    2.0,
+                )
+                .2;
+                assert!(
+                    child.iter().zip(&plain).all(|(a, b)| *a >= b - 1e-6),
+                    "candidate {k}: deeper with incidence"
+                );
+                lessened += child.iter().zip(&plain).any(|(a, b)| a > b) as usize;
+            }
             // The kernel sums the change in f32 (as the shader does): within f32 rounding
             // of the exact change, which a missed or extra footprint cell would exceed.
             let w = |z: f32, t: f32| {
@@ -768,7 +925,7 @@ mod exactness {
             assert_eq!(fast.z_min_mm, changed_min, "candidate {k}: lowest new height");
             // apply_shot rebuilds exactly the child the evaluation saw.
             let mut rebuilt = parent.clone();
-            apply_shot(&g, &m, &mut rebuilt, &s, lo, hi);
+            apply_shot(&g, &m, &mut rebuilt, &slopes, &s, lo, hi);
             assert_eq!(rebuilt, child, "candidate {k}: apply_shot");
             infeasible += (!feasible) as usize;
             tilted += (tilt != [0.0, 0.0]) as usize;
@@ -776,8 +933,8 @@ mod exactness {
         }
         // The sample really covered the cases it claims to.
         assert!(
-            infeasible > 100 && tilted > 2000 && edge > 300,
-            "infeasible {infeasible}, tilted {tilted}, edge {edge}"
+            infeasible > 100 && tilted > 2000 && edge > 300 && lessened > 1000,
+            "infeasible {infeasible}, tilted {tilted}, edge {edge}, lessened by incidence {lessened}"
         );
     }
 
@@ -813,13 +970,14 @@ mod exactness {
         let (lo, hi) = (-2.0, 0.5);
         let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
         let (mut cut, mut infeasible, mut big) = (0, 0, 0);
-        for p in [1.0f32, 12.7] {
+        for (p, incidence) in [(1.0f32, false), (12.7, false), (12.7, true)] {
             let lti = LtiParams {
                 p: p as f64,
                 ..LtiParams::default()
             };
-            let m = Model::from(&lti);
+            let m = Model::from(&lti).with_incidence(incidence);
             let mut parent = parent0.clone();
+            let mut slopes = surface_slopes(&g, &parent);
             for k in 0..1500 {
                 let aim = [
                     rng.random_range(x0 - 0.5..x1 + 0.5),
@@ -830,13 +988,25 @@ mod exactness {
                 let s = KernelShot::new(&lti, [aim[0], aim[1], z], tilt, rng.random_range(1.5..11.0));
                 macro_rules! eval {
                     ($l:expr) => {
-                        evaluate_shot_in::<{ $l }>(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0)
+                        evaluate_shot_in::<{ $l }>(
+                            &g,
+                            &m,
+                            &parent,
+                            &target,
+                            &constraint,
+                            &roi,
+                            &slopes,
+                            &s,
+                            lo,
+                            hi,
+                            2.0,
+                        )
                     };
                 }
                 let e = eval!(LANES);
                 let mut copies = vec![
                     eval!(16),
-                    evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0),
+                    evaluate_shot(&g, &m, &parent, &target, &constraint, &roi, &slopes, &s, lo, hi, 2.0),
                 ];
                 #[cfg(target_arch = "x86_64")]
                 {
@@ -844,11 +1014,15 @@ mod exactness {
                         // SAFETY: checked just above.
                         copies.push(unsafe { with_avx2(|| eval!(LANES_AVX2)) });
                     }
-                    if avx512() {
+                    if avx512() && !incidence {
                         // SAFETY: checked just above.
                         copies.push(unsafe {
                             avx512::evaluate_shot_avx512(&g, &m, &parent, &target, &constraint, &roi, &s, lo, hi, 2.0)
                         });
+                    }
+                    if avx512() {
+                        // SAFETY: checked just above.
+                        copies.push(unsafe { with_avx512(|| eval!(LANES_AVX512)) });
                     }
                 }
                 for base in copies {
@@ -859,22 +1033,25 @@ mod exactness {
                     );
                 }
                 let mut a = parent.clone();
-                let low = apply_shot_in::<LANES>(&g, &m, &mut a, &s, lo, hi);
+                let low = apply_shot_in::<LANES>(&g, &m, &mut a, &slopes, &s, lo, hi);
                 let mut applied = vec![];
                 let mut b = parent.clone();
-                applied.push((apply_shot(&g, &m, &mut b, &s, lo, hi), b));
+                applied.push((apply_shot(&g, &m, &mut b, &slopes, &s, lo, hi), b));
                 #[cfg(target_arch = "x86_64")]
                 {
                     if avx2() {
                         let mut b = parent.clone();
                         // SAFETY: checked just above.
-                        let l = unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(&g, &m, &mut b, &s, lo, hi)) };
+                        let l =
+                            unsafe { with_avx2(|| apply_shot_in::<LANES_AVX2>(&g, &m, &mut b, &slopes, &s, lo, hi)) };
                         applied.push((l, b));
                     }
                     if avx512() {
                         let mut b = parent.clone();
                         // SAFETY: checked just above.
-                        let l = unsafe { with_avx512(|| apply_shot_in::<LANES_AVX512>(&g, &m, &mut b, &s, lo, hi)) };
+                        let l = unsafe {
+                            with_avx512(|| apply_shot_in::<LANES_AVX512>(&g, &m, &mut b, &slopes, &s, lo, hi))
+                        };
                         applied.push((l, b));
                     }
                 }
@@ -896,6 +1073,7 @@ mod exactness {
                 big += (windows > 32) as usize;
                 if k % 50 == 0 {
                     parent = a; // the surface gains relief as the test goes
+                    slopes = surface_slopes(&g, &parent);
                 }
             }
         }

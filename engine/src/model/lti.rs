@@ -160,6 +160,11 @@ pub struct Laser {
     pub lti: LtiParams,
     /// Exposure (s).
     pub exposure_s: f64,
+    /// The planner's crater model has the incidence loss (SPEC §3): a sloped surface
+    /// element receives the beam's energy times `|v · n|` and recedes along its normal
+    /// (`kernels::Model::incidence`). The scenario's nominal laser has it off; the closed
+    /// loop turns it on where its rig model has `incidence`.
+    pub incidence: bool,
 }
 
 impl Laser {
@@ -275,6 +280,7 @@ mod tests {
             let laser = Laser {
                 lti: LtiParams::default(),
                 exposure_s,
+                incidence: false,
             };
             let top = laser.energy_ceiling_j() as f32;
             for k in 0..=1000 {

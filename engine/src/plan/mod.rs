@@ -334,6 +334,9 @@ pub struct Problem<'a> {
     pub z_hi: f32,
     /// The perturbation samples every candidate is evaluated under.
     pub robust: kernels::Robustness,
+    /// The slopes the incidence loss reads ([`kernels::surface_slopes`]; empty when the
+    /// model has none).
+    pub slopes: &'a [[f32; 4]],
 }
 
 /// One parent surface handed to an evaluator.
@@ -382,6 +385,7 @@ impl Evaluator for CpuEvaluator {
                     p.target,
                     p.constraint,
                     p.roi,
+                    p.slopes,
                     c,
                     (t % ns) as u32,
                     parent.z_lo,
@@ -424,10 +428,24 @@ pub struct Plan {
 pub fn predict_surface(surface: &Heightfield, laser: &Laser, shots: &[Shot]) -> crate::Result<Heightfield> {
     let mut z = surface.clone();
     let g = GridInfo::from(&surface.grid);
-    let model = Model::from(&laser.lti);
+    let model = Model::of_laser(laser);
+    // The slopes of the surface the plan starts from, as the tree that chose it saw them.
+    let slopes = if laser.incidence {
+        kernels::surface_slopes(&g, &surface.z_mm)
+    } else {
+        Vec::new()
+    };
     for s in shots {
         let (lo, hi) = z.min_max();
-        kernels::apply_shot(&g, &model, &mut z.z_mm, &kernels::KernelShot::of(s, laser)?, lo, hi);
+        kernels::apply_shot(
+            &g,
+            &model,
+            &mut z.z_mm,
+            &slopes,
+            &kernels::KernelShot::of(s, laser)?,
+            lo,
+            hi,
+        );
     }
     Ok(z)
 }
@@ -531,7 +549,7 @@ impl<'a> Planner<'a> {
         };
         tree::inputs(
             &grid,
-            Model::from(&self.lti),
+            Model::from(&self.lti).with_incidence(self.laser.incidence),
             &self.lti,
             &scene.target,
             &scene.constraint,
@@ -678,7 +696,7 @@ nodes = 1500
                 .iter()
                 .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
             let k = kernels::KernelShot::of(s, &sc.laser()).unwrap();
-            kernels::apply_shot(&g, &m, &mut z, &k, lo, hi);
+            kernels::apply_shot(&g, &m, &mut z, &[], &k, lo, hi);
         }
         z
     }

@@ -178,6 +178,7 @@ mod tests {
         Laser {
             lti: crate::LtiParams::default(),
             exposure_s: 1.5,
+            incidence: false,
         }
     }
 

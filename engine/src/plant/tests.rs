@@ -7,6 +7,7 @@ fn laser() -> Laser {
     Laser {
         lti: LtiParams::default(),
         exposure_s: 1.5,
+        incidence: false,
     }
 }
 
@@ -79,7 +80,15 @@ fn ideal_plant_cuts_what_the_planners_kernel_predicts() {
         assert_eq!((f.x_mm, f.heat_gain), (x as f32, 1.0));
         let ks = KernelShot::of(&s, &laser()).unwrap();
         let (lo, hi) = model.min_max();
-        kernels::apply_shot(&GridInfo::from(&g), &Model::from(&lti), &mut model.z_mm, &ks, lo, hi);
+        kernels::apply_shot(
+            &GridInfo::from(&g),
+            &Model::from(&lti),
+            &mut model.z_mm,
+            &[],
+            &ks,
+            lo,
+            hi,
+        );
     }
     let worst = plant
         .surface

@@ -122,6 +122,7 @@ impl Scenario {
                 e_max_j: l.e_max_j,
             },
             exposure_s: l.exposure_s,
+            incidence: false,
         }
     }
 

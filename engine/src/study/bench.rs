@@ -27,6 +27,8 @@ pub struct BatchBench {
     pub parent: Vec<f32>,
     /// Lower bound of `parent`.
     pub parent_lo: f32,
+    /// `parent`'s slopes, which the incidence loss reads where `model` has it.
+    pub slopes: Vec<[f32; 4]>,
 }
 
 impl BatchBench {
@@ -51,13 +53,14 @@ impl BatchBench {
                 [0.0, 0.0],
                 3.5,
             );
-            kernels::apply_shot(&grid, &model, &mut parent, &s, -2.0, 0.0);
+            kernels::apply_shot(&grid, &model, &mut parent, &[], &s, -2.0, 0.0);
         }
         Ok(BatchBench {
             scenario,
             scene,
             grid,
             model,
+            slopes: kernels::surface_slopes(&grid, &parent),
             parent,
             parent_lo: -2.0,
         })
@@ -90,6 +93,7 @@ impl BatchBench {
             lambda,
             z_hi: 0.0,
             robust,
+            slopes: &self.slopes,
         }
     }
 
@@ -138,7 +142,7 @@ impl RobustTreeBench {
         let opts = RunOptions::simulation(crate::scenario::Mode::Feedback, false, 1);
         let cfg = LoopConfig::new(&scenario, *scene.grid(), opts);
         let cal = crate::closed_loop::selfcal::SelfCal::new(&cfg.rig);
-        let (_, laser, robust) = cfg.knowledge(&cal, &scene);
+        let (_, laser, robust) = cfg.knowledge(&cal);
         Ok(RobustTreeBench {
             scenario,
             scene,

@@ -263,6 +263,7 @@ mod tests {
         let laser = Laser {
             lti: crate::LtiParams::default(),
             exposure_s: 1.5,
+            incidence: false,
         };
         let shots = vec![
             Shot {

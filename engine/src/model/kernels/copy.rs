@@ -141,10 +141,10 @@ pub fn measure() -> Vec<(KernelCopy, f64)> {
             z.copy_from_slice(&parent);
             let t0 = Instant::now();
             for (n, s) in shots.iter().enumerate() {
-                let e = evaluate_shot_with(c, &g, &m, &z, &target, &constraint, &roi, s, -4.0, 1.0, 2.0);
+                let e = evaluate_shot_with(c, &g, &m, &z, &target, &constraint, &roi, &[], s, -4.0, 1.0, 2.0);
                 std::hint::black_box(e);
                 if n % 4 == 0 {
-                    std::hint::black_box(apply_shot_with(c, &g, &m, &mut z, s, -4.0, 1.0));
+                    std::hint::black_box(apply_shot_with(c, &g, &m, &mut z, &[], s, -4.0, 1.0));
                 }
             }
             let ns = t0.elapsed().as_secs_f64() * 1e9 / PROBE_SHOTS as f64;

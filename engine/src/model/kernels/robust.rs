@@ -125,7 +125,7 @@ pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (
         p,
         phi_j: m.phi_j,
         q_flat: (-26.0 / p).exp2(),
-        _pad0: 0,
+        incidence: m.incidence,
         _pad1: 0,
         _pad2: 0,
     };
@@ -156,6 +156,7 @@ pub fn evaluate_sample(
     target: &[f32],
     constraint: &[f32],
     roi: &[f32],
+    slopes: &[[f32; 4]],
     c: &Candidate,
     k: u32,
     z_lo: f32,
@@ -163,7 +164,9 @@ pub fn evaluate_sample(
     lambda: f32,
 ) -> Eval {
     let (shot, model) = perturb(m, &c.shot, r, c.rng_key, k);
-    evaluate_shot(g, &model, parent, target, constraint, roi, &shot, z_lo, z_hi, lambda)
+    evaluate_shot(
+        g, &model, parent, target, constraint, roi, slopes, &shot, z_lo, z_hi, lambda,
+    )
 }
 
 /// A candidate's evaluation from its samples' (`evals[0]` the nominal one): feasible only

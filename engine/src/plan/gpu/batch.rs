@@ -93,6 +93,8 @@ impl EvalPipeline {
 struct BatchBuffers {
     /// Host copies of the uploaded static fields: re-uploaded when a problem differs.
     statics: (Vec<f32>, Vec<f32>, Vec<f32>),
+    /// Host copy of the uploaded slopes.
+    slopes: Vec<[f32; 4]>,
     buffers: Vec<wgpu::Buffer>,
     readback: wgpu::Buffer,
     bind: wgpu::BindGroup,
@@ -126,8 +128,9 @@ impl BatchEvaluator {
 
     fn ensure(&mut self, ctx: &GpuContext, p: &Problem, n_parents: usize, n_evals: usize, n_cands: usize) {
         let n = p.target.len();
-        let same_statics =
-            |b: &BatchBuffers| b.statics.0 == p.target && b.statics.1 == p.constraint && b.statics.2 == p.roi;
+        let same_statics = |b: &BatchBuffers| {
+            b.statics.0 == p.target && b.statics.1 == p.constraint && b.statics.2 == p.roi && b.slopes == p.slopes
+        };
         let need = |b: EvalBinding| -> u64 {
             match b {
                 EvalBinding::Params => std::mem::size_of::<RoundParams>() as u64,
@@ -136,6 +139,7 @@ impl BatchEvaluator {
                 EvalBinding::ParentLo => (n_parents.max(64) * 4) as u64,
                 EvalBinding::Cands => (n_cands * std::mem::size_of::<Candidate>()) as u64,
                 EvalBinding::Evals => (n_evals * std::mem::size_of::<Eval>()) as u64,
+                EvalBinding::Slopes => (n.max(1) * 16) as u64,
             }
         };
         let fits = self
@@ -165,11 +169,19 @@ impl BatchEvaluator {
         upload(EvalBinding::Target, p.target);
         upload(EvalBinding::Constraint, &kernels::kernel_constraint(p.constraint));
         upload(EvalBinding::Roi, p.roi);
+        if !p.slopes.is_empty() {
+            ctx.queue.write_buffer(
+                &buffers[EvalBinding::Slopes as usize],
+                0,
+                bytemuck::cast_slice(p.slopes),
+            );
+        }
         let refs: Vec<&wgpu::Buffer> = buffers.iter().collect();
         let bind = layout::bind_group(d, "evaluate_shot", &self.pipeline.layout, &refs);
         let readback = layout::readback(d, "evaluate_shot readback", need(EvalBinding::Evals) * 2);
         self.bufs = Some(BatchBuffers {
             statics: (p.target.to_vec(), p.constraint.to_vec(), p.roi.to_vec()),
+            slopes: p.slopes.to_vec(),
             buffers,
             readback,
             bind,

@@ -228,7 +228,7 @@ mod tests {
         };
         let why = missing_limit(&gl).expect("refused");
         assert!(
-            why.contains("max_storage_buffers_per_shader_stage is 16") && why.contains("19"),
+            why.contains("max_storage_buffers_per_shader_stage is 16") && why.contains("20"),
             "{why}"
         );
         let vulkan = wgpu::Limits {

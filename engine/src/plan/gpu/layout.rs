@@ -32,11 +32,13 @@ pub enum EvalBinding {
     Cands,
     /// `evals`: the results.
     Evals,
+    /// `slopes`: the root's slopes, for the incidence loss.
+    Slopes,
 }
 
 impl EvalBinding {
     /// Every binding, in binding order.
-    pub const ALL: [EvalBinding; 8] = [
+    pub const ALL: [EvalBinding; 9] = [
         EvalBinding::Params,
         EvalBinding::Target,
         EvalBinding::Constraint,
@@ -45,6 +47,7 @@ impl EvalBinding {
         EvalBinding::ParentLo,
         EvalBinding::Cands,
         EvalBinding::Evals,
+        EvalBinding::Slopes,
     ];
 
     /// The WGSL variable name and its access.
@@ -59,6 +62,7 @@ impl EvalBinding {
             EvalBinding::ParentLo => ("parent_lo", Read),
             EvalBinding::Cands => ("cands", Read),
             EvalBinding::Evals => ("evals", ReadWrite),
+            EvalBinding::Slopes => ("slopes", Read),
         }
     }
 }
@@ -106,11 +110,13 @@ pub enum TreeBinding {
     Evals,
     /// `best_path`: the best node's path, then the node.
     BestPath,
+    /// `slopes`: the root's slopes, for the incidence loss.
+    Slopes,
 }
 
 impl TreeBinding {
     /// Every binding, in binding order.
-    pub const ALL: [TreeBinding; 20] = [
+    pub const ALL: [TreeBinding; 21] = [
         TreeBinding::Params,
         TreeBinding::Target,
         TreeBinding::Constraint,
@@ -131,6 +137,7 @@ impl TreeBinding {
         TreeBinding::Cands,
         TreeBinding::Evals,
         TreeBinding::BestPath,
+        TreeBinding::Slopes,
     ];
 
     /// The WGSL variable name and its access.
@@ -157,6 +164,7 @@ impl TreeBinding {
             TreeBinding::Cands => ("cands", ReadWrite),
             TreeBinding::Evals => ("evals", Read),
             TreeBinding::BestPath => ("best_path", ReadWrite),
+            TreeBinding::Slopes => ("slopes", Read),
         }
     }
 }
@@ -333,7 +341,7 @@ mod tests {
     fn binding_tables_match_the_wgsl_declarations() {
         check(KernelFile::EvaluateShot, &EvalBinding::ALL.map(EvalBinding::decl));
         check(KernelFile::Tree, &TreeBinding::ALL.map(TreeBinding::decl));
-        assert_eq!(tree_storage_buffers(), 19);
+        assert_eq!(tree_storage_buffers(), 20);
     }
 
     #[test]

@@ -21,6 +21,8 @@ mod kernels {
         constraint: Vec<f32>,
         roi: Vec<f32>,
         cands: Vec<Candidate>,
+        /// The first parent's slopes (the tree root's, in a tree).
+        slopes: Vec<[f32; 4]>,
     }
 
     /// Seeded random parents (relief + overlapping tilted craters), a constraint over part
@@ -43,7 +45,7 @@ mod kernels {
                     [rng.random_range(-0.17..0.17), rng.random_range(-0.17..0.17)],
                     rng.random_range(2.0..9.0),
                 );
-                apply_shot(&g, &m, &mut z, &s, -10.0, 1.0);
+                apply_shot(&g, &m, &mut z, &[], &s, -10.0, 1.0);
             }
             parents.push(z);
         }
@@ -80,6 +82,7 @@ mod kernels {
             })
             .collect();
         Case {
+            slopes: kernels::surface_slopes(&g, &parents[0]),
             grid,
             parents,
             lo,
@@ -104,6 +107,7 @@ mod kernels {
             lambda: 2.0,
             z_hi: 1.0,
             robust,
+            slopes: &c.slopes,
         }
     }
 
@@ -113,6 +117,7 @@ mod kernels {
         let laser = crate::model::lti::Laser {
             lti: LtiParams::default(),
             exposure_s: 1.5,
+            incidence: false,
         };
         Robustness {
             samples,
@@ -140,16 +145,17 @@ mod kernels {
     #[test]
     fn evaluate_shot_matches_its_cpu_twin() {
         let Some(gpu) = context() else { return };
-        for (seed, n, samples) in [
-            (1u64, 1usize, 1u32),
-            (2, 37, 1),
-            (3, 4096, 1),
-            (4, 20_000, 1),
-            (5, 2000, 8),
-            (6, 4096, 16),
+        for (seed, n, samples, incidence) in [
+            (1u64, 1usize, 1u32, false),
+            (2, 37, 1, true),
+            (3, 4096, 1, false),
+            (7, 4096, 1, true),
+            (4, 20_000, 1, false),
+            (5, 2000, 8, true),
+            (6, 4096, 16, false),
         ] {
             let c = case(seed, n);
-            let p = robust_problem(
+            let mut p = robust_problem(
                 &c,
                 if samples > 1 {
                     default_spread(samples)
@@ -157,6 +163,7 @@ mod kernels {
                     Robustness::nominal()
                 },
             );
+            p.model = p.model.with_incidence(incidence);
             let ns = p.robust.sample_count() as usize;
             assert_eq!(ns, samples as usize);
             let v = views(&c);
@@ -301,6 +308,12 @@ mod planner_parity {
             // takes one sample, and the mean all 16.
             (sphere, "nodes = 1500\nrobust_cost = \"mean\"\n# robust 16"),
             (sphere, "nodes = 1500\nrobust_cost = \"nominal\"\n# robust 16"),
+            // The incidence loss, on the root's slopes, with and without robust samples.
+            (
+                sphere,
+                "nodes = 1500\n# incidence\nrobust_cost = \"nominal\"\n# robust 16",
+            ),
+            ("", "nodes = 1500\n# incidence"),
             ("", "nodes = 1500\nrobust_cost = \"nominal\"\n# robust 1"),
             ("", "nodes = 1000\nrobust_cost = \"mean\"\n# robust 16"),
             // Tiny batches, deep trees.
@@ -318,13 +331,17 @@ mod planner_parity {
             .map(|(extra, settings)| (test_scenario(&format!("{extra}[planner]\n{settings}\n")), *settings))
             .chain(std::iter::once((
                 crate::scenario::Scenario::from_toml(edge, "edge.toml", ".".into()).unwrap(),
-                "edge-to-edge well",
+                "edge-to-edge well # incidence",
             )));
         for (sc, settings) in scenarios {
             let scene = sc.build_scene(6).unwrap();
             let params = &sc.file.planner;
             for seed in [1u64, 2] {
-                let mut planner = Planner::new(&scene, &sc.laser(), params, &CpuEvaluator);
+                let laser = crate::model::lti::Laser {
+                    incidence: settings.contains("# incidence"),
+                    ..sc.laser()
+                };
+                let mut planner = Planner::new(&scene, &laser, params, &CpuEvaluator);
                 let robust = settings.contains("# robust");
                 if robust {
                     planner = planner.with_robustness(super::kernels::default_spread(16));

@@ -100,6 +100,7 @@ impl TreeCaps {
             TreeBinding::Cands => n(self.cands, std::mem::size_of::<Candidate>()),
             TreeBinding::Evals => n(self.evals, std::mem::size_of::<Eval>()),
             TreeBinding::BestPath => n(MAX_DEPTH + 1, node),
+            TreeBinding::Slopes => n(self.cells, 16),
         }
     }
 }
@@ -204,6 +205,7 @@ impl TreeDriver {
                 b(TreeBinding::SlotLo),
                 b(TreeBinding::Cands),
                 b(TreeBinding::Evals),
+                b(TreeBinding::Slopes),
             ],
         );
         self.bufs = Some(TreeBuffers {
@@ -290,6 +292,7 @@ impl TreeDriver {
         up(TreeBinding::Dirs, bytemuck::cast_slice(&inp.dirs));
         up(TreeBinding::Energies, bytemuck::cast_slice(&inp.energies));
         up(TreeBinding::Probes, bytemuck::cast_slice(&inp.probes));
+        up(TreeBinding::Slopes, bytemuck::cast_slice(&inp.slopes));
         up(TreeBinding::Nodes, bytemuck::cast_slice(init_nodes));
         up(TreeBinding::State, bytemuck::bytes_of(&init_state));
         let (gx, gy) = dispatch_grid(n_cands as u32);

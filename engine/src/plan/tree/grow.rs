@@ -112,6 +112,7 @@ pub fn grow_tree_cpu_from(
                             &inp.target,
                             &inp.constraint,
                             &inp.roi,
+                            &inp.slopes,
                             &shot,
                             z_lo,
                             p.z_hi,
@@ -320,8 +321,14 @@ pub fn inputs(
             }
         },
     };
+    let slopes = if model.incidence != 0 {
+        kernels::surface_slopes(&params.grid, root)
+    } else {
+        Vec::new()
+    };
     TreeInputs {
         params,
+        slopes,
         target: target.to_vec(),
         constraint: kernels::kernel_constraint(constraint),
         roi: roi.to_vec(),

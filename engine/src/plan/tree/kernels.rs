@@ -148,7 +148,7 @@ pub fn materialize(
     for k in k0..depth {
         let node = &nodes[paths[s * MAX_DEPTH + k] as usize];
         let parent_lo = nodes[node.parent as usize].z_lo;
-        kernels::apply_shot(&p.grid, &p.model, out, &node.shot, parent_lo, p.z_hi);
+        kernels::apply_shot(&p.grid, &p.model, out, &inp.slopes, &node.shot, parent_lo, p.z_hi);
     }
 }
 

@@ -231,6 +231,9 @@ pub struct TreeInputs {
     pub probes: Vec<[f32; 4]>,
     /// The spread of the perturbation samples every candidate is evaluated under.
     pub robust: crate::model::kernels::Robustness,
+    /// The root surface's slopes ([`crate::model::kernels::surface_slopes`]), which the
+    /// incidence loss reads in every node (empty when the model has none).
+    pub slopes: Vec<[f32; 4]>,
 }
 
 /// What one tree yields.

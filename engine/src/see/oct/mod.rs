@@ -70,7 +70,7 @@ mod tests {
                 [0.0, 0.0],
                 rng.random_range(2.5..5.0),
             );
-            apply_shot(&gi, &m, &mut truth.z_mm, &s, -5.0, 1.0);
+            apply_shot(&gi, &m, &mut truth.z_mm, &[], &s, -5.0, 1.0);
         }
         let run = |lateral_smooth: usize, median_radius: usize| {
             let (mut wall_cells, mut wall_bias, mut above, mut n) = (0usize, 0.0f64, 0usize, 0usize);

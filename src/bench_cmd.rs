@@ -102,6 +102,14 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
         let s = timed(&nominal, n);
         batch_rows.push(json!({"batch": n, "batch_ms": s * 1e3, "evaluations_per_s": n as f64 / s}));
     }
+    // The incidence loss (the closed loop's default model): the largest batch again, each
+    // cell's energy times |v · n| from the parent's slopes.
+    let n_largest = a.batches.iter().copied().max().unwrap_or(1024);
+    let mut with_incidence = bb.problem(params.lambda as f32, rats_engine::model::kernels::Robustness::nominal());
+    with_incidence.model = with_incidence.model.with_incidence(true);
+    let s_inc = timed(&with_incidence, n_largest);
+    let incidence_row = json!({"batch": n_largest, "batch_ms": s_inc * 1e3,
+                               "evaluations_per_s": n_largest as f64 / s_inc});
     // Robust evaluation: the largest batch under the default plant's spread, K samples.
     let k = params.robust_samples as u32;
     let robust = bb.problem(params.lambda as f32, bb.default_robustness(k));
@@ -124,6 +132,8 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
         "tree_ms_spread": spread(&tree_ms_repeats),
         "tree_ms_repeats": tree_ms_repeats,
         "batch_evaluations_per_s": largest,
+        "incidence_batch_evaluations_per_s": incidence_row["evaluations_per_s"],
+        "incidence": incidence_row,
         "robust_evaluations_per_s": robust_row["robust_evaluations_per_s"],
         "robust": robust_row,
         "peak_rss_mib": peak_rss_mib(),
@@ -166,6 +176,12 @@ pub fn cmd_bench(a: BenchArgs) -> Result<()> {
             r["evaluations_per_s"].as_f64().unwrap_or(0.0)
         );
     }
+    println!(
+        "  batch {:>6} with the incidence loss: {:>8.2} ms, {:>12.0} evaluations/s",
+        incidence_row["batch"],
+        incidence_row["batch_ms"].as_f64().unwrap_or(0.0),
+        incidence_row["evaluations_per_s"].as_f64().unwrap_or(0.0)
+    );
     println!(
         "  robust batch {:>6} × {} samples: {:>8.2} ms, {:>12.0} (candidate × sample) evaluations/s",
         robust_row["batch"],

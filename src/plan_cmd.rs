@@ -38,7 +38,7 @@ pub fn cmd_plan(a: PlanArgs) -> Result<()> {
     let sc = Scenario::resolve_with(name, &a.set.set)?;
     let backend = backend::open(a.backend)?;
     let scene = sc.build_scene(a.seed)?;
-    let laser = sc.laser();
+    let laser = sc.planner_laser();
     let evaluator = backend.evaluator();
     // A plan file is executed open loop, with no rescan to correct it: with
     // `[constraint] plant_allowance` it is planned against the constraint made safe for

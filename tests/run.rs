@@ -191,6 +191,8 @@ fn bench_reports_its_keys() {
         "tree_ms",
         "peak_rss_mib",
         "threads",
+        "batch_evaluations_per_s",
+        "incidence_batch_evaluations_per_s",
     ] {
         assert!(v.get(key).is_some(), "{key}: {v}");
     }
@@ -203,6 +205,10 @@ fn bench_reports_its_keys() {
     assert_eq!(v["kernel_copy_how"].as_str(), Some("measured"), "{v}");
     assert!(v["kernel_copy_ns_per_shot"][copy].as_f64().unwrap_or(0.0) > 0.0, "{v}");
     assert_eq!(v["tree_ms_spread"]["n"].as_u64(), Some(1), "one repeat: {v}");
+    assert!(
+        v["incidence_batch_evaluations_per_s"].as_f64().unwrap_or(0.0) > 0.0,
+        "{v}"
+    );
     assert_eq!(v["nodes"].as_u64(), Some(400));
     assert!(v["evaluations"].as_u64().unwrap() >= 399 && v["peak_rss_mib"].as_f64().unwrap() > 0.0);
 }

@@ -336,7 +336,7 @@ fn plan<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let sc = scenario_arg(py, scenario)?;
     let choice = backend_choice(backend)?;
-    let laser = sc.laser();
+    let laser = sc.planner_laser();
     let (v, plan, predicted, scene) = py
         .detach(|| -> Result<_, Failure> {
             let b = Backend::open(choice)?;

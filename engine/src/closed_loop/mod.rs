@@ -514,6 +514,10 @@ mod tests {
     use crate::plan::CpuEvaluator;
     use crate::scenario::test_scenario;
 
+    /// `[planner]` lines for thin layers and the reference code's overcut weight: the
+    /// settings of the ideal-plant tests' bounds.
+    const THIN: &str = "max_shot_depth_mm = 0.5\nlambda = 2.0\n";
+
     fn quiet_run(sc: &Scenario, scene: &Scene, mode: Mode, ideal: bool, seed: u64) -> RunResult {
         simulate(
             sc,
@@ -527,7 +531,11 @@ mod tests {
 
     #[test]
     fn ideal_feedforward_achieves_exactly_what_it_predicts() {
-        let sc = test_scenario("[planner]\nnodes = 1500\n[run]\nstop_uc_pct = 20.0\n");
+        // The planner's settings the bounds below were measured with (0.5 mm layers, λ 2:
+        // the defaults until the planner's model carried the incidence loss). The 1.0 mm,
+        // λ 3 defaults, chosen on the default plant, stall on this ideal plant's small
+        // well at 28 % undercut (no shot lowers the cost): docs/robust-planning.md.
+        let sc = test_scenario(&format!("[planner]\nnodes = 1500\n{THIN}[run]\nstop_uc_pct = 20.0\n"));
         let scene = sc.build_scene(2).unwrap();
         let r = quiet_run(&sc, &scene, Mode::Feedforward, true, 2);
         // The plant cuts with its own code (f64, exact profile), the planner's belief with
@@ -623,7 +631,9 @@ mod tests {
     fn when_nothing_helps_the_run_stops_with_no_improving_shot() {
         // Stop value 0 % on a well whose corners a round crater cannot clear without
         // overcutting: the planner must end, and say why, instead of looping.
-        let sc = test_scenario("[planner]\nnodes = 600\nstall_growth = 2\n[run]\nstop_uc_pct = 0.0\nmax_shots = 400\n");
+        let sc = test_scenario(&format!(
+            "[planner]\nnodes = 600\nstall_growth = 2\n{THIN}[run]\nstop_uc_pct = 0.0\nmax_shots = 400\n"
+        ));
         let scene = sc.build_scene(1).unwrap();
         let r = quiet_run(&sc, &scene, Mode::Feedforward, true, 1);
         assert_eq!(r.stop_reason, StopReason::NoImprovingShot);
@@ -694,10 +704,11 @@ mod tests {
     /// prediction kept (the rest is walls the scan reads high).
     #[test]
     fn a_scan_that_cannot_see_the_floor_does_not_drill_through_it() {
-        let sc = test_scenario(
-            "[planner]\nnodes = 400\n[run]\nrescan_every = 3\nmax_shots = 30\n\
+        // Thin layers (THIN): a 1 mm layer alone reaches 1 mm below a cell's target.
+        let sc = test_scenario(&format!(
+            "[planner]\nnodes = 400\n{THIN}[run]\nrescan_every = 3\nmax_shots = 30\n\
              [scan]\nsource = \"oct\"\nascans_per_cell = 2\ndepth_mm = 1.25\n",
-        );
+        ));
         let scene = sc.build_scene(5).unwrap();
         let r = quiet_run(&sc, &scene, Mode::Feedback, true, 5);
         let truth = r.final_surface.as_ref().expect("a simulation has a truth");

@@ -46,7 +46,10 @@ pub struct PlannerParams {
     pub batch: usize,
     /// Parent draws per round (each gets `batch / parents_per_round` shots).
     pub parents_per_round: usize,
-    /// Overcut weight lambda ≥ 1 of the cost `sqrt(mean((u + lambda o)^2))`.
+    /// Overcut weight lambda ≥ 1 of the cost `sqrt(mean((u + lambda o)^2))`. 3 (the
+    /// reference code's is 2): chosen with `max_shot_depth_mm = 1.0` once the planner's
+    /// model carried the incidence loss, by paired seeds on square_well and six scenes it
+    /// was not tuned on (docs/robust-planning.md, "The incidence loss in the planner").
     pub lambda: f64,
     /// The cells the cost is taken over: `grid` (every cell, so a crater that reaches past
     /// the ROI pays for the healthy tissue it removes there, as in the reference code's
@@ -74,9 +77,9 @@ pub struct PlannerParams {
     pub energy_uniform_frac: f64,
     /// Deepest cut a single shot may aim for on its axis (mm); 0 = no limit. Thin layers
     /// let later shots fill the cusps between earlier craters instead of leaving them or
-    /// overcutting them; on wells of other sizes and depths than the shipped ones this
-    /// raised IoU and lowered overcut (README, "How the planner works"). The reference
-    /// code has no limit.
+    /// overcutting them; with a model that knows its energy (the incidence loss in the
+    /// kernels), 0.5 mm made square_well's 200 shots too few (IoU 0.47), 1.0 mm reached its
+    /// target (docs/robust-planning.md). The reference code has no limit.
     pub max_shot_depth_mm: f64,
     /// Finishing layer (mm): a shot's energy is drawn around the one that leaves this much
     /// above the objective at its aim, unless less than twice it remains (then around the
@@ -116,7 +119,7 @@ impl Default for PlannerParams {
             nodes: 10_000,
             batch: 512,
             parents_per_round: 16,
-            lambda: 2.0,
+            lambda: 3.0,
             cost_cells: CostCells::Grid,
             node_weight_power: 6.0,
             normalize_node_weight: true,
@@ -125,7 +128,7 @@ impl Default for PlannerParams {
             energy_steps: 100,
             energy_spread_j: 0.5,
             energy_uniform_frac: 0.1,
-            max_shot_depth_mm: 0.5,
+            max_shot_depth_mm: 1.0,
             finish_layer_mm: 0.0,
             horizon: 3,
             stall_growth: 4,
@@ -174,7 +177,7 @@ impl PlannerParams {
     ///   cost against 1/65 536 of the best node's weight; raw weights on this engine's
     ///   per-cell RMS would put nearly every node at the floor, a uniform draw the
     ///   reference never makes); 10 000 samples per search with rejected ones counted
-    ///   (`nodes = 10000`, `max_evaluations_factor = 1`); no per-shot depth cap, so the
+    ///   (`nodes = 10000`, `max_evaluations_factor = 1`); lambda = 2; no per-shot depth cap, so the
     ///   energies are its 100 values on `(phi, E_max]` with Table I's maximum energy; no
     ///   finishing layer; the whole best branch executed (`horizon` = `nodes`; feedback
     ///   still rescans every `rescan_every` shots); no regrown tree; the nominal model only
@@ -186,6 +189,7 @@ impl PlannerParams {
             "reference" => Some(PlannerParams {
                 nodes: 10_000,
                 max_evaluations_factor: 1,
+                lambda: 2.0,
                 cost_cells: CostCells::Grid,
                 node_weight_power: 6.0,
                 normalize_node_weight: true,

@@ -126,6 +126,16 @@ impl Scenario {
         }
     }
 
+    /// The laser as a one-tree plan models it (`rats plan`): the scenario's crater model,
+    /// with the incidence loss where `[rig_model] incidence` says (as the closed loop's
+    /// planner has it).
+    pub fn planner_laser(&self) -> Laser {
+        Laser {
+            incidence: self.file.rig_model.incidence,
+            ..self.laser()
+        }
+    }
+
     /// The grid.
     pub fn grid(&self) -> Grid {
         let g = &self.file.grid;

@@ -30,7 +30,7 @@
 //! (`kernels::apply_shot_sloped`, each shot on the slopes of the surface it meets). So
 //! the energy scale the fit reports is the rig's delivered energy, not a weak laser read
 //! off the loss on a well's walls (which the model without incidence made 17–21 % low on
-//! square_well); `delivered_energy_scale` is the same fit.
+//! square_well).
 
 use crate::model::heightfield::{bilinear, Heightfield};
 use crate::model::kernels::{self, GridInfo, KernelShot, Model};
@@ -56,9 +56,6 @@ pub struct StepFit {
     /// Delivered over nominal energy as the planner's model reads it (its crater family,
     /// with the incidence loss where the rig model has it): the scale the planner uses.
     pub energy_scale: f64,
-    /// The same fit's energy scale and the sd of its `ln` (kept beside `energy_scale` for
-    /// the reports, which once told two fits apart).
-    pub delivered_energy_scale: Option<(f64, f64)>,
     /// The craters' shape over the model's: gains on A, sigma and P.
     pub shape_scale: [f64; 3],
     /// Sd of `delta_mm`, `b_mm` (per axis) and of `ln energy_scale` and the three
@@ -159,7 +156,6 @@ impl SelfCal {
             }
         };
         let (energy_scale, energy_scale_sd) = scale(0, (self.prior.energy_scale, self.prior.energy_scale_sd));
-        let (delivered_energy_scale, delivered_energy_scale_sd) = (energy_scale, energy_scale_sd);
         let mut shape_scale = [1.0; 3];
         let mut shape_scale_sd = [0.0; 3];
         for k in 0..3 {
@@ -172,8 +168,6 @@ impl SelfCal {
             offset_sd_mm,
             energy_scale,
             energy_scale_sd,
-            delivered_energy_scale,
-            delivered_energy_scale_sd,
             shape_scale,
             shape_scale_sd,
             frame_sd_mm: frame_sd,
@@ -471,7 +465,6 @@ fn fit_step(
         delta_mm: [x[0], x[1]],
         b_mm: [x[2], x[3]],
         energy_scale: x[4].exp(),
-        delivered_energy_scale: Some((x[4].exp(), sd[4])),
         shape_scale: [x[5].exp(), x[6].exp(), x[7].exp()],
         sd,
         rms_mm,
@@ -517,9 +510,9 @@ mod tests {
     fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64) {
         let (e, err, s_true) = calibrated_any(params, seeds, duty);
         assert!(
-            (e.delivered_energy_scale / s_true - 1.0).abs() < 0.05,
-            "delivered energy scale {} vs {s_true}",
-            e.delivered_energy_scale
+            (e.energy_scale / s_true - 1.0).abs() < 0.05,
+            "energy scale {} vs {s_true}",
+            e.energy_scale
         );
         (e, err)
     }
@@ -574,10 +567,10 @@ mod tests {
         assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
     }
 
-    /// A rig model without the incidence loss (`--ideal`, `bias = "none"`, or
-    /// `incidence = false`) gets no second fit: the delivered energy is the planner fit's.
+    /// A rig model and plant without the incidence loss (`--ideal`, `bias = "none"`, or
+    /// `incidence = false`): the step model without it recovers the offset and the energy.
     #[test]
-    fn without_incidence_in_the_rig_model_the_delivered_energy_is_the_planner_fits() {
+    fn without_incidence_the_offset_and_energy_scale_are_recovered() {
         let params = PlantParams {
             shape_spread: false,
             rayleigh_range_mm: 0.0,
@@ -588,10 +581,6 @@ mod tests {
         };
         let (e, err) = calibrated(params, [3, 7], None);
         assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
-        assert_eq!(
-            (e.delivered_energy_scale, e.delivered_energy_scale_sd),
-            (e.energy_scale, e.energy_scale_sd)
-        );
     }
 
     /// The default plant's tapered craters are not the model's super-Gaussian: near
@@ -615,9 +604,9 @@ mod tests {
             // the deeper near-threshold cuts, so it reads high. A threshold or an
             // energy-dependent crater in the fit (issue 31) would separate them.
             assert!(
-                e.delivered_energy_scale > s_true,
+                e.energy_scale > s_true,
                 "{seeds:?}: {} vs {s_true}",
-                e.delivered_energy_scale
+                e.energy_scale
             );
             // Near threshold the bowl is far from the model's flat top: P comes down.
             assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);

@@ -23,16 +23,11 @@ pub struct RigEstimate {
     /// then known only by its magnitude, in an unknown direction).
     pub offset_sd_mm: Option<f64>,
     /// Delivered energy over the nominal (window transmission, defocus, power drift) as the
-    /// planner's crater model reads it: with that model's family and no incidence loss, so
-    /// sloped tissue that takes less energy lowers it (`selfcal`). The planner uses this.
+    /// planner's crater model reads it (its family, with the incidence loss where the rig
+    /// model has it: `selfcal`). The planner uses this.
     pub energy_scale: f64,
-    /// Sd of `energy_scale`.
+    /// Sd of `ln energy_scale` (about its relative sd).
     pub energy_scale_sd: f64,
-    /// Delivered energy over the nominal from the step model that carries the incidence
-    /// loss: the rig's own scale, reported.
-    pub delivered_energy_scale: f64,
-    /// Sd of `ln delivered_energy_scale` (about its relative sd).
-    pub delivered_energy_scale_sd: f64,
     /// The craters' gains over the model's A, sigma and P (the rig's craters need not be
     /// the model's: see `selfcal`).
     pub shape_scale: [f64; 3],
@@ -56,8 +51,6 @@ impl RigEstimate {
             offset_sd_mm: None,
             energy_scale: rig.mean_transmission(),
             energy_scale_sd: energy_sd,
-            delivered_energy_scale: rig.mean_transmission(),
-            delivered_energy_scale_sd: energy_sd,
             shape_scale: [1.0; 3],
             shape_scale_sd: [0.0; 3],
             frame_sd_mm: ((m * m + sd * sd) / 2.0).sqrt(),

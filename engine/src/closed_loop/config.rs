@@ -28,6 +28,8 @@ pub struct LoopConfig {
     /// Self-calibration (`run.self_calibrate`): estimate the beam's offset, the energy
     /// scale and the scans' placement from the rescans.
     pub self_calibrate: bool,
+    /// `run.calibration_forgetting` ([`SelfCal::forgetting`](super::selfcal::SelfCal)).
+    pub calibration_forgetting: f64,
     /// The loop learns the rig and plans against robust samples of what it still does not
     /// know, in place of the worst-case plant allowance: feedback, self-calibration,
     /// `planner.robust_samples > 1`, and [`RunOptions::learn_rig`].
@@ -82,6 +84,7 @@ impl LoopConfig {
             laser: scenario.laser(),
             planner: f.planner.clone(),
             self_calibrate,
+            calibration_forgetting: f.run.calibration_forgetting,
             learns,
             allowance: f.constraint.allowance(learns) && !opts.ideal,
             horizon,

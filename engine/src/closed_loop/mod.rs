@@ -323,7 +323,8 @@ impl State {
         first: &Scan,
         truth: Option<&Heightfield>,
     ) -> Result<Self> {
-        let cal = SelfCal::new(&cfg.rig);
+        let mut cal = SelfCal::new(&cfg.rig);
+        cal.forgetting = cfg.calibration_forgetting;
         let frame = PlanningFrame::from_first_scan(cfg, scenario, first)?;
         let belief = Belief::from_first_scan(cfg, &cal, first);
         let plan_scene = frame.scene(cfg, &cal, &belief);

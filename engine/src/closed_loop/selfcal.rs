@@ -81,11 +81,16 @@ pub struct SelfCal {
     /// Inverse-variance sums for `c = o - d_0`: `Σ c/var`, `Σ 1/var` per axis.
     c_sum: [f64; 2],
     c_w: [f64; 2],
-    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`.
+    /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`, each multiplied by
+    /// [`SelfCal::forgetting`] before a step is added.
     ln_sum: [f64; 4],
     ln_w: [f64; 4],
     /// Sd of the prior of `ln kA`, `ln kσ`, `ln kP` before any step (0: held at 1).
     pub shape_prior_sd: [f64; 3],
+    /// Weight each earlier step keeps in the crater's estimates (energy scale, shape
+    /// gains) when a new step is added (`run.calibration_forgetting`; 1: none).
+    /// The offset is the session's and is never forgotten.
+    pub forgetting: f64,
     /// Whether the rig model has the incidence loss (`rig_model.incidence`): the step
     /// model then carries it, as the planner's does.
     incidence: bool,
@@ -107,6 +112,7 @@ impl SelfCal {
             ln_sum: [0.0; 4],
             ln_w: [0.0; 4],
             shape_prior_sd: SHAPE_PRIOR_SD,
+            forgetting: 1.0,
             incidence: rig.incidence,
             steps: Vec::new(),
         }
@@ -240,6 +246,8 @@ impl SelfCal {
                 }
                 let scales = [f.energy_scale, f.shape_scale[0], f.shape_scale[1], f.shape_scale[2]];
                 for (k, v) in scales.iter().enumerate() {
+                    self.ln_sum[k] *= self.forgetting;
+                    self.ln_w[k] *= self.forgetting;
                     if k > 0 && self.shape_prior_sd[k - 1] == 0.0 {
                         continue;
                     }
@@ -281,7 +289,7 @@ impl SelfCal {
     }
 }
 
-/// Gaussian priors of a step's parameters `(Δx, Δy, bx, by, ln s, ln kA, ln kσ)`.
+/// Gaussian priors of a step's parameters (see [`NP`]).
 #[derive(Clone, Copy)]
 struct Prior {
     mean: [f64; NP],
@@ -583,6 +591,59 @@ mod tests {
         assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
     }
 
+    /// A rig whose delivered energy drops mid-session (a window fouled at once): with
+    /// forgetting the estimate follows it, without it the early steps hold it back.
+    #[test]
+    fn forgetting_follows_a_rig_whose_energy_changed() {
+        let params = PlantParams {
+            shape_spread: false,
+            rayleigh_range_mm: 0.0,
+            crater: crate::plant::CraterFamily::Model,
+            heat_gain: 0.0,
+            energy_noise: false,
+            ..PlantParams::default()
+        };
+        let run = |forgetting: f64| {
+            let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
+            let z0 = crate::model::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(4, "s", 0));
+            let mut plant = Plant::new(z0, params.clone(), laser(), 9);
+            let mut cal = SelfCal::new(&RigModel::default());
+            cal.forgetting = forgetting;
+            let mut prev = plant.scan();
+            let (mut early, mut late) = (Vec::new(), Vec::new());
+            for k in 0..10 {
+                let batch = shots(k % 5, 9);
+                let drop = if k < 4 { 1.0 } else { 0.75 };
+                for s in &batch {
+                    let d = plant.fire_with_energy(s, laser().energy_j(s).unwrap() * drop);
+                    let ratio = d.delivered_j / laser().energy_j(s).unwrap();
+                    if k < 4 {
+                        early.push(ratio)
+                    } else {
+                        late.push(ratio)
+                    }
+                }
+                let new = plant.scan();
+                cal.update(&prev, &new, &batch, &laser(), params.speckle_sd_mm)
+                    .expect("fit");
+                prev = new;
+            }
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            (cal.estimate().energy_scale, mean(&early), mean(&late))
+        };
+        let (kept, early, late) = run(1.0);
+        let (forgot, _, _) = run(0.5);
+        assert!(late < 0.85 * early, "the drop is delivered: {early} then {late}");
+        assert!(
+            (forgot / late - 1.0).abs() < 0.05,
+            "with forgetting the estimate {forgot} follows the late energy {late}"
+        );
+        assert!(
+            (forgot - late).abs() < 0.5 * (kept - late).abs(),
+            "without forgetting {kept} stays nearer the early {early} (late {late}, forgetting {forgot})"
+        );
+    }
+
     /// The default plant's tapered craters are not the model's super-Gaussian: near
     /// threshold they are bowls, and the tissue's threshold is lower than the model's. Read with the model's shape they look like a weak
     /// laser (the energy scale came out ~20 % low and the offset 0.16–0.22 mm off, seeds
@@ -603,11 +664,7 @@ mod tests {
             // per joule higher at low energy: with A held, only the energy scale can carry
             // the deeper near-threshold cuts, so it reads high. A threshold or an
             // energy-dependent crater in the fit (issue 31) would separate them.
-            assert!(
-                e.energy_scale > s_true,
-                "{seeds:?}: {} vs {s_true}",
-                e.energy_scale
-            );
+            assert!(e.energy_scale > s_true, "{seeds:?}: {} vs {s_true}", e.energy_scale);
             // Near threshold the bowl is far from the model's flat top: P comes down.
             assert!(e.shape_scale[2] < 0.5, "{seeds:?}: {:?}", e.shape_scale);
             assert_eq!(e.shape_scale[0], 1.0, "A is held at the model's");

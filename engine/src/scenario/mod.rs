@@ -589,6 +589,13 @@ depth_mm = 1.0
             .unwrap_err()
             .to_string();
         assert!(e.contains("planner.tilt_max_deg") && e.contains("25"), "{e}");
+        for v in ["0.0", "1.5", "nan"] {
+            let text = format!("{MIN}\n[run]\ncalibration_forgetting = {v}\n");
+            let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("run.calibration_forgetting") && e.contains("(0, 1]"), "{e}");
+        }
     }
 
     #[test]

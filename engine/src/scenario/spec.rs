@@ -282,6 +282,11 @@ pub struct RunSpec {
     /// Learn the rig from the loop's own scans (`selfcal`): the beam's offset, the energy
     /// scale, every scan's placement; the planner then models the rig with the estimates.
     pub self_calibrate: bool,
+    /// Weight each earlier rescan's step keeps in the learned crater (energy scale, shape
+    /// gains) when a new one is added: `1` remembers every step alike, `0.75`
+    /// about the last four (early roughing steps at high energy then do not decide the
+    /// crater of late near-threshold ones). In `(0, 1]`.
+    pub calibration_forgetting: f64,
     /// Stop when a rescan shows the tissue cut clearly deeper than every robust sample of
     /// the step's shots allowed (`stop_reason = "model_mismatch"`, `closed_loop::mismatch`).
     pub stop_on_model_mismatch: bool,
@@ -294,6 +299,7 @@ impl Default for RunSpec {
             stop_uc_pct: 15.0,
             max_shots: 200,
             self_calibrate: true,
+            calibration_forgetting: 1.0,
             stop_on_model_mismatch: true,
         }
     }

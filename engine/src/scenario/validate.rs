@@ -161,6 +161,13 @@ impl Scenario {
         if r.rescan_every == 0 {
             return Err(self.invalid("run.rescan_every", 0, "must be at least 1"));
         }
+        if !(r.calibration_forgetting > 0.0 && r.calibration_forgetting <= 1.0) {
+            return Err(self.invalid(
+                "run.calibration_forgetting",
+                r.calibration_forgetting,
+                "must be in (0, 1]",
+            ));
+        }
         if !(r.stop_uc_pct.is_finite() && (0.0..=100.0).contains(&r.stop_uc_pct)) {
             return Err(self.invalid("run.stop_uc_pct", r.stop_uc_pct, "must be in [0, 100]"));
         }

@@ -62,7 +62,7 @@ impl PlanningFrame {
         let (mut constraint, allowance_mm, source) = match first.constraint(&cfg.grid, &cfg.segment_params(0))? {
             Some((c, a)) => (c, a, "segmented first scan"),
             None => (
-                scenario.constraint_on(&first.surface)?,
+                declared_constraint(cfg, scenario, &first.surface)?,
                 0.0,
                 "declared structures on the first scan",
             ),
@@ -169,6 +169,32 @@ impl PlanningFrame {
     }
 }
 
+/// The scenario's structures placed on the first scan: a preoperative plan registered to
+/// it, so off by that scan's own placement error (the repositioning error: the plan is
+/// laid on the scan as if the probe sat where it was sent). Where the loop learns the rig
+/// nothing else grows the constraint laterally (the worst-case allowance, which covers
+/// the repositioning error, is off once it has calibrated, and the robust samples shift
+/// the shots, not the constraint's footprint, so a cell beside the structure's declared
+/// edge is never checked at all): it is grey-dilated by the bound `mean + 3 sd` of that
+/// error plus one cell. Without this, `scenarios/unseen/spline_s_vessel.toml` seed 1 cut
+/// 0.5–0.7 mm into the constraint at the S-vessel's flank, on cells the planning
+/// constraint left unconstrained (70 uncovered cells at the end of the run).
+fn declared_constraint(cfg: &LoopConfig, scenario: &Scenario, first: &Heightfield) -> Result<Vec<f32>> {
+    let c = scenario.constraint_on(first)?;
+    if !cfg.learns || !c.iter().any(|v| v.is_finite()) {
+        return Ok(c);
+    }
+    let [m, sd] = cfg.rig.reposition_mm;
+    if m + 3.0 * sd <= 0.0 {
+        return Ok(c);
+    }
+    Ok(crate::see::oct::segment::dilate(
+        &cfg.grid,
+        &c,
+        m + 3.0 * sd + cfg.grid.spacing_mm,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -210,6 +236,50 @@ mod tests {
         assert!((s.target[centre] - scene.target[centre] - 0.1).abs() < 1e-4);
         f.add_scan(&cfg, 1, &scan).unwrap();
         assert!(f.later.is_empty(), "a surface scan carries no volume to segment");
+    }
+
+    /// A loop that learns the rig grows the declared structures' constraint by the first
+    /// scan's placement bound plus a cell (the registration of the declared plan to that
+    /// scan is off by its repositioning error); one that does not learn plans against the
+    /// worst-case allowance instead and keeps them as declared, as does an exact rig.
+    #[test]
+    fn a_learning_loop_grows_the_declared_constraint_by_the_first_scans_placement_error() {
+        let sc = test_scenario(
+            "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 1.0\ntop_below_surface_mm = 0.5\n",
+        );
+        let scene = sc.build_scene(3).unwrap();
+        let g = *scene.grid();
+        let scan = Scan::surface(scene.z0.clone(), 0.0);
+        let declared = sc.constraint_on(&scene.z0).unwrap();
+        let grown = |ideal: bool, learn_rig: bool| {
+            let opts = RunOptions {
+                mode: Mode::Feedback,
+                ideal,
+                seed: 3,
+                learn_rig,
+            };
+            let cfg = LoopConfig::new(&sc, g, opts);
+            let f = PlanningFrame::from_first_scan(&cfg, &sc, &scan).unwrap();
+            let n = |c: &[f32]| c.iter().filter(|v| v.is_finite()).count();
+            (n(&f.first.constraint), n(&declared))
+        };
+        let (learning, as_declared) = grown(false, true);
+        // The 0.071 ± 0.009 mm repositioning bound plus a cell: a one-cell rim around
+        // the sphere's ~314-cell footprint.
+        assert!(
+            learning > as_declared + 40 && learning < as_declared + 120,
+            "{as_declared} cells declared, {learning} grown"
+        );
+        assert_eq!(
+            grown(false, false).0,
+            as_declared,
+            "no learning: the allowance covers it"
+        );
+        assert_eq!(
+            grown(true, true).0,
+            as_declared,
+            "an exact rig places its scans exactly"
+        );
     }
 
     #[test]

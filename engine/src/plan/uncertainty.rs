@@ -146,9 +146,16 @@ pub fn robustness(rig: &RigModel, laser: &Laser, est: &RigEstimate) -> Robustnes
     let sd = est.shape_scale_sd;
     let heat = rig.heat_depth_max / 3.0;
     let p_model = lti.p * est.shape_scale[2];
+    // How far the learned width moved from the model's counts as width spread, as for the
+    // energy scale: one gain serves every energy, and the default plant's craters narrow
+    // toward threshold faster than the model's, so a gain learned on a step of
+    // near-threshold shots is wrong for the roughing shots after it (vessel_mesh seed 2:
+    // sigma x0.71 read from a first step at 21 % duty; the next step cut up to 0.89 mm
+    // below every sample and the loop stopped on `model_mismatch`).
+    let width_gap = est.shape_scale[1].ln().abs();
     let (a, s, p) = (
         a.hypot(sd[0]).hypot(heat),
-        s.hypot(sd[1]),
+        s.hypot(sd[1]).hypot(width_gap),
         p_model * (p / lti.p).hypot(sd[2]),
     );
     Robustness {
@@ -258,5 +265,32 @@ mod tests {
             (got - want).abs() < 1e-4 && got < 1.0,
             "{got} vs {want} (model P {model_p:.2})"
         );
+    }
+    /// A learned width gain far from 1 widens the samples' width spread by its gap: one
+    /// gain serves every energy, so a width read on near-threshold shots (narrower than
+    /// the model's on the default plant) must not narrow every later crater's samples.
+    #[test]
+    fn a_learned_width_far_from_the_models_widens_the_width_spread_by_the_gap() {
+        let p = RigModel::default();
+        let prior = RigEstimate::prior(&p);
+        let learned = RigEstimate {
+            shape_scale: [1.0, 0.71, 1.0],
+            shape_scale_sd: [0.0, 0.01, 0.0],
+            ..prior
+        };
+        let (a, b) = (
+            robustness(
+                &p,
+                &laser(),
+                &RigEstimate {
+                    shape_scale: [1.0; 3],
+                    ..learned
+                },
+            )
+            .sigma_sd_rel as f64,
+            robustness(&p, &laser(), &learned).sigma_sd_rel as f64,
+        );
+        let gap = 0.71f64.ln().abs();
+        assert!(((b * b - a * a).sqrt() - gap).abs() < 1e-3, "{a} -> {b}, gap {gap}");
     }
 }

@@ -70,11 +70,7 @@ impl LoopConfig {
         // (`uncertainty::robustness`). Growing the constraint as well counted the same error
         // twice (on the bearing's flanks, slope ≈ 1, it raised the constraint by about the
         // growth, 0.1–0.14 mm).
-        let lateral_allowance_mm = if learns {
-            0.0
-        } else {
-            rig.reposition_mm[0] + 3.0 * rig.reposition_mm[1]
-        };
+        let lateral_allowance_mm = if learns { 0.0 } else { rig.reposition_bound_mm() };
         let horizon = match opts.mode {
             Mode::Feedforward => f.planner.horizon,
             Mode::Feedback => f.planner.horizon.min(f.run.rescan_every),

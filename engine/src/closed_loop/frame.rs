@@ -184,14 +184,14 @@ fn declared_constraint(cfg: &LoopConfig, scenario: &Scenario, first: &Heightfiel
     if !cfg.learns || !c.iter().any(|v| v.is_finite()) {
         return Ok(c);
     }
-    let [m, sd] = cfg.rig.reposition_mm;
-    if m + 3.0 * sd <= 0.0 {
+    let bound = cfg.rig.reposition_bound_mm();
+    if bound <= 0.0 {
         return Ok(c);
     }
     Ok(crate::see::oct::segment::dilate(
         &cfg.grid,
         &c,
-        m + 3.0 * sd + cfg.grid.spacing_mm,
+        bound + cfg.grid.spacing_mm,
     ))
 }
 

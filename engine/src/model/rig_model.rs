@@ -120,6 +120,12 @@ impl RigModel {
         0.5 * self.debris_loss_max_per_shot
     }
 
+    /// How far a scan may sit from where the probe was sent (mm): the repositioning
+    /// error's mean magnitude plus 3 sd.
+    pub fn reposition_bound_mm(&self) -> f64 {
+        self.reposition_mm[0] + 3.0 * self.reposition_mm[1]
+    }
+
     /// The window's mean transmission over a cleaning cycle at the expected debris loss
     /// (`(1 - loss)^k`, `k = 0 … clean_every - 1`; a window never cleaned counts one cycle
     /// of 5).

@@ -26,7 +26,8 @@ struct Model {
     q_flat: f32,
     // 1: the incidence loss is on (Rust twin: kernels::Model::incidence).
     incidence: u32,
-    _pad1: u32,
+    // How the width grows with the shot's energy (Rust twin: kernels::Model::width_exp).
+    width_exp: f32,
     _pad2: u32,
 }
 
@@ -198,8 +199,25 @@ fn cell_depth(m: Model, r2: f32, energy_j: f32, vz: f32, c: f32) -> f32 {
     return crater_depth(m, r2, energy_j * c) * vz / c;
 }
 
+// Smallest ln(E/phi) the energy-dependent width is taken at. CPU twin:
+// lti::WIDTH_LN_MIN.
+const WIDTH_LN_MIN: f32 = 1.0e-3;
+
+// The model that cuts a shot of beam energy energy_j: its width at that energy; m itself
+// when m.width_exp is 0. CPU twin: kernels::Model::at_energy.
+fn model_at(m: Model, energy_j: f32) -> Model {
+    if (m.width_exp == 0.0) {
+        return m;
+    }
+    var out = m;
+    let l = max(log(energy_j / m.phi_j), WIDTH_LN_MIN);
+    out.inv_two_sigma2 = m.inv_two_sigma2 * pow(l, -2.0 * m.width_exp);
+    return out;
+}
+
 // CPU twin: kernels::cell_after_shot. `slope`: the cell's slopes (read when m.incidence).
-fn cell_after_shot(m: Model, s: KernelShot, x: f32, y: f32, z: f32, slope: vec4<f32>) -> f32 {
+fn cell_after_shot(m_base: Model, s: KernelShot, x: f32, y: f32, z: f32, slope: vec4<f32>) -> f32 {
+    let m = model_at(m_base, s.energy_j);
     let w = vec3<f32>(x, y, z) - s.aim;
     let along = dot(w, s.dir);
     let r2 = max(dot(w, w) - along * along, 0.0);
@@ -366,7 +384,7 @@ fn perturb(m: Model, s: KernelShot, r: Robustness, key: u32, k: u32) -> Perturbe
     out.model.q_flat = exp2(-26.0 / p);
     var r_max2 = 0.0;
     if (energy > m.phi_j) {
-        r_max2 = pow(log(energy / m.phi_j), 1.0 / p) / inv_two_sigma2 * 1.0001;
+        r_max2 = pow(log(energy / m.phi_j), 1.0 / p) / model_at(out.model, energy).inv_two_sigma2 * 1.0001;
     }
     out.shot.aim = vec3<f32>(s.aim.x + dx, s.aim.y + dy, s.aim.z);
     out.shot.energy_j = energy;

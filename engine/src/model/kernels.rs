@@ -27,6 +27,7 @@ pub mod copy;
 mod footprint;
 mod incidence;
 mod robust;
+mod width;
 pub use footprint::Footprint;
 pub use incidence::{apply_shot_sloped, cell_depth, facing, incidence_cos, surface_slopes, upwind, INCIDENCE_COS_MIN};
 pub use robust::{combine_samples, evaluate_sample, perturb, Robustness};
@@ -108,8 +109,8 @@ pub struct Model {
     /// kernels are given) and recedes along its normal; 0: every element receives the
     /// beam's energy (the bits of the model without incidence).
     pub incidence: u32,
-    /// Padding.
-    pub _pad1: u32,
+    /// How the width grows with energy ([`LtiParams::width_exp`], [`Model::at_energy`]).
+    pub width_exp: f32,
     /// Padding.
     pub _pad2: u32,
 }
@@ -140,7 +141,7 @@ impl From<&LtiParams> for Model {
             phi_j: m.phi_j as f32,
             q_flat: (2f64.powi(-26).powf(1.0 / m.p)) as f32,
             incidence: 0,
-            _pad1: 0,
+            width_exp: m.width_exp as f32,
             _pad2: 0,
         }
     }
@@ -316,6 +317,7 @@ fn radial2(s: &KernelShot, x: f32, y: f32, z: f32) -> f32 {
 /// `m.incidence` is 1.
 #[inline(always)]
 pub fn cell_after_shot(m: &Model, s: &KernelShot, x: f32, y: f32, z: f32, slope: [f32; 4]) -> f32 {
+    let m = &m.at_energy(s.energy_j);
     let r2 = radial2(s, x, y, z);
     if r2 >= s.r_max2 {
         return z;
@@ -502,6 +504,7 @@ fn evaluate_shot_in<const L: usize>(
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return Eval::NO_CUT;
     };
+    let m = &m.at_energy(s.energy_j);
     let nx = g.nx as usize;
     let mut acc = Lanes::<L>::new();
     for iy in fp.iy0..=fp.iy1 {
@@ -644,6 +647,7 @@ fn apply_shot_in<const L: usize>(
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return Z_NONE;
     };
+    let m = &m.at_energy(s.energy_j);
     let mut low = [Z_NONE; L];
     let nx = g.nx as usize;
     for iy in fp.iy0..=fp.iy1 {
@@ -705,6 +709,45 @@ mod tests {
             let got = z[iy * 81 + ix] as f64;
             assert!((got - want).abs() < 2e-5, "cell ({ix},{iy}): {got} vs {want}");
         }
+    }
+
+    /// With an energy-dependent width the kernels cut `LtiParams::depth_mm` at each
+    /// energy: a low-energy crater narrower, a high-energy one wider than at `E = e phi`,
+    /// where the width is `sigma_mm` whatever the exponent.
+    #[test]
+    fn an_energy_dependent_width_is_cut_as_the_formula_says() {
+        let (g, _, p0) = setup();
+        let p = LtiParams { width_exp: 0.15, ..p0 };
+        let m = Model::from(&p);
+        for e in [2.1, p.phi_j * std::f64::consts::E, 10.5] {
+            let mut z = vec![0.0f32; 81 * 81];
+            let s = KernelShot::new(&p, [0.0, 0.0, 0.0], [0.0, 0.0], e as f32);
+            apply_shot(&g, &m, &mut z, &[], &s, 0.0, 0.0);
+            let mut cut = 0;
+            for iy in 0..81 {
+                for ix in 0..81 {
+                    let x = g.origin_x_mm as f64 + ix as f64 * 0.05;
+                    let y = g.origin_y_mm as f64 + iy as f64 * 0.05;
+                    let want = -p.depth_mm((x * x + y * y).sqrt(), e);
+                    let got = z[iy * 81 + ix] as f64;
+                    assert!((got - want).abs() < 2e-5, "E {e}: cell ({ix},{iy}): {got} vs {want}");
+                    cut += (got < 0.0) as usize;
+                }
+            }
+            let r0 = p0.radius_mm(e);
+            let r = p.radius_mm(e);
+            let ratio = (e / p.phi_j).ln().powf(0.15);
+            assert!((r / r0 - ratio).abs() < 1e-9, "E {e}: radius {r} vs {r0} x {ratio}");
+            // The cut area follows the radius (within a ring of cells).
+            let area = cut as f64 * 0.05 * 0.05;
+            let disc = std::f64::consts::PI * r * r;
+            assert!(
+                (area - disc).abs() < 2.0 * std::f64::consts::PI * r * 0.05,
+                "E {e}: area {area} vs {disc}"
+            );
+        }
+        assert!(p.radius_mm(2.1) < 0.8 * p0.radius_mm(2.1));
+        assert!(p.radius_mm(10.5) > 1.05 * p0.radius_mm(10.5));
     }
 
     #[test]
@@ -970,9 +1013,16 @@ mod exactness {
         let (lo, hi) = (-2.0, 0.5);
         let [x0, y0, x1, y1] = grid.bounds_mm().map(|v| v as f32);
         let (mut cut, mut infeasible, mut big) = (0, 0, 0);
-        for (p, incidence) in [(1.0f32, false), (12.7, false), (12.7, true)] {
+        for (p, incidence, width_exp) in [
+            (1.0f32, false, 0.0),
+            (12.7, false, 0.0),
+            (12.7, true, 0.0),
+            (12.7, false, 0.13),
+            (6.0, true, -0.2),
+        ] {
             let lti = LtiParams {
                 p: p as f64,
+                width_exp,
                 ..LtiParams::default()
             };
             let m = Model::from(&lti).with_incidence(incidence);

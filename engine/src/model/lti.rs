@@ -20,6 +20,10 @@ pub const TABLE_ENERGY_J: [f64; 9] = [1.91, 3.50, 5.11, 6.75, 7.68, 8.29, 9.31, 
 /// Standard deviation of the shot energy at each Table I duty cycle (J).
 pub const TABLE_ENERGY_SD_J: [f64; 9] = [0.016, 0.014, 0.033, 0.030, 0.064, 0.034, 0.120, 0.103, 0.237];
 
+/// Smallest `ln(E/phi)` the energy-dependent width ([`LtiParams::width_exp`]) is taken
+/// at: a shot this close to threshold cuts a few micrometres, and the power stays finite.
+pub const WIDTH_LN_MIN: f32 = 1.0e-3;
+
 /// Parameters of the super-Gaussian crater model (SPEC §2, reference-code fit).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -34,6 +38,14 @@ pub struct LtiParams {
     pub phi_j: f64,
     /// Largest energy the planner may ask for (J); capped at the Table I maximum.
     pub e_max_j: f64,
+    /// How the crater's width grows with energy: `sigma(E) = sigma_mm ln(E/phi)^width_exp`
+    /// (so `sigma_mm` is the width at `E = e phi`, ~5.3 J on the paper's tissue). 0: one
+    /// width for every energy, the paper's model. A beam whose fluence profile is a
+    /// super-Gaussian of sharpness `P_b` cuts to the radius where its fluence falls to the
+    /// threshold, `∝ ln(E/phi)^(1/(2 P_b))`; the model's own profile already gives
+    /// `ln(E/phi)^(1/(2P))`, so a crater edge of sharpness `P_b` is
+    /// `width_exp = 1/(2 P_b) - 1/(2P)`. Self-calibration learns it from the rescans.
+    pub width_exp: f64,
 }
 
 impl Default for LtiParams {
@@ -44,6 +56,7 @@ impl Default for LtiParams {
             p: 12.72661,
             phi_j: 1.939,
             e_max_j: 11.071,
+            width_exp: 0.0,
         }
     }
 }
@@ -56,7 +69,8 @@ impl LtiParams {
 
     /// Removed depth along the beam (mm) at beam-radial distance `r_mm` for energy `e_j`.
     pub fn depth_mm(&self, r_mm: f64, e_j: f64) -> f64 {
-        let q = (r_mm * r_mm) / (2.0 * self.sigma_mm * self.sigma_mm);
+        let sigma = self.sigma_at_mm(e_j);
+        let q = (r_mm * r_mm) / (2.0 * sigma * sigma);
         self.a_mm_per_j * (e_j * (-q.powf(self.p)).exp() - self.phi_j).max(0.0)
     }
 
@@ -70,23 +84,40 @@ impl LtiParams {
         self.phi_j + depth_mm.max(0.0) / self.a_mm_per_j
     }
 
+    /// The crater's width sigma (mm) of a shot of energy `e_j`: `sigma_mm` when
+    /// `width_exp` is 0, else `sigma_mm ln(E/phi)^width_exp` (`ln(E/phi)` held at
+    /// [`WIDTH_LN_MIN`] or above).
+    pub fn sigma_at_mm(&self, e_j: f64) -> f64 {
+        if self.width_exp == 0.0 {
+            return self.sigma_mm;
+        }
+        let l = (e_j / self.phi_j).ln().max(WIDTH_LN_MIN as f64);
+        self.sigma_mm * l.powf(self.width_exp)
+    }
+
     /// Crater radius (mm): the beam-radial distance at which the depth reaches 0,
-    /// `r = sigma * sqrt(2 * ln(E/phi)^(1/P))`; 0 when `E <= phi`.
+    /// `r = sigma(E) * sqrt(2 * ln(E/phi)^(1/P))`; 0 when `E <= phi`.
     pub fn radius_mm(&self, e_j: f64) -> f64 {
         if e_j <= self.phi_j {
             return 0.0;
         }
-        self.sigma_mm * (2.0 * (e_j / self.phi_j).ln().powf(1.0 / self.p)).sqrt()
+        self.sigma_at_mm(e_j) * (2.0 * (e_j / self.phi_j).ln().powf(1.0 / self.p)).sqrt()
     }
 
     /// Checks the parameters are physical; `field` prefixes the names in the message.
     pub fn validate(&self) -> std::result::Result<(), (String, String, String)> {
-        let checks: [(&str, f64, bool, &str); 5] = [
+        let checks: [(&str, f64, bool, &str); 6] = [
             ("a_mm_per_j", self.a_mm_per_j, self.a_mm_per_j > 0.0, "must be > 0"),
             ("sigma_mm", self.sigma_mm, self.sigma_mm > 0.0, "must be > 0"),
             ("p", self.p, self.p >= 0.5 && self.p <= 100.0, "must be in [0.5, 100]"),
             ("phi_j", self.phi_j, self.phi_j > 0.0, "must be > 0"),
             ("e_max_j", self.e_max_j, self.e_max_j > self.phi_j, "must exceed phi_j"),
+            (
+                "width_exp",
+                self.width_exp,
+                self.width_exp.abs() <= 1.0,
+                "must be in [-1, 1]",
+            ),
         ];
         for (name, v, ok, why) in checks {
             if !v.is_finite() || !ok {

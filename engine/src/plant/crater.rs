@@ -149,7 +149,8 @@ impl CraterShape {
             }
             CraterFamily::Model => {
                 let l = &self.lti;
-                let q = r2 / (2.0 * l.sigma_mm * l.sigma_mm);
+                let sigma = l.sigma_at_mm(e_beam_j);
+                let q = r2 / (2.0 * sigma * sigma);
                 l.a_mm_per_j * (e_cell_j * (-q.powf(l.p)).exp() - phi).max(0.0)
             }
         }

@@ -120,6 +120,7 @@ impl Scenario {
                 p: l.p,
                 phi_j: l.phi_j,
                 e_max_j: l.e_max_j,
+                width_exp: l.width_exp,
             },
             exposure_s: l.exposure_s,
             incidence: false,
@@ -595,6 +596,13 @@ depth_mm = 1.0
                 .unwrap_err()
                 .to_string();
             assert!(e.contains("run.calibration_forgetting") && e.contains("(0, 1]"), "{e}");
+        }
+        for v in ["1.5", "-2.0", "nan"] {
+            let text = format!("{MIN}\n[laser]\nwidth_exp = {v}\n");
+            let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("laser.width_exp") && e.contains("[-1, 1]"), "{e}");
         }
     }
 

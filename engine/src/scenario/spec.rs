@@ -233,6 +233,9 @@ pub struct LaserSpec {
     pub e_max_j: f64,
     /// Exposure per shot (s); Table I energies scale linearly from its 1.5 s.
     pub exposure_s: f64,
+    /// How the crater's width grows with energy, `sigma(E) = sigma_mm ln(E/phi)^width_exp`
+    /// (`LtiParams::width_exp`); 0, the paper's one width, by default.
+    pub width_exp: f64,
 }
 impl Default for LaserSpec {
     fn default() -> Self {
@@ -244,6 +247,7 @@ impl Default for LaserSpec {
             phi_j: m.phi_j,
             e_max_j: m.e_max_j,
             exposure_s: 1.5,
+            width_exp: m.width_exp,
         }
     }
 }

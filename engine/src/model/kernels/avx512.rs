@@ -67,6 +67,7 @@ pub(super) unsafe fn evaluate_shot_avx512(
     let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
         return Eval::NO_CUT;
     };
+    let m = &m.at_energy(s.energy_j);
     let nx = g.nx as usize;
     let vz = s.dir[2].abs();
     let mut b = Block {

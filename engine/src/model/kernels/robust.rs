@@ -126,11 +126,12 @@ pub fn perturb(m: &Model, s: &KernelShot, r: &Robustness, key: u32, k: u32) -> (
         phi_j: m.phi_j,
         q_flat: (-26.0 / p).exp2(),
         incidence: m.incidence,
-        _pad1: 0,
+        width_exp: m.width_exp,
         _pad2: 0,
     };
+    // The sample's radius at its own energy (the kernels take the width there too).
     let r_max2 = if energy > m.phi_j {
-        (energy / m.phi_j).ln().powf(1.0 / p) / inv_two_sigma2 * 1.0001
+        (energy / m.phi_j).ln().powf(1.0 / p) / model.at_energy(energy).inv_two_sigma2 * 1.0001
     } else {
         0.0
     };

@@ -366,6 +366,7 @@ mod tests {
         assert_eq!(value("LN2"), crate::model::kernel_math::LN2);
         assert_eq!(value("LOG2E"), crate::model::kernel_math::LOG2E);
         assert_eq!(value("EXP2_LIMIT"), crate::model::kernel_math::EXP2_LIMIT);
+        assert_eq!(value("WIDTH_LN_MIN"), crate::model::lti::WIDTH_LN_MIN);
         let eval_src = KernelFile::EvaluateShot.source();
         let int_in = |src: &str, name: &str| -> usize {
             let line = src

@@ -141,18 +141,21 @@ mod kernels {
     /// `evaluate_shot` on both backends, per candidate and perturbation sample: costs within
     /// 1e-4 relative (the cost changes within 1e-3 of their size), lowest heights within
     /// 1e-4 mm, feasibility flags exactly. Cases: the
-    /// nominal model (one sample) and the default plant's spread (8 and 16 samples).
+    /// nominal model (one sample) and the default plant's spread (8 and 16 samples), with
+    /// and without the incidence loss and an energy-dependent width.
     #[test]
     fn evaluate_shot_matches_its_cpu_twin() {
         let Some(gpu) = context() else { return };
-        for (seed, n, samples, incidence) in [
-            (1u64, 1usize, 1u32, false),
-            (2, 37, 1, true),
-            (3, 4096, 1, false),
-            (7, 4096, 1, true),
-            (4, 20_000, 1, false),
-            (5, 2000, 8, true),
-            (6, 4096, 16, false),
+        for (seed, n, samples, incidence, width_exp) in [
+            (1u64, 1usize, 1u32, false, 0.0f32),
+            (2, 37, 1, true, 0.0),
+            (3, 4096, 1, false, 0.0),
+            (7, 4096, 1, true, 0.0),
+            (4, 20_000, 1, false, 0.0),
+            (5, 2000, 8, true, 0.0),
+            (6, 4096, 16, false, 0.0),
+            (8, 4096, 1, true, 0.13),
+            (9, 2000, 16, false, -0.2),
         ] {
             let c = case(seed, n);
             let mut p = robust_problem(
@@ -164,6 +167,9 @@ mod kernels {
                 },
             );
             p.model = p.model.with_incidence(incidence);
+            // An energy-dependent width (the candidates' radii are the constant width's:
+            // both backends cut inside the same footprint).
+            p.model.width_exp = width_exp;
             let ns = p.robust.sample_count() as usize;
             assert_eq!(ns, samples as usize);
             let v = views(&c);
@@ -314,6 +320,11 @@ mod planner_parity {
                 "nodes = 1500\n# incidence\nrobust_cost = \"nominal\"\n# robust 16",
             ),
             ("", "nodes = 1500\n# incidence"),
+            // An energy-dependent crater width (`[laser] width_exp`), robust and sloped.
+            (
+                "[laser]\nwidth_exp = 0.13\n[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.4, 0.0]\nradius_mm = 1.2\ntop_below_surface_mm = 0.4\n",
+                "nodes = 1500\n# incidence\nrobust_cost = \"nominal\"\n# robust 16",
+            ),
             ("", "nodes = 1500\nrobust_cost = \"nominal\"\n# robust 1"),
             ("", "nodes = 1000\nrobust_cost = \"mean\"\n# robust 16"),
             // Tiny batches, deep trees.

@@ -590,19 +590,18 @@ depth_mm = 1.0
             .unwrap_err()
             .to_string();
         assert!(e.contains("planner.tilt_max_deg") && e.contains("25"), "{e}");
-        for v in ["0.0", "1.5", "nan"] {
-            let text = format!("{MIN}\n[run]\ncalibration_forgetting = {v}\n");
-            let e = Scenario::from_toml(&text, "bad.toml", ".".into())
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains("run.calibration_forgetting") && e.contains("(0, 1]"), "{e}");
-        }
-        for v in ["1.5", "-2.0", "nan"] {
-            let text = format!("{MIN}\n[laser]\nwidth_exp = {v}\n");
-            let e = Scenario::from_toml(&text, "bad.toml", ".".into())
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains("laser.width_exp") && e.contains("[-1, 1]"), "{e}");
+        let cases = [
+            ("run", "calibration_forgetting", ["0.0", "1.5", "nan"], "(0, 1]"),
+            ("laser", "width_exp", ["1.5", "-2.0", "nan"], "[-1, 1]"),
+        ];
+        for (table, field, values, range) in cases {
+            for v in values {
+                let text = format!("{MIN}\n[{table}]\n{field} = {v}\n");
+                let e = Scenario::from_toml(&text, "bad.toml", ".".into())
+                    .unwrap_err()
+                    .to_string();
+                assert!(e.contains(&format!("{table}.{field}")) && e.contains(range), "{e}");
+            }
         }
     }
 

@@ -315,10 +315,11 @@ impl Step<'_> {
     fn predict(&self, x: &Params) -> Vec<f32> {
         let mut z = self.prev.z_mm.clone();
         let s = x[4].exp();
+        let [ks, kp] = held_gains(&self.lti, [x[6], x[7]]);
         let lti = crate::LtiParams {
             a_mm_per_j: self.lti.a_mm_per_j * x[5].exp(),
-            sigma_mm: self.lti.sigma_mm * x[6].exp(),
-            p: self.lti.p * x[7].exp(),
+            sigma_mm: self.lti.sigma_mm * ks.exp(),
+            p: self.lti.p * kp.exp(),
             ..self.lti
         };
         let model = Model::from(&lti).with_incidence(self.incidence);
@@ -401,6 +402,20 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
     }
 }
 
+/// `ln kσ` and `ln kP` held to a physical range: sigma in [σ/2, 2σ] (the robust samples'
+/// range, `kernels::perturb`), P in [0.5, 100] (`LtiParams::validate`'s). On craters far
+/// from the model's family a step can otherwise run a gain out of it and stay there (a
+/// Gaussian-beam model on the default plant with 25 % more energy read σ × 0.39 and
+/// P × 615, a flat-topped cylinder narrower than every crater the plant cut, which its
+/// samples, clamped to P ≤ 50 and 2σ, no longer bracketed).
+fn held_gains(lti: &crate::LtiParams, [ks, kp]: [f64; 2]) -> [f64; 2] {
+    let (p_lo, p_hi) = (lti.p.min(0.5), lti.p.max(100.0));
+    [
+        ks.clamp(0.5f64.ln(), 2f64.ln()),
+        kp.clamp((p_lo / lti.p).ln(), (p_hi / lti.p).ln()),
+    ]
+}
+
 fn bounds(z: &[f32]) -> (f32, f32) {
     z.iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
@@ -457,10 +472,11 @@ fn fit_step(
             return None;
         }
     }
-    let x = step.x;
+    let mut x = step.x;
     if !x.iter().all(|v| v.is_finite()) {
         return None;
     }
+    [x[6], x[7]] = held_gains(&laser.lti, [x[6], x[7]]);
     let j = step.jacobian()?;
     let data = step.data_residuals(&x);
     let n = data.len() as f64;
@@ -486,6 +502,20 @@ mod tests {
     use crate::model::heightfield::Grid;
     use crate::plant::{Plant, PlantParams};
     use crate::rng::rng_for;
+
+    /// The width and P gains a step may report stay in sigma ∈ [σ/2, 2σ], P ∈ [0.5, 100];
+    /// inside that range they are the fit's own.
+    #[test]
+    fn the_shape_gains_are_held_to_a_physical_range() {
+        let gauss = crate::LtiParams::default().gaussian();
+        let [ks, kp] = held_gains(&gauss, [0.39f64.ln(), 615f64.ln()]);
+        assert!((ks.exp() - 0.5).abs() < 1e-12 && (kp.exp() * gauss.p - 100.0).abs() < 1e-9);
+        let paper = crate::LtiParams::default();
+        let [ks, kp] = held_gains(&paper, [2.5f64.ln(), 0.01f64.ln()]);
+        assert!((ks.exp() - 2.0).abs() < 1e-12 && (kp.exp() * paper.p - 0.5).abs() < 1e-9);
+        let inside = [1.06f64.ln(), 0.25f64.ln()];
+        assert_eq!(held_gains(&paper, inside), inside);
+    }
 
     fn laser() -> Laser {
         Laser {

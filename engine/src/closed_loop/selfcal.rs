@@ -409,7 +409,8 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
 /// P × 615, a flat-topped cylinder narrower than every crater the plant cut, which its
 /// samples, clamped to P ≤ 50 and 2σ, no longer bracketed).
 fn held_gains(lti: &crate::LtiParams, [ks, kp]: [f64; 2]) -> [f64; 2] {
-    let (p_lo, p_hi) = (lti.p.min(0.5), lti.p.max(100.0));
+    let [lo, hi] = crate::model::lti::P_RANGE;
+    let (p_lo, p_hi) = (lti.p.min(lo), lti.p.max(hi));
     [
         ks.clamp(0.5f64.ln(), 2f64.ln()),
         kp.clamp((p_lo / lti.p).ln(), (p_hi / lti.p).ln()),

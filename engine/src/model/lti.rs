@@ -20,6 +20,10 @@ pub const TABLE_ENERGY_J: [f64; 9] = [1.91, 3.50, 5.11, 6.75, 7.68, 8.29, 9.31, 
 /// Standard deviation of the shot energy at each Table I duty cycle (J).
 pub const TABLE_ENERGY_SD_J: [f64; 9] = [0.016, 0.014, 0.033, 0.030, 0.064, 0.034, 0.120, 0.103, 0.237];
 
+/// The range of P a crater model may have (`LtiParams::validate`; the step fit holds its
+/// learned P there too).
+pub const P_RANGE: [f64; 2] = [0.5, 100.0];
+
 /// Smallest `ln(E/phi)` the energy-dependent width ([`LtiParams::width_exp`]) is taken
 /// at: a shot this close to threshold cuts a few micrometres, and the power stays finite.
 pub const WIDTH_LN_MIN: f32 = 1.0e-3;
@@ -109,7 +113,12 @@ impl LtiParams {
         let checks: [(&str, f64, bool, &str); 6] = [
             ("a_mm_per_j", self.a_mm_per_j, self.a_mm_per_j > 0.0, "must be > 0"),
             ("sigma_mm", self.sigma_mm, self.sigma_mm > 0.0, "must be > 0"),
-            ("p", self.p, self.p >= 0.5 && self.p <= 100.0, "must be in [0.5, 100]"),
+            (
+                "p",
+                self.p,
+                self.p >= P_RANGE[0] && self.p <= P_RANGE[1],
+                "must be in [0.5, 100]",
+            ),
             ("phi_j", self.phi_j, self.phi_j > 0.0, "must be > 0"),
             ("e_max_j", self.e_max_j, self.e_max_j > self.phi_j, "must exceed phi_j"),
             (

@@ -142,11 +142,18 @@ impl SelfCal {
         self.scan_position(self.positions.len() - 1)
     }
 
+    /// Whether [`MIN_OFFSET_STEPS`] steps have measured the landing offset: before, the
+    /// planner keeps the rig model's offset of unknown direction, and a step's prior on
+    /// `b` is that one.
+    fn offset_measured(&self) -> bool {
+        self.c_w[0] > 0.0 && self.c_w[1] > 0.0 && self.steps.len() >= MIN_OFFSET_STEPS
+    }
+
     /// The estimates so far.
     pub fn estimate(&self) -> RigEstimate {
         let n = self.positions.len() as f64;
         let frame_sd = self.reposition_sd / n.sqrt();
-        let (offset_mm, offset_sd_mm) = if self.c_w[0] > 0.0 && self.c_w[1] > 0.0 {
+        let (offset_mm, offset_sd_mm) = if self.offset_measured() {
             let m = self.mean_position();
             let c = [self.c_sum[0] / self.c_w[0], self.c_sum[1] / self.c_w[1]];
             let var_c = 0.5 * (1.0 / self.c_w[0] + 1.0 / self.c_w[1]);
@@ -195,7 +202,7 @@ impl SelfCal {
         let last = *self.positions.last().unwrap_or(&[0.0; 2]);
         let est = self.estimate();
         // Priors of this step: b = c - D_{k-1}, with c's current estimate.
-        let (c, c_sd) = if self.c_w[0] > 0.0 && self.c_w[1] > 0.0 {
+        let (c, c_sd) = if self.offset_measured() {
             let m = self.mean_position();
             (
                 [est.offset_mm[0] + m[0], est.offset_mm[1] + m[1]],
@@ -288,6 +295,17 @@ impl SelfCal {
         }
     }
 }
+
+/// Steps that must have measured the landing offset before the planner aims by the
+/// estimate (it keeps the rig model's offset of unknown direction until then): one step
+/// cannot check itself, and its formal sd does not say how wrong it is. On
+/// `scenarios/vessel_mesh.toml` seed 2 the first step (nine shots at 21 % duty on 0.15 mm
+/// relief) reads the offset 0.15 mm wrong in x with a formal sd of 0.008 mm; the planner
+/// aimed its next roughing shots by it, and with the later steps weighted a little
+/// differently (a trial of a correlation-inflated step covariance) one of them, a
+/// near-cylindrical 0.66 mm crater 1 mm deep, cut 0.32 mm into the vessel
+/// (docs/robust-planning.md, "One step cannot check itself").
+pub const MIN_OFFSET_STEPS: usize = 2;
 
 /// Gaussian priors of a step's parameters (see [`NP`]).
 #[derive(Clone, Copy)]
@@ -547,7 +565,7 @@ mod tests {
     /// energy scale within 5 % of the truth, and returns the estimate and the offset's
     /// error (mm).
     fn calibrated(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64) {
-        let (e, err, s_true) = calibrated_any(params, seeds, duty);
+        let (e, err, s_true) = calibrated_any(params, seeds, duty, 6);
         assert!(
             (e.energy_scale / s_true - 1.0).abs() < 0.05,
             "energy scale {} vs {s_true}",
@@ -556,9 +574,14 @@ mod tests {
         (e, err)
     }
 
-    /// [`calibrated`] without the energy check: the estimate, the offset's error and the
-    /// plant's true energy scale.
-    fn calibrated_any(params: PlantParams, seeds: [u64; 2], duty: Option<fn(usize) -> f64>) -> (RigEstimate, f64, f64) {
+    /// [`calibrated`] without the energy check, after `steps` steps: the estimate, the
+    /// offset's error and the plant's true energy scale.
+    fn calibrated_any(
+        params: PlantParams,
+        seeds: [u64; 2],
+        duty: Option<fn(usize) -> f64>,
+        steps: usize,
+    ) -> (RigEstimate, f64, f64) {
         let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
         let z0 = crate::model::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(seeds[0], "s", 0));
         let mut plant = Plant::new(z0, params.clone(), laser(), seeds[1]);
@@ -568,7 +591,7 @@ mod tests {
             ..RigModel::default()
         });
         let mut prev = plant.scan();
-        for k in 0..6 {
+        for k in 0..steps {
             let mut batch = shots(k, 9);
             if let Some(d) = duty {
                 batch.iter_mut().enumerate().for_each(|(i, s)| s.duty_pct = d(i));
@@ -604,6 +627,25 @@ mod tests {
         let (e, err) = calibrated(params, [3, 7], None);
         assert!(err < 0.05, "offset {:?} off by {err:.3} mm", e.offset_mm);
         assert!(e.offset_sd_mm.is_some_and(|sd| sd < 0.05), "{:?}", e.offset_sd_mm);
+    }
+
+    /// One step does not set the offset: the planner keeps the rig model's offset of
+    /// unknown direction (no estimate, no sd) until a second step has measured it too.
+    #[test]
+    fn one_step_does_not_set_the_landing_offset() {
+        let params = PlantParams {
+            heat_gain: 0.0,
+            ..PlantParams::default()
+        };
+        let (one, _, _) = calibrated_any(params.clone(), [3, 7], None, 1);
+        assert_eq!((one.offset_mm, one.offset_sd_mm), ([0.0; 2], None));
+        assert!(one.energy_scale != 1.0, "the step's energy scale is used at once");
+        let (two, err, _) = calibrated_any(params, [3, 7], None, MIN_OFFSET_STEPS);
+        assert!(
+            two.offset_sd_mm.is_some() && err < 0.1,
+            "{:?} off by {err:.3} mm",
+            two.offset_mm
+        );
     }
 
     /// A rig model and plant without the incidence loss (`--ideal`, `bias = "none"`, or
@@ -690,7 +732,7 @@ mod tests {
         assert_eq!(params.crater, crate::plant::CraterFamily::Tapered);
         let mut errs = Vec::new();
         for seeds in [[2, 2], [2, 3], [3, 4], [5, 6], [7, 8], [9, 1]] {
-            let (e, err, s_true) = calibrated_any(params.clone(), seeds, Some(|i| 20.5 + 0.9 * (i % 6) as f64));
+            let (e, err, s_true) = calibrated_any(params.clone(), seeds, Some(|i| 20.5 + 0.9 * (i % 6) as f64), 6);
             // The tissue's threshold (1.88 J) is below the model's 1.939 J and its depth
             // per joule higher at low energy: with A held, only the energy scale can carry
             // the deeper near-threshold cuts, so it reads high. A threshold or an

@@ -81,6 +81,8 @@ pub struct SelfCal {
     /// Inverse-variance sums for `c = o - d_0`: `Σ c/var`, `Σ 1/var` per axis.
     c_sum: [f64; 2],
     c_w: [f64; 2],
+    /// Each step's own `c_k = b_k + D_{k-1}` (mm), for their scatter.
+    c_steps: Vec<[f64; 2]>,
     /// Inverse-variance sums for `ln s`, `ln kA`, `ln kσ`, `ln kP`, each multiplied by
     /// [`SelfCal::forgetting`] before a step is added.
     ln_sum: [f64; 4],
@@ -109,6 +111,7 @@ impl SelfCal {
             positions: vec![[0.0; 2]],
             c_sum: [0.0; 2],
             c_w: [0.0; 2],
+            c_steps: Vec::new(),
             ln_sum: [0.0; 4],
             ln_w: [0.0; 4],
             shape_prior_sd: SHAPE_PRIOR_SD,
@@ -149,6 +152,28 @@ impl SelfCal {
         self.c_w[0] > 0.0 && self.c_w[1] > 0.0 && self.steps.len() >= MIN_OFFSET_STEPS
     }
 
+    /// The steps' own `c_k` about their mean: the sample variance (mm², mean of the two
+    /// axes; 0 before two steps). The offset is known no better than the steps agree on it.
+    /// This is the sd of one `c_k`, not of their mean: the `c_k` share the scan positions'
+    /// errors (a step that misfits moves every later `D_k`) and each step's prior on `b` is
+    /// the running estimate, so they are not independent draws. On
+    /// `scenarios/vessel_mesh.toml` seeds 1–3 it gives the final offset sd 0.017 / 0.057 /
+    /// 0.025 mm against errors of (0.011, 0.027) / (−0.006, 0.094) / (0.027, 0.010); the
+    /// inverse-variance sd alone ended at 0.012 mm, 4–8 times too small.
+    fn c_scatter(&self) -> f64 {
+        let k = self.c_steps.len();
+        if k < 2 {
+            return 0.0;
+        }
+        let v: f64 = (0..2)
+            .map(|a| {
+                let m = self.c_steps.iter().map(|c| c[a]).sum::<f64>() / k as f64;
+                self.c_steps.iter().map(|c| (c[a] - m).powi(2)).sum::<f64>() / (k - 1) as f64
+            })
+            .sum();
+        0.5 * v
+    }
+
     /// The estimates so far.
     pub fn estimate(&self) -> RigEstimate {
         let n = self.positions.len() as f64;
@@ -156,7 +181,7 @@ impl SelfCal {
         let (offset_mm, offset_sd_mm) = if self.offset_measured() {
             let m = self.mean_position();
             let c = [self.c_sum[0] / self.c_w[0], self.c_sum[1] / self.c_w[1]];
-            let var_c = 0.5 * (1.0 / self.c_w[0] + 1.0 / self.c_w[1]);
+            let var_c = (0.5 * (1.0 / self.c_w[0] + 1.0 / self.c_w[1])).max(self.c_scatter());
             ([c[0] - m[0], c[1] - m[1]], Some((var_c + frame_sd * frame_sd).sqrt()))
         } else {
             ([0.0; 2], None)
@@ -245,6 +270,7 @@ impl SelfCal {
         match fit {
             Some(f) => {
                 let d = [last[0] + f.delta_mm[0], last[1] + f.delta_mm[1]];
+                self.c_steps.push([f.b_mm[0] + last[0], f.b_mm[1] + last[1]]);
                 for (a, (&b, &sd)) in [f.b_mm[0], f.b_mm[1]].iter().zip(&f.sd[2..4]).enumerate() {
                     let ck = b + last[a];
                     let w = 1.0 / (sd * sd).max(1e-8);
@@ -646,6 +672,41 @@ mod tests {
             "{:?} off by {err:.3} mm",
             two.offset_mm
         );
+    }
+
+    /// Steps that disagree on `c` more than their formal sds allow widen the offset's sd
+    /// to their scatter; steps that agree leave it at the formal sd and the frame term.
+    #[test]
+    fn the_offset_sd_is_no_smaller_than_the_steps_disagree() {
+        let with_steps = |c_x: &[f64]| {
+            let mut cal = SelfCal::new(&RigModel::default());
+            for &c in c_x {
+                let w = 1.0 / 0.001f64.powi(2);
+                cal.c_steps.push([c, 0.0]);
+                for a in 0..2 {
+                    cal.c_sum[a] += [c, 0.0][a] * w;
+                    cal.c_w[a] += w;
+                }
+                cal.positions.push([0.0; 2]);
+                cal.steps.push(StepFit {
+                    delta_mm: [0.0; 2],
+                    b_mm: [c, 0.0],
+                    energy_scale: 1.0,
+                    shape_scale: [1.0; 3],
+                    sd: [0.001; NP],
+                    rms_mm: 0.02,
+                    shots: 9,
+                });
+            }
+            let e = cal.estimate();
+            (e.offset_sd_mm.unwrap(), e.frame_sd_mm)
+        };
+        let (agree, frame) = with_steps(&[0.1, 0.1, 0.1]);
+        let formal = (0.001f64.powi(2) / 3.0 + frame * frame).sqrt();
+        assert!((agree - formal).abs() < 1e-9, "{agree} vs {formal}");
+        // c_x = 0, 0.1, 0.2: sample variance 0.01 on x, 0 on y, 0.005 per axis.
+        let (apart, frame) = with_steps(&[0.0, 0.1, 0.2]);
+        assert!((apart - (0.005 + frame * frame).sqrt()).abs() < 1e-9, "{apart}");
     }
 
     /// A rig model and plant without the incidence loss (`--ideal`, `bias = "none"`, or

@@ -149,7 +149,7 @@ impl SelfCal {
     /// planner keeps the rig model's offset of unknown direction, and a step's prior on
     /// `b` is that one.
     fn offset_measured(&self) -> bool {
-        self.c_w[0] > 0.0 && self.c_w[1] > 0.0 && self.steps.len() >= MIN_OFFSET_STEPS
+        self.c_steps.len() >= MIN_OFFSET_STEPS
     }
 
     /// The steps' own `c_k` about their mean: the sample variance (mm², mean of the two
@@ -270,9 +270,9 @@ impl SelfCal {
         match fit {
             Some(f) => {
                 let d = [last[0] + f.delta_mm[0], last[1] + f.delta_mm[1]];
-                self.c_steps.push([f.b_mm[0] + last[0], f.b_mm[1] + last[1]]);
-                for (a, (&b, &sd)) in [f.b_mm[0], f.b_mm[1]].iter().zip(&f.sd[2..4]).enumerate() {
-                    let ck = b + last[a];
+                let ck = [f.b_mm[0] + last[0], f.b_mm[1] + last[1]];
+                self.c_steps.push(ck);
+                for (a, (&ck, &sd)) in ck.iter().zip(&f.sd[2..4]).enumerate() {
                     let w = 1.0 / (sd * sd).max(1e-8);
                     self.c_sum[a] += ck * w;
                     self.c_w[a] += w;

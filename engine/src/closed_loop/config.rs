@@ -51,6 +51,9 @@ pub struct LoopConfig {
     pub allowance_until_calibrated: bool,
     /// Stop on a step the robust samples did not cover (`run.stop_on_model_mismatch`).
     pub stop_on_model_mismatch: bool,
+    /// Rescan after a plan whose tree accepted less than this share of its candidates
+    /// (`run.rescan_below_accepted_share`).
+    pub rescan_below_accepted_share: f64,
     /// Segmentation settings, but for the seed (see [`LoopConfig::segment_params`]).
     segment: SegmentParams,
 }
@@ -92,6 +95,7 @@ impl LoopConfig {
                 && f.constraint.plant_allowance != Some(false)
                 && !opts.ideal,
             stop_on_model_mismatch: f.run.stop_on_model_mismatch,
+            rescan_below_accepted_share: f.run.rescan_below_accepted_share,
             segment: SegmentParams {
                 margin_mm: f.constraint.margin_mm,
                 lateral_allowance_mm,

@@ -5,6 +5,11 @@
 //!   advanced by the model's prediction of each shot.
 //! - **Feedback**: after every `rescan_every` shots the world is rescanned and the belief
 //!   replaced by the scan; before stopping, a stale belief is refreshed by a last scan.
+//!   A plan whose tree accepted less than `rescan_below_accepted_share` of its candidates
+//!   (the uncalibrated first plans near a structure: 2–25 in a million on
+//!   subsurface_sphere) is followed by a rescan as soon as its shots are fired: its shots
+//!   passed the robust check by their own draws' luck, so the loop calibrates before it
+//!   plans more of them (docs/benchmarks.md, "Starved plans").
 //! - **What the planner plans on** ([`frame::PlanningFrame`]): when the initial scan is an
 //!   OCT volume the objective is laid on the scanned surface and the constraint comes from
 //!   segmenting that scan; otherwise the scene's objective and constraint are used. With
@@ -195,15 +200,17 @@ pub fn run<W: World>(
     st.stats.note_fields(&first, || world.truth());
     world.note(&st.frame.event())?;
     let (mut since_scan, mut rescan_before_stopping) = (0usize, false);
+    // The last plan was starved (`run.rescan_below_accepted_share`): rescan after its shots.
+    let mut starved = false;
     let stop_reason = loop {
         // A replan's latency runs from here, or from the rescan's arrival.
         let mut step_t0 = Instant::now();
-        if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping) {
+        if cfg.feedback() && (since_scan >= cfg.rescan_every || rescan_before_stopping || starved && since_scan > 0) {
             let scan = world.scan(&cfg.grid)?;
             step_t0 = Instant::now();
             st.stats.note_fields(&scan, || world.truth());
             let check = st.rescan(&cfg, &scan)?;
-            (since_scan, rescan_before_stopping) = (0, false);
+            (since_scan, rescan_before_stopping, starved) = (0, false, false);
             // Only where there is a structure the mismatch could endanger.
             let protects = st.plan_scene.constraint.iter().any(|c| c.is_finite());
             if cfg.stop_on_model_mismatch && protects && check.mismatch() {
@@ -220,10 +227,12 @@ pub fn run<W: World>(
         } else {
             let plan = plan_with_retry(&cfg, &planner, &st.belief.surface, &mut st.stats);
             st.stats.replan_s.push(step_t0.elapsed().as_secs_f64());
+            starved = plan.accepted_share() < cfg.rescan_below_accepted_share;
             world.note(&LoopEvent::Planned {
                 replan: st.stats.replans,
                 shots: plan.shots.len(),
                 belief_uc_pct: uc,
+                accepted_share: plan.accepted_share(),
             })?;
             Some(plan).filter(|p| !p.shots.is_empty())
         };
@@ -766,6 +775,92 @@ mod tests {
             // from the true one (speckle, repositioning).
             assert_ne!(a.plan_scene.z0, scene.z0, "{extra}");
         }
+    }
+
+    /// What the loop asked of a world, in order.
+    #[derive(Debug, PartialEq)]
+    enum Asked {
+        Scan,
+        Fire,
+        Plan { shots: usize, accepted_share: f64 },
+    }
+
+    /// The simulated plant, with every request recorded in order.
+    struct Recording {
+        inner: PlantWorld,
+        asked: Vec<Asked>,
+    }
+
+    impl World for Recording {
+        type Error = crate::EngineError;
+        fn scan(&mut self, grid: &crate::model::heightfield::Grid) -> Result<crate::closed_loop::world::Scan> {
+            self.asked.push(Asked::Scan);
+            self.inner.scan(grid)
+        }
+        fn fire(&mut self, index: usize, shot: &Shot) -> Result<Option<Delivery>> {
+            self.asked.push(Asked::Fire);
+            self.inner.fire(index, shot)
+        }
+        fn truth(&self) -> Option<Heightfield> {
+            self.inner.truth()
+        }
+        fn note(&mut self, event: &LoopEvent) -> Result<()> {
+            if let LoopEvent::Planned {
+                shots, accepted_share, ..
+            } = *event
+            {
+                self.asked.push(Asked::Plan { shots, accepted_share });
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_starved_plan_is_followed_by_a_rescan() {
+        // A sphere under the tumour, so the robust check rejects candidates; the threshold
+        // set high enough that plans of this small scene count as starved (the default,
+        // 1e-3, is met by the uncalibrated first plans of subsurface_sphere: too slow a
+        // scene for a debug test).
+        let toml = |share: f64| {
+            format!(
+                "[[structures]]\nkind = \"sphere\"\ncenter_mm = [0.0, 0.0]\nradius_mm = 1.0\ntop_below_surface_mm = 0.6\n\
+                 [planner]\nnodes = 400\n[run]\nrescan_every = 6\nmax_shots = 14\nstop_uc_pct = 0.0\n\
+                 rescan_below_accepted_share = {share}\n"
+            )
+        };
+        let go = |share: f64| {
+            let sc = test_scenario(&toml(share));
+            let scene = sc.build_scene(4).unwrap();
+            let opts = RunOptions::simulation(Mode::Feedback, false, 4);
+            let mut w = Recording {
+                inner: PlantWorld::new(&sc, &scene.z0, &opts.plant_params(&sc), 4).unwrap(),
+                asked: Vec::new(),
+            };
+            run(&mut w, &sc, &scene, opts, &CpuEvaluator, &mut |_| {}).unwrap();
+            w.asked
+        };
+        let floor = 0.999;
+        let asked = go(floor);
+        let mut starved_with_shots = 0;
+        for (i, a) in asked.iter().enumerate() {
+            let Asked::Plan { shots, accepted_share } = *a else {
+                continue;
+            };
+            let fired = asked[i + 1..].iter().take_while(|a| **a == Asked::Fire).count();
+            let next = asked.get(i + 1 + fired);
+            if accepted_share < floor && fired > 0 {
+                starved_with_shots += 1;
+                // Its shots, then a scan (or the end of the run at the shot budget).
+                assert!(
+                    matches!(next, Some(Asked::Scan) | None),
+                    "plan {i} (share {accepted_share}, {shots} shots, {fired} fired) then {next:?}: {asked:?}"
+                );
+            }
+        }
+        assert!(starved_with_shots >= 2, "no starved plan to check: {asked:?}");
+        // Off, the same scene rescans only every 6 shots: the rule is what made the scans.
+        let scans = |a: &[Asked]| a.iter().filter(|a| **a == Asked::Scan).count();
+        assert!(scans(&asked) > scans(&go(0.0)), "{asked:?}");
     }
 
     /// A world that counts what the loop asks of it: the loop, not the world, owns the

@@ -175,6 +175,8 @@ pub enum LoopEvent {
         shots: usize,
         /// The undercut the planner believed before it (%).
         belief_uc_pct: f64,
+        /// The share of its candidates the robust check accepted ([`crate::plan::Plan::accepted_share`]).
+        accepted_share: f64,
     },
     /// The constraint the planner respects was (re)computed.
     Constraint {
@@ -194,7 +196,10 @@ impl LoopEvent {
                 replan,
                 shots,
                 belief_uc_pct,
-            } => serde_json::json!({"kind": "plan", "replan": replan, "shots": shots, "belief_uc_pct": belief_uc_pct}),
+                accepted_share,
+            } => {
+                serde_json::json!({"kind": "plan", "replan": replan, "shots": shots, "belief_uc_pct": belief_uc_pct, "accepted_share": accepted_share})
+            }
             LoopEvent::Constraint {
                 protected_cells,
                 source,

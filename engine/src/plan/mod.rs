@@ -427,6 +427,17 @@ pub struct Plan {
     pub wall_s: f64,
 }
 
+impl Plan {
+    /// The share of the evaluated candidates the robust check accepted (1 when the tree
+    /// evaluated none).
+    pub fn accepted_share(&self) -> f64 {
+        match self.evaluations {
+            0 => 1.0,
+            n => n.saturating_sub(self.rejected) as f64 / n as f64,
+        }
+    }
+}
+
 /// The model's prediction of `shots` fired in order on `surface` with `laser`: the
 /// surface after the last one (what `rats plan` reports as the plan's predicted metrics).
 pub fn predict_surface(surface: &Heightfield, laser: &Laser, shots: &[Shot]) -> crate::Result<Heightfield> {

@@ -592,6 +592,7 @@ depth_mm = 1.0
         assert!(e.contains("planner.tilt_max_deg") && e.contains("25"), "{e}");
         let cases = [
             ("run", "calibration_forgetting", ["0.0", "1.5", "nan"], "(0, 1]"),
+            ("run", "rescan_below_accepted_share", ["-0.1", "1.5", "nan"], "[0, 1]"),
             ("laser", "width_exp", ["1.5", "-2.0", "nan"], "[-1, 1]"),
         ];
         for (table, field, values, range) in cases {

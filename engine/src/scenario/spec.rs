@@ -294,6 +294,12 @@ pub struct RunSpec {
     /// Stop when a rescan shows the tissue cut clearly deeper than every robust sample of
     /// the step's shots allowed (`stop_reason = "model_mismatch"`, `closed_loop::mismatch`).
     pub stop_on_model_mismatch: bool,
+    /// Feedback: rescan right after the shots of a plan whose tree accepted less than this
+    /// share of the candidates it evaluated (`0`: never). Such a tree's few accepted shots
+    /// passed the robust check by the luck of their own perturbation draws, not because
+    /// the shot is safe under the rig's spread; the rescan calibrates the rig before the
+    /// next plan instead of planning more such shots. In `[0, 1]`.
+    pub rescan_below_accepted_share: f64,
 }
 impl Default for RunSpec {
     fn default() -> Self {
@@ -305,6 +311,7 @@ impl Default for RunSpec {
             self_calibrate: true,
             calibration_forgetting: 1.0,
             stop_on_model_mismatch: true,
+            rescan_below_accepted_share: 1e-3,
         }
     }
 }

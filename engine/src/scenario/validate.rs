@@ -171,6 +171,13 @@ impl Scenario {
         if !(r.stop_uc_pct.is_finite() && (0.0..=100.0).contains(&r.stop_uc_pct)) {
             return Err(self.invalid("run.stop_uc_pct", r.stop_uc_pct, "must be in [0, 100]"));
         }
+        if !(0.0..=1.0).contains(&r.rescan_below_accepted_share) {
+            return Err(self.invalid(
+                "run.rescan_below_accepted_share",
+                r.rescan_below_accepted_share,
+                "must be in [0, 1]",
+            ));
+        }
         if r.max_shots == 0 || r.max_shots > 100_000 {
             return Err(self.invalid("run.max_shots", r.max_shots, "must be in [1, 100000]"));
         }

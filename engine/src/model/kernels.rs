@@ -23,11 +23,13 @@ use crate::model::shot::Shot;
 
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+mod clearance;
 pub mod copy;
 mod footprint;
 mod incidence;
 mod robust;
 mod width;
+pub use clearance::may_cross;
 pub use footprint::Footprint;
 pub use incidence::{apply_shot_sloped, cell_depth, facing, incidence_cos, surface_slopes, upwind, INCIDENCE_COS_MIN};
 pub use robust::{combine_samples, evaluate_sample, perturb, Robustness};

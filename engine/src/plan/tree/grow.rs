@@ -95,13 +95,15 @@ pub fn grow_tree_cpu_from(
                     let eval = |k: usize| {
                         let (shot, model) = kernels::perturb(&p.model, &c.shot, &inp.robust, c.rng_key, k as u32);
                         // Under the nominal cost a sample only decides feasibility, and
-                        // one whose footprint holds no constrained cell cannot cross.
+                        // one whose footprint holds no constrained cell cannot cross, nor
+                        // one whose constrained cells all lie deeper below the surface
+                        // than its crater reaches (`kernels::may_cross`).
                         if k > 0 && p.cost_mean == 0 {
                             let free = match Footprint::new(g, &shot, z_lo, p.z_hi) {
                                 None => true,
                                 Some(fp) => !constrained.any_in((fp.iy0, fp.iy1), fp.columns(g)),
                             };
-                            if free {
+                            if free || !kernels::may_cross(g, &model, surf, &inp.constraint, &shot, z_lo, p.z_hi) {
                                 return None;
                             }
                         }

@@ -382,27 +382,83 @@ impl Step<'_> {
         z
     }
 
+    /// The data residual of cell `(ix, iy)`: the new scan there against prediction `p`
+    /// seen through the scan shift of `x`.
+    #[inline]
+    fn cell_residual(&self, x: &Params, p: &[f32], ix: usize, iy: usize) -> f64 {
+        let g = &self.prev.grid;
+        let (u, v) = (g.x_mm(ix) + x[0], g.y_mm(iy) + x[1]);
+        let z = bilinear(g, p, u as f32, v as f32) as f64;
+        (self.new.z_mm[g.index(ix, iy)] as f64 - z) / self.noise_mm
+    }
+
     fn data_residuals(&self, x: &Params) -> Vec<f64> {
         let p = self.predict(x);
         let g = &self.prev.grid;
         let mut r = Vec::with_capacity(g.len());
         for iy in 0..g.ny {
             for ix in 0..g.nx {
-                let (u, v) = (g.x_mm(ix) + x[0], g.y_mm(iy) + x[1]);
-                let z = bilinear(g, &p, u as f32, v as f32) as f64;
-                r.push((self.new.z_mm[g.index(ix, iy)] as f64 - z) / self.noise_mm);
+                r.push(self.cell_residual(x, &p, ix, iy));
             }
         }
         r
+    }
+
+    /// Prior residual `k` of `x` (after the data residuals in [`Step::residuals_at`]).
+    fn prior_residual(&self, x: &Params, k: usize) -> f64 {
+        (x[k] - self.prior.mean[k]) / self.prior.sd[k]
     }
 
     fn residuals_at(&self, x: &Params) -> DVector<f64> {
         let d = self.data_residuals(x);
         let mut out: Vec<f64> = d.iter().zip(&self.weights).map(|(r, w)| r * w.sqrt()).collect();
         for k in 0..NP {
-            out.push((x[k] - self.prior.mean[k]) / self.prior.sd[k]);
+            out.push(self.prior_residual(x, k));
         }
         DVector::from_vec(out)
+    }
+
+    /// `residuals_at(a)` and `residuals_at(b)` for two parameter vectors with the same scan
+    /// shift (`a[0..2] == b[0..2]`), computed only where they can differ: the data
+    /// residuals read the two predictions through the same shift, so outside the cells
+    /// within the bilinear stencil and the shift of where the predictions differ (bit for
+    /// bit) both vectors hold the same value, and there both are left 0. Their difference
+    /// is therefore the same bits as that of the full vectors; most of a crater
+    /// parameter's Jacobian column is such cells.
+    fn residual_pair_where_they_differ(&self, a: &Params, b: &Params) -> (DVector<f64>, DVector<f64>) {
+        let g = &self.prev.grid;
+        let n = g.len();
+        let (mut ra, mut rb) = (DVector::zeros(n + NP), DVector::zeros(n + NP));
+        for k in 0..NP {
+            ra[n + k] = self.prior_residual(a, k);
+            rb[n + k] = self.prior_residual(b, k);
+        }
+        let (pa, pb) = (self.predict(a), self.predict(b));
+        let (mut x0, mut x1, mut y0, mut y1) = (usize::MAX, 0, usize::MAX, 0);
+        for (i, (u, v)) in pa.iter().zip(&pb).enumerate() {
+            if u.to_bits() != v.to_bits() {
+                let (ix, iy) = (i % g.nx, i / g.nx);
+                (x0, x1, y0, y1) = (x0.min(ix), x1.max(ix), y0.min(iy), y1.max(iy));
+            }
+        }
+        if x0 > x1 {
+            return (ra, rb);
+        }
+        // A residual at cell `i` reads the prediction at the two cells from `i + shift / h`
+        // on (each axis; clamped at the edges): two cells of margin besides the shift.
+        let margin = |d: f64| (d.abs() / g.spacing_mm).ceil() as usize + 2;
+        let (mx, my) = (margin(a[0]), margin(a[1]));
+        let (x0, x1) = (x0.saturating_sub(mx), (x1 + mx).min(g.nx - 1));
+        let (y0, y1) = (y0.saturating_sub(my), (y1 + my).min(g.ny - 1));
+        for iy in y0..=y1 {
+            for ix in x0..=x1 {
+                let i = g.index(ix, iy);
+                let w = self.weights[i].sqrt();
+                ra[i] = self.cell_residual(a, &pa, ix, iy) * w;
+                rb[i] = self.cell_residual(b, &pb, ix, iy) * w;
+            }
+        }
+        (ra, rb)
     }
 }
 
@@ -427,7 +483,9 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
         // Central differences; the 2 NP residual vectors are independent, so they are
         // computed in parallel (each column's arithmetic is the same on any thread count).
         // This is most of a rescan's cost: ~0.4 s of square_well's 0.4 s replans after a
-        // rescan, against 10 ms for its tree.
+        // rescan, against 10 ms for its tree. A crater parameter's column (k >= 2) is
+        // computed only where its two predictions differ, the same bits as over every cell
+        // (`residual_pair_where_they_differ`); the scan shift's columns move every cell.
         let cols: Vec<DVector<f64>> = (0..NP)
             .into_par_iter()
             .map(|k| {
@@ -435,7 +493,11 @@ impl LeastSquaresProblem<f64, Dyn, U8> for Step<'_> {
                 let (mut a, mut b) = (self.x, self.x);
                 a[k] += h;
                 b[k] -= h;
-                let (ra, rb) = rayon::join(|| self.residuals_at(&a), || self.residuals_at(&b));
+                let (ra, rb) = if k < 2 {
+                    rayon::join(|| self.residuals_at(&a), || self.residuals_at(&b))
+                } else {
+                    self.residual_pair_where_they_differ(&a, &b)
+                };
                 (ra - rb) / (2.0 * h)
             })
             .collect();
@@ -633,6 +695,53 @@ mod tests {
         let e = cal.estimate();
         let err = ((e.offset_mm[0] - truth[0]).powi(2) + (e.offset_mm[1] - truth[1]).powi(2)).sqrt();
         (e, err, plant.energy_scale())
+    }
+
+    /// A crater parameter's residual pair, computed only where the predictions differ, has
+    /// the same difference bit for bit as the full vectors (the Jacobian's columns), at a
+    /// scan shift of several cells and with uneven Huber weights.
+    #[test]
+    fn a_crater_columns_residuals_are_the_full_ones_where_they_differ() {
+        let g = Grid::centered(70, 70, 0.1, [0.0, 0.0]);
+        let z0 = crate::model::scene::uneven_surface(g, 0.03, 0.8, &mut rng_for(5, "s", 0));
+        let mut plant = Plant::new(z0, PlantParams::default(), laser(), 9);
+        let prev = plant.scan();
+        let batch = shots(0, 9);
+        for s in &batch {
+            plant.fire(s).unwrap();
+        }
+        let new = plant.scan();
+        let prior = Prior {
+            mean: [0.0; NP],
+            sd: [0.1, 0.1, 0.2, 0.2, 0.2, 1e-6, 0.15, 0.6],
+        };
+        let step = Step {
+            prev: &prev,
+            new: &new,
+            shots: batch.iter().map(|s| (*s, laser().energy_j(s).unwrap())).collect(),
+            lti: laser().lti,
+            noise_mm: 0.02,
+            prior: &prior,
+            incidence: true,
+            weights: (0..g.len()).map(|i| 0.5 + (i % 7) as f64 / 7.0).collect(),
+            x: Params::from_column_slice(&[0.23, -0.31, 0.05, -0.02, 0.03, 0.0, 0.1, -0.2]),
+        };
+        let mut nonzero = 0;
+        for k in 2..NP {
+            let (mut a, mut b) = (step.x, step.x);
+            a[k] += 1e-4;
+            b[k] -= 1e-4;
+            let full = (step.residuals_at(&a) - step.residuals_at(&b)) / 2e-4;
+            let (ra, rb) = step.residual_pair_where_they_differ(&a, &b);
+            let part = (ra - rb) / 2e-4;
+            assert!(
+                full.iter().zip(part.iter()).all(|(u, v)| u.to_bits() == v.to_bits()),
+                "column {k}"
+            );
+            nonzero += full.iter().filter(|v| **v != 0.0).count();
+        }
+        // Not vacuous: the columns have entries, and far fewer than every cell.
+        assert!(nonzero > 100 && nonzero < 3 * g.len(), "{nonzero}");
     }
 
     /// A plant with a known pointing offset and debris, scanned with repositioning and

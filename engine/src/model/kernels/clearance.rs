@@ -45,13 +45,19 @@ pub fn may_cross(
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let row = iy as usize * nx;
-        for ix in x0..=x1 {
-            let i = row + ix as usize;
-            let (c, z) = (constraint[i], parent[i]);
+        let (cs, zs) = (
+            &constraint[row + x0 as usize..=row + x1 as usize],
+            &parent[row + x0 as usize..=row + x1 as usize],
+        );
+        // The whole row, then one test (no exit inside the row, so the loop vectorises).
+        let mut close = false;
+        for (j, (&c, &z)) in cs.iter().zip(zs).enumerate() {
+            let x = column_x(g, x0 as i32 + j as i32);
             // `!(z - c > bound)`: a NaN height counts as close (the evaluation decides).
-            if c > NO_CONSTRAINT_MM && !(z - c > bound) && !(radial2(s, column_x(g, ix as i32), y, z) >= s.r_max2) {
-                return true;
-            }
+            close |= (c > NO_CONSTRAINT_MM) & !(z - c > bound) & !(radial2(s, x, y, z) >= s.r_max2);
+        }
+        if close {
+            return true;
         }
     }
     false

@@ -103,61 +103,110 @@ pub struct SurfaceExtraction {
     pub threshold: f32,
 }
 
-/// Box filter along a strided line, in place (`buf` is scratch).
-fn box_line(data: &mut [f32], start: usize, stride: usize, n: usize, half: usize, buf: &mut Vec<f32>) {
+/// Scratch of [`box_line`]: the line's values and their running sums.
+#[derive(Default)]
+struct LineScratch {
+    buf: Vec<f32>,
+    prefix: Vec<f64>,
+}
+
+/// Box filter along a strided line, in place.
+fn box_line(data: &mut [f32], start: usize, stride: usize, n: usize, half: usize, s: &mut LineScratch) {
     if half == 0 || n < 2 {
         return;
     }
-    buf.clear();
-    buf.extend((0..n).map(|k| data[start + k * stride]));
-    let mut prefix = vec![0.0f64; n + 1];
+    s.buf.clear();
+    s.buf.extend((0..n).map(|k| data[start + k * stride]));
+    s.prefix.clear();
+    s.prefix.push(0.0);
     for k in 0..n {
-        prefix[k + 1] = prefix[k] + buf[k] as f64;
+        let p = s.prefix[k] + s.buf[k] as f64;
+        s.prefix.push(p);
     }
     for k in 0..n {
         let lo = k.saturating_sub(half);
         let hi = (k + half + 1).min(n);
-        data[start + k * stride] = ((prefix[hi] - prefix[lo]) / (hi - lo) as f64) as f32;
+        data[start + k * stride] = ((s.prefix[hi] - s.prefix[lo]) / (hi - lo) as f64) as f32;
     }
 }
 
 /// The volume smoothed by a separable box filter (axial half-width `hz` pixels, lateral
-/// half-widths `hx`, `hy`).
+/// half-widths `hx`, `hy`). The axial and x passes run per B-scan (y slab), the y pass
+/// per depth, in parallel; every line's arithmetic is the serial one, so the result is
+/// the same bits on any thread count.
 pub fn smooth(vol: &Volume, hx: usize, hy: usize, hz: usize) -> Vec<f32> {
+    use rayon::prelude::*;
     let (nx, ny, nz) = (vol.nx, vol.ny, vol.nz);
     let mut d = vol.data.clone();
-    let mut buf = Vec::new();
-    for iy in 0..ny {
+    let slab = nz * nx;
+    if slab == 0 {
+        return d;
+    }
+    d.par_chunks_mut(slab).for_each_init(LineScratch::default, |s, b| {
         for ix in 0..nx {
-            box_line(&mut d, iy * nz * nx + ix, nx, nz, hz, &mut buf);
+            box_line(b, ix, nx, nz, hz, s);
         }
         for iz in 0..nz {
-            box_line(&mut d, (iy * nz + iz) * nx, 1, nx, hx, &mut buf);
+            box_line(b, iz * nx, 1, nx, hx, s);
         }
+    });
+    if hy == 0 || ny < 2 {
+        return d;
     }
-    for iz in 0..nz {
-        for ix in 0..nx {
-            box_line(&mut d, iz * nx + ix, nz * nx, ny, hy, &mut buf);
+    // The y pass: each depth's (y, x) plane gathered, filtered along y, written back.
+    let planes: Vec<Vec<f32>> = (0..nz)
+        .into_par_iter()
+        .map_init(LineScratch::default, |s, iz| {
+            let mut plane: Vec<f32> = (0..ny * nx).map(|j| d[(j / nx) * slab + iz * nx + j % nx]).collect();
+            for ix in 0..nx {
+                box_line(&mut plane, ix, nx, ny, hy, s);
+            }
+            plane
+        })
+        .collect();
+    for (iz, plane) in planes.iter().enumerate() {
+        for (j, &v) in plane.iter().enumerate() {
+            d[(j / nx) * slab + iz * nx + j % nx] = v;
         }
     }
     d
 }
 
 /// Otsu's threshold of `values` (computed on their log), returned in linear units.
+/// The logs, their range and the histogram are computed in parallel: each is exact in any
+/// order (per-value logs, min and max, integer counts), so the threshold is the same bits
+/// on any thread count.
 pub fn otsu_log(values: &[f32]) -> f32 {
-    let logs: Vec<f32> = values.iter().map(|&v| v.max(1e-6).ln()).collect();
+    use rayon::prelude::*;
+    let logs: Vec<f32> = values.par_iter().map(|&v| v.max(1e-6).ln()).collect();
     let (lo, hi) = logs
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        .par_iter()
+        .fold(|| (f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)))
+        .reduce(
+            || (f32::INFINITY, f32::NEG_INFINITY),
+            |(a, b), (c, d)| (a.min(c), b.max(d)),
+        );
     if hi <= lo {
         return hi.exp();
     }
     const BINS: usize = 512;
-    let mut hist = [0u64; BINS];
     let w = (hi - lo) / BINS as f32;
-    for &v in &logs {
-        hist[(((v - lo) / w) as usize).min(BINS - 1)] += 1;
-    }
+    let hist = logs
+        .par_chunks(1 << 14)
+        .map(|c| {
+            let mut h = [0u64; BINS];
+            for &v in c {
+                h[(((v - lo) / w) as usize).min(BINS - 1)] += 1;
+            }
+            h
+        })
+        .reduce(
+            || [0u64; BINS],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                a
+            },
+        );
     let total = logs.len() as f64;
     let sum_all: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
     let (mut w0, mut s0, mut best, mut best_k) = (0.0f64, 0.0f64, -1.0f64, 0usize);
@@ -506,4 +555,88 @@ fn bilinear_xy(g: &Grid, sy: f64, z: &[f32], x: f64, y: f64) -> f32 {
     let a = at(ix, iy) + (at(ix + 1, iy) - at(ix, iy)) * tx;
     let b = at(ix, iy + 1) + (at(ix + 1, iy + 1) - at(ix, iy + 1)) * tx;
     (a + (b - a) * ty) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng as _;
+
+    /// The serial filter [`smooth`] replaced: every line in turn, in place.
+    fn smooth_serial(vol: &Volume, hx: usize, hy: usize, hz: usize) -> Vec<f32> {
+        let (nx, ny, nz) = (vol.nx, vol.ny, vol.nz);
+        let mut d = vol.data.clone();
+        let mut s = LineScratch::default();
+        for iy in 0..ny {
+            for ix in 0..nx {
+                box_line(&mut d, iy * nz * nx + ix, nx, nz, hz, &mut s);
+            }
+            for iz in 0..nz {
+                box_line(&mut d, (iy * nz + iz) * nx, 1, nx, hx, &mut s);
+            }
+        }
+        for iz in 0..nz {
+            for ix in 0..nx {
+                box_line(&mut d, iz * nx + ix, nz * nx, ny, hy, &mut s);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn otsu_separates_two_populations_and_is_the_serial_threshold() {
+        let mut rng = crate::rng::rng_for(4, "otsu", 0);
+        // Dark background (log-uniform around 0.05) and bright tissue (around 2), 200 k values.
+        let v: Vec<f32> = (0..200_000)
+            .map(|i| if i % 3 == 0 { 2.0 } else { 0.05 } * rng.random_range(0.6..1.6f32))
+            .collect();
+        let t = otsu_log(&v);
+        assert!(t > 0.08 && t < 1.2, "{t}");
+        // The serial threshold: logs, range and histogram in order.
+        let logs: Vec<f32> = v.iter().map(|&x| x.max(1e-6).ln()).collect();
+        let (lo, hi) = logs
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+        let w = (hi - lo) / 512.0;
+        let mut hist = [0u64; 512];
+        logs.iter().for_each(|&x| hist[(((x - lo) / w) as usize).min(511)] += 1);
+        let total = logs.len() as f64;
+        let sum_all: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
+        let (mut w0, mut s0, mut best, mut best_k) = (0.0f64, 0.0f64, -1.0f64, 0usize);
+        for (k, &c) in hist.iter().enumerate() {
+            w0 += c as f64;
+            s0 += k as f64 * c as f64;
+            let w1 = total - w0;
+            if w0 > 0.0 && w1 > 0.0 {
+                let (m0, m1) = (s0 / w0, (sum_all - s0) / w1);
+                let between = w0 * w1 * (m0 - m1) * (m0 - m1);
+                if between > best {
+                    (best, best_k) = (between, k);
+                }
+            }
+        }
+        assert_eq!(t.to_bits(), (lo + (best_k as f32 + 1.0) * w).exp().to_bits());
+    }
+
+    #[test]
+    fn the_parallel_smoothing_is_the_serial_one_bit_for_bit() {
+        let mut rng = crate::rng::rng_for(3, "smooth", 0);
+        for (nx, ny, nz, h) in [(17, 11, 40, [2, 1, 3]), (5, 9, 7, [0, 4, 1]), (8, 1, 12, [1, 1, 0])] {
+            let vol = Volume {
+                nx,
+                ny,
+                nz,
+                spacing: Default::default(),
+                origin_mm: [0.0; 3],
+                data: (0..nx * ny * nz).map(|_| rng.random_range(0.0..3.0f32)).collect(),
+            };
+            let want = smooth_serial(&vol, h[0], h[1], h[2]);
+            let got = smooth(&vol, h[0], h[1], h[2]);
+            assert!(
+                want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{nx}×{ny}×{nz} {h:?}"
+            );
+            assert_ne!(got, vol.data, "it filtered");
+        }
+    }
 }

@@ -247,21 +247,28 @@ pub fn segment_structures(
     let mut prof = vec![0.0f32; mx * my * nz];
     let mut btop = vec![0.0f64; mx * my]; // surface depth pixel of the block (deepest of plane/surface)
     let mut bxy = vec![[0.0f64; 2]; mx * my];
-    for jy in 0..my {
-        for jx in 0..mx {
-            let b = jy * mx + jx;
+    // Block by block, in parallel: each block writes only its own profile, top and centre,
+    // with the serial arithmetic (each depth's sum over the block's A-scans in the same
+    // (y, x) order), so the same bits on any thread count.
+    use rayon::prelude::*;
+    prof.par_chunks_mut(nz.max(1))
+        .zip(btop.par_iter_mut().zip(bxy.par_iter_mut()))
+        .enumerate()
+        .for_each(|(b, (line, (top, xy)))| {
+            let (jx, jy) = (b % mx, b / mx);
             let (ix0, ix1) = (jx * bx, ((jx + 1) * bx).min(nx));
             let (iy0, iy1) = (jy * by, ((jy + 1) * by).min(ny));
             let cnt = ((ix1 - ix0) * (iy1 - iy0)) as f32;
             // Intensities: the block widened by one A-scan / B-scan each side (at least
-            // 3 × 3 looks averaged against speckle, whatever the pitch).
+            // 3 × 3 looks averaged against speckle, whatever the pitch). Depth in the middle
+            // loop, so the A-scans of a B-scan row are read in memory order.
             let (wx0, wx1) = (ix0.saturating_sub(1), (ix1 + 1).min(nx));
             let (wy0, wy1) = (iy0.saturating_sub(1), (iy1 + 1).min(ny));
             let wcnt = ((wx1 - wx0) * (wy1 - wy0)) as f32;
             for iy in wy0..wy1 {
-                for ix in wx0..wx1 {
-                    for iz in 0..nz {
-                        prof[b * nz + iz] += vol.at(ix, iy, iz) / wcnt;
+                for (iz, v) in line.iter_mut().enumerate() {
+                    for ix in wx0..wx1 {
+                        *v += vol.at(ix, iy, iz) / wcnt;
                     }
                 }
             }
@@ -275,10 +282,9 @@ pub fn segment_structures(
                     siz = siz.max((vol.origin_mm[2] - zs) / vol.spacing.z_mm);
                 }
             }
-            bxy[b] = [sx / cnt as f64, sy / cnt as f64];
-            btop[b] = siz;
+            *xy = [sx / cnt as f64, sy / cnt as f64];
+            *top = siz;
             // Axial box smoothing of the block profile.
-            let line = &mut prof[b * nz..(b + 1) * nz];
             let src = line.to_vec();
             let mut pre = vec![0.0f64; nz + 1];
             for k in 0..nz {
@@ -288,8 +294,7 @@ pub fn segment_structures(
                 let (lo, hi) = (k.saturating_sub(hz), (k + hz + 1).min(nz));
                 *v = ((pre[hi] - pre[lo]) / (hi - lo) as f64) as f32;
             }
-        }
-    }
+        });
     // Depth-wise tissue statistics (depth below the block's surface, in pixels).
     let skip_px = (p.skip_mm / vol.spacing.z_mm).ceil() as i64;
     let mut by_depth: Vec<Vec<f64>> = vec![Vec::new(); nz];

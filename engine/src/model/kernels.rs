@@ -29,7 +29,7 @@ mod footprint;
 mod incidence;
 mod robust;
 mod width;
-pub use clearance::may_cross;
+pub use clearance::{crosses, may_cross};
 pub use footprint::Footprint;
 pub use incidence::{apply_shot_sloped, cell_depth, facing, incidence_cos, surface_slopes, upwind, INCIDENCE_COS_MIN};
 pub use robust::{combine_samples, evaluate_sample, perturb, Robustness};

@@ -63,6 +63,50 @@ pub fn may_cross(
     false
 }
 
+/// Whether shot `s` under model `m` leaves a constrained cell of `parent` below its
+/// `constraint`: exactly `evaluate_shot(..).feasible == 0` (`clearance::tests`), without
+/// the cost. Only the cells [`may_cross`]'s bounds leave open are cut, each by
+/// [`super::cell_after_shot`], the cell math every copy of the kernels computes bit for
+/// bit (`kernels::exactness`). `slopes`: as for [`super::evaluate_shot`].
+#[allow(clippy::too_many_arguments)]
+pub fn crosses(
+    g: &GridInfo,
+    m: &Model,
+    parent: &[f32],
+    constraint: &[f32],
+    slopes: &[[f32; 4]],
+    s: &KernelShot,
+    z_lo: f32,
+    z_hi: f32,
+) -> bool {
+    if !may_cross(g, m, parent, constraint, s, z_lo, z_hi) {
+        return false;
+    }
+    let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
+        return false;
+    };
+    let vz = s.dir[2].abs();
+    let bound = m.a_mm_per_j * (s.energy_j - m.phi_j).max(0.0) * vz * (1.0 + SLACK_REL) + SLACK_MM;
+    let nx = g.nx as usize;
+    let (x0, x1) = fp.columns(g);
+    for iy in fp.iy0..=fp.iy1 {
+        let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
+        for ix in x0..=x1 {
+            let i = iy as usize * nx + ix as usize;
+            let (c, z) = (constraint[i], parent[i]);
+            if !(c > NO_CONSTRAINT_MM) || z - c > bound {
+                continue;
+            }
+            let slope = if m.incidence != 0 { slopes[i] } else { [0.0; 4] };
+            let z_new = super::cell_after_shot(m, s, column_x(g, ix as i32), y, z, slope);
+            if z_new < z && z_new < c {
+                return true;
+            }
+        }
+    }
+    false
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -74,8 +118,8 @@ mod tests {
 
     /// On sloped, constrained surfaces, with and without the incidence loss and the
     /// energy-dependent width, under robust samples of every spread: wherever `may_cross`
-    /// says no, the full evaluation is feasible; and it does say no often, and yes to every
-    /// infeasible shot.
+    /// says no, the full evaluation is feasible (and it does say no often); `crosses` is
+    /// exactly the evaluation's infeasibility.
     #[test]
     fn a_shot_that_cannot_cross_evaluates_feasible() {
         let grid = Grid::centered(61, 61, 0.05, [0.0, 0.0]);
@@ -133,6 +177,11 @@ mod tests {
                         skipped += 1;
                         assert_eq!(eval.feasible, 1, "case {case} shot {s:?}");
                     }
+                    assert_eq!(
+                        crosses(&g, &m, &z, &c, &slopes, &s, lo, hi),
+                        eval.feasible == 0,
+                        "case {case} shot {s:?}"
+                    );
                     infeasible += (eval.feasible == 0) as u32;
                 }
             }

@@ -94,16 +94,20 @@ pub fn grow_tree_cpu_from(
                     let (z_lo, g) = (slot_lo[slot], &p.grid);
                     let eval = |k: usize| {
                         let (shot, model) = kernels::perturb(&p.model, &c.shot, &inp.robust, c.rng_key, k as u32);
-                        // Under the nominal cost a sample only decides feasibility, and
-                        // one whose footprint holds no constrained cell cannot cross, nor
-                        // one whose constrained cells all lie deeper below the surface
-                        // than its crater reaches (`kernels::may_cross`).
+                        // Under the nominal cost a sample only decides feasibility: one
+                        // whose footprint holds no constrained cell cannot cross, and
+                        // otherwise `kernels::crosses` decides it exactly from the few
+                        // constrained cells its crater can reach. Only a sample that
+                        // crosses is evaluated in full (its evaluation fills the rejected
+                        // candidate's slots, as on the device).
                         if k > 0 && p.cost_mean == 0 {
                             let free = match Footprint::new(g, &shot, z_lo, p.z_hi) {
                                 None => true,
                                 Some(fp) => !constrained.any_in((fp.iy0, fp.iy1), fp.columns(g)),
                             };
-                            if free || !kernels::may_cross(g, &model, surf, &inp.constraint, &shot, z_lo, p.z_hi) {
+                            if free
+                                || !kernels::crosses(g, &model, surf, &inp.constraint, &inp.slopes, &shot, z_lo, p.z_hi)
+                            {
                                 return None;
                             }
                         }

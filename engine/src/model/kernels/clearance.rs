@@ -22,6 +22,8 @@ const SLACK_MM: f32 = 1e-5;
 /// Whether shot `s` under model `m` may leave a constrained cell of `parent` below its
 /// `constraint` (on a surface whose heights lie in `[z_lo, z_hi]`, as for
 /// [`super::evaluate_shot`]). `false` means it cannot: its evaluation is feasible.
+// The negated comparisons are the point: a NaN height or radius counts as close.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn may_cross(
     g: &GridInfo,
     m: &Model,
@@ -68,7 +70,8 @@ pub fn may_cross(
 /// the cost. Only the cells [`may_cross`]'s bounds leave open are cut, each by
 /// [`super::cell_after_shot`], the cell math every copy of the kernels computes bit for
 /// bit (`kernels::exactness`). `slopes`: as for [`super::evaluate_shot`].
-#[allow(clippy::too_many_arguments)]
+// `!(c > NO_CONSTRAINT_MM)`: a NaN constraint is no constraint, as in the kernels.
+#[allow(clippy::too_many_arguments, clippy::neg_cmp_op_on_partial_ord)]
 pub fn crosses(
     g: &GridInfo,
     m: &Model,

@@ -207,7 +207,12 @@ pub fn otsu_log(values: &[f32]) -> f32 {
                 a
             },
         );
-    let total = logs.len() as f64;
+    (lo + (otsu_bin(&hist, logs.len()) as f32 + 1.0) * w).exp()
+}
+
+/// Otsu's split of a histogram of `n` values: the last bin of the lower class.
+fn otsu_bin(hist: &[u64], n: usize) -> usize {
+    let total = n as f64;
     let sum_all: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
     let (mut w0, mut s0, mut best, mut best_k) = (0.0f64, 0.0f64, -1.0f64, 0usize);
     for (k, &c) in hist.iter().enumerate() {
@@ -224,7 +229,7 @@ pub fn otsu_log(values: &[f32]) -> f32 {
             best_k = k;
         }
     }
-    (lo + (best_k as f32 + 1.0) * w).exp()
+    best_k
 }
 
 /// Where along a smoothed profile the signal rises fastest within `[lo, hi]` (pixels,
@@ -600,21 +605,7 @@ mod tests {
         let w = (hi - lo) / 512.0;
         let mut hist = [0u64; 512];
         logs.iter().for_each(|&x| hist[(((x - lo) / w) as usize).min(511)] += 1);
-        let total = logs.len() as f64;
-        let sum_all: f64 = hist.iter().enumerate().map(|(i, &c)| i as f64 * c as f64).sum();
-        let (mut w0, mut s0, mut best, mut best_k) = (0.0f64, 0.0f64, -1.0f64, 0usize);
-        for (k, &c) in hist.iter().enumerate() {
-            w0 += c as f64;
-            s0 += k as f64 * c as f64;
-            let w1 = total - w0;
-            if w0 > 0.0 && w1 > 0.0 {
-                let (m0, m1) = (s0 / w0, (sum_all - s0) / w1);
-                let between = w0 * w1 * (m0 - m1) * (m0 - m1);
-                if between > best {
-                    (best, best_k) = (between, k);
-                }
-            }
-        }
+        let best_k = otsu_bin(&hist, logs.len());
         assert_eq!(t.to_bits(), (lo + (best_k as f32 + 1.0) * w).exp().to_bits());
     }
 

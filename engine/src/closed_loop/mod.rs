@@ -6,7 +6,7 @@
 //! - **Feedback**: after every `rescan_every` shots the world is rescanned and the belief
 //!   replaced by the scan; before stopping, a stale belief is refreshed by a last scan.
 //!   A plan whose tree accepted less than `rescan_below_accepted_share` of its candidates
-//!   (the uncalibrated first plans near a structure: 2–25 in a million on
+//!   (the uncalibrated first plans near a structure: 1–25 in a million on
 //!   subsurface_sphere) is followed by a rescan as soon as its shots are fired: its shots
 //!   passed the robust check by their own draws' luck, so the loop calibrates before it
 //!   plans more of them (docs/benchmarks.md, "Starved plans").

@@ -19,6 +19,15 @@ use super::{column_x, radial2, Footprint, GridInfo, KernelShot, Model, NO_CONSTR
 const SLACK_REL: f32 = 1e-3;
 const SLACK_MM: f32 = 1e-5;
 
+/// The cells shot `s` can reach (its footprint and that footprint's column range) and the
+/// most any cell can drop under it, with slack; `None` when it reaches none.
+fn reach(g: &GridInfo, m: &Model, s: &KernelShot, z_lo: f32, z_hi: f32) -> Option<(Footprint, (u32, u32), f32)> {
+    let fp = Footprint::new(g, s, z_lo, z_hi)?;
+    let (x0, x1) = fp.columns(g);
+    let depth = m.a_mm_per_j * (s.energy_j - m.phi_j).max(0.0) * s.dir[2].abs();
+    (x0 <= x1).then_some((fp, (x0, x1), depth * (1.0 + SLACK_REL) + SLACK_MM))
+}
+
 /// Whether shot `s` under model `m` may leave a constrained cell of `parent` below its
 /// `constraint` (on a surface whose heights lie in `[z_lo, z_hi]`, as for
 /// [`super::evaluate_shot`]). `false` means it cannot: its evaluation is feasible.
@@ -33,17 +42,10 @@ pub fn may_cross(
     z_lo: f32,
     z_hi: f32,
 ) -> bool {
-    let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
+    let Some((fp, (x0, x1), bound)) = reach(g, m, s, z_lo, z_hi) else {
         return false;
     };
-    let vz = s.dir[2].abs();
-    let depth = m.a_mm_per_j * (s.energy_j - m.phi_j).max(0.0) * vz;
-    let bound = depth * (1.0 + SLACK_REL) + SLACK_MM;
     let nx = g.nx as usize;
-    let (x0, x1) = fp.columns(g);
-    if x1 < x0 {
-        return false;
-    }
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         let row = iy as usize * nx;
@@ -82,16 +84,14 @@ pub fn crosses(
     z_lo: f32,
     z_hi: f32,
 ) -> bool {
+    // The vectorised pass first: most samples end there.
     if !may_cross(g, m, parent, constraint, s, z_lo, z_hi) {
         return false;
     }
-    let Some(fp) = Footprint::new(g, s, z_lo, z_hi) else {
+    let Some((fp, (x0, x1), bound)) = reach(g, m, s, z_lo, z_hi) else {
         return false;
     };
-    let vz = s.dir[2].abs();
-    let bound = m.a_mm_per_j * (s.energy_j - m.phi_j).max(0.0) * vz * (1.0 + SLACK_REL) + SLACK_MM;
     let nx = g.nx as usize;
-    let (x0, x1) = fp.columns(g);
     for iy in fp.iy0..=fp.iy1 {
         let y = g.origin_y_mm + iy as f32 * g.spacing_mm;
         for ix in x0..=x1 {
